@@ -1,0 +1,167 @@
+"""Benchmark torch.ops.profusion kernels: RO fitness (ms/call, G lookups/s) per SIMD level and the torch
+reference, and integrate (ms/frame, 640x480), on TUM fr1/desk frames (or a synthetic plane scene if absent).
+
+    python benchmarks/bench_kernels.py [--voxel 0.01] [--reps 20]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from profusion_live import ops
+from profusion_live.ops import _reference as ref
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr1_desk_first9"
+TUM_INTR = (517.3, 516.5, 318.6, 255.3)
+SIZES = [(10240, 32), (3072, 16), (1024, 8)]  # (K, pixel stride) -> N ~ 300 / 1200 / 4800
+
+
+def quat_to_rot(qx, qy, qz, qw):
+    return np.array([
+        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+        [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+        [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+
+
+def load_frames(n):
+    """[(depth [H,W] f32 m, color [H,W,3] u8, T_world_cam)] from TUM, or a synthetic box scene."""
+    try:
+        import cv2
+    except ImportError:
+        cv2 = None
+    if cv2 is not None and (DATA / "depth.txt").exists():
+        def rows(name):
+            return [ln.split() for ln in (DATA / name).read_text().splitlines() if ln.strip() and ln[0] != "#"]
+        dep, rgb, gt = rows("depth.txt"), rows("rgb.txt"), rows("groundtruth.txt")
+        gt_t = np.array([float(r[0]) for r in gt])
+        rgb_t = np.array([float(r[0]) for r in rgb])
+        out = []
+        for r in dep[:n]:
+            t = float(r[0])
+            d = cv2.imread(str(DATA / r[1]), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
+            c = cv2.imread(str(DATA / rgb[int(np.abs(rgb_t - t).argmin())][1]), cv2.IMREAD_UNCHANGED)[:, :, ::-1]
+            g = [float(x) for x in gt[int(np.abs(gt_t - t).argmin())][1:]]
+            T = np.eye(4)
+            T[:3, :3] = quat_to_rot(*g[3:7])
+            T[:3, 3] = g[:3]
+            out.append((torch.from_numpy(d), torch.from_numpy(np.ascontiguousarray(c)), T))
+        return out, "TUM fr1/desk"
+    H, W = 480, 640
+    fx, fy, cx, cy = TUM_INTR
+    v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    out = []
+    for i in range(n):
+        d = (1.5 + 0.5 * np.sin(u / 60.0 + 0.1 * i) + 0.3 * np.cos(v / 45.0)).astype(np.float32)
+        T = np.eye(4)
+        T[0, 3] = 0.01 * i
+        out.append((torch.from_numpy(d), torch.full((H, W, 3), 128, dtype=torch.uint8), T))
+    return out, "synthetic"
+
+
+def timeit(fn, reps, warmup=2):
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts) * 1e3
+
+
+def make_volume(T0, vs, n):
+    centre = T0[:3, 3] + T0[:3, 2] * 1.5
+    origin = centre - n * vs / 2
+    dims = (n, n, n)
+    nvox = n ** 3
+    return dims, torch.tensor([*origin, vs], dtype=torch.float32), (
+        torch.ones(nvox + 16, dtype=torch.float16), torch.zeros(nvox, dtype=torch.uint8),
+        torch.zeros(nvox, 3, dtype=torch.uint8))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--voxel", type=float, default=0.01, help="voxel size of the fitness volume (m), default 0.01")
+    ap.add_argument("--grid", type=int, default=512, help="voxels per axis of the fitness volume, default 512")
+    ap.add_argument("--reps", type=int, default=15, help="timed repetitions per cell (median reported)")
+    ap.add_argument("--no-reference", action="store_true", help="skip the torch reference column")
+    args = ap.parse_args(argv)
+
+    frames, src = load_frames(9)
+    intr = torch.tensor(TUM_INTR, dtype=torch.float32)
+    print(f"backend: {ops.backend()}  levels: {ops.simd_levels()}  threads: {torch.get_num_threads()}  data: {src}")
+    levels = ops.simd_levels()
+    names = [f"C++ {ops.SIMD_NAMES[lv]}" for lv in levels] + ([] if args.no_reference else ["torch ref"])
+
+    # --- integrate: fuse all frames into the fitness volume (timed), 2 cm volume timed separately
+    rows = []
+    for vs, n in [(args.voxel, args.grid), (0.02, 256)]:
+        dims, geom, vol = make_volume(frames[0][2], vs, n)
+        ts = []
+        for depth, color, T in frames:
+            cw = torch.from_numpy(np.linalg.inv(T)).float()
+            t0 = time.perf_counter()
+            touched = ops.integrate(depth, color, intr, cw, *vol, dims, geom, 0.05 if vs < 0.015 else 0.08, 40, 4.0,
+                                    2)
+            ts.append((time.perf_counter() - t0) * 1e3)
+        med = statistics.median(ts[1:])
+        cells = {names[-1 - (0 if args.no_reference else 1)] if levels else "": f"{med:.2f}"}
+        if not args.no_reference and vs >= 0.02:
+            d0, c0, T0 = frames[0]
+            v2 = tuple(t.clone() for t in vol)
+            cw0 = torch.from_numpy(np.linalg.inv(T0)).float()
+            t0 = time.perf_counter()
+            ref.integrate(d0, c0, intr, cw0, *v2, dims, geom, 0.08, 40, 4.0, 2)
+            cells["torch ref"] = f"{(time.perf_counter() - t0) * 1e3:.1f}"
+        rows.append((f"integrate 640x480 {vs * 100:.0f}cm ms/frame ({len(touched)} bricks)", cells))
+        if vs == args.voxel:
+            fit_dims, fit_geom, fit_tsdf = dims, geom, vol[0]
+        else:
+            del vol
+
+    # --- RO fitness
+    gen = torch.Generator().manual_seed(0)
+    depth, _, T = frames[-1]
+    ref_cw = torch.from_numpy(np.linalg.inv(frames[-2][2])).float()
+    pose = torch.from_numpy(T).float()
+    fx, fy, cx, cy = TUM_INTR
+    for K, stride in SIZES:
+        H, W = depth.shape
+        v, u = torch.meshgrid(torch.arange(5, H, stride), torch.arange(5, W, stride), indexing="ij")
+        d = depth[v, u]
+        ok = d > 0
+        d, uu, vv = d[ok], u[ok].float(), v[ok].float()
+        pts = torch.stack([(uu - cx) / fx * d, (vv - cy) / fy * d, d], 1).contiguous()
+        N = len(pts)
+        p = torch.randn(K, 6, generator=gen)
+        p = p / p.norm(dim=1, keepdim=True) * torch.rand(K, 1, generator=gen) ** (1 / 6)
+        p[0] = 0
+        scale = torch.full((6,), 0.02)
+        cells = {}
+        for lv, name in zip(levels, names):
+            ms = timeit(lambda: ops.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), fit_tsdf, fit_dims,
+                                               fit_geom, lv), args.reps)
+            cells[name] = f"{ms:.2f} ms {K * N / ms / 1e6:.2f} G/s"
+        if not args.no_reference and K * N <= 3.2e6:
+            ms = timeit(lambda: ref.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), fit_tsdf, fit_dims,
+                                               fit_geom), 3, 1)
+            cells["torch ref"] = f"{ms:.1f} ms {K * N / ms / 1e6:.3f} G/s"
+        rows.append((f"ro_fitness K={K} N={N}", cells))
+
+    w0 = max(len(r[0]) for r in rows) + 2
+    w = max(22, *(len(c) for _, cells in rows for c in cells.values())) + 2
+    print("".ljust(w0) + "".join(n.ljust(w) for n in names))
+    for label, cells in rows:
+        print(label.ljust(w0) + "".join(cells.get(n, "-").ljust(w) for n in names))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,159 @@
+// Torch op registration for profusion_live._C. The only translation unit that includes torch headers;
+// the kernels themselves (kernels/*/*_cpu.cpp) are torch-free and take raw pointers.
+#include <Python.h>
+#include <torch/library.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/from_blob.h>
+
+#include <cstring>
+#include <tuple>
+
+#include "common/api.h"
+
+namespace {
+
+using at::Tensor;
+
+void check_f32(const Tensor& t, const char* name, std::initializer_list<int64_t> shape, const char* what) {
+    bool ok = t.scalar_type() == at::kFloat && t.device().is_cpu() && t.dim() == (int64_t)shape.size();
+    if (ok) {
+        int i = 0;
+        for (int64_t s : shape) {
+            if (s >= 0 && t.size(i) != s) ok = false;
+            ++i;
+        }
+    }
+    TORCH_CHECK(ok, name, " must be ", what, " float32 on CPU, got ", t.scalar_type(), " ", t.sizes(), " on ",
+                t.device());
+}
+
+void check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const Tensor& geom) {
+    TORCH_CHECK(dx > 0 && dy > 0 && dz > 0 && dx % 8 == 0 && dy % 8 == 0 && dz % 8 == 0,
+                "volume dims must be positive multiples of 8, got ", dx, "x", dy, "x", dz);
+    const int64_t nvox = dx * dy * dz;
+    TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "volume too large for int32 voxel indices: ", nvox);
+    TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && tsdf.size(0) == nvox + 16 &&
+                    tsdf.is_contiguous() && tsdf.device().is_cpu(),
+                "tsdf must be a contiguous 1-D float16 CPU tensor of length nvox + 16 = ", nvox + 16, ", got ",
+                tsdf.scalar_type(), " ", tsdf.sizes());
+    check_f32(geom, "geom", {4}, "[4] (origin xyz, voxel size)");
+}
+
+std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& particles, const Tensor& scale,
+                                      const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
+                                      int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
+                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd) {
+    check_f32(points, "points", {-1, 3}, "[N,3]");
+    check_f32(particles, "particles", {-1, 6}, "[K,6]");
+    check_f32(scale, "scale", {6}, "[6]");
+    check_f32(pose, "pose", {4, 4}, "[4,4]");
+    check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
+    check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
+    TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
+                ref_height);
+    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    TORCH_CHECK(simd >= -1 && simd <= 2, "simd must be -1 (auto), 0 (scalar), 1 (avx2) or 2 (avx512), got ", simd);
+    TORCH_CHECK(simd <= pf::cpu_simd_max(), "simd level ", simd, " is not supported by this CPU (max ",
+                pf::cpu_simd_max(), ")");
+    const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
+                 po = pose.contiguous(), rc = ref_cam_world.contiguous(), ri = ref_intr.contiguous(),
+                 ge = geom.contiguous();
+    const int64_t K = par.size(0);
+    Tensor sum = at::empty({K}, points.options());
+    Tensor count = at::empty({K}, points.options().dtype(at::kInt));
+    pf::RoFitnessArgs a;
+    a.points = pts.data_ptr<float>();
+    a.n_points = pts.size(0);
+    a.particles = par.data_ptr<float>();
+    a.n_particles = K;
+    a.scale = sc.data_ptr<float>();
+    a.pose = po.data_ptr<float>();
+    a.ref_cam_world = rc.data_ptr<float>();
+    a.ref_intr = ri.data_ptr<float>();
+    a.ref_width = (int)ref_width;
+    a.ref_height = (int)ref_height;
+    a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
+    a.dim[0] = (int)dim_x;
+    a.dim[1] = (int)dim_y;
+    a.dim[2] = (int)dim_z;
+    a.geom = ge.data_ptr<float>();
+    pf::ro_fitness_cpu(a, (int)simd, sum.data_ptr<float>(), count.data_ptr<int32_t>());
+    return {sum, count};
+}
+
+Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
+                 Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
+                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
+    check_f32(depth, "depth", {-1, -1}, "HxW");
+    const int64_t H = depth.size(0), W = depth.size(1);
+    const bool has_color = color.numel() > 0;
+    if (has_color)
+        TORCH_CHECK(color.scalar_type() == at::kByte && color.dim() == 3 && color.size(0) == H && color.size(1) == W &&
+                        color.size(2) == 3 && color.device().is_cpu(),
+                    "color must be HxWx3 uint8 matching depth ", H, "x", W, " (or empty), got ", color.scalar_type(),
+                    " ", color.sizes());
+    check_f32(intr, "intr", {4}, "[4] (fx, fy, cx, cy)");
+    check_f32(cam_world, "cam_world", {4, 4}, "[4,4]");
+    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    const int64_t nvox = dim_x * dim_y * dim_z;
+    TORCH_CHECK(weight.scalar_type() == at::kByte && weight.dim() == 1 && weight.size(0) == nvox &&
+                    weight.is_contiguous() && weight.device().is_cpu(),
+                "weight must be a contiguous uint8 CPU tensor [nvox=", nvox, "], got ", weight.scalar_type(), " ",
+                weight.sizes());
+    TORCH_CHECK(rgb.scalar_type() == at::kByte && rgb.dim() == 2 && rgb.size(0) == nvox && rgb.size(1) == 3 &&
+                    rgb.is_contiguous() && rgb.device().is_cpu(),
+                "rgb must be a contiguous uint8 CPU tensor [nvox, 3], got ", rgb.scalar_type(), " ", rgb.sizes());
+    TORCH_CHECK(trunc > 0, "trunc must be > 0, got ", trunc);
+    TORCH_CHECK(max_weight >= 1 && max_weight <= 255, "max_weight must be in [1, 255], got ", max_weight);
+    TORCH_CHECK(mark_stride >= 1, "mark_stride must be >= 1, got ", mark_stride);
+    const Tensor d = depth.contiguous(), in = intr.contiguous(), cw = cam_world.contiguous(), ge = geom.contiguous();
+    const Tensor col = has_color ? color.contiguous() : color;
+    pf::IntegrateArgs a;
+    a.depth = d.data_ptr<float>();
+    a.height = (int)H;
+    a.width = (int)W;
+    a.color = has_color ? col.data_ptr<uint8_t>() : nullptr;
+    a.intr = in.data_ptr<float>();
+    a.cam_world = cw.data_ptr<float>();
+    a.tsdf = reinterpret_cast<uint16_t*>(tsdf.data_ptr<at::Half>());
+    a.weight = weight.data_ptr<uint8_t>();
+    a.rgb = rgb.data_ptr<uint8_t>();
+    a.dim[0] = (int)dim_x;
+    a.dim[1] = (int)dim_y;
+    a.dim[2] = (int)dim_z;
+    a.geom = ge.data_ptr<float>();
+    a.trunc = (float)trunc;
+    a.max_weight = (int)max_weight;
+    a.depth_max = (float)depth_max;
+    a.mark_stride = (int)mark_stride;
+    std::vector<int64_t> touched = pf::integrate_cpu(a);
+    Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
+    if (!touched.empty()) memcpy(out.data_ptr<int64_t>(), touched.data(), touched.size() * sizeof(int64_t));
+    return out;
+}
+
+int64_t cpu_simd_level() { return pf::cpu_simd_max(); }
+
+}  // namespace
+
+TORCH_LIBRARY(profusion, m) {
+    m.def("ro_fitness(Tensor points, Tensor particles, Tensor scale, Tensor pose, Tensor ref_cam_world, "
+          "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
+          "Tensor geom, int simd) -> (Tensor, Tensor)");
+    m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
+          "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
+          "int max_weight, float depth_max, int mark_stride) -> Tensor");
+    m.def("cpu_simd_level() -> int", &cpu_simd_level);
+}
+
+TORCH_LIBRARY_IMPL(profusion, CPU, m) {
+    m.impl("ro_fitness", &ro_fitness);
+    m.impl("integrate", &integrate);
+}
+
+// Importing profusion_live._C registers torch.ops.profusion.* (static initialisers above).
+static struct PyModuleDef pf_module = {PyModuleDef_HEAD_INIT, "_C",
+                                       "profusion_live kernels; ops are registered under torch.ops.profusion",
+                                       -1, nullptr};
+PyMODINIT_FUNC PyInit__C(void) { return PyModule_Create(&pf_module); }

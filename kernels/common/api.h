@@ -1,0 +1,50 @@
+// Torch-free C++ entry points of the CPU kernels (raw pointers). Implemented in */*_cpu.cpp,
+// called from kernels/bindings.cpp after the tensor checks.
+#pragma once
+#include <cstdint>
+#include <vector>
+
+namespace pf {
+
+// SIMD levels: 0 scalar, 1 AVX2(+FMA,F16C), 2 AVX-512 (F/BW/VL/DQ). Highest supported by this CPU.
+int cpu_simd_max();
+
+struct RoFitnessArgs {
+    const float* points;     // [N,3] camera frame
+    int64_t n_points;
+    const float* particles;  // [K,6]
+    int64_t n_particles;
+    const float* scale;      // [6]
+    const float* pose;       // [16] row-major T_world_cam
+    const float* ref_cam_world;  // [16] row-major T_cam_world of the reference camera
+    const float* ref_intr;   // fx fy cx cy
+    int ref_width, ref_height;
+    const uint16_t* tsdf;    // float16 bits, bricked, nvox + 16 padding
+    int dim[3];
+    const float* geom;       // origin xyz, voxel size
+};
+
+// Writes sum[K] (float32) and count[K] (int32). simd must be <= cpu_simd_max().
+void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum, int32_t* count);
+
+struct IntegrateArgs {
+    const float* depth;  // [H,W]
+    int height, width;
+    const uint8_t* color;  // [H,W,3] or nullptr
+    const float* intr;     // fx fy cx cy
+    const float* cam_world;  // [16] row-major T_cam_world
+    uint16_t* tsdf;
+    uint8_t* weight;
+    uint8_t* rgb;
+    int dim[3];
+    const float* geom;
+    float trunc;
+    int max_weight;
+    float depth_max;
+    int mark_stride;
+};
+
+// Updates tsdf/weight/rgb in place; returns the touched bricks (ascending).
+std::vector<int64_t> integrate_cpu(const IntegrateArgs& a);
+
+}  // namespace pf

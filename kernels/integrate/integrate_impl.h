@@ -1,0 +1,91 @@
+// TSDF + colour integration kernel bodies (block-sparse over 8^3 bricks), written once for CPU and CUDA.
+// Float32 operation order is spelled out and mirrored by profusion_live/ops/_reference.py, so that the
+// scalar CPU build (no FMA contraction) reproduces the reference bit for bit up to the half rounding.
+#pragma once
+#include "common/common.h"
+
+namespace pf {
+
+struct IntegrateParams {
+    const float* depth;
+    int height, width;
+    const uint8_t* color;  // nullptr: no colour update
+    float fx, fy, cx, cy;
+    float cw[12];   // T_cam_world rows (world -> camera)
+    float wc[12];   // T_world_cam rows (camera -> world), rigid inverse computed in double
+    float origin[3];
+    float vs;
+    int dim[3];
+    int nb[3];
+    float trunc;
+    int max_weight;
+    float depth_max;
+    int mark_stride;
+    int n_samples;  // ceil(2*trunc/(4*vs)) + 1
+};
+
+PF_HD PF_INLINE bool depth_valid(float d, float dmax) { return d > 0.f && d <= dmax; }  // NaN -> false
+
+// Marks the bricks crossed by the truncation band of pixel (u, v). mark(brick) is a callable.
+template <class Mark>
+PF_HD inline void integrate_mark_pixel(const IntegrateParams& p, int u, int v, Mark mark) {
+    const float d = p.depth[(int64_t)v * p.width + u];
+    if (!depth_valid(d, p.depth_max)) return;
+    const float x0 = ((float)u - p.cx) / p.fx;
+    const float y0 = ((float)v - p.cy) / p.fy;
+    const float step = (2.f * p.trunc) / (float)(p.n_samples - 1);
+    const float zstart = d - p.trunc;
+    for (int s = 0; s < p.n_samples; ++s) {
+        const float z = zstart + (float)s * step;
+        const float X = x0 * z, Y = y0 * z;
+        const float wx = ((p.wc[0] * X + p.wc[1] * Y) + p.wc[2] * z) + p.wc[3];
+        const float wy = ((p.wc[4] * X + p.wc[5] * Y) + p.wc[6] * z) + p.wc[7];
+        const float wz = ((p.wc[8] * X + p.wc[9] * Y) + p.wc[10] * z) + p.wc[11];
+        const float bx = floorf(((wx - p.origin[0]) / p.vs) / 8.f);
+        const float by = floorf(((wy - p.origin[1]) / p.vs) / 8.f);
+        const float bz = floorf(((wz - p.origin[2]) / p.vs) / 8.f);
+        if (!(bx >= 0.f && bx < (float)p.nb[0] && by >= 0.f && by < (float)p.nb[1] && bz >= 0.f &&
+              bz < (float)p.nb[2]))
+            continue;
+        mark(((int64_t)bx * p.nb[1] + (int64_t)by) * p.nb[2] + (int64_t)bz);
+    }
+}
+
+// Updates voxel (i, j, k) stored at linear index idx.
+PF_HD inline void integrate_voxel(const IntegrateParams& p, int i, int j, int k, int64_t idx, uint16_t* tsdf,
+                                  uint8_t* weight, uint8_t* rgb) {
+    const float wx = p.origin[0] + ((float)i + 0.5f) * p.vs;
+    const float wy = p.origin[1] + ((float)j + 0.5f) * p.vs;
+    const float wz = p.origin[2] + ((float)k + 0.5f) * p.vs;
+    const float cx = ((p.cw[0] * wx + p.cw[1] * wy) + p.cw[2] * wz) + p.cw[3];
+    const float cy = ((p.cw[4] * wx + p.cw[5] * wy) + p.cw[6] * wz) + p.cw[7];
+    const float cz = ((p.cw[8] * wx + p.cw[9] * wy) + p.cw[10] * wz) + p.cw[11];
+    if (!(cz > 0.f)) return;
+    const float uf = floorf(((p.fx * cx) / cz + p.cx) + 0.5f);
+    const float vf = floorf(((p.fy * cy) / cz + p.cy) + 0.5f);
+    if (!(uf >= 0.f && uf < (float)p.width && vf >= 0.f && vf < (float)p.height)) return;
+    const int u = (int)uf, v = (int)vf;
+    const int64_t pix = (int64_t)v * p.width + u;
+    const float d = p.depth[pix];
+    if (!depth_valid(d, p.depth_max)) return;
+    const float a = (uf - p.cx) / p.fx;
+    const float b = (vf - p.cy) / p.fy;
+    const float ray = sqrtf((a * a + b * b) + 1.f);
+    const float dist = sqrtf((cx * cx + cy * cy) + cz * cz);
+    const float sdf = d - dist / ray;
+    if (!(sdf >= -p.trunc)) return;
+    const float tnew = fminf(1.f, sdf / p.trunc);
+    const int wold = weight[idx];
+    const float wo = (float)wold;
+    const float told = half_to_float(tsdf[idx]);
+    tsdf[idx] = float_to_half((told * wo + tnew) / (wo + 1.f));
+    weight[idx] = (uint8_t)(wold + 1 < p.max_weight ? wold + 1 : p.max_weight);
+    if (p.color != nullptr && fabsf(sdf) <= p.trunc) {
+        const uint8_t* col = p.color + 3 * pix;
+        uint8_t* dst = rgb + 3 * idx;
+        for (int ch = 0; ch < 3; ++ch)
+            dst[ch] = (uint8_t)floorf(((float)dst[ch] * wo + (float)col[ch]) / (wo + 1.f) + 0.5f);
+    }
+}
+
+}  // namespace pf

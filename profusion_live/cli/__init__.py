@@ -1,0 +1,1 @@
+"""The ``profusion`` command line."""

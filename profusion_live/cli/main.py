@@ -1,0 +1,216 @@
+"""``profusion``: reconstruct recorded RGB-D sequences with PROFusion-style RO + TSDF fusion.
+
+Every subcommand turns a ``ProfusionError`` into one clear line on stderr and exit code 1.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from profusion_live.errors import ProfusionError
+
+log = logging.getLogger("profusion_live")
+
+EPILOG = """examples:
+  profusion demo                                   # synthetic fast-motion scene, no camera, no download
+  profusion reconstruct ../shared/data/tum_fr1_rpy_first40 --out out/rpy
+  profusion reconstruct ../shared/data/7scenes_redkitchen_0000-0199 --out out/kitchen --stride 2
+  profusion eval out/rpy/trajectory.txt ../shared/data/tum_fr1_rpy_first40/groundtruth.txt
+  profusion mesh out/rpy/volume.npz --out out/rpy/mesh_again.ply
+"""
+
+
+def _add_data_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("input selection")
+    g.add_argument("--stride", type=int, help="keep every Nth frame (default 1)")
+    g.add_argument("--drop", type=float, help="drop this fraction of frames at random, seeded (mimics an unstable stream)")
+    g.add_argument("--seed", type=int, help="seed for --drop (default 0)")
+    g.add_argument("--max-frames", type=int, help="process at most N frames")
+    g.add_argument("--depth-scale", type=float, help="raw depth units per metre (default: the dataset's, e.g. 5000 for TUM)")
+    g.add_argument("--intrinsics", help="intrinsics YAML profile (path or name in calib/) overriding the dataset's")
+
+
+def _add_engine_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("volume")
+    g.add_argument("--voxel-size", type=float, help="voxel edge in metres (default by scale: 0.01 TUM, 0.02 rooms)")
+    g.add_argument("--trunc", type=float, help="truncation distance in metres (default 4 voxels, >= 3 cm)")
+    g.add_argument("--dims", type=int, nargs=3, metavar=("X", "Y", "Z"), help="grid size in voxels")
+    g.add_argument("--depth-max", type=float, help="ignore depth beyond this many metres (default 8)")
+    g = p.add_argument_group("tracking")
+    g.add_argument("--start", choices=["zero", "const_vel", "mix"],
+                   help="RO start pose: zero motion (ROSEFusion), constant velocity, or mix (best of both; default)")
+    g.add_argument("--iterations", type=int, help="RO iterations per frame (default 20)")
+    g.add_argument("--no-early-stop", action="store_true", help="always run all RO iterations")
+    p.add_argument("--config", help="YAML config file (sections volume/tracking/data) applied over the defaults")
+
+
+def _config_from_args(a: argparse.Namespace):
+    from profusion_live.config import load_config
+
+    cfg = load_config(getattr(a, "config", None))
+    return cfg.with_overrides(
+        data=dict(stride=getattr(a, "stride", None), drop=getattr(a, "drop", None), seed=getattr(a, "seed", None),
+                  max_frames=getattr(a, "max_frames", None), depth_scale=getattr(a, "depth_scale", None),
+                  intrinsics=getattr(a, "intrinsics", None)),
+        volume=dict(voxel_size=getattr(a, "voxel_size", None), trunc=getattr(a, "trunc", None),
+                    dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None)),
+        tracking=dict(start=getattr(a, "start", None), iterations=getattr(a, "iterations", None),
+                      early_stop=False if getattr(a, "no_early_stop", False) else None),
+    )
+
+
+def _summary(rep: dict, out: Path) -> str:
+    lines = [f"frames {rep['frames']}: tracked {rep['tracked']}, failed {rep['failed']}, gated {rep['gated']}, "
+             f"unreadable {len(rep['skipped_unreadable'])}",
+             f"speed: {rep['fps']:.1f} FPS end to end (RO {rep['stage_ms'].get('ro', {}).get('median', 0):.1f} ms, "
+             f"integrate {rep['stage_ms'].get('integrate', {}).get('median', 0):.1f} ms median; kernels {rep['kernel_backend']})"]
+    if "ate" in rep and "rmse_cm" in rep["ate"]:
+        lines.append(f"ATE-RMSE {rep['ate']['rmse_cm']:.2f} cm, orientation RMSE {rep['ate']['rot_rmse_deg']:.2f} deg "
+                     f"({rep['ate']['n_matched']} poses matched to ground truth)")
+    if "mesh" in rep:
+        lines.append(f"mesh: {rep['mesh']['vertices']} vertices, {rep['mesh']['faces']} faces")
+    lines.append(f"outputs in {out}/: trajectory.txt mesh.ply config.yaml report.json")
+    return "\n".join(lines)
+
+
+def cmd_reconstruct(a: argparse.Namespace) -> int:
+    from profusion_live.pipeline.reconstruct import reconstruct
+
+    cfg = _config_from_args(a)
+    out = Path(a.out) if a.out else Path("out") / Path(a.input).resolve().name
+    rep = reconstruct(a.input, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh)
+    print(_summary(rep, out))
+    return 130 if rep.get("interrupted") else 0
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    from profusion_live.eval.trajectory import evaluate_files, format_report
+
+    res = evaluate_files(a.estimate, a.groundtruth, max_diff=a.max_diff)
+    print(json.dumps(res, indent=2) if a.json else format_report(res))
+    return 0
+
+
+def cmd_mesh(a: argparse.Namespace) -> int:
+    from profusion_live.fusion.mesh import write_ply
+    from profusion_live.fusion.volume import TSDFVolume
+
+    vol = TSDFVolume.load(a.volume)
+    t0 = time.perf_counter()
+    m = vol.extract_mesh()
+    out = Path(a.out) if a.out else Path(a.volume).with_name("mesh.ply")
+    write_ply(out, m)
+    print(f"{out}: {len(m.vertices)} vertices, {len(m.faces)} faces ({time.perf_counter() - t0:.2f} s)")
+    return 0
+
+
+def cmd_synth(a: argparse.Namespace) -> int:
+    from profusion_live.synth import generate_sequence
+
+    info = generate_sequence(a.out, scene_seed=a.scene_seed, motion=a.motion, n_frames=a.frames, sensor=a.sensor,
+                             width=a.width, height=a.height, seed=a.seed, drop_rate=a.drop_rate,
+                             room_size=tuple(a.room))
+    print(f"wrote {a.frames} frames to {a.out}")
+    stats = info.get("motion_stats") if isinstance(info, dict) else None
+    if stats:
+        print("motion: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()))
+    return 0
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    from profusion_live.pipeline.demo import run_demo
+
+    cfg = _config_from_args(a)
+    rep = run_demo(Path(a.out), cfg, frames=a.frames, width=a.width, height=a.height, motion=a.motion,
+                   progress=not a.quiet)
+    print(_summary(rep, Path(a.out)))
+    print(f"pictures: {a.out}/mesh.png (the reconstruction) and {a.out}/trajectory.png (estimate vs ground truth)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="profusion", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
+        description="Robust dense RGB-D reconstruction: randomized-optimization tracking against a TSDF, "
+                    "TSDF fusion, colored mesh output.")
+    p.add_argument("-v", "--verbose", action="store_true", help="log debug details")
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND")
+
+    r = sub.add_parser("reconstruct", help="reconstruct a dataset folder (TUM, ETH3D, 7-Scenes, FastCaMo, Femto Bolt)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="Track and fuse a recorded RGB-D sequence; writes trajectory.txt, mesh.ply, "
+                                   "config.yaml and report.json (with ATE when ground truth exists).")
+    r.add_argument("input", help="dataset folder (layout auto-detected)")
+    r.add_argument("--out", help="output folder (default out/<input name>)")
+    r.add_argument("--save-volume", action="store_true", help="also save the TSDF as volume.npz (for `profusion mesh`)")
+    r.add_argument("--no-mesh", action="store_true", help="skip mesh extraction")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_data_args(r)
+    _add_engine_args(r)
+    r.set_defaults(func=cmd_reconstruct)
+
+    e = sub.add_parser("eval", help="ATE / RPE of a TUM trajectory against ground truth")
+    e.add_argument("estimate", help="estimated trajectory (TUM format)")
+    e.add_argument("groundtruth", help="ground-truth trajectory (TUM format)")
+    e.add_argument("--max-diff", type=float, default=0.02, help="timestamp association tolerance in seconds")
+    e.add_argument("--json", action="store_true", help="print JSON")
+    e.set_defaults(func=cmd_eval)
+
+    m = sub.add_parser("mesh", help="extract a mesh from a saved volume (volume.npz)")
+    m.add_argument("volume", help="volume.npz written by `reconstruct --save-volume`")
+    m.add_argument("--out", help="output PLY (default: mesh.ply beside the volume)")
+    m.set_defaults(func=cmd_mesh)
+
+    s = sub.add_parser("synth", help="render a synthetic RGB-D sequence with ground truth (TUM layout)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s.add_argument("out", help="output folder")
+    s.add_argument("--motion", default="fast", choices=["smooth", "fast", "shake", "fast_rotation"])
+    s.add_argument("--sensor", default="raw", choices=["raw", "noisy"])
+    s.add_argument("--frames", type=int, default=60)
+    s.add_argument("--width", type=int, default=640)
+    s.add_argument("--height", type=int, default=480)
+    s.add_argument("--room", type=float, nargs=3, default=(4.0, 5.0, 2.7), metavar=("W", "D", "H"))
+    s.add_argument("--scene-seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--drop-rate", type=float, default=0.0)
+    s.set_defaults(func=cmd_synth)
+
+    d = sub.add_parser("demo", help="render a small fast-motion scene, reconstruct it, write pictures (no camera, no download)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    d.add_argument("--out", default="out/demo", help="output folder")
+    d.add_argument("--frames", type=int, default=90)
+    d.add_argument("--width", type=int, default=640)
+    d.add_argument("--height", type=int, default=480)
+    d.add_argument("--motion", default="fast", choices=["smooth", "fast", "shake", "fast_rotation"])
+    d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_engine_args(d)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s" if a.verbose else "%(message)s")
+    for noisy in ("matplotlib", "PIL", "numba"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    if not getattr(a, "cmd", None):
+        p.print_help()
+        return 0
+    try:
+        return int(a.func(a) or 0)
+    except ProfusionError as e:
+        print(f"profusion: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("profusion: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,206 @@
+"""Colored triangle mesh from a TSDF crop (marching cubes) and a binary PLY writer.
+
+Grid convention: voxel ``(i, j, k)`` of a crop has its centre at
+``origin + (i + 0.5, j + 0.5, k + 0.5) * voxel_size`` (``origin`` is the crop's (0,0,0) *corner*).
+Only cubes whose 8 corner voxels are all observed (``weight >= min_weight``) are triangulated, so no
+face is ever built against unobserved space. Faces wind counter-clockwise seen from the positive
+(free, camera) side of the TSDF: their right-hand normals point towards the camera.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Mesh", "extract_mesh", "write_ply"]
+
+
+@dataclass
+class Mesh:
+    """Vertex-colored triangle mesh in world coordinates (metres)."""
+
+    vertices: np.ndarray
+    """[N,3] float32, world metres."""
+    faces: np.ndarray
+    """[M,3] int32 vertex indices, counter-clockwise seen from the free side."""
+    colors: np.ndarray
+    """[N,3] uint8 RGB."""
+
+    @property
+    def is_empty(self) -> bool:
+        return len(self.faces) == 0 or len(self.vertices) == 0
+
+    @staticmethod
+    def empty() -> "Mesh":
+        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8))
+
+    def face_normals(self) -> np.ndarray:
+        """[M,3] unit face normals (right-hand rule of the face winding)."""
+        v = self.vertices.astype(np.float64)
+        f = self.faces
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def _observed_cube_mask(obs: np.ndarray) -> np.ndarray:
+    """Mask in skimage's convention: ``mask[x, y, z]`` enables the cube spanning ``[x-1, x] x [y-1, y] x [z-1, z]``.
+
+    (skimage's Lewiner implementation tests the mask at a cube's *upper* corner; index 0 along any
+    axis is never used.) A cube is enabled when all its 8 corner voxels are observed.
+    """
+    c = obs[:-1, :-1, :-1] & obs[1:, :-1, :-1] & obs[:-1, 1:, :-1] & obs[:-1, :-1, 1:]
+    c &= obs[1:, 1:, :-1] & obs[1:, :-1, 1:] & obs[:-1, 1:, 1:] & obs[1:, 1:, 1:]
+    mask = np.zeros(obs.shape, dtype=bool)
+    mask[1:, 1:, 1:] = c
+    return mask
+
+
+def _interp_colors(verts: np.ndarray, color: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """Trilinear interpolation of ``color`` at ``verts`` (voxel-index coordinates), over observed corners only."""
+    X, Y, Z = obs.shape
+    base = np.floor(verts).astype(np.int64)
+    base[:, 0] = np.clip(base[:, 0], 0, X - 1)
+    base[:, 1] = np.clip(base[:, 1], 0, Y - 1)
+    base[:, 2] = np.clip(base[:, 2], 0, Z - 1)
+    frac = np.clip(verts - base, 0.0, 1.0)
+    acc = np.zeros((len(verts), 3), np.float64)
+    wsum = np.zeros(len(verts), np.float64)
+    for dx in (0, 1):
+        wx = frac[:, 0] if dx else 1.0 - frac[:, 0]
+        ix = np.minimum(base[:, 0] + dx, X - 1)
+        for dy in (0, 1):
+            wy = frac[:, 1] if dy else 1.0 - frac[:, 1]
+            iy = np.minimum(base[:, 1] + dy, Y - 1)
+            for dz in (0, 1):
+                wz = frac[:, 2] if dz else 1.0 - frac[:, 2]
+                iz = np.minimum(base[:, 2] + dz, Z - 1)
+                w = wx * wy * wz * obs[ix, iy, iz]
+                acc += w[:, None] * color[ix, iy, iz].astype(np.float64)
+                wsum += w
+    # a vertex sits on an edge between two observed voxels, so wsum > 0; guard anyway
+    out = acc / np.maximum(wsum, 1e-12)[:, None]
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def extract_mesh(tsdf: np.ndarray, weight: np.ndarray, color: np.ndarray | None, origin: np.ndarray,
+                 voxel_size: float, min_weight: int = 1) -> Mesh:
+    """Marching-cubes mesh (level 0) of a dense TSDF crop.
+
+    ``tsdf`` float32/float16 [X,Y,Z] in [-1, 1] (1 = unobserved/free), ``weight`` [X,Y,Z] (uint8),
+    ``color`` uint8 [X,Y,Z,3] RGB or None (grey), ``origin`` world position of voxel (0,0,0)'s corner.
+    Returns an empty :class:`Mesh` when the crop holds no observed zero crossing.
+    """
+    tsdf = np.asarray(tsdf)
+    weight = np.asarray(weight)
+    if tsdf.ndim != 3 or weight.shape != tsdf.shape:
+        raise ValueError(f"tsdf and weight must be equal-shape 3-D arrays, got {tsdf.shape} and {weight.shape}")
+    if color is not None and color.shape != tsdf.shape + (3,):
+        raise ValueError(f"color must be {tsdf.shape + (3,)}, got {color.shape}")
+    origin = np.asarray(origin, dtype=np.float64).reshape(3)
+    if min(tsdf.shape) < 2:
+        return Mesh.empty()
+
+    obs = weight >= max(min_weight, 1)
+    if not obs.any():
+        return Mesh.empty()
+    # crop to the observed bounding box: less memory for the float32 copy and the mask
+    nz = [np.flatnonzero(obs.any(axis=ax)) for ax in ((1, 2), (0, 2), (0, 1))]
+    lo = np.array([n[0] for n in nz])
+    hi = np.array([n[-1] + 1 for n in nz])
+    if np.any(hi - lo < 2):
+        return Mesh.empty()
+    sl = tuple(slice(a, b) for a, b in zip(lo, hi))
+    obs = obs[sl]
+    vol = np.asarray(tsdf[sl], dtype=np.float32)
+    vol = np.where(np.isfinite(vol), vol, np.float32(1.0))
+    mask = _observed_cube_mask(obs)
+    if not mask.any():
+        return Mesh.empty()
+    vals = vol[obs]
+    if not (vals.min() <= 0.0 <= vals.max()) or vals.min() == vals.max():
+        return Mesh.empty()
+
+    from skimage.measure import marching_cubes
+
+    try:
+        verts, faces, _, _ = marching_cubes(vol, level=0.0, mask=mask, allow_degenerate=True)
+    except (RuntimeError, ValueError) as e:  # "No surface found at the given iso value."
+        log.debug("marching cubes found no surface: %s", e)
+        return Mesh.empty()
+    if len(faces) == 0:
+        return Mesh.empty()
+
+    # skimage's default (gradient_direction="descent") winds faces so that (v1-v0)x(v2-v0) points
+    # towards increasing values, i.e. to the positive (free) side. Verified in tests/test_mesh.py.
+    faces = faces.astype(np.int64)
+    # drop degenerate faces (repeated index, or zero area)
+    f_ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    faces = faces[f_ok]
+    v64 = verts.astype(np.float64)
+    area2 = np.linalg.norm(np.cross(v64[faces[:, 1]] - v64[faces[:, 0]], v64[faces[:, 2]] - v64[faces[:, 0]]), axis=1)
+    faces = faces[area2 > 1e-10]
+    if len(faces) == 0:
+        return Mesh.empty()
+    # drop unreferenced vertices and merge exact duplicates (skimage emits them with degenerate faces)
+    used, inverse = np.unique(faces.reshape(-1), return_inverse=True)
+    verts = verts[used]
+    faces = inverse.reshape(-1, 3)
+    _, ufirst, uinv = np.unique(np.round(verts.astype(np.float64), 6), axis=0,
+                                return_index=True, return_inverse=True)
+    if len(ufirst) < len(verts):
+        verts = verts[ufirst]
+        faces = uinv.reshape(-1)[faces]
+        ok = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+        faces = faces[ok]
+
+    if color is not None:
+        cols = _interp_colors(verts.astype(np.float64), np.asarray(color[sl]), obs)
+    else:
+        cols = np.full((len(verts), 3), 180, np.uint8)
+    world = origin + (verts.astype(np.float64) + lo + 0.5) * float(voxel_size)
+    return Mesh(world.astype(np.float32), faces.astype(np.int32), cols)
+
+
+def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> None:
+    """Binary little-endian PLY (x y z float, red green blue uchar, uchar/int face lists), written atomically."""
+    path = Path(path)
+    v = np.ascontiguousarray(mesh.vertices, dtype="<f4").reshape(-1, 3)
+    c = np.ascontiguousarray(mesh.colors, dtype=np.uint8).reshape(-1, 3)
+    f = np.ascontiguousarray(mesh.faces, dtype="<i4").reshape(-1, 3)
+    if len(c) != len(v):
+        raise ValueError(f"mesh has {len(v)} vertices but {len(c)} colors")
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment profusion_live TSDF mesh (metres)\n"
+        f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode("ascii")
+    vdt = np.dtype([("p", "<f4", 3), ("c", "u1", 3)])
+    vrec = np.empty(len(v), dtype=vdt)
+    vrec["p"] = v
+    vrec["c"] = c
+    fdt = np.dtype([("n", "u1"), ("i", "<i4", 3)])
+    frec = np.empty(len(f), dtype=fdt)
+    frec["n"] = 3
+    frec["i"] = f
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(header)
+            fh.write(vrec.tobytes())
+            fh.write(frec.tobytes())
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise

@@ -1,0 +1,186 @@
+"""Dense 8^3-bricked TSDF volume (KinectFusion / Curless-Levoy), METHOD.md §2.
+
+Storage (see ``kernels/``): float16 tsdf in [-1, 1] (1 = unobserved or free), uint8 weight capped
+at ``max_weight``, uint8 RGB; brick ``b = (bx*nby + by)*nbz + bz``, voxel ``b*512 + (lx*8+ly)*8+lz``.
+Only bricks touched by a frame's depth band are integrated (block-sparse, same result near the
+surface as the all-voxel reference).
+"""
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from profusion_live import ops
+from profusion_live.errors import ConfigError, ProfusionError
+from profusion_live.frame import Intrinsics
+from profusion_live.geometry import inv_se3
+
+log = logging.getLogger(__name__)
+
+BYTES_PER_VOXEL = 2 + 1 + 3  # f16 tsdf + u8 weight + u8 rgb
+
+
+def volume_memory_bytes(dims: tuple[int, int, int]) -> int:
+    return int(np.prod(dims)) * BYTES_PER_VOXEL
+
+
+def available_memory_bytes() -> int:
+    """MemAvailable from /proc/meminfo (Linux), else physical memory, else a large number."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 1 << 62
+
+
+class TSDFVolume:
+    """A dense bricked TSDF grid placed in the world by ``origin`` (corner of voxel 0,0,0)."""
+
+    def __init__(self, dims: tuple[int, int, int], voxel_size: float, origin: np.ndarray, trunc: float,
+                 max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2) -> None:
+        dims = tuple(int(d) for d in dims)
+        if len(dims) != 3 or any(d <= 0 or d % 8 for d in dims):
+            raise ConfigError(f"volume dims must be positive multiples of 8, got {dims}")
+        need = volume_memory_bytes(dims)
+        avail = available_memory_bytes()
+        if need > 0.8 * avail:
+            raise ConfigError(
+                f"the configured volume {dims[0]}x{dims[1]}x{dims[2]} voxels needs {need / 2**30:.2f} GiB "
+                f"but only {avail / 2**30:.2f} GiB are available; use a larger --voxel-size or smaller --dims")
+        if not (0 < max_weight <= 255):
+            raise ConfigError(f"max_weight must be in 1..255, got {max_weight}")
+        self.dims = dims
+        self.voxel_size = float(voxel_size)
+        self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        self.trunc = float(trunc)
+        self.max_weight = int(max_weight)
+        self.depth_max = float(depth_max)
+        self.mark_stride = int(mark_stride)
+        self.brick_dims = (dims[0] // 8, dims[1] // 8, dims[2] // 8)
+        self.n_bricks = int(np.prod(self.brick_dims))
+        nvox = self.n_bricks * 512
+        self.tsdf = torch.ones(nvox + 16, dtype=torch.float16)
+        self.weight = torch.zeros(nvox, dtype=torch.uint8)
+        self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8)
+        self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32)
+        self.touched = np.zeros(self.n_bricks, dtype=bool)
+        self.frames_integrated = 0
+
+    # ------------------------------------------------------------------ placement
+    @classmethod
+    def around_camera(cls, dims: tuple[int, int, int], voxel_size: float, first_cam: tuple[float, float, float],
+                      T_world_cam0: np.ndarray, **kw) -> "TSDFVolume":
+        """Place the grid so that the first camera sits at ``first_cam`` (fractions of the extent)."""
+        extent = np.asarray(dims, dtype=np.float64) * voxel_size
+        cam = np.asarray(T_world_cam0)[:3, 3]
+        origin = cam - np.asarray(first_cam, dtype=np.float64) * extent
+        return cls(dims, voxel_size, origin, **kw)
+
+    @property
+    def memory_bytes(self) -> int:
+        return volume_memory_bytes(self.dims)
+
+    @property
+    def extent(self) -> np.ndarray:
+        return np.asarray(self.dims) * self.voxel_size
+
+    # ------------------------------------------------------------------ fusion
+    def integrate(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
+                  T_world_cam: np.ndarray) -> int:
+        """Fuse one frame (depth in metres) at pose ``T_world_cam``; returns the number of bricks updated."""
+        d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
+        c = (torch.from_numpy(np.ascontiguousarray(color, dtype=np.uint8)) if color is not None
+             else torch.empty(0, dtype=torch.uint8))
+        intr_t = torch.tensor(intr.as_tuple(), dtype=torch.float32)
+        cw = torch.from_numpy(inv_se3(T_world_cam).astype(np.float32))
+        touched = ops.integrate(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
+                                self.trunc, self.max_weight, self.depth_max, self.mark_stride)
+        idx = touched.numpy()
+        self.touched[idx] = True
+        self.frames_integrated += 1
+        return int(idx.size)
+
+    # ------------------------------------------------------------------ dense views
+    def _brick_bbox(self) -> tuple[np.ndarray, np.ndarray] | None:
+        ids = np.flatnonzero(self.touched)
+        if ids.size == 0:
+            return None
+        nbx, nby, nbz = self.brick_dims
+        bx, rem = np.divmod(ids, nby * nbz)
+        by, bz = np.divmod(rem, nbz)
+        lo = np.array([bx.min(), by.min(), bz.min()])
+        hi = np.array([bx.max(), by.max(), bz.max()]) + 1
+        return lo, hi
+
+    def dense_crop(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Dense (tsdf float32, weight, rgb, origin) over the bounding box of touched bricks."""
+        bb = self._brick_bbox()
+        if bb is None:
+            return None
+        lo, hi = bb
+        nbx, nby, nbz = self.brick_dims
+        nvox = self.n_bricks * 512
+        t = self.tsdf[:nvox].view(nbx, nby, nbz, 8, 8, 8)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        w = self.weight.view(nbx, nby, nbz, 8, 8, 8)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        c = self.rgb.view(nbx, nby, nbz, 8, 8, 8, 3)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        sx, sy, sz = (hi - lo) * 8
+        t = t.permute(0, 3, 1, 4, 2, 5).reshape(sx, sy, sz).float().numpy()
+        w = w.permute(0, 3, 1, 4, 2, 5).reshape(sx, sy, sz).numpy()
+        c = c.permute(0, 3, 1, 4, 2, 5, 6).reshape(sx, sy, sz, 3).numpy()
+        origin = self.origin + lo * 8 * self.voxel_size
+        return t, w, c, origin
+
+    def extract_mesh(self):
+        """Marching cubes over observed voxels (see ``fusion.mesh``)."""
+        from profusion_live.fusion.mesh import Mesh, extract_mesh
+        crop = self.dense_crop()
+        if crop is None:
+            return Mesh.empty()
+        t, w, c, origin = crop
+        return extract_mesh(t, w, c, origin, self.voxel_size)
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | Path) -> None:
+        """Save the touched bricks (compressed npz), written atomically."""
+        path = Path(path)
+        ids = np.flatnonzero(self.touched)
+        nvox = self.n_bricks * 512
+        t = self.tsdf[:nvox].view(self.n_bricks, 512).numpy()[ids]
+        w = self.weight.view(self.n_bricks, 512).numpy()[ids]
+        c = self.rgb.view(self.n_bricks, 512, 3).numpy()[ids]
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, format="profusion-tsdf-v1", dims=np.array(self.dims), voxel_size=self.voxel_size,
+                                origin=self.origin, trunc=self.trunc, max_weight=self.max_weight,
+                                depth_max=self.depth_max, bricks=ids, tsdf=t, weight=w, rgb=c)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TSDFVolume":
+        path = Path(path)
+        if not path.is_file():
+            raise ProfusionError(f"volume file not found: {path}")
+        try:
+            z = np.load(path, allow_pickle=False)
+            if str(z["format"]) != "profusion-tsdf-v1":
+                raise ValueError("not a profusion volume")
+            vol = cls(tuple(int(x) for x in z["dims"]), float(z["voxel_size"]), z["origin"], float(z["trunc"]),
+                      int(z["max_weight"]), float(z["depth_max"]))
+            ids = z["bricks"]
+            vol.tsdf[: vol.n_bricks * 512].view(vol.n_bricks, 512)[torch.from_numpy(ids)] = torch.from_numpy(z["tsdf"])
+            vol.weight.view(vol.n_bricks, 512)[torch.from_numpy(ids)] = torch.from_numpy(z["weight"])
+            vol.rgb.view(vol.n_bricks, 512, 3)[torch.from_numpy(ids)] = torch.from_numpy(z["rgb"])
+            vol.touched[ids] = True
+        except (KeyError, ValueError, OSError) as e:
+            raise ProfusionError(f"{path} is not a readable profusion volume ({e})") from None
+        return vol

@@ -1,0 +1,148 @@
+"""Thin wrappers over ``torch.ops.profusion.*`` (C++ kernels in ``profusion_live._C``) with a pure-torch fallback.
+
+Backend selection on import:
+  * ``PROFUSION_FORCE_REFERENCE=1`` forces the pure-torch reference (:mod:`profusion_live.ops._reference`).
+  * otherwise ``import profusion_live._C`` (built by ``pip install --no-build-isolation -e .``);
+  * if that fails and ``PROFUSION_JIT=1``, JIT-compile the same sources into ``~/.cache/profusion_live/ext``;
+  * else warn once and use the reference.
+
+Volume layout (shared with ``profusion_live.fusion``): 8^3 bricks, ``tsdf`` float16 [nvox + 16] (initial 1.0),
+``weight`` uint8 [nvox], ``rgb`` uint8 [nvox, 3]; ``geom`` = float32 (origin_x, origin_y, origin_z, voxel_size).
+"""
+from __future__ import annotations
+
+import glob
+import logging
+import os
+import warnings
+from pathlib import Path
+
+import torch
+
+from profusion_live.ops import _reference
+
+__all__ = ["ro_fitness", "integrate", "backend", "simd_levels", "SIMD_NAMES"]
+
+log = logging.getLogger(__name__)
+
+SIMD_NAMES = {0: "scalar", 1: "avx2", 2: "avx512"}
+_BUILD_HINT = ("build them with `pip install --no-build-isolation -e .` in the repository (torch must be installed), "
+               "or set PROFUSION_JIT=1 to JIT-compile them on import")
+
+
+def _jit_load() -> None:
+    from torch.utils import cpp_extension
+
+    root = Path(__file__).resolve().parents[2] / "kernels"
+    sources = sorted(glob.glob(str(root / "**" / "*.cpp"), recursive=True))
+    if not sources:
+        raise ImportError(f"no kernel sources under {root}")
+    build_dir = Path.home() / ".cache" / "profusion_live" / "ext"
+    build_dir.mkdir(parents=True, exist_ok=True)
+    cpp_extension.load(name="profusion_live_C", sources=sources, extra_include_paths=[str(root)],
+                       extra_cflags=["-O3", "-fopenmp", "-fno-math-errno", "-Wno-unused-function"],
+                       extra_ldflags=["-fopenmp"], build_directory=str(build_dir), is_python_module=False,
+                       verbose=False)
+
+
+def _select_backend() -> tuple[bool, str]:
+    if os.environ.get("PROFUSION_FORCE_REFERENCE", "0") == "1":
+        warnings.warn("profusion_live.ops: PROFUSION_FORCE_REFERENCE=1, using the slow pure-torch reference kernels",
+                      RuntimeWarning, stacklevel=3)
+        return False, "PROFUSION_FORCE_REFERENCE=1"
+    err: Exception | None = None
+    try:
+        import profusion_live._C  # noqa: F401  (registers torch.ops.profusion.*)
+        return True, ""
+    except ImportError as e:
+        err = e
+    if os.environ.get("PROFUSION_JIT", "0") == "1":
+        try:
+            _jit_load()
+            return True, ""
+        except Exception as e:  # compiler missing, build error, ...
+            err = e
+    warnings.warn(f"profusion_live.ops: fast C++ kernels unavailable ({err}); using the slow pure-torch reference. "
+                  f"To get them, {_BUILD_HINT}.", RuntimeWarning, stacklevel=3)
+    return False, str(err)
+
+
+_HAVE_EXT, _WHY = _select_backend()
+_SIMD_MAX = int(torch.ops.profusion.cpu_simd_level()) if _HAVE_EXT else -1
+
+
+def backend() -> str:
+    """"C++ avx512" / "C++ avx2" / "C++ scalar" (best level used by simd=-1) or "torch reference"."""
+    return f"C++ {SIMD_NAMES[_SIMD_MAX]}" if _HAVE_EXT else "torch reference"
+
+
+def simd_levels() -> list[int]:
+    """SIMD levels the C++ kernels support on this CPU (0 scalar, 1 avx2, 2 avx512); empty for the reference."""
+    return list(range(_SIMD_MAX + 1)) if _HAVE_EXT else []
+
+
+def _dims3(dims) -> tuple[int, int, int]:
+    if len(dims) != 3:
+        raise ValueError(f"dims must be (X, Y, Z), got {dims!r}")
+    return int(dims[0]), int(dims[1]), int(dims[2])
+
+
+def _check_ref_args(tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor) -> None:
+    nvox = dims[0] * dims[1] * dims[2]
+    if any(d <= 0 or d % 8 for d in dims):
+        raise ValueError(f"volume dims must be positive multiples of 8, got {dims}")
+    if tsdf.dtype != torch.float16 or tsdf.dim() != 1 or tsdf.numel() != nvox + 16:
+        raise ValueError(f"tsdf must be 1-D float16 of length nvox + 16 = {nvox + 16}, got {tsdf.dtype} "
+                         f"{tuple(tsdf.shape)}")
+    if geom.numel() != 4:
+        raise ValueError(f"geom must be [4] float32 (origin xyz, voxel size), got {tuple(geom.shape)}")
+
+
+def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tensor, pose: torch.Tensor,
+               ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor,
+               dims: tuple[int, int, int], geom: torch.Tensor, simd: int = -1) -> tuple[torch.Tensor, torch.Tensor]:
+    """RO fitness of K candidate poses on N camera-frame points.
+
+    Candidate k = base ``pose`` (T_world_cam) perturbed by ``particles[k] * scale`` (dt, quaternion vector part).
+    A point counts if it projects into the reference camera (``ref_cam_world`` = T_cam_world, ``ref_intr``,
+    ``ref_size`` = (W, H)) with z > 0 and its nearest voxel is inside the grid.
+    Returns (sum of |tsdf| [K] float32, count [K] int32); fitness = sum / count.
+    ``simd``: -1 auto, 0 scalar, 1 avx2, 2 avx512 (an unsupported level raises).
+    """
+    dims = _dims3(dims)
+    W, H = int(ref_size[0]), int(ref_size[1])
+    if _HAVE_EXT:
+        return torch.ops.profusion.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, W, H, tsdf,
+                                              dims[0], dims[1], dims[2], geom, int(simd))
+    if simd not in (-1, 0):
+        raise RuntimeError(f"simd level {simd} requested but the C++ kernels are unavailable ({_WHY})")
+    _check_ref_args(tsdf, dims, geom)
+    return _reference.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, (W, H), tsdf, dims, geom)
+
+
+_EMPTY_U8 = torch.empty(0, dtype=torch.uint8)
+
+
+def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tensor, cam_world: torch.Tensor,
+              tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
+              geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
+              mark_stride: int = 2) -> torch.Tensor:
+    """Fuse one depth (+ colour) frame into the bricked volume in place.
+
+    ``depth`` [H,W] float32 metres (0/NaN/> depth_max invalid), ``color`` [H,W,3] uint8 RGB or None/empty,
+    ``intr`` (fx, fy, cx, cy), ``cam_world`` = T_cam_world. Returns the touched brick ids (int64, ascending).
+    """
+    dims = _dims3(dims)
+    if color is None:
+        color = _EMPTY_U8
+    if _HAVE_EXT:
+        return torch.ops.profusion.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims[0], dims[1],
+                                             dims[2], geom, float(trunc), int(max_weight), float(depth_max),
+                                             int(mark_stride))
+    _check_ref_args(tsdf, dims, geom)
+    if depth.dim() != 2 or depth.dtype != torch.float32:
+        raise ValueError(f"depth must be HxW float32, got {depth.dtype} {tuple(depth.shape)}")
+    if mark_stride < 1:
+        raise ValueError(f"mark_stride must be >= 1, got {mark_stride}")
+    return _reference.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims, geom, trunc, max_weight,
+                                depth_max, mark_stride)

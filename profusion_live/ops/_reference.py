@@ -1,0 +1,185 @@
+"""Pure-torch reference of the ``torch.ops.profusion`` kernels: the test oracle and the fallback.
+
+The float32 operation order mirrors ``kernels/*/*_impl.h`` (``((a*x + b*y) + c*z) + d``, no FMA), so the
+scalar C++ path agrees with this code bit for bit; the SIMD paths use FMA and may differ on a handful of
+borderline points. Volume layout: 8^3 bricks, linear voxel index ``b*512 + l`` (see ``brick_voxel_index``).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "integrate"]
+
+_F32 = torch.float32
+
+
+def brick_voxel_index(i: torch.Tensor, j: torch.Tensor, k: torch.Tensor, dims: tuple[int, int, int]) -> torch.Tensor:
+    """Linear index (int64) of voxel (i, j, k) in the bricked layout."""
+    nby, nbz = dims[1] // 8, dims[2] // 8
+    b = ((i >> 3) * nby + (j >> 3)) * nbz + (k >> 3)
+    return b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
+
+
+def particle_maps(particles: torch.Tensor, scale: torch.Tensor, pose: torch.Tensor, ref_cam_world: torch.Tensor,
+                  ref_intr: torch.Tensor, geom: torch.Tensor) -> torch.Tensor:
+    """Per-candidate affine maps [K, 24] float32: grid map G (3x4) then projective map P (3x4), in double."""
+    p = particles.detach().to(torch.float64)
+    s = scale.detach().to(torch.float64)
+    T = pose.detach().to(torch.float64)
+    C = ref_cam_world.detach().to(torch.float64)
+    g = geom.detach().to(torch.float64)
+    fx, fy, cx, cy = (float(v) for v in ref_intr.detach().to(torch.float64))
+    dt = p[:, 0:3] * s[0:3]
+    qv = p[:, 3:6] * s[3:6]
+    n2 = (qv * qv).sum(1)
+    big = n2 > 1.0
+    qv = torch.where(big[:, None], qv * (1.0 / n2.clamp_min(1e-300).sqrt())[:, None], qv)
+    qw = torch.where(big, torch.zeros_like(n2), (1.0 - n2).clamp_min(0.0).sqrt())
+    qx, qy, qz = qv.unbind(1)
+    dR = torch.stack([
+        1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw),
+        2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw),
+        2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy),
+    ], 1).reshape(-1, 3, 3)
+    R = dR @ T[:3, :3]
+    t = T[:3, 3] + dt
+    inv_vs = 1.0 / g[3]
+    Gm = torch.cat([R * inv_vs, ((t - g[:3]) * inv_vs)[:, :, None]], 2)
+    Rc = C[:3, :3] @ R
+    tc = (C[:3, :3] @ t[:, :, None])[:, :, 0] + C[:3, 3]
+    Cm = torch.cat([Rc, tc[:, :, None]], 2)
+    Pm = torch.stack([fx * Cm[:, 0] + cx * Cm[:, 2], fy * Cm[:, 1] + cy * Cm[:, 2], Cm[:, 2]], 1)
+    return torch.cat([Gm.reshape(-1, 12), Pm.reshape(-1, 12)], 1).to(_F32)
+
+
+def _row(M: torch.Tensor, r: int, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    c = M[:, 4 * r: 4 * r + 4, None]
+    return ((c[:, 0] * x + c[:, 1] * y) + c[:, 2] * z) + c[:, 3]
+
+
+@torch.no_grad()
+def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tensor, pose: torch.Tensor,
+               ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor,
+               dims: tuple[int, int, int], geom: torch.Tensor, max_elems: int = 1 << 22) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-candidate (sum of |tsdf| over kept points [K] float32, kept count [K] int32)."""
+    W, H = float(ref_size[0]), float(ref_size[1])
+    maps = particle_maps(particles, scale, pose, ref_cam_world, ref_intr, geom)
+    pts = points.detach().to(_F32)
+    x, y, z = pts[:, 0][None], pts[:, 1][None], pts[:, 2][None]
+    K, N = maps.shape[0], pts.shape[0]
+    sums = torch.zeros(K, dtype=torch.float64)
+    counts = torch.zeros(K, dtype=torch.int32)
+    if N == 0 or K == 0:
+        return sums.to(_F32), counts
+    chunk = max(1, max_elems // N)
+    dx, dy, dz = (float(d) for d in dims)
+    for k0 in range(0, K, chunk):
+        M = maps[k0:k0 + chunk]
+        pu, pv, pz = _row(M, 3, x, y, z), _row(M, 4, x, y, z), _row(M, 5, x, y, z)
+        keep = (pz > 0) & (pu >= 0) & (pu < W * pz) & (pv >= 0) & (pv < H * pz)
+        gx, gy, gz = _row(M, 0, x, y, z), _row(M, 1, x, y, z), _row(M, 2, x, y, z)
+        keep &= (gx >= 0) & (gx < dx) & (gy >= 0) & (gy < dy) & (gz >= 0) & (gz < dz)
+        kk, nn = keep.nonzero(as_tuple=True)
+        idx = brick_voxel_index(gx[kk, nn].to(torch.int64), gy[kk, nn].to(torch.int64), gz[kk, nn].to(torch.int64),
+                                dims)
+        vals = tsdf[idx].to(torch.float64).abs()
+        sums[k0:k0 + chunk] = torch.zeros(M.shape[0], dtype=torch.float64).index_add_(0, kk, vals)
+        counts[k0:k0 + chunk] = keep.sum(1).to(torch.int32)
+    return sums.to(_F32), counts
+
+
+def _rigid_inverse_rows(cw: torch.Tensor) -> list[list[float]]:
+    """Rows of the inverse of a rigid T_cam_world, computed in double and rounded to float32 (as the kernel)."""
+    c = [[float(v) for v in row] for row in cw.detach().to(_F32).tolist()]
+    out = []
+    for r in range(3):
+        t = 0.0
+        for k in range(3):
+            t -= c[k][r] * c[k][3]
+        out.append([c[0][r], c[1][r], c[2][r], float(torch.tensor(t, dtype=_F32))])
+    return out
+
+
+@torch.no_grad()
+def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tensor, cam_world: torch.Tensor,
+              tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
+              geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
+              mark_stride: int = 2) -> torch.Tensor:
+    """Block-sparse TSDF/colour update in place; returns the touched brick ids (int64, ascending)."""
+    depth = depth.detach().to(_F32)
+    H, W = depth.shape
+    fx, fy, cx, cy = (float(v) for v in intr.detach().to(_F32))
+    ox, oy, oz, vs = (float(v) for v in geom.detach().to(_F32))
+    nb = [d // 8 for d in dims]
+    tr = torch.tensor(trunc, dtype=_F32)
+    dmax = torch.tensor(depth_max, dtype=_F32)
+    n = int(math.ceil(2.0 * float(tr) / (4.0 * vs))) + 1
+    wc = _rigid_inverse_rows(cam_world)
+    cw = [[float(v) for v in row] for row in cam_world.detach().to(_F32).tolist()]
+
+    # 1. mark bricks
+    vv, uu = torch.meshgrid(torch.arange(0, H, mark_stride), torch.arange(0, W, mark_stride), indexing="ij")
+    d = depth[vv, uu]
+    ok = (d > 0) & (d <= dmax)
+    d, u, v = d[ok], uu[ok].to(_F32), vv[ok].to(_F32)
+    x0, y0 = (u - cx) / fx, (v - cy) / fy
+    step = (2 * tr) / (n - 1)
+    zstart = d - tr
+    bricks = []
+    for s in range(n):
+        z = zstart + s * step
+        X, Y = x0 * z, y0 * z
+        w = [((r[0] * X + r[1] * Y) + r[2] * z) + r[3] for r in wc]
+        b = [torch.floor(((w[a] - o) / vs) / 8.0) for a, o in enumerate((ox, oy, oz))]
+        inside = torch.ones_like(z, dtype=torch.bool)
+        for a in range(3):
+            inside &= (b[a] >= 0) & (b[a] < nb[a])
+        bi = [bb[inside].to(torch.int64) for bb in b]
+        bricks.append((bi[0] * nb[1] + bi[1]) * nb[2] + bi[2])
+    touched = torch.unique(torch.cat(bricks)) if bricks else torch.zeros(0, dtype=torch.int64)
+
+    # 2. update voxels of the touched bricks
+    l = torch.arange(512)
+    bz = touched % nb[2]
+    by = (touched // nb[2]) % nb[1]
+    bx = touched // (nb[2] * nb[1])
+    i = (bx[:, None] * 8 + (l >> 6)[None]).reshape(-1)
+    j = (by[:, None] * 8 + ((l >> 3) & 7)[None]).reshape(-1)
+    k = (bz[:, None] * 8 + (l & 7)[None]).reshape(-1)
+    idx = (touched[:, None] * 512 + l[None]).reshape(-1)
+    wx = ox + (i.to(_F32) + 0.5) * vs
+    wy = oy + (j.to(_F32) + 0.5) * vs
+    wz = oz + (k.to(_F32) + 0.5) * vs
+    c = [((r[0] * wx + r[1] * wy) + r[2] * wz) + r[3] for r in cw[:3]]
+    sel = c[2] > 0
+    cxx, cyy, czz, idx = c[0][sel], c[1][sel], c[2][sel], idx[sel]
+    uf = torch.floor(((fx * cxx) / czz + cx) + 0.5)
+    vf = torch.floor(((fy * cyy) / czz + cy) + 0.5)
+    sel = (uf >= 0) & (uf < W) & (vf >= 0) & (vf < H)
+    cxx, cyy, czz, idx, uf, vf = cxx[sel], cyy[sel], czz[sel], idx[sel], uf[sel], vf[sel]
+    pix = vf.to(torch.int64) * W + uf.to(torch.int64)
+    dd = depth.reshape(-1)[pix]
+    sel = (dd > 0) & (dd <= dmax)
+    cxx, cyy, czz, idx, uf, vf, pix, dd = (t[sel] for t in (cxx, cyy, czz, idx, uf, vf, pix, dd))
+    a = (uf - cx) / fx
+    b = (vf - cy) / fy
+    ray = torch.sqrt((a * a + b * b) + 1.0)
+    dist = torch.sqrt((cxx * cxx + cyy * cyy) + czz * czz)
+    sdf = dd - dist / ray
+    sel = sdf >= -tr
+    sdf, idx, pix = sdf[sel], idx[sel], pix[sel]
+    tnew = torch.clamp(sdf / tr, max=1.0)
+    wold = weight[idx]
+    wo = wold.to(_F32)
+    told = tsdf[idx].to(_F32)
+    tsdf[idx] = ((told * wo + tnew) / (wo + 1.0)).to(torch.float16)
+    weight[idx] = torch.clamp(wold.to(torch.int32) + 1, max=max_weight).to(torch.uint8)
+    if color is not None and color.numel() > 0:
+        csel = sdf.abs() <= tr
+        ci, cp, cwo = idx[csel], pix[csel], wo[csel, None]
+        col = color.reshape(-1, 3)[cp].to(_F32)
+        old = rgb[ci].to(_F32)
+        rgb[ci] = torch.floor((old * cwo + col) / (cwo + 1.0) + 0.5).to(torch.uint8)
+    return touched

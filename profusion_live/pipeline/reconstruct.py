@@ -1,0 +1,237 @@
+"""Offline reconstruction: dataset folder -> trajectory, mesh, config and report.
+
+Outputs in ``out_dir`` (each written to a temporary name, then renamed, so an existing output is
+never half-overwritten): ``trajectory.txt`` (TUM, camera-to-world), ``mesh.ply`` (colored, same
+frame as the trajectory), ``config.yaml`` (resolved configuration), ``report.json`` (frames,
+failures, per-stage ms, FPS, ATE when ground truth exists), optionally ``volume.npz``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import yaml
+
+from profusion_live import ops
+from profusion_live.config import Config, resolve_volume
+from profusion_live.errors import DatasetError
+from profusion_live.frame import RGBDFrame
+from profusion_live.fusion.volume import TSDFVolume
+from profusion_live.tracking.tracker import Tracker, TrackResult
+
+log = logging.getLogger(__name__)
+
+GATE_PROBE_FRAMES = 10
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"mean": 0.0, "median": 0.0, "p95": 0.0}
+    a = np.asarray(values)
+    return {"mean": round(float(a.mean()), 3), "median": round(float(np.median(a)), 3),
+            "p95": round(float(np.percentile(a, 95)), 3)}
+
+
+def _in_range_ratio(frame: RGBDFrame, dmin: float, dmax: float) -> float:
+    d = frame.depth
+    return float(np.count_nonzero((d > dmin) & (d <= dmax))) / max(1, d.size)
+
+
+class Reconstruction:
+    """Runs the tracker over frames and collects results; used by the CLI, benchmarks and tests."""
+
+    def __init__(self, cfg: Config, layout: str | None = None) -> None:
+        self.cfg = cfg
+        self.vcfg = resolve_volume(cfg.volume, layout)
+        self.volume: TSDFVolume | None = None
+        self.tracker: Tracker | None = None
+        self.results: list[TrackResult] = []
+        self.load_ms: list[float] = []
+        self.frame_ms: list[float] = []
+        self.wall_s = 0.0
+        self.interrupted = False
+        self._no_depth_run = 0
+
+    def _start(self, frame: RGBDFrame, first_pose: np.ndarray | None) -> None:
+        v = self.vcfg
+        pose0 = np.eye(4) if first_pose is None else first_pose
+        self.volume = TSDFVolume.around_camera(
+            v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
+            depth_max=v.depth_max, mark_stride=v.mark_stride)
+        self.tracker = Tracker(self.volume, self.cfg.tracking, v)
+
+    def step(self, frame: RGBDFrame, first_pose: np.ndarray | None = None) -> TrackResult | None:
+        """Process one frame. Before the world is defined, frames without usable depth are skipped."""
+        if self.tracker is None:
+            if _in_range_ratio(frame, self.vcfg.depth_min, self.vcfg.depth_max) < 0.05:
+                self._no_depth_run += 1
+                if self._no_depth_run >= GATE_PROBE_FRAMES:
+                    d = frame.depth[frame.depth > 0]
+                    med = f"{float(np.median(d)):.3g} m" if d.size else "no nonzero depth at all"
+                    raise DatasetError(
+                        f"none of the first {GATE_PROBE_FRAMES} frames has usable depth within "
+                        f"{self.vcfg.depth_min}-{self.vcfg.depth_max} m (median depth: {med}); "
+                        f"is the depth scale right? (--depth-scale sets raw units per metre)")
+                log.warning("frame %d: no usable depth before the first fused frame; skipped", frame.index)
+                return None
+            self._start(frame, first_pose)
+        assert self.tracker is not None
+        res = self.tracker.process(frame, first_pose)
+        self.results.append(res)
+        return res
+
+    def run(self, frames: Iterable[RGBDFrame], total: int | None = None, progress: bool = True,
+            on_result: Callable[[TrackResult], None] | None = None) -> None:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="frame", disable=not progress, dynamic_ncols=True, leave=True)
+        t_start = time.perf_counter()
+        t_prev = t_start
+        it = iter(frames)
+        try:
+            while True:
+                try:
+                    frame = next(it)
+                except StopIteration:
+                    break
+                t_loaded = time.perf_counter()
+                self.load_ms.append((t_loaded - t_prev) * 1e3)
+                res = self.step(frame)
+                t_done = time.perf_counter()
+                self.frame_ms.append((t_done - t_loaded) * 1e3)
+                t_prev = t_done
+                bar.update(1)
+                if res is not None:
+                    if on_result is not None:
+                        on_result(res)
+                    el = t_done - t_start
+                    bar.set_postfix_str(f"{len(self.frame_ms) / max(el, 1e-9):.1f} fps, {res.state}", refresh=False)
+        except KeyboardInterrupt:
+            self.interrupted = True
+            log.warning("interrupted: writing the outputs of the %d frames processed so far", len(self.results))
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+            bar.close()
+            self.wall_s = time.perf_counter() - t_start
+
+    # ------------------------------------------------------------------ outputs
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        t = np.array([r.timestamp for r in self.results], dtype=np.float64)
+        p = np.array([r.pose for r in self.results], dtype=np.float64).reshape(-1, 4, 4)
+        return t, p
+
+    def report(self, groundtruth=None, skipped: list | None = None, source: str = "") -> dict[str, Any]:
+        res = self.results
+        states = [r.state for r in res]
+        stage: dict[str, list[float]] = {"load": self.load_ms}
+        for r in res:
+            for k, v in r.ms.items():
+                stage.setdefault(k, []).append(v)
+        stage["frame"] = self.frame_ms
+        n = len(self.frame_ms)
+        lookups = sum(r.ro.lookups for r in res if r.ro is not None)
+        ro_s = sum(r.ms.get("ro", 0.0) for r in res) / 1e3
+        rep: dict[str, Any] = {
+            "source": source,
+            "frames": len(res),
+            "frames_read": n,
+            "tracked": states.count("tracked"),
+            "failed": states.count("failed"),
+            "gated": states.count("gated"),
+            "unfused_frames": [r.index for r in res if not r.fused],
+            "skipped_unreadable": [{"index": i, "reason": why} for i, why in (skipped or [])],
+            "start_modes_won": {m: sum(1 for r in res if r.start_mode == m) for m in {r.start_mode for r in res} if m},
+            "stage_ms": {k: _stats(v) for k, v in stage.items()},
+            "wall_s": round(self.wall_s, 3),
+            "fps": round(n / self.wall_s, 2) if self.wall_s > 0 else 0.0,
+            "ro_lookups_per_s": round(lookups / ro_s) if ro_s > 0 else 0,
+            "kernel_backend": ops.backend(),
+            "interrupted": self.interrupted,
+            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform()},
+        }
+        if self.volume is not None:
+            rep["volume"] = {"dims": list(self.volume.dims), "voxel_size": self.volume.voxel_size,
+                             "trunc": self.volume.trunc, "memory_mb": round(self.volume.memory_bytes / 2**20, 1),
+                             "bricks_touched": int(self.volume.touched.sum())}
+        if groundtruth is not None and len(res) >= 3:
+            from profusion_live.eval.trajectory import ate, rpe
+            gt_t, gt_p = groundtruth
+            t, p = self.trajectory()
+            try:
+                a = ate(t, p, gt_t, gt_p)
+                r = rpe(t, p, gt_t, gt_p)
+                rep["ate"] = {"rmse_cm": round(a.rmse_m * 100, 3), "rot_rmse_deg": round(a.rot_rmse_deg, 3),
+                              "n_matched": a.n_matched}
+                rep["rpe"] = {"trans_median_cm": round(r.trans_median_cm, 3), "trans_max_cm": round(r.trans_max_cm, 3),
+                              "rot_median_deg": round(r.rot_median_deg, 3), "rot_max_deg": round(r.rot_max_deg, 3)}
+            except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
+                log.warning("ATE could not be computed: %s", e)
+                rep["ate"] = {"error": str(e)}
+        return rep
+
+
+def write_outputs(rec: Reconstruction, out_dir: Path, report: dict[str, Any], *, mesh: bool = True,
+                  save_volume: bool = False) -> dict[str, Path]:
+    """Write trajectory, mesh, config and report (each atomically) into ``out_dir``."""
+    from profusion_live.eval.trajectory import write_tum
+    from profusion_live.fusion.mesh import write_ply
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"trajectory": out_dir / "trajectory.txt", "config": out_dir / "config.yaml",
+             "report": out_dir / "report.json"}
+    t, p = rec.trajectory()
+    write_tum(paths["trajectory"], t, p)
+    cfg = rec.cfg.to_dict()
+    cfg["volume"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in rec.vcfg.__dict__.items()}
+    _atomic_write_text(paths["config"], yaml.safe_dump(cfg, sort_keys=False))
+    if mesh and rec.volume is not None:
+        t0 = time.perf_counter()
+        m = rec.volume.extract_mesh()
+        paths["mesh"] = out_dir / "mesh.ply"
+        write_ply(paths["mesh"], m)
+        report["mesh"] = {"vertices": int(len(m.vertices)), "faces": int(len(m.faces)),
+                          "extract_ms": round((time.perf_counter() - t0) * 1e3, 1)}
+    if save_volume and rec.volume is not None:
+        paths["volume"] = out_dir / "volume.npz"
+        rec.volume.save(paths["volume"])
+    _atomic_write_text(paths["report"], json.dumps(report, indent=2))
+    return paths
+
+
+def reconstruct(path: str | Path, out_dir: str | Path, cfg: Config, *, progress: bool = True,
+                save_volume: bool = False, mesh: bool = True) -> dict[str, Any]:
+    """Reconstruct a dataset folder; returns the report (also written to ``out_dir/report.json``)."""
+    from profusion_live.datasets import open_dataset
+
+    d = cfg.data
+    ds = open_dataset(path, stride=d.stride, drop=d.drop, seed=d.seed, max_frames=d.max_frames,
+                      depth_scale=d.depth_scale, intrinsics=d.intrinsics)
+    rec = Reconstruction(cfg, ds.layout)
+    v = rec.vcfg
+    from profusion_live.fusion.volume import volume_memory_bytes
+    log.info("%s: %d frames (%s layout), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), volume memory %.0f MiB, kernels: %s",
+             ds.name, len(ds), ds.layout, *v.dims, v.voxel_size * 100, *(np.asarray(v.dims) * v.voxel_size),
+             volume_memory_bytes(v.dims) / 2**20, ops.backend())
+    rec.run(ds.iter_frames(prefetch=4), total=len(ds), progress=progress)
+    if not rec.results:
+        raise DatasetError(f"no frame of {path} could be processed ({len(ds.skipped)} unreadable)")
+    gt = ds.groundtruth()
+    report = rec.report(groundtruth=gt, skipped=ds.skipped, source=str(path))
+    report["dataset"] = {"name": ds.name, "layout": ds.layout, "frames_in_selection": len(ds),
+                         "stride": d.stride, "drop": d.drop}
+    write_outputs(rec, Path(out_dir), report, mesh=mesh, save_volume=save_volume)
+    return report

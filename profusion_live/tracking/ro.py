@@ -1,0 +1,204 @@
+"""Randomized optimization (RO) of a camera pose against a TSDF (METHOD.md §3).
+
+Each iteration samples K candidate poses around the current one (a fixed well-spread particle
+set scaled by the search size ``s``), scores each by the mean |tsdf| of the frame's sampled depth
+points in the volume (``ops.ro_fitness``), and moves to the weighted mean of the improving
+particles ("advantage set"). The search size follows the fitness; the (K, pixel stride) level
+advances on success and resets on failure.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from profusion_live import ops
+from profusion_live.config import TrackingConfig
+from profusion_live.frame import Intrinsics
+from profusion_live.fusion.volume import TSDFVolume
+from profusion_live.geometry import inv_se3, quat_to_rot, rotation_angle
+from profusion_live.tracking.particles import N_SETS, particle_sets
+
+
+@dataclass
+class FramePoints:
+    """Back-projected depth of one frame: point map HxWx3 (camera frame) and the usable-pixel mask."""
+
+    points: np.ndarray
+    mask: np.ndarray
+
+    def sample(self, stride: int, offset: int) -> np.ndarray:
+        o = offset % stride
+        pts = self.points[o::stride, o::stride]
+        m = self.mask[o::stride, o::stride]
+        return np.ascontiguousarray(pts[m])
+
+
+def prepare_points(depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, depth_max: float = 8.0) -> FramePoints:
+    """Point map of a depth image; a pixel is usable when it and its 4 neighbours have valid depth."""
+    d = np.asarray(depth, dtype=np.float32)
+    h, w = d.shape
+    valid = np.isfinite(d) & (d > depth_min) & (d <= depth_max)
+    m = np.zeros_like(valid)
+    m[1:-1, 1:-1] = (valid[1:-1, 1:-1] & valid[:-2, 1:-1] & valid[2:, 1:-1]
+                     & valid[1:-1, :-2] & valid[1:-1, 2:])
+    us = (np.arange(w, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
+    vs = (np.arange(h, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
+    z = np.where(valid, d, 0).astype(np.float32)
+    pts = np.empty((h, w, 3), dtype=np.float32)
+    pts[..., 0] = us[None, :] * z
+    pts[..., 1] = vs[:, None] * z
+    pts[..., 2] = z
+    return FramePoints(pts, m)
+
+
+@dataclass
+class ROResult:
+    pose: np.ndarray
+    """Refined T_world_cam (or the start pose when no iteration succeeded)."""
+    fit: float
+    """Fitness after the last iteration (mean |tsdf|/trunc in [0, 1]; lower is better)."""
+    start_fit: float
+    """Fitness of the start pose (particle 0 of the first iteration)."""
+    ok: bool
+    """At least one iteration succeeded."""
+    successes: int
+    iterations: int
+    start_index: int
+    """Which candidate start pose won the first (mix) iteration."""
+    start_fits: list[float] = field(default_factory=list)
+    coverage: int = 0
+    """Points kept (inside the reference frustum and the volume) at the start pose, first iteration."""
+    n_points: int = 0
+    """Points sampled in the first iteration."""
+    lookups: int = 0
+    """Total point lookups (K x N summed over iterations), for throughput figures."""
+
+
+def _deltas(P: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Translation, quaternion vector and scalar parts of particles ``P`` scaled by ``s`` (as the kernel)."""
+    dt = P[:, :3] * s[:3]
+    qv = P[:, 3:] * s[3:]
+    n2 = (qv * qv).sum(1)
+    over = n2 > 1.0
+    if over.any():
+        qv = qv.copy()
+        qv[over] /= np.sqrt(n2[over])[:, None]
+        n2 = np.minimum(n2, 1.0)
+    qw = np.sqrt(np.maximum(0.0, 1.0 - n2))
+    return dt, qv, qw
+
+
+def apply_delta(pose: np.ndarray, dt: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``R' = dR R``, ``t' = t + dt`` with dR from the unit quaternion (x, y, z, w)."""
+    out = np.eye(4)
+    out[:3, :3] = quat_to_rot(q) @ pose[:3, :3]
+    out[:3, 3] = pose[:3, 3] + dt
+    return out
+
+
+class RandomizedOptimizer:
+    """RO against one TSDF volume; stateless between frames (the tracker keeps the history)."""
+
+    def __init__(self, volume: TSDFVolume, cfg: TrackingConfig) -> None:
+        self.vol = volume
+        self.cfg = cfg
+        self.levels = [tuple(int(x) for x in lv) for lv in cfg.levels]
+        if not self.levels:
+            raise ValueError("tracking.levels must not be empty")
+        self.sets_np = {k: particle_sets(k, cfg.particle_seed) for k, _ in self.levels}
+        self.sets_t = {k: torch.from_numpy(v) for k, v in self.sets_np.items()}
+        self._ref_key: tuple | None = None
+
+    def _fitness(self, pts: torch.Tensor, k: int, set_idx: int, s: np.ndarray, pose: np.ndarray,
+                 ref_cw: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        sums, cnts = ops.ro_fitness(
+            pts, self.sets_t[k][set_idx], torch.from_numpy(s.astype(np.float32)),
+            torch.from_numpy(pose.astype(np.float32)), ref_cw, ref_intr, ref_size,
+            self.vol.tsdf, self.vol.dims, self.vol.geom)
+        cnt = cnts.numpy().astype(np.int64)
+        fit = np.where(cnt > 0, sums.numpy().astype(np.float64) / np.maximum(cnt, 1), 1.0)
+        return fit, cnt
+
+    def _step(self, fit: np.ndarray, cnt: np.ndarray, P: np.ndarray, s: np.ndarray, pose: np.ndarray):
+        """One RO update from scored particles: (new pose, fit, success, |delta| 6-vector)."""
+        f0, c0 = fit[0], cnt[0]
+        better = np.flatnonzero((fit[1:] < f0) & (cnt[1:] > c0 / 2))[: self.cfg.max_advantage] + 1
+        if better.size == 0:
+            return pose, float(f0), False, np.zeros(6)
+        w = f0 - fit[better]
+        wsum = w.sum()
+        dt, qv, qw = _deltas(P[better].astype(np.float64), s)
+        dt_m = (w[:, None] * dt).sum(0) / wsum
+        q = np.concatenate([(w[:, None] * qv).sum(0) / wsum, [(w * qw).sum() / wsum]])
+        q /= np.linalg.norm(q)
+        new_fit = float((w * fit[better]).sum() / wsum)
+        return apply_delta(pose, dt_m, q), new_fit, True, np.abs(np.concatenate([dt_m, q[:3]]))
+
+    def optimize(self, fp: FramePoints, starts: list[np.ndarray], ref_pose: np.ndarray,
+                 ref_intr: Intrinsics) -> ROResult:
+        """Refine the best of ``starts`` (list of 4x4 T_world_cam) against the volume."""
+        if not starts:
+            raise ValueError("at least one start pose is needed")
+        cfg = self.cfg
+        ref_cw = torch.from_numpy(inv_se3(ref_pose).astype(np.float32))
+        ref_i = torch.tensor(ref_intr.as_tuple(), dtype=torch.float32)
+        ref_size = (ref_intr.width, ref_intr.height)
+        s = np.full(6, cfg.s0)
+        level, offset, lookups = 0, 5, 0
+        k, stride = self.levels[0]
+        pts = torch.from_numpy(fp.sample(stride, offset))
+        n0 = int(pts.shape[0])
+        if n0 == 0:
+            return ROResult(starts[0], 1.0, 1.0, False, 0, 0, 0, [1.0] * len(starts), 0, 0, 0)
+        # Iteration 1 from every start pose ("mix"); the lowest fit continues.
+        P = self.sets_np[k][0]
+        trials = []
+        for st in starts:
+            fit, cnt = self._fitness(pts, k, 0, s, st, ref_cw, ref_i, ref_size)
+            lookups += k * n0
+            trials.append((self._step(fit, cnt, P, s, st), fit[0], cnt[0]))
+        best = int(np.argmin([t[0][1] for t in trials]))
+        (pose, fit_it, ok, delta), start_fit, coverage = trials[best]
+        start_fits = [float(t[0][1]) for t in trials]
+        successes = int(ok)
+        prev_ok, s_prev = False, s
+        it = 1
+        cycle_start = pose.copy()
+        while True:
+            # Search-size rule and level schedule after every iteration.
+            a = delta + 1e-3
+            s_new = cfg.s0 * fit_it * a / np.linalg.norm(a) + 1e-3
+            s = 0.9 * s_new + 0.1 * s_prev if (ok and prev_ok) else s_new
+            prev_ok, s_prev = ok, s
+            if ok:
+                if cfg.early_stop and level == len(self.levels) - 1:
+                    moved_t = np.linalg.norm(pose[:3, 3] - cycle_start[:3, 3])
+                    moved_r = np.degrees(rotation_angle(pose[:3, :3] @ cycle_start[:3, :3].T))
+                    if moved_t < cfg.early_stop_trans and moved_r < cfg.early_stop_rot_deg:
+                        break
+                level = (level + 1) % len(self.levels)
+                if level == 0:
+                    cycle_start = pose.copy()
+            else:
+                level = 0
+                cycle_start = pose.copy()
+            if it >= cfg.iterations:
+                break
+            offset = (offset + 5) % self.levels[level][1] if self.levels[level][1] > 0 else 0
+            k, stride = self.levels[level]
+            pts = torch.from_numpy(fp.sample(stride, offset))
+            if pts.shape[0] == 0:
+                ok, delta = False, np.zeros(6)
+                it += 1
+                continue
+            set_idx = it % N_SETS
+            fit, cnt = self._fitness(pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size)
+            lookups += k * int(pts.shape[0])
+            pose, fit_it, ok, delta = self._step(fit, cnt, self.sets_np[k][set_idx], s, pose)
+            successes += int(ok)
+            it += 1
+        return ROResult(pose=pose, fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
+                        successes=successes, iterations=it, start_index=best, start_fits=start_fits,
+                        coverage=int(coverage), n_points=n0, lookups=lookups)

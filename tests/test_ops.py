@@ -1,0 +1,293 @@
+"""Kernel vs pure-torch reference for torch.ops.profusion.{ro_fitness, integrate}, plus semantics and fallback."""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from profusion_live import ops
+from profusion_live.ops import _reference as ref
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+TUM = DATA / "tum_fr1_desk_first9"
+TUM_INTR = (517.3, 516.5, 318.6, 255.3)
+
+LEVELS = ops.simd_levels()
+needs_ext = pytest.mark.skipif(not LEVELS, reason="profusion_live._C not built (pip install --no-build-isolation -e .)")
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+def quat_to_rot(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
+    return np.array([
+        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+        [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+        [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+
+
+def make_pose(rotvec, t) -> np.ndarray:
+    rv = np.asarray(rotvec, dtype=np.float64)
+    th = np.linalg.norm(rv)
+    if th < 1e-12:
+        R = np.eye(3)
+    else:
+        k = rv / th
+        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R = np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def f32(a) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a), dtype=torch.float32).contiguous()
+
+
+def new_volume(dims):
+    nvox = dims[0] * dims[1] * dims[2]
+    return (torch.ones(nvox + 16, dtype=torch.float16), torch.zeros(nvox, dtype=torch.uint8),
+            torch.zeros(nvox, 3, dtype=torch.uint8))
+
+
+def random_particles(K: int, gen: torch.Generator) -> torch.Tensor:
+    p = torch.randn(K, 6, generator=gen, dtype=torch.float64)
+    p = p / p.norm(dim=1, keepdim=True) * torch.rand(K, 1, generator=gen, dtype=torch.float64) ** (1 / 6)
+    p[0] = 0
+    return p.float()
+
+
+def compare_fitness(sum_k, cnt_k, sum_r, cnt_r, N: int) -> None:
+    dc = (cnt_k.long() - cnt_r.long()).abs()
+    tol_c = max(2, int(0.001 * N))
+    assert int(dc.max()) <= tol_c, f"count mismatch {int(dc.max())} > {tol_c}"
+    ds = (sum_k.double() - sum_r.double()).abs()
+    # each borderline point (other voxel or other frustum decision) moves a sum by at most 2
+    assert float(ds.max()) <= 2 * tol_c + 1e-3, float(ds.max())
+    rel_bad = (ds > 1e-3 * sum_r.double().abs() + 1e-3).float().mean()
+    assert float(rel_bad) <= 0.01, f"{float(rel_bad):.3%} of particles off by more than 1e-3 relative"
+    tot_r = float(sum_r.double().sum())
+    assert abs(float(sum_k.double().sum()) - tot_r) <= 1e-4 * tot_r + 1e-3
+
+
+def load_tum(n: int):
+    if not (TUM / "rgb.txt").exists():
+        pytest.skip(f"TUM sample data not found at {TUM}")
+    cv2 = pytest.importorskip("cv2")
+
+    def read_list(name):
+        out = []
+        for line in (TUM / name).read_text().splitlines():
+            if line.startswith("#") or not line.strip():
+                continue
+            parts = line.split()
+            out.append((float(parts[0]), parts[1:]))
+        return out
+
+    rgbs, depths, gts = read_list("rgb.txt"), read_list("depth.txt"), read_list("groundtruth.txt")
+    gt_t = np.array([t for t, _ in gts])
+    rgb_t = np.array([t for t, _ in rgbs])
+    frames = []
+    for t, (dpath,) in depths[:n]:
+        d = cv2.imread(str(TUM / dpath), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
+        c = cv2.imread(str(TUM / rgbs[int(np.abs(rgb_t - t).argmin())][1][0]), cv2.IMREAD_UNCHANGED)
+        c = np.ascontiguousarray(c[:, :, ::-1])
+        g = [float(x) for x in gts[int(np.abs(gt_t - t).argmin())][1]]
+        T = np.eye(4)
+        T[:3, :3] = quat_to_rot(*g[3:7])
+        T[:3, 3] = g[:3]
+        frames.append((torch.from_numpy(d), torch.from_numpy(c), T))
+    return frames
+
+
+def tum_volume(T0: np.ndarray, vs: float = 0.02, n: int = 192):
+    centre = T0[:3, 3] + T0[:3, 2] * 1.4
+    origin = centre - n * vs / 2
+    return (n, n, n), f32([*origin, vs])
+
+
+def backproject(depth: torch.Tensor, stride: int, intr=TUM_INTR) -> torch.Tensor:
+    fx, fy, cx, cy = intr
+    H, W = depth.shape
+    v, u = torch.meshgrid(torch.arange(0, H, stride), torch.arange(0, W, stride), indexing="ij")
+    d = depth[v, u]
+    ok = d > 0
+    d, u, v = d[ok], u[ok].float(), v[ok].float()
+    return torch.stack([(u - cx) / fx * d, (v - cy) / fy * d, d], 1).contiguous()
+
+
+# ----------------------------------------------------------------------------------------------- ro_fitness
+@needs_ext
+@pytest.mark.parametrize("level", LEVELS)
+def test_ro_fitness_random_volume(level):
+    gen = torch.Generator().manual_seed(1)
+    dims = (64, 48, 80)
+    nvox = dims[0] * dims[1] * dims[2]
+    tsdf = (torch.rand(nvox + 16, generator=gen) * 2 - 1)
+    tsdf[torch.rand(nvox + 16, generator=gen) < 0.2] = 1.0
+    tsdf = tsdf.half()
+    geom = f32([-1.6, -1.2, 0.2, 0.05])
+    N, K = 1203, 517  # not multiples of 16 / 8 (tails)
+    z = torch.rand(N, generator=gen) * 4 + 0.3
+    pts = torch.stack([(torch.rand(N, generator=gen) - 0.5) * 1.2 * z, (torch.rand(N, generator=gen) - 0.5) * 0.9 * z,
+                       z], 1)
+    pose = f32(make_pose([0.05, -0.1, 0.02], [0.1, -0.05, 0.2]))
+    ref_cw = f32(np.linalg.inv(make_pose([0.0, -0.05, 0.0], [0.05, 0.0, 0.1])))
+    intr = f32([525.0, 525.0, 319.5, 239.5])
+    parts = random_particles(K, gen)
+    scale = f32([0.5, 0.5, 0.5, 0.4, 0.4, 0.4])
+    sk, ck = ops.ro_fitness(pts, parts, scale, pose, ref_cw, intr, (640, 480), tsdf, dims, geom, simd=level)
+    sr, cr = ref.ro_fitness(pts, parts, scale, pose, ref_cw, intr, (640, 480), tsdf, dims, geom)
+    assert sk.dtype == torch.float32 and ck.dtype == torch.int32 and sk.shape == (K,)
+    frac = float(cr.float().mean()) / N
+    assert 0.05 < frac < 0.95, f"test should exercise both kept and rejected points, kept {frac:.2f}"
+    compare_fitness(sk, ck, sr, cr, N)
+    if level == 0:  # scalar path mirrors the reference's float order exactly
+        assert torch.equal(ck, cr)
+
+
+@needs_ext
+def test_ro_fitness_edge_cases():
+    dims = (16, 16, 16)
+    tsdf, _, _ = new_volume(dims)
+    geom = f32([0, 0, 0, 0.1])
+    eye = f32(np.eye(4))
+    intr = f32([50.0, 50.0, 10.0, 10.0])
+    parts = torch.zeros(3, 6)
+    scale = torch.ones(6)
+    for level in LEVELS:
+        s, c = ops.ro_fitness(torch.zeros(0, 3), parts, scale, eye, eye, intr, (100, 100), tsdf, dims, geom, level)
+        assert c.tolist() == [0, 0, 0] and s.tolist() == [0, 0, 0]
+        # one point at voxel (5,5,5) centre, in view of an identity reference camera
+        pt = f32([[0.55, 0.55, 0.55]])
+        s, c = ops.ro_fitness(pt, parts, scale, eye, eye, intr, (100, 100), tsdf, dims, geom, level)
+        assert c.tolist() == [1, 1, 1] and s.tolist() == [1.0, 1.0, 1.0]
+    with pytest.raises(RuntimeError, match="points must be"):
+        ops.ro_fitness(torch.zeros(4, 2), parts, scale, eye, eye, intr, (100, 100), tsdf, dims, geom)
+    with pytest.raises(RuntimeError, match="simd"):
+        ops.ro_fitness(pt, parts, scale, eye, eye, intr, (100, 100), tsdf, dims, geom, simd=7)
+
+
+@needs_ext
+def test_kernels_on_real_frames():
+    """Integrate TUM frames with kernel and reference (identical), then compare RO fitness on the result."""
+    frames = load_tum(4)
+    dims, geom = tum_volume(frames[0][2])
+    intr = f32(TUM_INTR)
+    vk, vr = new_volume(dims), new_volume(dims)
+    for depth, color, T in frames[:3]:
+        cw = f32(np.linalg.inv(T))
+        tk = ops.integrate(depth, color, intr, cw, *vk, dims, geom, 0.06, 40, 4.0, 2)
+        tr = ref.integrate(depth, color, intr, cw, *vr, dims, geom, 0.06, 40, 4.0, 2)
+        assert len(tk) > 100 and torch.equal(tk, tr)
+        assert torch.equal(vk[1], vr[1])
+        assert float((vk[0].float() - vr[0].float()).abs().max()) <= 2e-3
+        assert int((vk[2].int() - vr[2].int()).abs().max()) <= 1
+    tsdf = vk[0]
+    depth, _, T = frames[3]
+    pts = backproject(depth, 8)
+    gen = torch.Generator().manual_seed(3)
+    parts = random_particles(1024, gen)
+    scale = f32([0.05] * 6)
+    ref_cw = f32(np.linalg.inv(frames[2][2]))
+    sr, cr = ref.ro_fitness(pts, parts, scale, f32(T), ref_cw, intr, (640, 480), tsdf, dims, geom)
+    assert float(cr.float().mean()) > 0.5 * len(pts)
+    fit_r = sr / cr.clamp_min(1)
+    assert float(fit_r[0]) < 0.5  # ground-truth pose fits the fused surface
+    for level in LEVELS:
+        sk, ck = ops.ro_fitness(pts, parts, scale, f32(T), ref_cw, intr, (640, 480), tsdf, dims, geom, level)
+        compare_fitness(sk, ck, sr, cr, len(pts))
+
+
+# ----------------------------------------------------------------------------------------------- integrate
+@needs_ext
+def test_integrate_random_poses():
+    gen = torch.Generator().manual_seed(5)
+    dims = (96, 64, 128)
+    geom = f32([-0.96, -0.64, 0.0, 0.02])
+    intr = f32([300.0, 310.0, 79.5, 59.5])
+    H, W = 120, 160
+    vk, vr = new_volume(dims), new_volume(dims)
+    for it in range(4):
+        depth = 0.5 + 2.0 * torch.rand(H, W, generator=gen)
+        depth[torch.rand(H, W, generator=gen) < 0.1] = 0.0
+        depth[torch.rand(H, W, generator=gen) < 0.05] = float("nan")
+        color = torch.randint(0, 256, (H, W, 3), generator=gen, dtype=torch.uint8)
+        T = make_pose(torch.randn(3, generator=gen).numpy() * 0.2, torch.randn(3, generator=gen).numpy() * 0.2)
+        cw = f32(np.linalg.inv(T))
+        col = color if it % 2 == 0 else None
+        tk = ops.integrate(depth, col, intr, cw, *vk, dims, geom, 0.08, 3, 2.2, 1 + it % 3)
+        tr = ref.integrate(depth, col, intr, cw, *vr, dims, geom, 0.08, 3, 2.2, 1 + it % 3)
+        assert len(tk) > 10 and torch.equal(tk, tr)
+        assert bool((tk[1:] > tk[:-1]).all())
+        assert torch.equal(vk[1], vr[1])
+        assert float((vk[0].float() - vr[0].float()).abs().max()) <= 2e-3
+        assert int((vk[2].int() - vr[2].int()).abs().max()) <= 1
+    assert int(vk[1].max()) == 3  # max_weight cap reached
+
+
+@pytest.mark.parametrize("use_ref", [False, True])
+def test_integrate_plane_semantics(use_ref):
+    if not use_ref and not LEVELS:
+        pytest.skip("profusion_live._C not built")
+    dims = (128, 96, 104)
+    vs = 0.01
+    geom = f32([-0.64, -0.48, 0.5, vs])
+    H, W = 480, 640
+    intr = f32([525.0, 525.0, 319.5, 239.5])
+    depth = torch.ones(H, W)
+    tsdf, weight, rgb = new_volume(dims)
+    color = torch.full((H, W, 3), 200, dtype=torch.uint8)
+    fn = ref.integrate if use_ref else ops.integrate
+    touched = fn(depth, color, intr, f32(np.eye(4)), tsdf, weight, rgb, dims, geom, 0.05, 40, 4.0, 2)
+    assert len(touched) > 0
+    ks = torch.arange(dims[2])
+    idx = ref.brick_voxel_index(torch.full_like(ks, 64), torch.full_like(ks, 48), ks, dims)
+    col = tsdf[idx].float()
+    zc = 0.5 + (ks.float() + 0.5) * vs
+    front = (zc > 0.96) & (zc < 0.995)
+    behind = (zc > 1.005) & (zc < 1.04)
+    assert bool((col[front] > 0).all()) and bool((col[behind] < 0).all())
+    # zero crossing by linear interpolation along z
+    s = torch.nonzero((col[:-1] > 0) & (col[1:] <= 0)).flatten()
+    assert len(s) == 1
+    k = int(s[0])
+    z0 = float(zc[k] + vs * col[k] / (col[k] - col[k + 1]))
+    assert abs(z0 - 1.0) < vs
+    assert int(weight[idx[front]].min()) == 1 and bool((rgb[idx[front]] == 200).all())
+    far = zc > 1.1
+    assert bool((weight[idx[far]] == 0).all()) and bool((col[far] == 1.0).all())
+
+
+@needs_ext
+def test_integrate_checks():
+    dims = (16, 16, 16)
+    v = new_volume(dims)
+    with pytest.raises(RuntimeError, match="depth must be HxW"):
+        ops.integrate(torch.zeros(4, 4, dtype=torch.float64), None, f32([1, 1, 0, 0]), f32(np.eye(4)), *v, dims,
+                      f32([0, 0, 0, 0.1]), 0.1)
+    with pytest.raises(RuntimeError, match="tsdf must be"):
+        ops.integrate(torch.zeros(4, 4), None, f32([1, 1, 0, 0]), f32(np.eye(4)), v[0][:-1], v[1], v[2], dims,
+                      f32([0, 0, 0, 0.1]), 0.1)
+
+
+# ----------------------------------------------------------------------------------------------- fallback
+def test_force_reference_subprocess():
+    code = ("import warnings\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    import profusion_live.ops as o\n"
+            "    import profusion_live.ops as o2\n"
+            "print(o.backend()); print(sum('reference' in str(x.message) for x in w)); print(o.simd_levels())\n")
+    env = dict(os.environ, PROFUSION_FORCE_REFERENCE="1")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.split("\n")
+    assert lines[0] == "torch reference" and lines[1] == "1" and lines[2] == "[]"

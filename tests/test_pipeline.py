@@ -1,0 +1,128 @@
+"""End to end: real sequences reconstructed through the CLI, outputs, ATE bounds, bad input."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import shared_seq
+from profusion_live.cli.main import main
+from profusion_live.eval.trajectory import read_tum
+
+
+def _run(args: list[str]) -> int:
+    return main(args)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start", ["zero", "mix"])
+def test_reconstruct_fr1_rpy_first40(tmp_path, start):
+    seq = shared_seq("tum_fr1_rpy_first40")
+    out = tmp_path / "rpy"
+    assert _run(["reconstruct", str(seq), "--out", str(out), "--start", start, "-q"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 40
+    assert rep["tracked"] >= 36
+    # A still camera scores 3.7 cm / 26 deg here: the orientation error is the telling figure.
+    assert rep["ate"]["rot_rmse_deg"] < 3.0, rep["ate"]
+    assert rep["ate"]["rmse_cm"] < 4.0, rep["ate"]
+    t, p = read_tum(out / "trajectory.txt")
+    assert len(t) == 40 and np.allclose(t[0], 1305031229.528748)
+    import open3d as o3d
+    m = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    assert len(m.triangles) > 10000 and m.has_vertex_colors()
+    for k in ("frames", "failed", "unfused_frames", "stage_ms", "fps", "ate"):
+        assert k in rep
+    assert (out / "config.yaml").is_file()
+    assert not list(out.glob("*.tmp"))
+
+
+@pytest.mark.slow
+def test_reconstruct_fr1_desk_first9_and_eval(tmp_path, capsys):
+    seq = shared_seq("tum_fr1_desk_first9")
+    out = tmp_path / "desk"
+    assert _run(["reconstruct", str(seq), "--out", str(out), "-q", "--save-volume"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 9 and rep["tracked"] == 8
+    assert rep["ate"]["rmse_cm"] < 2.0, rep["ate"]
+    assert rep["ate"]["rot_rmse_deg"] < 1.5, rep["ate"]
+    capsys.readouterr()
+    assert _run(["eval", str(out / "trajectory.txt"), str(seq / "groundtruth.txt"), "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["ate"]["rmse_m"] == pytest.approx(rep["ate"]["rmse_cm"] / 100, abs=1e-4)
+    # Re-extract the mesh from the saved volume: same mesh as the run wrote.
+    assert _run(["mesh", str(out / "volume.npz"), "--out", str(tmp_path / "again.ply")]) == 0
+    import open3d as o3d
+    a = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    b = o3d.io.read_triangle_mesh(str(tmp_path / "again.ply"))
+    assert len(a.triangles) == len(b.triangles) > 1000
+
+
+def _cli(args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "profusion_live.cli.main", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=300)
+
+
+def _copy_frames(src: Path, dst: Path, n: int) -> Path:
+    """A small TUM folder with the first n frames of src."""
+    dst.mkdir()
+    (dst / "rgb").mkdir()
+    (dst / "depth").mkdir()
+    for name in ("rgb.txt", "depth.txt"):
+        lines = [l for l in (src / name).read_text().splitlines() if l.startswith("#")]
+        rows = [l for l in (src / name).read_text().splitlines() if l and not l.startswith("#")][:n]
+        for r in rows:
+            f = r.split()[1]
+            shutil.copy(src / f, dst / f)
+        (dst / name).write_text("\n".join(lines + rows) + "\n")
+    shutil.copy(src / "groundtruth.txt", dst / "groundtruth.txt")
+    return dst
+
+
+def test_bad_inputs_give_one_clear_line_and_exit_1(tmp_path):
+    r = _cli(["reconstruct", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert r.stderr.strip().startswith("profusion: error:") and len(r.stderr.strip().splitlines()) == 1
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "hello.txt").write_text("hi")
+    r = _cli(["reconstruct", str(tmp_path / "empty"), "--out", str(tmp_path / "o")])
+    assert r.returncode == 1 and "layout" in r.stderr.lower() and "Traceback" not in r.stderr
+    seq = _copy_frames(shared_seq("tum_fr1_desk_first9"), tmp_path / "desk", 4)
+    r = _cli(["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--depth-scale", "1"])
+    assert r.returncode == 1 and "depth scale" in r.stderr and "Traceback" not in r.stderr
+    bad = tmp_path / "nan.yaml"
+    bad.write_text("camera_name: bad\nimage_width: 640\nimage_height: 480\nfx: .nan\nfy: 500\ncx: 320\ncy: 240\n")
+    r = _cli(["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--intrinsics", str(bad)])
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    zero = tmp_path / "zero.yaml"
+    zero.write_text("camera_name: bad\nimage_width: 640\nimage_height: 480\nfx: 0\nfy: 500\ncx: 320\ncy: 240\n")
+    r = _cli(["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--intrinsics", str(zero)])
+    assert r.returncode == 1 and "focal" in r.stderr.lower(), r.stderr
+    assert not (tmp_path / "o" / "report.json").exists()
+
+
+def test_corrupt_frame_is_skipped_and_counted(tmp_path):
+    seq = _copy_frames(shared_seq("tum_fr1_desk_first9"), tmp_path / "desk", 5)
+    victim = sorted((seq / "depth").iterdir())[2]
+    victim.write_bytes(b"\x89PNG\r\n\x1a\n garbage, not an image")
+    out = tmp_path / "o"
+    # Existing outputs are replaced whole, never half-written.
+    out.mkdir()
+    (out / "report.json").write_text("old")
+    r = _cli(["reconstruct", str(seq), "--out", str(out), "-q"])
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 4 and len(rep["skipped_unreadable"]) == 1
+    assert len(read_tum(out / "trajectory.txt")[0]) == 4
+
+
+def test_help_lists_commands():
+    r = _cli(["--help"])
+    assert r.returncode == 0
+    for c in ("reconstruct", "eval", "mesh", "demo"):
+        assert c in r.stdout

@@ -1,0 +1,132 @@
+"""RO tracking on real data: recovers known perturbations, depth gate and failure rule."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from conftest import shared_seq
+from profusion_live.config import TrackingConfig, VolumeConfig
+from profusion_live.fusion.volume import TSDFVolume
+from profusion_live.geometry import inv_se3, quat_to_rot, rotation_angle
+from profusion_live.tracking.particles import generate_set, particle_sets
+from profusion_live.tracking.ro import RandomizedOptimizer, prepare_points
+from profusion_live.tracking.tracker import Tracker
+
+
+def test_particle_sets_are_deterministic_and_well_spread():
+    a = generate_set(1024, 7)
+    b = generate_set(1024, 7)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, generate_set(1024, 8))
+    assert np.all(a[0] == 0)
+    n = np.linalg.norm(a[1:], axis=1)
+    assert n.max() <= 1.0 + 1e-6
+    assert 0.45 < (n > 0.95).mean() < 0.55
+    # Blue-noise-like: nearest-neighbour distances far more even than uniform random samples.
+    rng = np.random.default_rng(0)
+    r = rng.standard_normal((1023, 6))
+    r *= (rng.random(1023) ** (1 / 6) / np.linalg.norm(r, axis=1))[:, None]
+    d_ours = cKDTree(a[1:]).query(a[1:], k=2)[0][:, 1]
+    d_rand = cKDTree(r).query(r, k=2)[0][:, 1]
+    assert d_ours.min() > 2 * d_rand.min()
+    sets = particle_sets(1024, 3)
+    assert sets.shape == (20, 1024, 6) and sets.dtype == np.float32
+    assert not np.array_equal(sets[0], sets[1])
+    assert np.array_equal(particle_sets.__wrapped__(1024, 3), sets)  # reloaded from the disk cache
+
+
+def _desk():
+    from profusion_live.datasets import open_dataset
+
+    return open_dataset(shared_seq("tum_fr1_desk_first9"))
+
+
+def _rel_gt(frames):
+    """Ground truth re-expressed with camera 0 as the world (as the pipeline does)."""
+    T0 = inv_se3(frames[0].T_world_cam_gt)
+    return [T0 @ f.T_world_cam_gt for f in frames]
+
+
+def _volume_from(frames, poses, voxel=0.01):
+    vol = TSDFVolume.around_camera((256, 256, 256), voxel, (0.5, 0.5, 0.1), poses[0], trunc=0.04, depth_max=4.0)
+    for f, p in zip(frames, poses):
+        vol.integrate(f.depth, f.color, f.intrinsics, p)
+    return vol
+
+
+def _perturb(T, trans_m, rot_deg, seed=0):
+    rng = np.random.default_rng(seed)
+    ax = rng.standard_normal(3)
+    ax /= np.linalg.norm(ax)
+    d = rng.standard_normal(3)
+    d *= trans_m / np.linalg.norm(d)
+    h = np.radians(rot_deg) / 2
+    dR = quat_to_rot(np.r_[ax * np.sin(h), np.cos(h)])
+    out = T.copy()
+    out[:3, :3] = dR @ T[:3, :3]
+    out[:3, 3] += d
+    return out
+
+
+def _err(A, B):
+    return np.linalg.norm(A[:3, 3] - B[:3, 3]), np.degrees(rotation_angle(A[:3, :3] @ B[:3, :3].T))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_ro_recovers_5cm_5deg_perturbation_on_real_pair(seed):
+    ds = _desk()
+    frames = list(ds)
+    gt = _rel_gt(frames)
+    # Model from frame 0 (ground-truth pose), then refine frame 2 started 5 cm / 5 deg off.
+    vol = _volume_from(frames[:1], gt[:1])
+    ro = RandomizedOptimizer(vol, TrackingConfig(early_stop=False))
+    f = frames[2]
+    start = _perturb(gt[2], 0.05, 5.0, seed)
+    res = ro.optimize(prepare_points(f.depth, f.intrinsics), [start], gt[0], f.intrinsics)
+    e_start = _err(start, gt[2])
+    e_res = _err(res.pose, gt[2])
+    assert res.ok and res.fit < res.start_fit
+    assert e_start[0] > 0.049 and e_start[1] > 4.9
+    assert e_res[0] < 0.015, f"translation error after RO {e_res[0]*100:.2f} cm"
+    assert e_res[1] < 1.0, f"rotation error after RO {e_res[1]:.2f} deg"
+
+
+def test_mix_start_picks_the_better_candidate():
+    ds = _desk()
+    frames = list(ds)
+    gt = _rel_gt(frames)
+    vol = _volume_from(frames[:2], gt[:2])
+    ro = RandomizedOptimizer(vol, TrackingConfig())
+    f = frames[4]
+    bad = _perturb(gt[4], 0.25, 25.0, 3)
+    good = _perturb(gt[4], 0.01, 1.0, 4)
+    res = ro.optimize(prepare_points(f.depth, f.intrinsics), [bad, good], gt[1], f.intrinsics)
+    assert res.start_index == 1
+    assert _err(res.pose, gt[4])[0] < 0.02
+
+
+def test_depth_gate_and_failure_rule():
+    ds = _desk()
+    frames = list(ds)
+    vcfg = VolumeConfig(depth_max=4.0)
+    vol = TSDFVolume.around_camera((256, 256, 256), 0.01, (0.5, 0.5, 0.1), np.eye(4), trunc=0.04, depth_max=4.0)
+    tr = Tracker(vol, TrackingConfig(start="zero"), vcfg)
+    r0 = tr.process(frames[0])
+    assert r0.state == "first" and r0.fused
+    w_before = int(vol.weight.sum())
+    # A frame with 70% of its depth removed: gated (not tracked, not fused, last fused pose kept).
+    import dataclasses
+    d = frames[1].depth.copy()
+    d[: int(0.7 * d.shape[0])] = 0
+    r1 = tr.process(dataclasses.replace(frames[1], depth=d))
+    assert r1.state == "gated" and not r1.fused
+    assert np.array_equal(r1.pose, tr.last_fused_pose)
+    assert int(vol.weight.sum()) == w_before
+    # A frame whose points all land in empty space (moved 3 m away): RO cannot improve -> failed, not fused.
+    far = dataclasses.replace(frames[1], depth=np.where(frames[1].depth > 0, frames[1].depth + 3.0, 0).astype(np.float32))
+    r2 = tr.process(far)
+    assert r2.state == "failed" and not r2.fused
+    assert int(vol.weight.sum()) == w_before
+    r3 = tr.process(frames[2])
+    assert r3.state == "tracked" and r3.fused
