@@ -117,7 +117,7 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|")
     for name, n, m, fps, at, fails, ratio in rows:
         ate_s = f"{at.rmse_m * 100:.2f}" if at else "-"
-        rot_s = f"{at.rot_rmse_deg:.2f}" if at else "-"
+        rot_s = f"{at.rot_rmse_rotalign_deg:.2f}" if at else "-"
         print(f"| {name} | {n} | {m} | {fps:.1f} | {ratio:.2f} | {ate_s} | {rot_s} | {'-' if fails is None else fails} |"
               if ratio is not None else f"| {name} | {n} | {m} | {fps:.1f} | - | {ate_s} | {rot_s} | - |")
     return 0

@@ -243,7 +243,8 @@ def _floats(path: Path) -> list[float]:
         text = path.read_text(encoding="utf-8", errors="replace")
     except OSError as e:
         raise CalibrationError(f"cannot read calibration {path}: {e}") from e
-    toks = [t for line in text.splitlines() if not line.lstrip().startswith("#") for t in re.split(r"[\s,]+", line) if t]
+    lines = [line for line in text.splitlines() if not line.lstrip().startswith("#")]
+    toks = [t for line in lines for t in re.split(r"[\s,]+", line) if t]
     try:
         return [float(t) for t in toks]
     except ValueError as e:

@@ -233,6 +233,12 @@ def test_tum_errors(tmp_path: Path) -> None:
     with pytest.raises(CalibrationError, match="intrinsics"):
         open_dataset(seq)
     assert open_dataset(seq, intrinsics="tum_fr1").intrinsics.as_tuple() == pytest.approx(FR1)
+    # ground truth covering only the first 0.1 s: later frames get no GT pose (nearest must be < 0.02 s)
+    gt_lines = [line for line in (RPY / "groundtruth.txt").read_text().splitlines() if not line.startswith("#")]
+    t0 = open_dataset(seq, intrinsics="tum_fr1", max_frames=1).timestamps[0]
+    (seq / "groundtruth.txt").write_text("\n".join(x for x in gt_lines if float(x.split()[0]) < t0 + 0.1) + "\n")
+    has_gt = [f.T_world_cam_gt is not None for f in open_dataset(seq, intrinsics="tum_fr1", stride=5)]
+    assert has_gt[0] and not any(has_gt[2:])
     (seq / "calibration.txt").write_text("525 525 319.5 239.5\n")
     assert open_dataset(seq).intrinsics.as_tuple() == (525, 525, 319.5, 239.5)
     (seq / "calibration.txt").write_text("nan 525 319.5 239.5\n")

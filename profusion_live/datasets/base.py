@@ -309,7 +309,7 @@ class Dataset:
                     yield frame
             self._finish(yielded)
         finally:
-            pass
+            stop.set()
             while True:
                 try:
                     q.get_nowait()

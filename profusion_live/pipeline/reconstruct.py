@@ -159,6 +159,8 @@ class Reconstruction:
             "wall_s": round(self.wall_s, 3),
             "fps": round(n / self.wall_s, 2) if self.wall_s > 0 else 0.0,
             "ro_lookups_per_s": round(lookups / ro_s) if ro_s > 0 else 0,
+            "ro_lookups_per_frame": round(lookups / max(1, sum(r.ro is not None for r in res))),
+            "ro_iterations_mean": round(float(np.mean([r.ro.iterations for r in res if r.ro is not None] or [0])), 2),
             "kernel_backend": ops.backend(),
             "interrupted": self.interrupted,
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform()},
@@ -174,8 +176,10 @@ class Reconstruction:
             try:
                 a = ate(t, p, gt_t, gt_p)
                 r = rpe(t, p, gt_t, gt_p)
-                rep["ate"] = {"rmse_cm": round(a.rmse_m * 100, 3), "rot_rmse_deg": round(a.rot_rmse_deg, 3),
-                              "n_matched": a.n_matched}
+                # Orientation RMSE after a rotation fitted to the orientations: well defined even when
+                # the camera barely translates (there the position-based SE(3) fit leaves the rotation free).
+                rep["ate"] = {"rmse_cm": round(a.rmse_m * 100, 3), "rot_rmse_deg": round(a.rot_rmse_rotalign_deg, 3),
+                              "rot_rmse_se3align_deg": round(a.rot_rmse_deg, 3), "n_matched": a.n_matched}
                 rep["rpe"] = {"trans_median_cm": round(r.trans_median_cm, 3), "trans_max_cm": round(r.trans_max_cm, 3),
                               "rot_median_deg": round(r.rot_median_deg, 3), "rot_max_deg": round(r.rot_max_deg, 3)}
             except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
