@@ -66,6 +66,7 @@ def load_frames(n):
 
 
 def timeit(fn, reps, warmup=2):
+    """(median, min) ms; the min is the better estimate on a shared, noisy 2-core VM."""
     for _ in range(warmup):
         fn()
     ts = []
@@ -73,7 +74,7 @@ def timeit(fn, reps, warmup=2):
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
+    return statistics.median(ts) * 1e3, min(ts) * 1e3
 
 
 def make_volume(T0, vs, n):
@@ -112,7 +113,8 @@ def main(argv=None):
                                     2)
             ts.append((time.perf_counter() - t0) * 1e3)
         med = statistics.median(ts[1:])
-        cells = {names[-1 - (0 if args.no_reference else 1)] if levels else "": f"{med:.2f}"}
+        best = f"C++ {ops.SIMD_NAMES[max(levels)]}" if levels else "torch ref"
+        cells = {best: f"{med:.2f} ({min(ts[1:]):.2f}) ms"}
         if not args.no_reference and vs >= 0.02:
             d0, c0, T0 = frames[0]
             v2 = tuple(t.clone() for t in vol)
@@ -146,17 +148,18 @@ def main(argv=None):
         scale = torch.full((6,), 0.02)
         cells = {}
         for lv, name in zip(levels, names):
-            ms = timeit(lambda: ops.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), fit_tsdf, fit_dims,
-                                               fit_geom, lv), args.reps)
-            cells[name] = f"{ms:.2f} ms {K * N / ms / 1e6:.2f} G/s"
+            ms, mn = timeit(lambda: ops.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), fit_tsdf, fit_dims,
+                                                   fit_geom, lv), args.reps)
+            cells[name] = f"{ms:.2f} ({mn:.2f}) ms {K * N / ms / 1e6:.2f} G/s"
         if not args.no_reference and K * N <= 3.2e6:
-            ms = timeit(lambda: ref.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), fit_tsdf, fit_dims,
-                                               fit_geom), 3, 1)
+            ms, _ = timeit(lambda: ref.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), fit_tsdf, fit_dims,
+                                                  fit_geom), 3, 1)
             cells["torch ref"] = f"{ms:.1f} ms {K * N / ms / 1e6:.3f} G/s"
         rows.append((f"ro_fitness K={K} N={N}", cells))
 
     w0 = max(len(r[0]) for r in rows) + 2
     w = max(22, *(len(c) for _, cells in rows for c in cells.values())) + 2
+    print("cells: median (min) over repetitions; G/s = K*N lookups / median time. integrate uses the best level.")
     print("".ljust(w0) + "".join(n.ljust(w) for n in names))
     for label, cells in rows:
         print(label.ljust(w0) + "".join(cells.get(n, "-").ljust(w) for n in names))

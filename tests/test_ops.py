@@ -208,7 +208,9 @@ def test_kernels_on_real_frames():
 
 # ----------------------------------------------------------------------------------------------- integrate
 @needs_ext
-def test_integrate_random_poses():
+@pytest.mark.parametrize("level", LEVELS)
+def test_integrate_random_poses(level, monkeypatch):
+    monkeypatch.setenv("PROFUSION_SIMD_MAX", str(level))  # integrate has scalar and AVX-512 paths
     gen = torch.Generator().manual_seed(5)
     dims = (96, 64, 128)
     geom = f32([-0.96, -0.64, 0.0, 0.02])
@@ -233,10 +235,11 @@ def test_integrate_random_poses():
     assert int(vk[1].max()) == 3  # max_weight cap reached
 
 
-@pytest.mark.parametrize("use_ref", [False, True])
-def test_integrate_plane_semantics(use_ref):
-    if not use_ref and not LEVELS:
-        pytest.skip("profusion_live._C not built")
+@pytest.mark.parametrize("impl", ["reference"] + [f"simd{lv}" for lv in LEVELS])
+def test_integrate_plane_semantics(impl, monkeypatch):
+    use_ref = impl == "reference"
+    if not use_ref:
+        monkeypatch.setenv("PROFUSION_SIMD_MAX", impl[4:])
     dims = (128, 96, 104)
     vs = 0.01
     geom = f32([-0.64, -0.48, 0.5, vs])

@@ -8,6 +8,8 @@ namespace pf {
 
 // SIMD levels: 0 scalar, 1 AVX2(+FMA,F16C), 2 AVX-512 (F/BW/VL/DQ). Highest supported by this CPU.
 int cpu_simd_max();
+// Level used for simd = -1: cpu_simd_max() capped by env PROFUSION_SIMD_MAX (read at every call).
+int cpu_simd_default();
 
 struct RoFitnessArgs {
     const float* points;     // [N,3] camera frame

@@ -1,6 +1,9 @@
 // Block-sparse TSDF integration on the CPU: mark the bricks crossed by the truncation band of every
 // mark_stride-th pixel in a byte map, collect them in ascending order, update their voxels in parallel.
+#include <immintrin.h>
 #include <omp.h>
+
+#include <cstdlib>
 
 #include <cmath>
 #include <vector>
@@ -9,6 +12,98 @@
 #include "integrate/integrate_impl.h"
 
 namespace pf {
+
+
+namespace {
+
+// AVX-512 update of one brick: 16 voxels (two z-rows) per step. Same float32 operations and order as
+// integrate_voxel (mul/add kept separate: fp-contract off, no FMA), so results match the scalar path.
+__attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,f16c"), optimize("fp-contract=off")))
+void integrate_brick_avx512(const IntegrateParams& p, int bx, int by, int bz, int64_t base, uint16_t* tsdf,
+                            uint8_t* weight, uint8_t* rgb) {
+    const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    const __m512 half = _mm512_set1_ps(0.5f), one = _mm512_set1_ps(1.f), zero = _mm512_setzero_ps();
+    const __m512 vs = _mm512_set1_ps(p.vs);
+    const __m512 fx = _mm512_set1_ps(p.fx), fy = _mm512_set1_ps(p.fy), cx = _mm512_set1_ps(p.cx),
+                 cy = _mm512_set1_ps(p.cy);
+    const __m512 Wf = _mm512_set1_ps((float)p.width), Hf = _mm512_set1_ps((float)p.height);
+    const __m512 dmax = _mm512_set1_ps(p.depth_max), tr = _mm512_set1_ps(p.trunc), ntr = _mm512_set1_ps(-p.trunc);
+    const __m512i Wi = _mm512_set1_epi32(p.width);
+    const __m512i maxw = _mm512_set1_epi32(p.max_weight);
+    const __m512i kk = _mm512_add_epi32(_mm512_set1_epi32(bz * 8), _mm512_and_si512(lane, _mm512_set1_epi32(7)));
+    const __m512 wz = _mm512_add_ps(_mm512_set1_ps(p.origin[2]),
+                                    _mm512_mul_ps(_mm512_add_ps(_mm512_cvtepi32_ps(kk), half), vs));
+    __m512 c[12];
+    for (int q = 0; q < 12; ++q) c[q] = _mm512_set1_ps(p.cw[q]);
+    for (int st = 0; st < 32; ++st) {
+        const int i = bx * 8 + (st >> 2);
+        const __m512i jj = _mm512_add_epi32(_mm512_set1_epi32(by * 8 + ((st & 3) << 1)), _mm512_srli_epi32(lane, 3));
+        const __m512 wx = _mm512_set1_ps(p.origin[0] + ((float)i + 0.5f) * p.vs);
+        const __m512 wy = _mm512_add_ps(_mm512_set1_ps(p.origin[1]),
+                                        _mm512_mul_ps(_mm512_add_ps(_mm512_cvtepi32_ps(jj), half), vs));
+#define PF_ROW(r)                                                                                                \
+    _mm512_add_ps(_mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(c[4 * r], wx), _mm512_mul_ps(c[4 * r + 1], wy)), \
+                                _mm512_mul_ps(c[4 * r + 2], wz)),                                                \
+                  c[4 * r + 3])
+        const __m512 qx = PF_ROW(0), qy = PF_ROW(1), qz = PF_ROW(2);
+#undef PF_ROW
+        __mmask16 m = _mm512_cmp_ps_mask(qz, zero, _CMP_GT_OQ);
+        if (!m) continue;
+        const __m512 uf = _mm512_roundscale_ps(
+            _mm512_add_ps(_mm512_add_ps(_mm512_div_ps(_mm512_mul_ps(fx, qx), qz), cx), half),
+            _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        const __m512 vf = _mm512_roundscale_ps(
+            _mm512_add_ps(_mm512_add_ps(_mm512_div_ps(_mm512_mul_ps(fy, qy), qz), cy), half),
+            _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        m = _mm512_mask_cmp_ps_mask(m, uf, zero, _CMP_GE_OQ);
+        m = _mm512_mask_cmp_ps_mask(m, uf, Wf, _CMP_LT_OQ);
+        m = _mm512_mask_cmp_ps_mask(m, vf, zero, _CMP_GE_OQ);
+        m = _mm512_mask_cmp_ps_mask(m, vf, Hf, _CMP_LT_OQ);
+        if (!m) continue;
+        const __m512i pix = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_cvttps_epi32(vf), Wi), _mm512_cvttps_epi32(uf));
+        const __m512 d = _mm512_mask_i32gather_ps(zero, m, pix, p.depth, 4);
+        m = _mm512_mask_cmp_ps_mask(m, d, zero, _CMP_GT_OQ);
+        m = _mm512_mask_cmp_ps_mask(m, d, dmax, _CMP_LE_OQ);
+        if (!m) continue;
+        const __m512 a = _mm512_div_ps(_mm512_sub_ps(uf, cx), fx);
+        const __m512 b = _mm512_div_ps(_mm512_sub_ps(vf, cy), fy);
+        const __m512 ray = _mm512_sqrt_ps(_mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(a, a), _mm512_mul_ps(b, b)), one));
+        const __m512 dist = _mm512_sqrt_ps(
+            _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(qx, qx), _mm512_mul_ps(qy, qy)), _mm512_mul_ps(qz, qz)));
+        const __m512 sdf = _mm512_sub_ps(d, _mm512_div_ps(dist, ray));
+        m = _mm512_mask_cmp_ps_mask(m, sdf, ntr, _CMP_GE_OQ);
+        if (!m) continue;
+        const int64_t off = base + st * 16;
+        const __m512 tnew = _mm512_min_ps(_mm512_div_ps(sdf, tr), one);
+        const __m512i wold = _mm512_cvtepu8_epi32(_mm_loadu_si128((const __m128i*)(weight + off)));
+        const __m512 wo = _mm512_cvtepi32_ps(wold);
+        const __m512 told = _mm512_cvtph_ps(_mm256_loadu_si256((const __m256i*)(tsdf + off)));
+        const __m512 tn = _mm512_div_ps(_mm512_add_ps(_mm512_mul_ps(told, wo), tnew), _mm512_add_ps(wo, one));
+        _mm256_mask_storeu_epi16(tsdf + off, m, _mm512_cvtps_ph(tn, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+        const __m512i wn = _mm512_min_epi32(_mm512_add_epi32(wold, _mm512_set1_epi32(1)), maxw);
+        _mm_mask_storeu_epi8(weight + off, m, _mm512_cvtepi32_epi8(wn));
+        if (p.color != nullptr) {
+            const __m512 asdf = _mm512_abs_ps(sdf);
+            unsigned cm = (unsigned)_mm512_mask_cmp_ps_mask(m, asdf, tr, _CMP_LE_OQ);
+            if (!cm) continue;
+            alignas(64) float wob[16];
+            alignas(64) int32_t pixb[16];
+            _mm512_store_ps(wob, wo);
+            _mm512_store_si512(pixb, pix);
+            while (cm) {
+                const int ln = __builtin_ctz(cm);
+                cm &= cm - 1;
+                const uint8_t* col = p.color + 3 * (int64_t)pixb[ln];
+                uint8_t* dst = rgb + 3 * (off + ln);
+                const float w0 = wob[ln];
+                for (int ch = 0; ch < 3; ++ch)
+                    dst[ch] = (uint8_t)floorf(((float)dst[ch] * w0 + (float)col[ch]) / (w0 + 1.f) + 0.5f);
+            }
+        }
+    }
+}
+
+}  // namespace
 
 std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
     IntegrateParams p;
@@ -48,7 +143,7 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
     uint8_t* mk = marks.data();
     const int st = p.mark_stride;
     const int rows = (p.height + st - 1) / st;
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(dynamic, 8)
     for (int r = 0; r < rows; ++r) {
         const int v = r * st;
         for (int u = 0; u < p.width; u += st)
@@ -70,6 +165,7 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
 
     const int64_t M = (int64_t)touched.size();
     const int nbz = p.nb[2], nby = p.nb[1];
+    const bool use_simd = cpu_simd_default() >= 2 && a.width * (int64_t)a.height < (int64_t(1) << 31);
 #pragma omp parallel for schedule(dynamic, 16)
     for (int64_t q = 0; q < M; ++q) {
         const int64_t br = touched[q];
@@ -77,6 +173,10 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
         const int by = (int)((br / nbz) % nby);
         const int bx = (int)(br / ((int64_t)nbz * nby));
         const int64_t base = br * 512;
+        if (use_simd) {
+            integrate_brick_avx512(p, bx, by, bz, base, a.tsdf, a.weight, a.rgb);
+            continue;
+        }
         for (int l = 0; l < 512; ++l)
             integrate_voxel(p, bx * 8 + (l >> 6), by * 8 + ((l >> 3) & 7), bz * 8 + (l & 7), base + l, a.tsdf,
                             a.weight, a.rgb);

@@ -6,6 +6,7 @@
 #include <omp.h>
 
 #include <algorithm>
+#include <cstdlib>
 #include <stdexcept>
 #include <vector>
 
@@ -86,7 +87,6 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
         m = _mm512_mask_cmp_ps_mask(m, gy, dyv, _CMP_LT_OQ);
         m = _mm512_mask_cmp_ps_mask(m, gz, zero, _CMP_GE_OQ);
         m = _mm512_mask_cmp_ps_mask(m, gz, dzv, _CMP_LT_OQ);
-        if (!m) continue;
         const __m512i ix = _mm512_cvttps_epi32(gx), iy = _mm512_cvttps_epi32(gy), iz = _mm512_cvttps_epi32(gz);
         __m512i b = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srli_epi32(ix, 3), nbyv), _mm512_srli_epi32(iy, 3));
         b = _mm512_add_epi32(_mm512_mullo_epi32(b, nbzv), _mm512_srli_epi32(iz, 3));
@@ -194,8 +194,16 @@ int cpu_simd_max() {
     return level;
 }
 
+int cpu_simd_default() {
+    const int hw = cpu_simd_max();
+    const char* env = std::getenv("PROFUSION_SIMD_MAX");  // read per call: tests and benchmarks may cap it
+    if (env == nullptr || *env == 0) return hw;
+    const int cap = std::atoi(env);
+    return cap < 0 ? 0 : (cap < hw ? cap : hw);
+}
+
 void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* count_out) {
-    if (simd < 0) simd = cpu_simd_max();
+    if (simd < 0) simd = cpu_simd_default();
     if (simd > cpu_simd_max()) throw std::runtime_error("requested SIMD level not supported by this CPU");
     const int64_t N = a.n_points, K = a.n_particles;
     if (K == 0) return;
@@ -216,10 +224,13 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     std::vector<float> maps((size_t)K * kMapFloats);
     std::vector<double> sums((size_t)K, 0.0);
     const int nthreads = (int)std::max<int64_t>(1, std::min<int64_t>(omp_get_max_threads(), K));
-#pragma omp parallel num_threads(nthreads)
-    {
-        const int t = omp_get_thread_num(), T = omp_get_num_threads();
-        const int64_t k0 = K * t / T, k1 = K * (t + 1) / T;
+    // Particle chunks handed out dynamically (8 per thread): on a shared, busy machine a descheduled
+    // thread then delays the call by at most one chunk. Each chunk walks all point tiles.
+    const int64_t chunk = std::max<int64_t>(16, (K + 8 * nthreads - 1) / (8 * nthreads));
+    const int64_t nchunks = (K + chunk - 1) / chunk;
+#pragma omp parallel for num_threads(nthreads) schedule(dynamic, 1)
+    for (int64_t ch = 0; ch < nchunks; ++ch) {
+        const int64_t k0 = ch * chunk, k1 = std::min<int64_t>(K, k0 + chunk);
         for (int64_t k = k0; k < k1; ++k) {
             ro_particle_maps(a.particles + 6 * k, a.scale, a.pose, a.ref_cam_world, a.ref_intr, a.geom,
                              maps.data() + kMapFloats * k);

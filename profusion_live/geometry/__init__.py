@@ -1,10 +1,10 @@
 """SE(3) helpers, projection and alignment. Poses are 4x4 ``T_world_cam`` (camera-to-world)."""
 from profusion_live.geometry.se3 import (
-    inv_se3, make_se3, quat_to_rot, rot_to_quat, pose_to_tum, tum_to_pose,
+    inv_se3, make_se3, orthonormalize, quat_to_rot, rot_to_quat, pose_to_tum, tum_to_pose,
     rotation_angle, umeyama, backproject,
 )
 
 __all__ = [
-    "inv_se3", "make_se3", "quat_to_rot", "rot_to_quat", "pose_to_tum", "tum_to_pose",
+    "inv_se3", "make_se3", "orthonormalize", "quat_to_rot", "rot_to_quat", "pose_to_tum", "tum_to_pose",
     "rotation_angle", "umeyama", "backproject",
 ]

@@ -63,6 +63,19 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """The nearest rigid transform (rotation projected onto SO(3) by SVD); stops drift under composition."""
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    T[:3, :3] = R
+    T[3] = (0.0, 0.0, 0.0, 1.0)
+    return T
+
+
 def tum_to_pose(vals: np.ndarray) -> np.ndarray:
     """4x4 pose from TUM ``tx ty tz qx qy qz qw``."""
     vals = np.asarray(vals, dtype=np.float64)

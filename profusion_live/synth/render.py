@@ -77,9 +77,10 @@ def render_full(scene: Scene, T_world_cam: np.ndarray, intrinsics: Intrinsics | 
     R = T[:3, :3].astype(np.float32)
     dcam = pixel_dirs(K)
     H, W = dcam.shape[:2]
+    dw = (dcam.reshape(-1, 3) @ R.T).astype(np.float32, copy=False)   # world ray directions (z_cam = 1)
     rays = np.empty((H, W, 6), dtype=np.float32)
     rays[..., :3] = T[:3, 3].astype(np.float32)
-    np.matmul(dcam, R.T, out=rays[..., 3:])
+    rays[..., 3:] = dw.reshape(H, W, 3)
     ans = scene.raycaster().cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
     t_hit = ans["t_hit"].numpy().reshape(-1)
     prim = ans["primitive_ids"].numpy().reshape(-1)
@@ -90,7 +91,6 @@ def render_full(scene: Scene, T_world_cam: np.ndarray, intrinsics: Intrinsics | 
     prim = prim if all_hit else np.where(hit, prim, 0)
     sid = scene.triangle_surface[prim.astype(np.int64)]
     org = T[:3, 3].astype(np.float32)
-    dw = rays[..., 3:].reshape(-1, 3)
     nw = ans["primitive_normals"].numpy().reshape(-1, 3)
 
     # albedo + shading in two row chunks on two threads (numpy releases the GIL)

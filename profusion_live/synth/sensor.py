@@ -12,7 +12,7 @@
 - **Quantisation**: 1 mm (``round(z * 1000) / 1000``; exact in the 1/5000 m storage too).
 - **Motion blur** of the colour image: the pixel motion over the exposure (``exposure_s``, 20 ms
   by default, centred on the frame time) is estimated from the depth and the neighbouring GT pose,
-  and the image is averaged along it (box kernel, up to 24 samples; ``cv2.remap``).
+  and the image is averaged along it (box kernel, one sample per ~1.5 px, at most 12; ``cv2.remap``).
 - **Exposure jitter**: per-frame gain ``~ N(1, 0.05)`` clipped to [0.85, 1.15], plus Gaussian read
   noise of 1.5 grey levels.
 
@@ -39,7 +39,8 @@ def depth_sigma(z: np.ndarray) -> np.ndarray:
 
 def grazing_drop_probability(theta_deg: np.ndarray, start_deg: float = 70.0, full_deg: float = 85.0) -> np.ndarray:
     """Hole probability at incidence angle ``theta_deg`` (0 = ray along the normal)."""
-    return np.clip((np.asarray(theta_deg, dtype=np.float64) - start_deg) / (full_deg - start_deg), 0.0, 1.0)
+    th = np.asarray(theta_deg)
+    return np.clip((th - th.dtype.type(start_deg)) * th.dtype.type(1.0 / (full_deg - start_deg)), 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,7 @@ class NoisyParams:
     random_dropout: float = 0.002
     quant_m: float = 0.001
     exposure_s: float = 0.02
-    max_blur_samples: int = 24
+    max_blur_samples: int = 12
     gain_sigma: float = 0.05
     read_noise: float = 1.5
 
@@ -83,40 +84,44 @@ def pixel_motion(depth: np.ndarray, K: Intrinsics, T_world_cam: np.ndarray, T_wo
     return flow
 
 
-def motion_blur(color: np.ndarray, flow_exposure: np.ndarray, max_samples: int = 24) -> np.ndarray:
+def motion_blur(color: np.ndarray, flow_exposure: np.ndarray, max_samples: int = 12) -> np.ndarray:
     """Average ``color`` along each pixel's motion during the exposure.
 
     ``flow_exposure`` (HxWx2) is how far the scene moves in the image over the exposure; the
     exposure is centred on the frame time, so samples run over ``(u, v) + s * flow`` for
     ``s`` in [-1/2, 1/2]. Occlusion changes within the exposure are ignored.
     """
-    length = float(np.percentile(np.linalg.norm(flow_exposure, axis=-1), 99)) if flow_exposure.size else 0.0
-    n = int(min(max_samples, np.ceil(length)))
-    if n < 2:
+    mag = np.sqrt(flow_exposure[..., 0] ** 2 + flow_exposure[..., 1] ** 2) if flow_exposure.size else None
+    length = float(np.percentile(mag[::4, ::4], 99)) if mag is not None else 0.0
+    n = int(min(max_samples, np.ceil(length / 1.5)))          # one sample per ~1.5 px of motion
+    if length < 1.0:
         return color.copy()
+    n = max(n, 2)
     H, W = color.shape[:2]
     uu, vv = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    acc = np.zeros((H, W, 3), dtype=np.float32)
+    base = np.stack([uu, vv], axis=-1)
+    acc = np.zeros((H, W, 3), dtype=np.uint16)
     for s in (np.arange(n) + 0.5) / n - 0.5:
-        mx = uu + np.float32(s) * flow_exposure[..., 0]
-        my = vv + np.float32(s) * flow_exposure[..., 1]
-        acc += cv2.remap(color, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.clip(acc / n + 0.5, 0, 255).astype(np.uint8)
+        m = base + np.float32(s) * flow_exposure
+        acc += cv2.remap(color, m, None, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return ((acc + n // 2) // n).astype(np.uint8)
 
 
 def noisy_depth(depth: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator,
                 p: NoisyParams = NoisyParams()) -> np.ndarray:
     """Kinect-like depth from a perfect z-depth image (see the module docstring)."""
-    z = depth.astype(np.float64)
+    z = depth.astype(np.float32)
     valid = z > 0
     out = z.copy()
     if p.depth_noise:
-        out = out + rng.standard_normal(z.shape) * depth_sigma(z)
+        sig = (np.float32(0.0012) + np.float32(0.0019) * (z - np.float32(0.4)) ** 2)
+        out += rng.standard_normal(z.shape, dtype=np.float32) * sig
     # grazing angles
     theta = np.degrees(np.arccos(np.clip(cos_incidence, 0.0, 1.0)))
-    drop = rng.uniform(size=z.shape) < grazing_drop_probability(theta, p.grazing_start_deg, p.grazing_full_deg)
+    u = rng.random(z.shape, dtype=np.float32)
+    drop = u < grazing_drop_probability(theta, p.grazing_start_deg, p.grazing_full_deg)
     # depth discontinuities (4-neighbourhood, both sides)
-    thr = np.maximum(p.edge_abs_m, p.edge_rel * z)
+    thr = np.maximum(np.float32(p.edge_abs_m), np.float32(p.edge_rel) * z)
     edge = np.zeros(z.shape, dtype=bool)
     dx = np.abs(np.diff(z, axis=1))
     dy = np.abs(np.diff(z, axis=0))
@@ -126,12 +131,13 @@ def noisy_depth(depth: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Gen
     edge[:, :-1] |= ex
     edge[1:, :] |= ey
     edge[:-1, :] |= ey
-    drop |= edge & (rng.uniform(size=z.shape) < p.edge_drop_p)
-    drop |= rng.uniform(size=z.shape) < p.random_dropout
+    u2 = rng.random(z.shape, dtype=np.float32)
+    drop |= edge & (u2 < p.edge_drop_p)
+    drop |= u2 >= np.float32(1.0 - p.random_dropout)          # independent of the edge draw
     drop |= (out < p.z_min) | (out > p.z_max) | ~valid
-    out = np.round(out / p.quant_m) * p.quant_m
+    out = (np.round(out.astype(np.float64) / p.quant_m) * p.quant_m).astype(np.float32)
     out[drop] = 0.0
-    return out.astype(np.float32)
+    return out
 
 
 def noisy_color(color: np.ndarray, rng: np.random.Generator, flow_exposure: np.ndarray | None,

@@ -17,7 +17,7 @@ from profusion_live import ops
 from profusion_live.config import TrackingConfig
 from profusion_live.frame import Intrinsics
 from profusion_live.fusion.volume import TSDFVolume
-from profusion_live.geometry import inv_se3, quat_to_rot, rotation_angle
+from profusion_live.geometry import inv_se3, orthonormalize, quat_to_rot, rotation_angle
 from profusion_live.tracking.particles import N_SETS, particle_sets
 
 
@@ -95,7 +95,7 @@ def apply_delta(pose: np.ndarray, dt: np.ndarray, q: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = quat_to_rot(q) @ pose[:3, :3]
     out[:3, 3] = pose[:3, 3] + dt
-    return out
+    return orthonormalize(out)
 
 
 class RandomizedOptimizer:

@@ -14,7 +14,7 @@ import numpy as np
 from profusion_live.config import TrackingConfig, VolumeConfig
 from profusion_live.frame import Intrinsics, RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
-from profusion_live.geometry import inv_se3
+from profusion_live.geometry import inv_se3, orthonormalize
 from profusion_live.tracking.ro import RandomizedOptimizer, ROResult, prepare_points
 
 log = logging.getLogger(__name__)
@@ -63,7 +63,7 @@ class Tracker:
         if self.cfg.start in ("const_vel", "mix"):
             if len(self.poses) >= 2:
                 vel = inv_se3(self.poses[-2]) @ prev  # T_prev2_prev
-                out.append(("const_vel", prev @ vel))
+                out.append(("const_vel", orthonormalize(prev @ vel)))
             elif self.cfg.start == "const_vel":
                 out.append(("zero", prev))
         if self.extra_starts is not None:
