@@ -20,6 +20,7 @@ from profusion_live.ops import _reference as ref
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr1_desk_first9"
 TUM_INTR = (517.3, 516.5, 318.6, 255.3)
+HUGEPAGES = True
 SIZES = [(10240, 32), (3072, 16), (1024, 8)]  # (K, pixel stride) -> N ~ 300 / 1200 / 4800
 
 
@@ -82,9 +83,13 @@ def make_volume(T0, vs, n):
     origin = centre - n * vs / 2
     dims = (n, n, n)
     nvox = n ** 3
-    return dims, torch.tensor([*origin, vs], dtype=torch.float32), (
-        torch.ones(nvox + 16, dtype=torch.float16), torch.zeros(nvox, dtype=torch.uint8),
-        torch.zeros(nvox, 3, dtype=torch.uint8))
+    vol = (torch.empty(nvox + 16, dtype=torch.float16), torch.empty(nvox, dtype=torch.uint8),
+           torch.empty(nvox, 3, dtype=torch.uint8))
+    for t in vol:
+        if HUGEPAGES:
+            ops.advise_hugepage(t)
+    vol[0].fill_(1.0), vol[1].zero_(), vol[2].zero_()
+    return dims, torch.tensor([*origin, vs], dtype=torch.float32), vol
 
 
 def main(argv=None):
@@ -93,11 +98,15 @@ def main(argv=None):
     ap.add_argument("--grid", type=int, default=512, help="voxels per axis of the fitness volume, default 512")
     ap.add_argument("--reps", type=int, default=15, help="timed repetitions per cell (median reported)")
     ap.add_argument("--no-reference", action="store_true", help="skip the torch reference column")
+    ap.add_argument("--no-hugepages", action="store_true", help="do not madvise(MADV_HUGEPAGE) the volumes")
     args = ap.parse_args(argv)
+    global HUGEPAGES
+    HUGEPAGES = not args.no_hugepages
 
     frames, src = load_frames(9)
     intr = torch.tensor(TUM_INTR, dtype=torch.float32)
-    print(f"backend: {ops.backend()}  levels: {ops.simd_levels()}  threads: {torch.get_num_threads()}  data: {src}")
+    print(f"backend: {ops.backend()}  levels: {ops.simd_levels()}  threads: {torch.get_num_threads()}  data: {src}  "
+          f"hugepages: {HUGEPAGES}")
     levels = ops.simd_levels()
     names = [f"C++ {ops.SIMD_NAMES[lv]}" for lv in levels] + ([] if args.no_reference else ["torch ref"])
 

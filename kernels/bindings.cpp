@@ -6,6 +6,9 @@
 #include <ATen/ops/empty.h>
 #include <ATen/ops/from_blob.h>
 
+#include <sys/mman.h>
+
+#include <cstdint>
 #include <cstring>
 #include <tuple>
 
@@ -135,6 +138,19 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
 
 int64_t cpu_simd_level() { return pf::cpu_simd_max(); }
 
+// madvise(MADV_HUGEPAGE) on the page-aligned interior of a CPU tensor's storage. Call it on a freshly
+// allocated (torch.empty) volume before filling it: the gathers of ro_fitness then miss the TLB far less
+// (measured 1.1-1.6x). Returns false where the kernel refuses (THP disabled) or the tensor is too small.
+bool advise_hugepage(const Tensor& t) {
+    TORCH_CHECK(t.device().is_cpu(), "advise_hugepage needs a CPU tensor");
+    const uintptr_t page = 2u << 20;
+    const uintptr_t lo = reinterpret_cast<uintptr_t>(t.data_ptr());
+    const uintptr_t hi = lo + (uintptr_t)(t.numel() * t.element_size());
+    const uintptr_t a0 = (lo + page - 1) & ~(page - 1), a1 = hi & ~(page - 1);
+    if (a1 <= a0) return false;
+    return madvise(reinterpret_cast<void*>(a0), a1 - a0, MADV_HUGEPAGE) == 0;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(profusion, m) {
@@ -145,6 +161,7 @@ TORCH_LIBRARY(profusion, m) {
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
+    m.def("advise_hugepage(Tensor t) -> bool", &advise_hugepage);
 }
 
 TORCH_LIBRARY_IMPL(profusion, CPU, m) {

@@ -98,22 +98,25 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     return T
 
 
-def default_view(vertices: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+def default_view(vertices: np.ndarray, K: np.ndarray, width: int, height: int,
+                 up: tuple[float, float, float] = (0.0, -1.0, 0.0),
+                 direction: tuple[float, float, float] | None = None) -> np.ndarray:
     """A ``T_world_cam`` looking at the mesh's bounding-box centre from the front and above.
 
-    Assumes an OpenCV-style world (the first camera's frame: y down, z forward): the viewer stands
-    on the -z side (where the first camera was), raised along -y, slightly to the left, so that the
-    whole bounding sphere fits in the image.
+    By default assumes an OpenCV-style world (the first camera's frame: y down, z forward): the viewer
+    stands on the -z side (where the first camera was), raised along -y, slightly to the left, so that
+    the whole bounding sphere fits in the image. ``up`` and ``direction`` (centre -> eye) set another
+    view, e.g. ``up=(0, 0, 1), direction=(-0.3, -0.8, 1.2)`` for a z-up world seen from above.
     """
     V = np.asarray(vertices, dtype=np.float64)
     lo, hi = V.min(0), V.max(0)
     c = 0.5 * (lo + hi)
     r = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-3)
-    d = np.array([-0.35, -0.55, -1.0])
+    d = np.array([-0.35, -0.55, -1.0] if direction is None else direction, dtype=np.float64)
     d /= np.linalg.norm(d)
     # tight, centred framing with the viewing direction fixed: eye = c - D*z + a*x + b*y, chosen so that
     # every vertex projects inside 92% of the image and the projected extent is centred
-    T = _look_at(c + r * d, c, up=np.array([0.0, -1.0, 0.0]))
+    T = _look_at(c + r * d, c, up=np.asarray(up, dtype=np.float64))
     R = T[:3, :3]
     q = (V[:: max(1, len(V) // 20000)] - c) @ R  # coordinates along the camera axes, relative to c
     a = b = 0.0
@@ -134,7 +137,9 @@ def default_view(vertices: np.ndarray, K: np.ndarray, width: int, height: int) -
 def render_mesh_png(path_png: str | os.PathLike[str], vertices: np.ndarray, faces: np.ndarray,
                     colors: np.ndarray | None, width: int = 800, height: int = 600,
                     T_world_cam: np.ndarray | None = None, intrinsics: Any = None,
-                    supersample: int = 2, background: tuple[int, int, int] = (255, 255, 255)) -> Path:
+                    supersample: int = 2, background: tuple[int, int, int] = (255, 255, 255),
+                    up: tuple[float, float, float] = (0.0, -1.0, 0.0),
+                    direction: tuple[float, float, float] | None = None) -> Path:
     """Render a vertex-colored triangle mesh to a PNG on the CPU (no display needed).
 
     Rays from a pinhole camera (``T_world_cam`` OpenCV axes, ``intrinsics`` an ``Intrinsics``, a 3x3 K
@@ -158,7 +163,7 @@ def render_mesh_png(path_png: str | os.PathLike[str], vertices: np.ndarray, face
     if len(F) == 0 or len(V) == 0:
         img = np.broadcast_to(bg, (height, width, 3)).astype(np.uint8)
     else:
-        T = default_view(V, K, width, height) if T_world_cam is None else np.asarray(T_world_cam, np.float64)
+        T = default_view(V, K, width, height, up, direction) if T_world_cam is None else np.asarray(T_world_cam, np.float64)
         s = max(1, int(supersample))
         W, H = width * s, height * s
         Ks = K.copy()

@@ -21,7 +21,7 @@ import torch
 
 from profusion_live.ops import _reference
 
-__all__ = ["ro_fitness", "integrate", "backend", "simd_levels", "SIMD_NAMES"]
+__all__ = ["ro_fitness", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
 
 log = logging.getLogger(__name__)
 
@@ -146,3 +146,12 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
         raise ValueError(f"mark_stride must be >= 1, got {mark_stride}")
     return _reference.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims, geom, trunc, max_weight,
                                 depth_max, mark_stride)
+
+
+def advise_hugepage(t: torch.Tensor) -> bool:
+    """Ask for transparent huge pages on a large CPU tensor (madvise). Call on ``torch.empty`` storage before
+    filling it (e.g. ``tsdf = torch.empty(n, dtype=torch.float16); advise_hugepage(tsdf); tsdf.fill_(1)``).
+    Returns False (and does nothing) without the C++ extension or where the kernel refuses."""
+    if not _HAVE_EXT or not t.device.type == "cpu":
+        return False
+    return bool(torch.ops.profusion.advise_hugepage(t))

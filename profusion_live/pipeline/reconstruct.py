@@ -52,8 +52,9 @@ def _in_range_ratio(frame: RGBDFrame, dmin: float, dmax: float) -> float:
 class Reconstruction:
     """Runs the tracker over frames and collects results; used by the CLI, benchmarks and tests."""
 
-    def __init__(self, cfg: Config, layout: str | None = None) -> None:
+    def __init__(self, cfg: Config, layout: str | None = None, first_pose: np.ndarray | None = None) -> None:
         self.cfg = cfg
+        self.first_pose = first_pose
         self.vcfg = resolve_volume(cfg.volume, layout)
         self.volume: TSDFVolume | None = None
         self.tracker: Tracker | None = None
@@ -72,8 +73,9 @@ class Reconstruction:
             depth_max=v.depth_max, mark_stride=v.mark_stride)
         self.tracker = Tracker(self.volume, self.cfg.tracking, v)
 
-    def step(self, frame: RGBDFrame, first_pose: np.ndarray | None = None) -> TrackResult | None:
+    def step(self, frame: RGBDFrame) -> TrackResult | None:
         """Process one frame. Before the world is defined, frames without usable depth are skipped."""
+        first_pose = self.first_pose
         if self.tracker is None:
             if _in_range_ratio(frame, self.vcfg.depth_min, self.vcfg.depth_max) < 0.05:
                 self._no_depth_run += 1
