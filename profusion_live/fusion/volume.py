@@ -69,7 +69,9 @@ class TSDFVolume:
         self.brick_dims = (dims[0] // 8, dims[1] // 8, dims[2] // 8)
         self.n_bricks = int(np.prod(self.brick_dims))
         nvox = self.n_bricks * 512
-        self.tsdf = torch.ones(nvox + 16, dtype=torch.float16)
+        self.tsdf = torch.empty(nvox + 16, dtype=torch.float16)
+        ops.advise_hugepage(self.tsdf)  # RO lookups are random within bricks: huge pages cut TLB misses
+        self.tsdf.fill_(1.0)
         self.weight = torch.zeros(nvox, dtype=torch.uint8)
         self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8)
         self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32)

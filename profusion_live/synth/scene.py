@@ -262,7 +262,8 @@ def _pat_wood(p: np.ndarray, sid: np.ndarray, T: dict) -> np.ndarray:
     r = np.sqrt((v + off) ** 2 + (w + 0.5 * off) ** 2)
     r = r + 0.08 * s * np.sin(3.0 * u + off)
     ring = (r / s) % 1.0
-    t = np.clip(ring * 1.6, 0.0, 1.0) ** 1.5
+    t = np.minimum(ring * np.float32(1.6), np.float32(1.0))
+    t *= t
     # fine grain streaks across the rings
     t += np.float32(0.12) * np.sin(np.float32(900.0) * v + np.float32(700.0) * w)
     return _lerp(T["a"][sid], T["b"][sid], np.clip(t, 0.0, 1.0))

@@ -21,36 +21,47 @@ from profusion_live.geometry import inv_se3, orthonormalize, quat_to_rot, rotati
 from profusion_live.tracking.particles import N_SETS, particle_sets
 
 
-@dataclass
 class FramePoints:
-    """Back-projected depth of one frame: point map HxWx3 (camera frame) and the usable-pixel mask."""
+    """Depth of one frame, back-projected on demand for the sub-grids RO samples.
 
-    points: np.ndarray
-    mask: np.ndarray
+    A pixel is usable when it and its 4 neighbours have valid depth (a valid normal). Only the
+    sampled sub-grids are ever back-projected, and each (stride, offset) grid once per frame.
+    """
+
+    def __init__(self, depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, depth_max: float = 8.0) -> None:
+        d = np.asarray(depth, dtype=np.float32)
+        self.depth = d
+        self.intr = intr
+        self.valid = np.isfinite(d) & (d > depth_min) & (d <= depth_max)
+        self._cache: dict[tuple[int, int], np.ndarray] = {}
 
     def sample(self, stride: int, offset: int) -> np.ndarray:
+        """Camera-frame points (N x 3 float32, raster order) of the usable pixels of one sub-grid."""
         o = offset % stride
-        pts = self.points[o::stride, o::stride]
-        m = self.mask[o::stride, o::stride]
-        return np.ascontiguousarray(pts[m])
+        key = (stride, o)
+        pts = self._cache.get(key)
+        if pts is not None:
+            return pts
+        h, w = self.depth.shape
+        v0 = max(o, 1) if o >= 1 else o + stride
+        u0 = v0
+        vs = np.arange(v0, h - 1, stride)
+        us = np.arange(u0, w - 1, stride)
+        V = self.valid
+        m = (V[np.ix_(vs, us)] & V[np.ix_(vs - 1, us)] & V[np.ix_(vs + 1, us)]
+             & V[np.ix_(vs, us - 1)] & V[np.ix_(vs, us + 1)])
+        z = self.depth[np.ix_(vs, us)][m]
+        vv, uu = np.nonzero(m)
+        x = (us[uu].astype(np.float32) - np.float32(self.intr.cx)) / np.float32(self.intr.fx) * z
+        y = (vs[vv].astype(np.float32) - np.float32(self.intr.cy)) / np.float32(self.intr.fy) * z
+        pts = np.ascontiguousarray(np.stack([x, y, z], axis=1), dtype=np.float32)
+        self._cache[key] = pts
+        return pts
 
 
 def prepare_points(depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, depth_max: float = 8.0) -> FramePoints:
-    """Point map of a depth image; a pixel is usable when it and its 4 neighbours have valid depth."""
-    d = np.asarray(depth, dtype=np.float32)
-    h, w = d.shape
-    valid = np.isfinite(d) & (d > depth_min) & (d <= depth_max)
-    m = np.zeros_like(valid)
-    m[1:-1, 1:-1] = (valid[1:-1, 1:-1] & valid[:-2, 1:-1] & valid[2:, 1:-1]
-                     & valid[1:-1, :-2] & valid[1:-1, 2:])
-    us = (np.arange(w, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
-    vs = (np.arange(h, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
-    z = np.where(valid, d, 0).astype(np.float32)
-    pts = np.empty((h, w, 3), dtype=np.float32)
-    pts[..., 0] = us[None, :] * z
-    pts[..., 1] = vs[:, None] * z
-    pts[..., 2] = z
-    return FramePoints(pts, m)
+    """Wrap a depth image (metres) for RO sampling."""
+    return FramePoints(depth, intr, depth_min, depth_max)
 
 
 @dataclass
