@@ -24,6 +24,11 @@ EPILOG = """examples:
 """
 
 
+# Each module has ``register(subparsers)`` adding its subcommands (with ``set_defaults(func=...)``).
+EXTRA_COMMAND_MODULES = ("profusion_live.cli.capture_cmds", "profusion_live.cli.train_cmds",
+                         "profusion_live.cli.live_cmds", "profusion_live.cli.bench_cmds")
+
+
 def _add_data_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("input selection")
     g.add_argument("--stride", type=int, help="keep every Nth frame (default 1)")
@@ -189,6 +194,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _add_engine_args(d)
     d.set_defaults(func=cmd_demo)
+
+    # Subcommands that live in their own modules (capture/recording, training, live scanning).
+    import importlib
+
+    for mod in EXTRA_COMMAND_MODULES:
+        try:
+            m = importlib.import_module(mod)
+        except ImportError as e:  # an optional part missing must not break the rest of the CLI
+            log.debug("commands of %s unavailable: %s", mod, e)
+            continue
+        m.register(sub)
     return p
 
 

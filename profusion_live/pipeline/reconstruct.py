@@ -218,6 +218,36 @@ def write_outputs(rec: Reconstruction, out_dir: Path, report: dict[str, Any], *,
     return paths
 
 
+def reconstruct_dataset(ds, out_dir: str | Path, cfg: Config, *, progress: bool = True,
+                        save_volume: bool = False, mesh: bool = True, first_pose: np.ndarray | None = None,
+                        extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Reconstruct any frame source with the dataset interface and write the outputs.
+
+    ``ds`` needs: ``name``, ``layout``, ``len()``, ``iter_frames(prefetch=)``, ``groundtruth()``
+    (None or (timestamps, poses)) and ``skipped`` (list of (index, reason)) — folder datasets
+    (:func:`profusion_live.datasets.open_dataset`) and recordings alike.
+    """
+    from profusion_live.fusion.volume import volume_memory_bytes
+
+    rec = Reconstruction(cfg, ds.layout, first_pose=first_pose)
+    v = rec.vcfg
+    log.info("%s: %d frames (%s), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), volume memory %.0f MiB, kernels: %s",
+             ds.name, len(ds), ds.layout, *v.dims, v.voxel_size * 100, *(np.asarray(v.dims) * v.voxel_size),
+             volume_memory_bytes(v.dims) / 2**20, ops.backend())
+    rec.run(ds.iter_frames(prefetch=4), total=len(ds), progress=progress)
+    if not rec.results:
+        raise DatasetError(f"no frame of {ds.name} could be processed ({len(ds.skipped)} unreadable)")
+    gt = ds.groundtruth()
+    report = rec.report(groundtruth=gt, skipped=ds.skipped, source=str(getattr(ds, "path", ds.name)))
+    d = cfg.data
+    report["dataset"] = {"name": ds.name, "layout": ds.layout, "frames_in_selection": len(ds),
+                         "stride": d.stride, "drop": d.drop}
+    if extra:
+        report.update(extra)
+    write_outputs(rec, Path(out_dir), report, mesh=mesh, save_volume=save_volume)
+    return report
+
+
 def reconstruct(path: str | Path, out_dir: str | Path, cfg: Config, *, progress: bool = True,
                 save_volume: bool = False, mesh: bool = True) -> dict[str, Any]:
     """Reconstruct a dataset folder; returns the report (also written to ``out_dir/report.json``)."""
@@ -226,18 +256,4 @@ def reconstruct(path: str | Path, out_dir: str | Path, cfg: Config, *, progress:
     d = cfg.data
     ds = open_dataset(path, stride=d.stride, drop=d.drop, seed=d.seed, max_frames=d.max_frames,
                       depth_scale=d.depth_scale, intrinsics=d.intrinsics)
-    rec = Reconstruction(cfg, ds.layout)
-    v = rec.vcfg
-    from profusion_live.fusion.volume import volume_memory_bytes
-    log.info("%s: %d frames (%s layout), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), volume memory %.0f MiB, kernels: %s",
-             ds.name, len(ds), ds.layout, *v.dims, v.voxel_size * 100, *(np.asarray(v.dims) * v.voxel_size),
-             volume_memory_bytes(v.dims) / 2**20, ops.backend())
-    rec.run(ds.iter_frames(prefetch=4), total=len(ds), progress=progress)
-    if not rec.results:
-        raise DatasetError(f"no frame of {path} could be processed ({len(ds.skipped)} unreadable)")
-    gt = ds.groundtruth()
-    report = rec.report(groundtruth=gt, skipped=ds.skipped, source=str(path))
-    report["dataset"] = {"name": ds.name, "layout": ds.layout, "frames_in_selection": len(ds),
-                         "stride": d.stride, "drop": d.drop}
-    write_outputs(rec, Path(out_dir), report, mesh=mesh, save_volume=save_volume)
-    return report
+    return reconstruct_dataset(ds, out_dir, cfg, progress=progress, save_volume=save_volume, mesh=mesh)
