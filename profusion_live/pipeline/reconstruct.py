@@ -64,6 +64,7 @@ class Reconstruction:
         self.wall_s = 0.0
         self.interrupted = False
         self._no_depth_run = 0
+        self.no_depth_error: DatasetError | None = None
 
     def _start(self, frame: RGBDFrame, first_pose: np.ndarray | None) -> None:
         v = self.vcfg
@@ -79,13 +80,14 @@ class Reconstruction:
         if self.tracker is None:
             if _in_range_ratio(frame, self.vcfg.depth_min, self.vcfg.depth_max) < 0.05:
                 self._no_depth_run += 1
+                d = frame.depth[frame.depth > 0]
+                med = f"{float(np.median(d)):.3g} m" if d.size else "no nonzero depth at all"
+                self.no_depth_error = DatasetError(
+                    f"none of the first {self._no_depth_run} frames has usable depth within "
+                    f"{self.vcfg.depth_min}-{self.vcfg.depth_max} m (median depth: {med}); "
+                    f"is the depth scale right? (--depth-scale sets raw units per metre)")
                 if self._no_depth_run >= GATE_PROBE_FRAMES:
-                    d = frame.depth[frame.depth > 0]
-                    med = f"{float(np.median(d)):.3g} m" if d.size else "no nonzero depth at all"
-                    raise DatasetError(
-                        f"none of the first {GATE_PROBE_FRAMES} frames has usable depth within "
-                        f"{self.vcfg.depth_min}-{self.vcfg.depth_max} m (median depth: {med}); "
-                        f"is the depth scale right? (--depth-scale sets raw units per metre)")
+                    raise self.no_depth_error
                 log.warning("frame %d: no usable depth before the first fused frame; skipped", frame.index)
                 return None
             self._start(frame, first_pose)
@@ -236,6 +238,8 @@ def reconstruct_dataset(ds, out_dir: str | Path, cfg: Config, *, progress: bool 
              volume_memory_bytes(v.dims) / 2**20, ops.backend())
     rec.run(ds.iter_frames(prefetch=4), total=len(ds), progress=progress)
     if not rec.results:
+        if rec.no_depth_error is not None:
+            raise rec.no_depth_error
         raise DatasetError(f"no frame of {ds.name} could be processed ({len(ds.skipped)} unreadable)")
     gt = ds.groundtruth()
     report = rec.report(groundtruth=gt, skipped=ds.skipped, source=str(getattr(ds, "path", ds.name)))
