@@ -40,7 +40,7 @@ class VolumeConfig:
 @dataclass(frozen=True)
 class TrackingConfig:
     start: str = "mix"
-    """Start poses for RO: 'zero' (previous pose, = ROSEFusion), 'const_vel', or 'mix' (all, best wins)."""
+    """Start poses for RO: 'zero' (previous pose, = ROSEFusion), 'const_vel', 'features', 'imu', or 'mix' (all available, best wins)."""
     levels: tuple[tuple[int, int], ...] = ((10240, 32), (3072, 16), (1024, 8))
     """RO schedule of (particles, pixel stride); success advances a level, failure resets to the first."""
     iterations: int = 20
@@ -51,14 +51,56 @@ class TrackingConfig:
     """At most this many improving particles (first in set order) enter the weighted mean."""
     early_stop: bool = True
     """Stop when the last full level cycle moved the pose by less than the thresholds below."""
-    early_stop_trans: float = 0.0005
+    early_stop_trans: float = 0.003
     """Early-stop threshold on translation per level cycle (metres)."""
-    early_stop_rot_deg: float = 0.05
+    early_stop_rot_deg: float = 0.3
     """Early-stop threshold on rotation per level cycle (degrees)."""
     min_valid_depth: float = 0.5
     """Depth gate: below this share of valid depth pixels a frame is not tracked nor fused."""
     particle_seed: int = 2026
     """Seed of the generated particle sets (20 sets per size, cached on disk)."""
+    features: str = "orb"
+    """Image features for the 'features' start and relocalisation: 'orb' or 'sift'."""
+    feature_count: int = 1000
+    """Keypoints detected per frame."""
+    feature_scale: float = 1.0
+    """Detect on the color image resized by this factor (keypoints lifted with full-res depth)."""
+    feature_ratio: float = 0.8
+    """Lowe ratio-test threshold for descriptor matches."""
+    feature_inlier_m: float = 0.03
+    """RANSAC 3D inlier threshold in metres (times max(1, depth in m))."""
+    feature_min_inliers: int = 15
+    """A feature pose counts only with at least this many RANSAC inliers (and >= 20% inlier ratio)."""
+    feature_ransac_iters: int = 200
+    """RANSAC hypotheses (3-point Kabsch, scored in one batch)."""
+    good_overlap: float = 0.5
+    """GOOD needs at least this share of the frame's points in observed voxels at the refined pose."""
+    good_inlier: float = 0.75
+    """GOOD needs at least this share of those observed points near the surface (|tsdf| < 0.5)."""
+    max_disagreement_m: float = 0.05
+    """POOR when a confident feature pose and the RO result differ by more than this (metres) ..."""
+    max_disagreement_deg: float = 5.0
+    """... or by more than this (degrees)."""
+    lost_after: int = 3
+    """Consecutive non-GOOD frames (POOR, failed, gated) after which tracking is LOST (relocalisation)."""
+    keyframe_every: int = 5
+    """Store a keyframe (features + pose) every N fused frames ..."""
+    keyframe_trans: float = 0.10
+    """... or when the camera moved this far (metres) from the last keyframe ..."""
+    keyframe_rot_deg: float = 10.0
+    """... or turned this much (degrees)."""
+    keyframe_max: int = 200
+    """Keyframes kept (oldest thinned out beyond this)."""
+    reloc_candidates: int = 3
+    """Keyframes (most inliers) whose feature poses RO verifies per LOST frame."""
+    reloc_confirm: int = 3
+    """Consecutive GOOD frames after a relocalisation before fusion resumes."""
+    regressor_weights: str | None = None
+    """Path of pose-regressor weights (e.g. profusion_pr.pth); null = weight-free starts only."""
+    regressor_arch: str = "vitl"
+    """Regressor size: 'vitl' (released checkpoint), 'vitb' or 'vits'."""
+    regressor_policy: str = "auto"
+    """'always' run the regressor each frame, or 'auto': only when cheap candidates disagree or score badly."""
 
 
 @dataclass(frozen=True)

@@ -28,9 +28,11 @@ def test_reconstruct_fr1_rpy_first40(tmp_path, start):
     rep = json.loads((out / "report.json").read_text())
     assert rep["frames"] == 40
     assert rep["tracked"] >= 36
-    # A still camera scores 3.7 cm / 26 deg here: the orientation error is the telling figure.
-    assert rep["ate"]["rot_rmse_deg"] < 3.0, rep["ate"]
-    assert rep["ate"]["rmse_cm"] < 4.0, rep["ate"]
+    # A still camera scores 3.7 cm / 26 deg here (Open3D's dense SLAM 4.2 cm / 2.2 deg): translation ATE
+    # barely tells on this near-pure rotation, the orientation error and the frame-to-frame RPE do.
+    assert rep["ate"]["rot_rmse_deg"] < 2.5, rep["ate"]
+    assert rep["ate"]["rmse_cm"] < 5.0, rep["ate"]
+    assert rep["rpe"]["rot_median_deg"] < 1.0 and rep["rpe"]["trans_max_cm"] < 3.0, rep["rpe"]
     t, p = read_tum(out / "trajectory.txt")
     assert len(t) == 40 and np.allclose(t[0], 1305031229.528748)
     import open3d as o3d

@@ -10,16 +10,37 @@ volume:
   max_weight: 40
   mark_stride: 2
 tracking:
-  start: mix              # zero | const_vel | mix
+  start: mix              # zero | const_vel | features | imu | mix (all available)
   levels: [[10240, 32], [3072, 16], [1024, 8]]
   iterations: 20
   s0: 0.09
   max_advantage: 200
   early_stop: true
-  early_stop_trans: 0.0005
-  early_stop_rot_deg: 0.05
+  early_stop_trans: 0.003
+  early_stop_rot_deg: 0.3
   min_valid_depth: 0.5
   particle_seed: 2026
+  features: orb           # orb | sift
+  feature_count: 1000
+  feature_scale: 1.0
+  feature_ratio: 0.8
+  feature_inlier_m: 0.03
+  feature_min_inliers: 15
+  feature_ransac_iters: 200
+  good_overlap: 0.5       # GOOD: share of points in observed voxels
+  good_inlier: 0.75       # GOOD: share of observed points near the surface
+  max_disagreement_m: 0.05
+  max_disagreement_deg: 5.0
+  lost_after: 3           # consecutive non-GOOD frames -> LOST (relocalise)
+  keyframe_every: 5
+  keyframe_trans: 0.10
+  keyframe_rot_deg: 10.0
+  keyframe_max: 200
+  reloc_candidates: 3
+  reloc_confirm: 3
+  regressor_weights: null # path of profusion_pr.pth; null = weight-free starts only
+  regressor_arch: vitl    # vitl | vitb | vits
+  regressor_policy: auto  # auto | always
 data:
   stride: 1
   drop: 0.0

@@ -65,19 +65,22 @@ class Reconstruction:
         self.interrupted = False
         self._no_depth_run = 0
         self.no_depth_error: DatasetError | None = None
-
-    def _start(self, frame: RGBDFrame, first_pose: np.ndarray | None) -> None:
+        self._started = False
+        # Allocate the volume and load the particle sets up front: a grid that does not fit fails
+        # before any frame is read, and setup time is kept out of the per-frame figures.
+        t0 = time.perf_counter()
         v = self.vcfg
-        pose0 = np.eye(4) if first_pose is None else first_pose
+        pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
             depth_max=v.depth_max, mark_stride=v.mark_stride)
         self.tracker = Tracker(self.volume, self.cfg.tracking, v)
+        self.setup_s = time.perf_counter() - t0
 
     def step(self, frame: RGBDFrame) -> TrackResult | None:
         """Process one frame. Before the world is defined, frames without usable depth are skipped."""
         first_pose = self.first_pose
-        if self.tracker is None:
+        if not self._started:
             if _in_range_ratio(frame, self.vcfg.depth_min, self.vcfg.depth_max) < 0.05:
                 self._no_depth_run += 1
                 d = frame.depth[frame.depth > 0]
@@ -90,8 +93,7 @@ class Reconstruction:
                     raise self.no_depth_error
                 log.warning("frame %d: no usable depth before the first fused frame; skipped", frame.index)
                 return None
-            self._start(frame, first_pose)
-        assert self.tracker is not None
+            self._started = True
         res = self.tracker.process(frame, first_pose)
         self.results.append(res)
         return res
@@ -159,8 +161,15 @@ class Reconstruction:
             "unfused_frames": [r.index for r in res if not r.fused],
             "skipped_unreadable": [{"index": i, "reason": why} for i, why in (skipped or [])],
             "start_modes_won": {m: sum(1 for r in res if r.start_mode == m) for m in {r.start_mode for r in res} if m},
+            "poor": states.count("poor"),
+            "lost": states.count("lost"),
+            "relocalising": states.count("relocalising"),
+            "quality_counts": {q: sum(1 for r in res if getattr(r, "quality", "GOOD") == q) for q in ("GOOD", "POOR", "LOST")},
+            "fused_while_lost": sum(1 for r in res if r.fused and getattr(r, "quality", "GOOD") == "LOST"),
+            "relocalised_frames": [r.index for r in res if getattr(r, "relocalised", False)],
             "stage_ms": {k: _stats(v) for k, v in stage.items()},
             "wall_s": round(self.wall_s, 3),
+            "setup_s": round(self.setup_s, 3),
             "fps": round(n / self.wall_s, 2) if self.wall_s > 0 else 0.0,
             "ro_lookups_per_s": round(lookups / ro_s) if ro_s > 0 else 0,
             "ro_lookups_per_frame": round(lookups / max(1, sum(r.ro is not None for r in res))),
@@ -169,6 +178,12 @@ class Reconstruction:
             "interrupted": self.interrupted,
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform()},
         }
+        if self.tracker is not None:
+            pol = dict(self.tracker.policy)
+            pol["regressor_ms"] = round(pol["regressor_ms"], 1)
+            pol["regressor_frames"] = sum(1 for r in res if getattr(r, "regressor_used", False))
+            pol["keyframes"] = len(self.tracker.keyframes)
+            rep["tracking_policy"] = pol
         if self.volume is not None:
             rep["volume"] = {"dims": list(self.volume.dims), "voxel_size": self.volume.voxel_size,
                              "trunc": self.volume.trunc, "memory_mb": round(self.volume.memory_bytes / 2**20, 1),

@@ -1,0 +1,463 @@
+"""MCAP recordings with Foxglove schemas: writing frames, walking (possibly truncated) files, recovery.
+
+Layout of a profusion recording (every topic opens in Foxglove):
+
+==============================  ===========================  ========================================
+topic                           schema                       contents
+==============================  ===========================  ========================================
+``/camera/color/compressed``    ``foxglove.CompressedImage``  JPEG colour (``--color jpeg``, default)
+``/camera/color/image_raw``     ``foxglove.RawImage``         ``rgb8`` colour (``--color raw``)
+``/camera/depth/image``         ``foxglove.RawImage``         ``16UC1`` depth, lossless; raw units per
+                                                             metre in the channel metadata
+                                                             ``depth_scale`` (1000 = mm, Foxglove's
+                                                             convention; datasets keep their own)
+``/camera/color/calibration``   ``foxglove.CameraCalibration``
+``/camera/depth/calibration``   ``foxglove.CameraCalibration``
+``/imu``                        JSON                         ``{"t_ns", "kind", "x", "y", "z"}``
+``/groundtruth``                ``foxglove.FrameTransform``   ``world`` -> ``camera_gt`` poses
+==============================  ===========================  ========================================
+
+The messages of one frame share the MCAP ``sequence`` (the frame index). Message ``timestamp``
+fields and ``publish_time`` hold the device time, ``log_time`` the host time of arrival.
+Metadata records: ``device`` (:class:`SourceMetadata`), ``profusion`` (format details),
+``config`` (the resolved config as YAML), and ``recording_stats`` at a clean stop.
+
+Reading never relies on the footer: :func:`walk_records` streams every complete chunk, skips chunks
+that fail their CRC or decompression, and reports how many bytes at the end could not be read.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import cv2
+import numpy as np
+
+from profusion_live.capture.source import SourceMetadata
+from profusion_live.errors import RecordingError
+from profusion_live.frame import Intrinsics, RGBDFrame
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = "1"
+TOPIC_COLOR_JPEG = "/camera/color/compressed"
+TOPIC_COLOR_RAW = "/camera/color/image_raw"
+TOPIC_DEPTH = "/camera/depth/image"
+TOPIC_COLOR_CALIB = "/camera/color/calibration"
+TOPIC_DEPTH_CALIB = "/camera/depth/calibration"
+TOPIC_IMU = "/imu"
+TOPIC_GT = "/groundtruth"
+FRAME_COLOR = "camera_color"
+FRAME_DEPTH = "camera_depth"
+MAGIC = b"\x89MCAP0\r\n"
+
+IMU_JSON_SCHEMA = json.dumps({
+    "type": "object", "title": "profusion.ImuSample",
+    "properties": {"t_ns": {"type": "integer"}, "kind": {"type": "string", "enum": ["accel", "gyro"]},
+                   "x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
+}).encode()
+
+
+def _pb():
+    """The Foxglove protobuf message classes (imported lazily: recording is an optional feature)."""
+    try:
+        from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+        from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise RecordingError(f"MCAP support needs `pip install mcap foxglove-schemas-protobuf` ({e})") from None
+    return {"foxglove.RawImage": RawImage, "foxglove.CompressedImage": CompressedImage,
+            "foxglove.CameraCalibration": CameraCalibration, "foxglove.FrameTransform": FrameTransform}
+
+
+def _set_ts(msg: Any, t_ns: int) -> None:
+    msg.timestamp.seconds = int(t_ns) // 1_000_000_000
+    msg.timestamp.nanos = int(t_ns) % 1_000_000_000
+
+
+def _get_ts(msg: Any) -> int:
+    return int(msg.timestamp.seconds) * 1_000_000_000 + int(msg.timestamp.nanos)
+
+
+def calibration_msg(intr: Intrinsics, frame_id: str, t_ns: int) -> Any:
+    m = _pb()["foxglove.CameraCalibration"]()
+    _set_ts(m, t_ns)
+    m.frame_id = frame_id
+    m.width, m.height = int(intr.width), int(intr.height)
+    d = list(intr.dist)
+    m.distortion_model = "rational_polynomial" if len(d) > 5 else "plumb_bob"
+    m.D.extend(float(x) for x in (d or [0.0] * 5))
+    m.K.extend([intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0])
+    m.R.extend([1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0])
+    m.P.extend([intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+    return m
+
+
+def intrinsics_from_calibration(m: Any) -> Intrinsics:
+    K = list(m.K)
+    if len(K) != 9:
+        raise RecordingError(f"camera calibration has {len(K)} K entries, expected 9")
+    d = tuple(float(x) for x in m.D)
+    if not any(d):
+        d = ()
+    return Intrinsics(float(K[0]), float(K[4]), float(K[2]), float(K[5]), int(m.width), int(m.height), d)
+
+
+def _rot_to_quat(R: np.ndarray) -> tuple[float, float, float, float]:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    return float(x), float(y), float(z), float(w)
+
+
+def _quat_to_rot(x: float, y: float, z: float, w: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat([x, y, z, w]).as_matrix()
+
+
+def depth_to_raw(depth_m: np.ndarray, units_per_m: float) -> np.ndarray:
+    """float metres -> uint16 raw units (0 stays 0; beyond 65534 units becomes 0 = invalid)."""
+    r = np.rint(np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float64) * units_per_m)
+    r[(r < 0) | (r > 65534)] = 0
+    return r.astype(np.uint16)
+
+
+class McapFrameWriter:
+    """Writes frames, IMU samples and ground-truth poses to an MCAP file (one thread only).
+
+    ``chunk_size`` 1-4 MiB keeps crash losses small; :meth:`flush` closes the open chunk and
+    pushes it to the OS (call it about once a second); :meth:`close` writes the summary and footer.
+    """
+
+    def __init__(self, path: str | Path, meta: SourceMetadata, *, color: str = "jpeg", jpeg_quality: int = 90,
+                 chunk_size: int = 2 * 2**20, compression: str = "zstd", config_yaml: str | None = None,
+                 extra_metadata: dict[str, dict[str, str]] | None = None, gt: bool = False) -> None:
+        try:
+            from mcap.writer import CompressionType, Writer
+            from mcap_protobuf.schema import build_file_descriptor_set
+        except ImportError as e:  # pragma: no cover
+            raise RecordingError(f"MCAP support needs `pip install mcap mcap-protobuf-support` ({e})") from None
+        if color not in ("jpeg", "raw", "none"):
+            raise RecordingError(f"color encoding must be jpeg, raw or none, got {color!r}")
+        if not (1 * 2**10 <= chunk_size <= 64 * 2**20):
+            raise RecordingError(f"chunk size {chunk_size} out of range (1 KiB - 64 MiB)")
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}.get(compression)
+        if comp is None:
+            raise RecordingError(f"compression must be zstd, lz4 or none, got {compression!r}")
+        self.path = Path(path)
+        self.meta = meta
+        self.color = color if meta.has_color else "none"
+        self.jpeg_quality = int(jpeg_quality)
+        self.depth_scale = float(meta.depth_scale)
+        self._f: BinaryIO = open(self.path, "wb")
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=comp)
+        self._w.start(profile="", library="profusion_live")
+        pb = _pb()
+        sid = {}
+        for name, cls in pb.items():
+            sid[name] = self._w.register_schema(name, "protobuf", build_file_descriptor_set(cls).SerializeToString())
+        self._pb = pb
+        self._sid = sid
+        ch = self._ch = {}
+        cframe = FRAME_COLOR
+        dframe = FRAME_COLOR if meta.registered else FRAME_DEPTH
+        self.depth_frame_id = dframe
+        ch[TOPIC_DEPTH] = self._w.register_channel(TOPIC_DEPTH, "protobuf", sid["foxglove.RawImage"],
+                                                   {"depth_scale": repr(self.depth_scale), "frame_id": dframe})
+        ch[TOPIC_DEPTH_CALIB] = self._w.register_channel(TOPIC_DEPTH_CALIB, "protobuf",
+                                                         sid["foxglove.CameraCalibration"])
+        if self.color == "jpeg":
+            ch["color"] = self._w.register_channel(TOPIC_COLOR_JPEG, "protobuf", sid["foxglove.CompressedImage"])
+        elif self.color == "raw":
+            ch["color"] = self._w.register_channel(TOPIC_COLOR_RAW, "protobuf", sid["foxglove.RawImage"])
+        if self.color != "none":
+            ch[TOPIC_COLOR_CALIB] = self._w.register_channel(TOPIC_COLOR_CALIB, "protobuf",
+                                                             sid["foxglove.CameraCalibration"])
+        if meta.has_imu:
+            imu_sid = self._w.register_schema("profusion.ImuSample", "jsonschema", IMU_JSON_SCHEMA)
+            ch[TOPIC_IMU] = self._w.register_channel(TOPIC_IMU, "json", imu_sid)
+        if gt:
+            ch[TOPIC_GT] = self._w.register_channel(TOPIC_GT, "protobuf", sid["foxglove.FrameTransform"])
+        self._cframe = cframe
+        self._w.add_metadata("profusion", {"format_version": FORMAT_VERSION, "color": self.color,
+                                           "jpeg_quality": str(self.jpeg_quality),
+                                           "depth_scale": repr(self.depth_scale),
+                                           "chunk_size": str(chunk_size), "compression": compression})
+        self._w.add_metadata("device", meta.to_strings())
+        if config_yaml is None:  # the defaults, so that every recording says what it was made with
+            import yaml
+
+            from profusion_live.config import load_config
+
+            config_yaml = yaml.safe_dump(load_config().to_dict(), sort_keys=False)
+        self._w.add_metadata("config", {"yaml": config_yaml})
+        for name, d in (extra_metadata or {}).items():
+            self._w.add_metadata(name, {str(k): str(v) for k, v in d.items()})
+        self.frames = 0
+        self.bytes_images = 0
+        self._closed = False
+
+    def write_frame(self, frame: RGBDFrame) -> None:
+        dev = int(frame.meta.get("device_ts_ns", round(frame.timestamp * 1e9)))
+        host = int(frame.meta.get("host_ts_ns", dev))
+        seq = int(frame.index) & 0xFFFFFFFF
+        pb = self._pb
+        raw = depth_to_raw(frame.depth, self.depth_scale)
+        h, w = raw.shape
+        dm = pb["foxglove.RawImage"]()
+        _set_ts(dm, dev)
+        dm.frame_id = self.depth_frame_id
+        dm.width, dm.height, dm.encoding, dm.step = w, h, "16UC1", 2 * w
+        dm.data = raw.astype("<u2").tobytes()
+        self._add(TOPIC_DEPTH, dm, host, dev, seq)
+        self._add(TOPIC_DEPTH_CALIB, calibration_msg(frame.intrinsics, self.depth_frame_id, dev), host, dev, seq)
+        if self.color != "none" and frame.color is not None:
+            c = np.ascontiguousarray(frame.color)
+            if self.color == "jpeg":
+                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(c, cv2.COLOR_RGB2BGR),
+                                       [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+                if not ok:  # pragma: no cover
+                    raise RecordingError("JPEG encoding failed")
+                cm = pb["foxglove.CompressedImage"]()
+                cm.format = "jpeg"
+                cm.data = buf.tobytes()
+            else:
+                cm = pb["foxglove.RawImage"]()
+                cm.width, cm.height, cm.encoding, cm.step = c.shape[1], c.shape[0], "rgb8", 3 * c.shape[1]
+                cm.data = c.tobytes()
+            _set_ts(cm, dev)
+            cm.frame_id = self._cframe
+            self._add("color", cm, host, dev, seq)
+            cintr = frame.intrinsics
+            if not self.meta.registered and self.meta.color_intrinsics is not None:
+                cintr = self.meta.color_intrinsics
+            self._add(TOPIC_COLOR_CALIB, calibration_msg(cintr, self._cframe, dev), host, dev, seq)
+        if frame.T_world_cam_gt is not None:
+            self.write_groundtruth(dev, frame.T_world_cam_gt)
+        imu = frame.meta.get("imu")
+        if imu and TOPIC_IMU in self._ch:
+            for s in imu:
+                self.write_imu(s, host)
+        self.frames += 1
+
+    def write_imu(self, sample: dict[str, Any], host_ns: int | None = None) -> None:
+        t = int(sample["t_ns"])
+        data = json.dumps({"t_ns": t, "kind": str(sample["kind"]), "x": float(sample["x"]), "y": float(sample["y"]),
+                           "z": float(sample["z"])}).encode()
+        self._w.add_message(self._ch[TOPIC_IMU], log_time=int(host_ns if host_ns is not None else t), data=data,
+                            publish_time=t)
+
+    def write_groundtruth(self, t_ns: int, T_world_cam: np.ndarray) -> None:
+        if TOPIC_GT not in self._ch:  # registered on first use (a Channel record may come mid-file)
+            self._ch[TOPIC_GT] = self._w.register_channel(TOPIC_GT, "protobuf", self._sid["foxglove.FrameTransform"])
+        m = self._pb["foxglove.FrameTransform"]()
+        _set_ts(m, t_ns)
+        m.parent_frame_id, m.child_frame_id = "world", "camera_gt"
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        m.translation.x, m.translation.y, m.translation.z = (float(v) for v in T[:3, 3])
+        m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = _rot_to_quat(T[:3, :3])
+        self._w.add_message(self._ch[TOPIC_GT], log_time=int(t_ns), data=m.SerializeToString(), publish_time=int(t_ns))
+
+    def _add(self, key: str, msg: Any, log_ns: int, pub_ns: int, seq: int) -> None:
+        data = msg.SerializeToString()
+        if key in (TOPIC_DEPTH, "color"):
+            self.bytes_images += len(data)
+        self._w.add_message(self._ch[key], log_time=int(log_ns), data=data, publish_time=int(pub_ns), sequence=seq)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def flush(self) -> None:
+        """Close the open chunk and hand everything to the OS (survives a killed process)."""
+        self._w.flush()
+        self._f.flush()
+
+    def close(self, fsync: bool = True) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._w.finish()
+        self._f.flush()
+        if fsync:
+            os.fsync(self._f.fileno())
+        self._f.close()
+
+
+# ------------------------------------------------------------------------------------- reading
+@dataclass
+class WalkReport:
+    """What :func:`walk_records` found: footer present, chunks read / bad, bytes at the end lost."""
+
+    path: str
+    file_size: int
+    complete: bool = False
+    chunks: int = 0
+    bad_chunks: list[tuple[int, str]] = field(default_factory=list)
+    good_end: int = 0
+    stop_reason: str | None = None
+    messages: int = 0
+
+    @property
+    def lost_bytes(self) -> int:
+        return 0 if self.complete else max(0, self.file_size - self.good_end)
+
+    def describe(self) -> str:
+        parts = []
+        if not self.complete:
+            pct = 100.0 * self.lost_bytes / max(1, self.file_size)
+            parts.append(f"no footer (truncated recording): {self.lost_bytes} bytes ({pct:.1f}% of the file) after "
+                         f"the last complete record could not be read")
+        if self.bad_chunks:
+            parts.append(f"{len(self.bad_chunks)} of {self.chunks + len(self.bad_chunks)} chunks corrupt and skipped "
+                         f"(first at byte {self.bad_chunks[0][0]}: {self.bad_chunks[0][1]})")
+        return "; ".join(parts) if parts else "complete"
+
+
+def has_footer(path: str | Path) -> bool:
+    p = Path(path)
+    size = p.stat().st_size
+    if size < 16:
+        return False
+    with open(p, "rb") as f:
+        f.seek(size - 8)
+        return f.read(8) == MAGIC
+
+
+def walk_records(path: str | Path, report: WalkReport | None = None) -> Iterator[Any]:
+    """Yield Schema, Channel, Message and Metadata records of every readable chunk, in file order.
+
+    Works on files without footer (crashed recordings) and skips chunks whose CRC or compression is
+    broken. ``report`` (filled while iterating) tells what was lost. Raises RecordingError only when
+    the file is not MCAP at all.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"recording {p} does not exist")
+    size = p.stat().st_size
+    rep = report if report is not None else WalkReport(str(p), size)
+    rep.file_size = size
+    with open(p, "rb") as f:
+        head = f.read(8)
+        if head != MAGIC:
+            raise RecordingError(f"{p} is not an MCAP file (magic {head!r})")
+        f.seek(0)
+        reader = StreamReader(f, skip_magic=False, emit_chunks=True, validate_crcs=False, record_size_limit=size)
+        it = reader.records
+        rep.good_end = 8
+        while True:
+            start = f.tell()
+            try:
+                rec = next(it)
+            except StopIteration:
+                break
+            except (McapError, EOFError, ValueError, OSError, MemoryError, Exception) as e:  # noqa: BLE001
+                rep.stop_reason = f"{type(e).__name__}: {e}"
+                break
+            if isinstance(rec, Chunk):
+                try:
+                    inner = breakup_chunk(rec, validate_crc=True)
+                except Exception as e:  # noqa: BLE001 - any decode failure means this chunk is lost
+                    rep.bad_chunks.append((start, f"{type(e).__name__}: {e}"))
+                    rep.good_end = f.tell()
+                    continue
+                rep.chunks += 1
+                rep.good_end = f.tell()
+                for r in inner:
+                    if isinstance(r, Message):
+                        rep.messages += 1
+                    yield r
+                continue
+            rep.good_end = f.tell()
+            if isinstance(rec, Footer):
+                rep.complete = True
+                break
+            if isinstance(rec, Message):
+                rep.messages += 1
+                yield rec
+            elif isinstance(rec, (Schema, Channel, Metadata)):
+                yield rec
+
+
+def recover(src: str | Path, dst: str | Path | None = None, *, chunk_size: int = 2 * 2**20) -> dict[str, Any]:
+    """Salvage every complete chunk of ``src`` (e.g. a ``.partial`` left by a crash) into a clean file.
+
+    ``dst`` defaults to ``src`` without ``.partial`` (or ``<stem>.recovered.mcap``). Returns a summary
+    (messages, frames, bytes lost, corrupt chunks). The output is written to a temporary name first.
+    """
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.writer import CompressionType, Writer
+
+    src = Path(src)
+    if dst is None:
+        name = src.name
+        if name.endswith(".partial"):
+            dst = src.with_name(name[: -len(".partial")])
+        else:
+            dst = src.with_name(src.stem + ".recovered" + (src.suffix or ".mcap"))
+    dst = Path(dst)
+    if dst.resolve() == src.resolve():
+        raise RecordingError(f"recover: output {dst} would overwrite the input")
+    rep = WalkReport(str(src), src.stat().st_size if src.exists() else 0)
+    tmp = dst.with_name(dst.name + ".tmp")
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    pending_channels: dict[int, Channel] = {}
+    frames = 0
+    depth_channels: set[int] = set()
+    with open(tmp, "wb") as f:
+        w = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        w.start(profile="", library="profusion_live recover")
+        try:
+            for r in walk_records(src, rep):
+                if isinstance(r, Schema):
+                    if r.id not in schemas:
+                        schemas[r.id] = w.register_schema(r.name, r.encoding, r.data)
+                elif isinstance(r, Channel):
+                    if r.id not in channels:
+                        if r.schema_id != 0 and r.schema_id not in schemas:
+                            pending_channels[r.id] = r
+                            continue
+                        channels[r.id] = w.register_channel(r.topic, r.message_encoding,
+                                                            schemas.get(r.schema_id, 0), dict(r.metadata))
+                        if r.topic == TOPIC_DEPTH:
+                            depth_channels.add(r.id)
+                elif isinstance(r, Message):
+                    if r.channel_id not in channels and r.channel_id in pending_channels:
+                        c = pending_channels.pop(r.channel_id)
+                        if c.schema_id in schemas:
+                            channels[c.id] = w.register_channel(c.topic, c.message_encoding, schemas[c.schema_id],
+                                                                dict(c.metadata))
+                            if c.topic == TOPIC_DEPTH:
+                                depth_channels.add(c.id)
+                    if r.channel_id not in channels:
+                        continue
+                    w.add_message(channels[r.channel_id], log_time=r.log_time, data=r.data,
+                                  publish_time=r.publish_time, sequence=r.sequence)
+                    if r.channel_id in depth_channels:
+                        frames += 1
+                elif isinstance(r, Metadata):
+                    w.add_metadata(r.name, dict(r.metadata))
+            w.add_metadata("recovery", {"source": str(src), "lost_bytes": str(rep.lost_bytes),
+                                        "bad_chunks": str(len(rep.bad_chunks)), "had_footer": str(rep.complete)})
+            w.finish()
+            f.flush()
+            os.fsync(f.fileno())
+        except BaseException:
+            f.close()
+            tmp.unlink(missing_ok=True)
+            raise
+    os.replace(tmp, dst)
+    return {"input": str(src), "output": str(dst), "messages": rep.messages, "frames": frames,
+            "chunks": rep.chunks, "bad_chunks": len(rep.bad_chunks), "lost_bytes": rep.lost_bytes,
+            "had_footer": rep.complete, "note": rep.describe()}

@@ -1,0 +1,190 @@
+"""Recording a source to MCAP without ever blocking capture.
+
+:class:`Recorder` owns a writer thread fed by a bounded queue: :meth:`Recorder.submit` never
+blocks; when the queue is full the frame is dropped and counted. The file is written as
+``<out>.partial``, flushed (chunk closed, data handed to the OS) about once a second, and renamed
+to ``<out>`` on a clean stop (after an fsync). A process killed mid-recording leaves the
+``.partial``, from which ``profusion recover`` salvages every complete chunk (all but the last
+~second of frames).
+"""
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from profusion_live.capture.mcap_io import McapFrameWriter
+from profusion_live.capture.source import RGBDSource, SourceMetadata
+from profusion_live.errors import RecordingError
+from profusion_live.frame import RGBDFrame
+
+log = logging.getLogger(__name__)
+
+PARTIAL_SUFFIX = ".partial"
+
+
+@dataclass
+class RecordStats:
+    captured: int = 0
+    written: int = 0
+    dropped: int = 0
+    flushes: int = 0
+    seconds: float = 0.0
+    bytes: int = 0
+    path: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+class Recorder:
+    """Writer thread + bounded queue around :class:`McapFrameWriter`."""
+
+    def __init__(self, out: str | Path, meta: SourceMetadata, *, queue_size: int = 32, flush_interval: float = 1.0,
+                 **writer_kw: Any) -> None:
+        if queue_size < 1:
+            raise RecordingError(f"queue size must be >= 1, got {queue_size}")
+        self.out = Path(out)
+        self.partial = self.out.with_name(self.out.name + PARTIAL_SUFFIX)
+        self.meta = meta
+        self.flush_interval = float(flush_interval)
+        self._writer_kw = writer_kw
+        self._q: queue.Queue[RGBDFrame | None] = queue.Queue(maxsize=queue_size)
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self._writer: McapFrameWriter | None = None
+        self.stats = RecordStats(path=str(self.out))
+        self._t0 = 0.0
+        self._lock = threading.Lock()
+
+    @property
+    def failed(self) -> BaseException | None:
+        return self._error
+
+    def start(self) -> "Recorder":
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self._writer = McapFrameWriter(self.partial, self.meta, **self._writer_kw)
+        self._writer.flush()  # header, schemas, metadata on disk right away
+        self._t0 = time.monotonic()
+        self._thread = threading.Thread(target=self._run, name="profusion-mcap-writer", daemon=True)
+        self._thread.start()
+        return self
+
+    def submit(self, frame: RGBDFrame) -> bool:
+        """Queue a frame for writing; False (and counted as dropped) when the queue is full."""
+        if self._error is not None:
+            raise RecordingError(f"recording to {self.partial} failed: {self._error}") from self._error
+        self.stats.captured += 1
+        try:
+            self._q.put_nowait(frame)
+            return True
+        except queue.Full:
+            with self._lock:
+                self.stats.dropped += 1
+            return False
+
+    def _run(self) -> None:
+        w = self._writer
+        assert w is not None
+        last_flush = time.monotonic()
+        try:
+            while True:
+                try:
+                    item = self._q.get(timeout=0.1)
+                except queue.Empty:
+                    item = False  # type: ignore[assignment]
+                if item is None:
+                    break
+                if item is not False:
+                    w.write_frame(item)
+                    self.stats.written += 1
+                if time.monotonic() - last_flush >= self.flush_interval:
+                    w.flush()
+                    self.stats.flushes += 1
+                    last_flush = time.monotonic()
+        except BaseException as e:  # noqa: BLE001 - surfaced by submit()/stop()
+            log.error("MCAP writer failed: %s", e)
+            self._error = e
+
+    def stop(self, extra_stats: dict[str, Any] | None = None) -> RecordStats:
+        """Drain the queue, write the footer, fsync and rename ``.partial`` to the final name."""
+        if self._thread is None:
+            return self.stats
+        while self._thread.is_alive():
+            try:
+                self._q.put(None, timeout=0.1)
+                break
+            except queue.Full:
+                continue
+        self._thread.join()
+        self._thread = None
+        w = self._writer
+        assert w is not None
+        self.stats.seconds = round(time.monotonic() - self._t0, 3)
+        if self._error is not None:
+            try:
+                w.close(fsync=True)
+            except Exception:  # noqa: BLE001
+                pass
+            raise RecordingError(f"recording failed, partial file kept at {self.partial}: {self._error}")
+        w.add_metadata("recording_stats", {**{k: str(v) for k, v in self.stats.as_dict().items()},
+                                           **{k: str(v) for k, v in (extra_stats or {}).items()}})
+        w.close(fsync=True)
+        if self.out.exists():
+            log.warning("overwriting %s", self.out)
+        os.replace(self.partial, self.out)
+        self.stats.bytes = self.out.stat().st_size
+        return self.stats
+
+
+def record(source: RGBDSource, out: str | Path, *, duration: float | None = None, max_frames: int | None = None,
+           read_timeout: float = 1.0, max_idle: float = 5.0, stop: threading.Event | None = None,
+           progress: Callable[[RecordStats], None] | None = None, progress_interval: float = 1.0,
+           **recorder_kw: Any) -> RecordStats:
+    """Record ``source`` into ``out`` until ``duration`` s, ``max_frames``, end of stream or ``stop``.
+
+    ``progress(stats)`` is called about every ``progress_interval`` seconds. A KeyboardInterrupt
+    stops the recording cleanly (the file is finished and renamed).
+    """
+    source.start()
+    rec = Recorder(out, source.metadata, **recorder_kw).start()
+    t0 = time.monotonic()
+    last = t0
+    idle = 0.0
+    interrupted = False
+    try:
+        while True:
+            if stop is not None and stop.is_set():
+                break
+            if duration is not None and time.monotonic() - t0 >= duration:
+                break
+            if max_frames is not None and rec.stats.captured >= max_frames:
+                break
+            f = source.read(read_timeout)
+            if f is None:
+                if source.end_of_stream:
+                    break
+                idle += read_timeout
+                if idle >= max_idle:
+                    log.warning("no frame for %.0f s; stopping", idle)
+                    break
+                continue
+            idle = 0.0
+            rec.submit(f)
+            if progress is not None and time.monotonic() - last >= progress_interval:
+                last = time.monotonic()
+                progress(rec.stats)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        try:
+            source.stop()
+        finally:
+            stats = rec.stop(extra_stats={"interrupted": interrupted})
+    return stats

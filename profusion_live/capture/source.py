@@ -1,0 +1,195 @@
+"""The one protocol every frame source follows: live cameras and replays alike.
+
+A source is opened (``open``: find the device, read calibration), started (``start``: streams
+running), read (``read(timeout) -> RGBDFrame | None``) and stopped (``stop``). It is a context
+manager (``with source: ...`` opens, starts and stops). Units are converted once, here:
+
+* ``frame.depth`` float32 metres (0 = invalid), ``frame.color`` uint8 RGB HxWx3 (or None);
+* ``frame.meta["device_ts_ns"]`` (sensor clock) and ``frame.meta["host_ts_ns"]`` (host wall clock
+  when the frame arrived), both int nanoseconds; ``frame.timestamp`` = device time in seconds
+  (host time where the device gives none; the dataset's time for replays);
+* ``frame.meta["seq"]`` the source's frame counter; ``frame.meta["imu"]`` IMU samples since the
+  previous frame where the source has an IMU stream.
+
+Replay sources set ``end_of_stream`` once every frame has been read; ``read`` then returns None.
+"""
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import asdict, dataclass, field
+from typing import Any, Iterator
+
+import numpy as np
+
+from profusion_live.frame import Intrinsics, RGBDFrame
+
+
+@dataclass(frozen=True)
+class SourceMetadata:
+    """What a source knows about its device and streams (recorded into every MCAP file)."""
+
+    backend: str
+    """'orbbec', 'openni2', 'v4l2', 'replay-mcap', 'replay-folder'."""
+    model: str = "unknown"
+    serial: str = ""
+    firmware: str = ""
+    depth_intrinsics: Intrinsics | None = None
+    """Intrinsics of the depth image as delivered (= colour intrinsics when ``registered``)."""
+    color_intrinsics: Intrinsics | None = None
+    T_color_depth: np.ndarray | None = None
+    """4x4 extrinsics colour-from-depth (metres); identity when registered."""
+    registered: bool = True
+    """Depth is aligned to the colour image (same pixel grid, same intrinsics)."""
+    depth_scale: float = 1000.0
+    """Raw depth units per metre of the device's native depth (1000 = millimetres)."""
+    fps: float = 30.0
+    has_color: bool = True
+    has_depth: bool = True
+    has_imu: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def intrinsics(self) -> Intrinsics | None:
+        """The intrinsics of the frames' depth image (what the engine uses)."""
+        return self.depth_intrinsics or self.color_intrinsics
+
+    def to_strings(self) -> dict[str, str]:
+        """Flat string map for an MCAP metadata record."""
+        import json
+
+        out: dict[str, str] = {}
+        for k, v in asdict(self).items():
+            if k in ("depth_intrinsics", "color_intrinsics"):
+                out[k] = json.dumps(v) if v is not None else ""
+            elif k == "T_color_depth":
+                out[k] = json.dumps(None if self.T_color_depth is None else np.asarray(self.T_color_depth).tolist())
+            elif k == "extra":
+                out[k] = json.dumps(v, default=str)
+            else:
+                out[k] = str(v)
+        return out
+
+    @staticmethod
+    def from_strings(d: dict[str, str]) -> "SourceMetadata":
+        import json
+
+        def intr(s: str | None) -> Intrinsics | None:
+            if not s:
+                return None
+            v = json.loads(s)
+            return None if v is None else Intrinsics(v["fx"], v["fy"], v["cx"], v["cy"], int(v["width"]),
+                                                     int(v["height"]), tuple(v.get("dist") or ()))
+
+        T = json.loads(d.get("T_color_depth") or "null")
+        b = lambda k, dflt: d.get(k, str(dflt)) == "True"  # noqa: E731
+        return SourceMetadata(
+            backend=d.get("backend", "unknown"), model=d.get("model", "unknown"), serial=d.get("serial", ""),
+            firmware=d.get("firmware", ""), depth_intrinsics=intr(d.get("depth_intrinsics")),
+            color_intrinsics=intr(d.get("color_intrinsics")), T_color_depth=None if T is None else np.asarray(T),
+            registered=b("registered", True), depth_scale=float(d.get("depth_scale", 1000.0)),
+            fps=float(d.get("fps", 30.0)), has_color=b("has_color", True), has_depth=b("has_depth", True),
+            has_imu=b("has_imu", False), extra=json.loads(d.get("extra") or "{}"))
+
+
+def now_ns() -> int:
+    """Host wall-clock time in ns (the ``host_ts_ns`` clock)."""
+    return time.time_ns()
+
+
+def make_frame(index: int, depth_m: np.ndarray, color: np.ndarray | None, intrinsics: Intrinsics, *,
+               device_ts_ns: int | None, host_ts_ns: int | None = None, **meta: Any) -> RGBDFrame:
+    """Build an :class:`RGBDFrame` with the timestamp conventions of this module."""
+    host = now_ns() if host_ts_ns is None else int(host_ts_ns)
+    dev = host if device_ts_ns is None else int(device_ts_ns)
+    m = {"device_ts_ns": dev, "host_ts_ns": host, "seq": int(index), **meta}
+    return RGBDFrame(index=int(index), timestamp=dev / 1_000_000_000, depth=depth_m, color=color,
+                     intrinsics=intrinsics, meta=m)
+
+
+def depth_to_metres(raw: np.ndarray, units_per_m: float) -> np.ndarray:
+    """uint16 raw depth -> float32 metres (0 and 65535 invalid), the datasets' convention."""
+    d = raw.astype(np.float32) / np.float32(units_per_m)
+    d[(raw == 0) | (raw == 65535)] = 0.0
+    return d
+
+
+class RGBDSource(ABC):
+    """Base of every frame source. Subclasses implement ``_open``, ``_start``, ``_read``, ``_stop``."""
+
+    #: replay sources: True once every frame was read.
+    end_of_stream: bool = False
+
+    def __init__(self) -> None:
+        self._opened = False
+        self._started = False
+        self._metadata: SourceMetadata | None = None
+
+    # -- public protocol ----------------------------------------------------------------------
+    @property
+    def metadata(self) -> SourceMetadata:
+        if self._metadata is None:
+            self.open()
+        assert self._metadata is not None
+        return self._metadata
+
+    def open(self) -> "RGBDSource":
+        if not self._opened:
+            self._metadata = self._open()
+            self._opened = True
+        return self
+
+    def start(self) -> "RGBDSource":
+        self.open()
+        if not self._started:
+            self._start()
+            self._started = True
+        return self
+
+    def read(self, timeout: float = 1.0) -> RGBDFrame | None:
+        """The next frame, or None when none came within ``timeout`` seconds (or at end of stream)."""
+        if self.end_of_stream:
+            return None
+        if not self._started:
+            self.start()
+        return self._read(timeout)
+
+    def stop(self) -> None:
+        if self._started or self._opened:
+            try:
+                self._stop()
+            finally:
+                self._started = False
+                self._opened = False
+
+    def frames(self, timeout: float = 1.0, max_idle: float = 5.0) -> Iterator[RGBDFrame]:
+        """Iterate frames until end of stream (replays) or ``max_idle`` seconds without a frame."""
+        idle = 0.0
+        while not self.end_of_stream:
+            f = self.read(timeout)
+            if f is None:
+                idle += timeout
+                if idle >= max_idle:
+                    return
+                continue
+            idle = 0.0
+            yield f
+
+    def __enter__(self) -> "RGBDSource":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    # -- implementation hooks -----------------------------------------------------------------
+    @abstractmethod
+    def _open(self) -> SourceMetadata: ...
+
+    def _start(self) -> None:
+        pass
+
+    @abstractmethod
+    def _read(self, timeout: float) -> RGBDFrame | None: ...
+
+    def _stop(self) -> None:
+        pass

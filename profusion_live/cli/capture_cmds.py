@@ -1,0 +1,190 @@
+"""Capture subcommands: ``devices``, ``record``, ``replay``, ``recover``, ``convert``."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from profusion_live.errors import RecordingError
+
+log = logging.getLogger(__name__)
+
+
+def _add_output_format(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("recording format")
+    g.add_argument("--color", default="jpeg", choices=["jpeg", "raw", "none"],
+                   help="colour as foxglove.CompressedImage JPEG, RawImage rgb8 (lossless) or not at all")
+    g.add_argument("--jpeg-quality", type=int, default=90)
+    g.add_argument("--chunk-mib", type=float, default=2.0, help="MCAP chunk size in MiB (1-4 keeps crash losses small)")
+    g.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
+
+
+def cmd_devices(a: argparse.Namespace) -> int:
+    from profusion_live.capture.devices import format_report, scan
+
+    rep = scan(openni2_redist=a.openni2_redist, try_orbbec=not a.no_sdk, try_openni=not a.no_sdk)
+    if a.json:
+        print(json.dumps({"usb": [c.__dict__ for c in rep.usb], "backends": rep.backends, "notes": rep.notes},
+                         indent=2))
+    else:
+        print(format_report(rep))
+    return 0
+
+
+def _config_yaml(a: argparse.Namespace) -> str:
+    import yaml
+
+    from profusion_live.cli.main import _config_from_args
+
+    return yaml.safe_dump(_config_from_args(a).to_dict(), sort_keys=False)
+
+
+def cmd_record(a: argparse.Namespace) -> int:
+    from profusion_live.capture.backends import open_source
+    from profusion_live.capture.recorder import record
+
+    out = Path(a.out)
+    src = open_source(a.camera, fps=a.fps, loop=a.loop, realtime=not a.fast, openni2_redist=a.openni2_redist,
+                      align=a.align, imu=a.imu)
+
+    def progress(s: Any) -> None:
+        print(f"recording: {s.captured} frames captured, {s.written} written, {s.dropped} dropped", flush=True)
+
+    def on_term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        src.open()
+        m = src.metadata
+        print(f"camera: {m.backend} {m.model} {m.serial} ({m.intrinsics.width}x{m.intrinsics.height}"
+              f" @ {m.fps:.0f} fps); writing {out}.partial", flush=True)
+        stats = record(src, out, duration=a.duration, max_frames=a.max_frames, progress=progress,
+                       queue_size=a.queue, color=a.color, jpeg_quality=a.jpeg_quality,
+                       chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, config_yaml=_config_yaml(a))
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    print(f"wrote {out}: {stats.written} frames in {stats.seconds:.1f} s ({stats.dropped} dropped), "
+          f"{stats.bytes / 2**20:.1f} MiB")
+    return 0
+
+
+def _volume_from_source_layout(a: argparse.Namespace, ds: Any) -> None:
+    """Use the volume preset of the recorded dataset's layout (e.g. TUM: 1 cm) unless the user set one."""
+    from profusion_live.config import LAYOUT_SCALE, SCALE_PRESETS
+
+    if a.voxel_size is not None or a.dims is not None:
+        return
+    dev = ds.device_metadata
+    layout = (ds.metadata.get("source_dataset", {}).get("layout") or (dev.extra.get("layout") if dev else None))
+    if layout in LAYOUT_SCALE:
+        voxel, dims = SCALE_PRESETS[LAYOUT_SCALE[layout]]
+        a.voxel_size, a.dims = voxel, list(dims)
+        log.info("volume preset of the recorded %s data: %.0f cm voxels", layout, voxel * 100)
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    from profusion_live.capture.replay import McapDataset
+    from profusion_live.cli.main import _config_from_args, _summary
+    from profusion_live.pipeline.reconstruct import reconstruct_dataset
+
+    cfg = _config_from_args(a)
+    d = cfg.data
+    ds = McapDataset(a.recording, stride=d.stride, drop=d.drop, seed=d.seed, max_frames=d.max_frames,
+                     depth_scale=d.depth_scale, intrinsics=d.intrinsics)
+    _volume_from_source_layout(a, ds)
+    cfg = _config_from_args(a)
+    out = Path(a.out) if a.out else Path("out") / ds.name
+    extra = {"recording": {"path": str(a.recording), "frames_in_file": ds.frames_total, "complete": ds.walk.complete,
+                           "lost_bytes": ds.walk.lost_bytes, "bad_chunks": len(ds.walk.bad_chunks)}}
+    if not ds.walk.complete or ds.walk.bad_chunks:
+        print(f"warning: {a.recording}: {ds.walk.describe()}; replaying {ds.frames_total} complete frames",
+              file=sys.stderr)
+    rep = reconstruct_dataset(ds, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh,
+                              extra=extra)
+    print(_summary(rep, out))
+    return 130 if rep.get("interrupted") else 0
+
+
+def cmd_recover(a: argparse.Namespace) -> int:
+    from profusion_live.capture.mcap_io import recover
+
+    r = recover(a.file, a.out)
+    if r["frames"] == 0 and r["messages"] == 0:
+        raise RecordingError(f"{a.file}: nothing could be salvaged ({r['note']})")
+    print(f"recovered {r['frames']} frames ({r['messages']} messages, {r['chunks']} chunks) into {r['output']}; "
+          f"{r['note']}")
+    return 0
+
+
+def cmd_convert(a: argparse.Namespace) -> int:
+    from profusion_live.capture.convert import convert_dataset
+
+    kw = {k: v for k, v in dict(stride=a.stride, drop=a.drop, seed=a.seed, max_frames=a.max_frames,
+                                depth_scale=a.depth_scale, intrinsics=a.intrinsics).items() if v is not None}
+    r = convert_dataset(a.dataset, a.out, color=a.color, jpeg_quality=a.jpeg_quality,
+                        chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, progress=not a.quiet,
+                        config_yaml=_config_yaml(a), **kw)
+    print(f"wrote {r['output']}: {r['frames']} frames, {r['groundtruth_poses']} ground-truth poses, "
+          f"{r['bytes'] / 2**20:.1f} MiB")
+    return 0
+
+
+def register(sub: Any) -> None:
+    from profusion_live.cli.main import _add_data_args, _add_engine_args
+
+    d = sub.add_parser("devices", help="list attached depth cameras and what each backend sees")
+    d.add_argument("--json", action="store_true", help="print JSON")
+    d.add_argument("--openni2-redist", help="folder with libOpenNI2.so (default: $OPENNI2_REDIST, system folders)")
+    d.add_argument("--no-sdk", action="store_true", help="only scan USB (do not load the Orbbec SDK or OpenNI2)")
+    d.set_defaults(func=cmd_devices)
+
+    r = sub.add_parser("record", help="record a camera (or a replay) to MCAP (opens in Foxglove)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="Writes OUT.partial, flushed about once a second, renamed to OUT on a clean stop "
+                                   "(Ctrl-C or --duration). After a crash: profusion recover OUT.partial")
+    r.add_argument("--out", required=True, help="output .mcap file")
+    r.add_argument("--camera", default="auto",
+                   help="auto | orbbec[:SERIAL] | openni2[:URI] | v4l2[:DEVICE] | replay:PATH (folder or .mcap)")
+    r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.add_argument("--max-frames", type=int, help="stop after this many frames")
+    r.add_argument("--fps", type=float, help="camera frame rate; for replay: pace at this rate")
+    r.add_argument("--loop", action="store_true", help="replay: start again at the end")
+    r.add_argument("--fast", action="store_true", help="replay: as fast as possible instead of real time")
+    r.add_argument("--align", default="sw", choices=["sw", "hw", "none"], help="orbbec: depth-to-colour alignment")
+    r.add_argument("--imu", action="store_true", help="orbbec: also record accelerometer and gyro")
+    r.add_argument("--openni2-redist", help="folder with libOpenNI2.so (default: $OPENNI2_REDIST)")
+    r.add_argument("--queue", type=int, default=32, help="writer queue length; a full queue drops frames")
+    r.add_argument("--config", help="YAML config stored in the recording's metadata")
+    _add_output_format(r)
+    r.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("replay", help="reconstruct an MCAP recording (same outputs as reconstruct)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("recording", help=".mcap recording (a .partial or truncated file replays what is readable)")
+    p.add_argument("--out", help="output folder (default out/<recording name>)")
+    p.add_argument("--save-volume", action="store_true")
+    p.add_argument("--no-mesh", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true")
+    _add_data_args(p)
+    _add_engine_args(p)
+    p.set_defaults(func=cmd_replay)
+
+    v = sub.add_parser("recover", help="salvage every complete chunk of a crashed recording into a clean MCAP")
+    v.add_argument("file", help="recording without footer, e.g. session.mcap.partial")
+    v.add_argument("--out", help="output (default: the name without .partial, or NAME.recovered.mcap)")
+    v.set_defaults(func=cmd_recover)
+
+    c = sub.add_parser("convert", help="convert a dataset folder (with ground truth) to an MCAP recording",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    c.add_argument("dataset", help="dataset folder (layout auto-detected)")
+    c.add_argument("--out", required=True, help="output .mcap")
+    c.add_argument("-q", "--quiet", action="store_true")
+    c.add_argument("--config", help=argparse.SUPPRESS)
+    _add_data_args(c)
+    _add_output_format(c)
+    c.set_defaults(func=cmd_convert)

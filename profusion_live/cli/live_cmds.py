@@ -1,0 +1,177 @@
+"""``profusion scan`` (live camera) and ``profusion live-replay`` (a recording through the live pipeline).
+
+Both run :mod:`profusion_live.pipeline.live` (capture, tracking + fusion and consumer threads), show a
+refreshing status line, stop cleanly on Ctrl-C / SIGTERM / ``--duration`` / end of stream, and always
+write ``trajectory.txt``, ``mesh.ply``, ``config.yaml`` and ``report.json`` (live statistics under "live").
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+from profusion_live.errors import DeviceError, ProfusionError
+
+log = logging.getLogger(__name__)
+
+
+def _sigterm_as_interrupt() -> None:
+    if threading.current_thread() is threading.main_thread():
+        def handler(signum: int, frame: Any) -> None:
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, handler)
+
+
+def _live_summary(rep: dict[str, Any]) -> str:
+    lv = rep.get("live", {})
+    st = lv.get("stage_ms", {})
+    line = (f"live: {lv.get('processed', 0)} of {lv.get('captured', 0)} frames tracked at {lv.get('fps', 0):.1f} FPS, "
+            f"{lv.get('dropped', {}).get('capture', 0)} dropped ({100 * lv.get('dropped_share', 0):.1f}%), "
+            f"end-to-end latency median {st.get('e2e', {}).get('median', 0):.0f} ms / "
+            f"p95 {st.get('e2e', {}).get('p95', 0):.0f} ms")
+    if lv.get("stalls"):
+        line += f"; {len(lv['stalls'])} stall(s), {lv.get('reopens', 0)} reopen attempt(s)"
+    if lv.get("stop_reason"):
+        line += f"; stopped: {lv['stop_reason']}"
+    if "recording" in rep:
+        r = rep["recording"]
+        line += f"\nrecording: {r.get('path')} ({r.get('written')} frames, {r.get('dropped')} dropped)"
+    return line
+
+
+def _consumers(a: argparse.Namespace, out: Path) -> list[Any]:
+    from profusion_live.pipeline.live import SnapshotWriter
+
+    cons: list[Any] = []
+    if getattr(a, "viewer", False):
+        from profusion_live.pipeline.viewer import FoxgloveViewer
+
+        cons.append(FoxgloveViewer(host=a.host, port=a.port))
+    if getattr(a, "mesh_every", 0):
+        cons.append(SnapshotWriter(out / "live_mesh.ply"))
+    return cons
+
+
+def _snapshot_every(a: argparse.Namespace) -> float:
+    vals = [v for v in (getattr(a, "mesh_every", 0) or 0, 2.0 if getattr(a, "viewer", False) else 0) if v > 0]
+    return min(vals) if vals else 0.0
+
+
+def _run(a: argparse.Namespace, source: Any, out: Path, cfg: Any, mode: str, recorder: Any = None) -> dict[str, Any]:
+    from profusion_live.cli.main import _summary
+    from profusion_live.pipeline.live import LiveOptions, run_live
+
+    layout = getattr(getattr(source, "ds", None), "layout", None)
+    opts = LiveOptions(mode=mode, duration=a.duration, stall_timeout=a.stall_timeout, max_stall=a.max_stall,
+                       snapshot_every=_snapshot_every(a))
+    rep = run_live(source, out, cfg, options=opts, layout=layout, consumers=_consumers(a, out), recorder=recorder,
+                   progress=not a.quiet)
+    print(_summary(rep, out))
+    print(_live_summary(rep))
+    return rep
+
+
+def _open(spec: str, **kw: Any) -> Any:
+    from profusion_live.capture import open_source
+
+    src = open_source(spec, **kw)
+    try:
+        src.open()
+    except ProfusionError:
+        raise
+    except Exception as e:  # a vendor SDK's own exception: one clear line all the same
+        raise DeviceError(f"could not open camera {spec!r}: {type(e).__name__}: {e}") from e
+    return src
+
+
+def _recorder(path: str | None, source: Any) -> Any:
+    if not path:
+        return None
+    try:
+        from profusion_live.capture.recorder import Recorder
+    except ImportError as e:
+        print(f"profusion: --record skipped: the MCAP recorder is not available ({e})")
+        return None
+    return Recorder(path, source.metadata).start()
+
+
+def cmd_scan(a: argparse.Namespace) -> int:
+    from profusion_live.cli.main import _config_from_args
+
+    _sigterm_as_interrupt()
+    cfg = _config_from_args(a)
+    out = Path(a.out)
+    spec = a.camera
+    kw: dict[str, Any] = {"fps": a.fps}
+    if spec.startswith("replay:"):  # a recording standing in for the camera: paced like one
+        kw.update(realtime=True, loop=a.loop)
+    source = _open(spec, **kw)
+    recorder = _recorder(a.record, source)
+    _run(a, source, out, cfg, mode="live", recorder=recorder)
+    return 0  # Ctrl-C is the normal end of a scan
+
+
+def cmd_live_replay(a: argparse.Namespace) -> int:
+    from profusion_live.capture.replay import DatasetSource
+    from profusion_live.cli.main import _config_from_args
+
+    _sigterm_as_interrupt()
+    cfg = _config_from_args(a)
+    out = Path(a.out) if a.out else Path("out") / Path(a.input).resolve().name
+    d = cfg.data
+    src = DatasetSource(a.input, realtime=a.realtime, speed=a.speed, stride=d.stride, drop=d.drop, seed=d.seed,
+                        max_frames=d.max_frames, depth_scale=d.depth_scale, intrinsics=d.intrinsics)
+    src.open()
+    rep = _run(a, src, out, cfg, mode="live" if a.realtime else "replay")
+    return 130 if rep.get("interrupted") else 0
+
+
+def _add_live_args(p: argparse.ArgumentParser, viewer_default: bool) -> None:
+    g = p.add_argument_group("live pipeline")
+    g.add_argument("--viewer", action=argparse.BooleanOptionalAction, default=viewer_default,
+                   help="serve a Foxglove WebSocket live view (open ws://HOST:PORT in the Foxglove app)")
+    g.add_argument("--host", default="127.0.0.1", help="viewer address to bind (127.0.0.1: this machine only)")
+    g.add_argument("--port", type=int, default=8765, help="viewer port (0: any free port)")
+    g.add_argument("--duration", type=float, help="stop after this many seconds")
+    g.add_argument("--mesh-every", type=float, default=0.0,
+                   help="write OUT/live_mesh.ply from a map snapshot every this many seconds (0: off)")
+    g.add_argument("--stall-timeout", type=float, default=2.0,
+                   help="seconds without frames before the source is reported stalled and reopened")
+    g.add_argument("--max-stall", type=float, help="give up after this many seconds without frames (default: wait)")
+    g.add_argument("-q", "--quiet", action="store_true", help="no status line")
+
+
+def register(sub: Any) -> None:
+    from profusion_live.cli.main import _add_data_args, _add_engine_args
+
+    s = sub.add_parser("scan", help="live reconstruction from a depth camera (Ctrl-C stops and writes the outputs)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="Track and fuse a live RGB-D camera; Ctrl-C, SIGTERM or --duration stop it and "
+                                   "write trajectory.txt, mesh.ply, config.yaml and report.json.")
+    s.add_argument("--camera", default="auto",
+                   help="auto, orbbec[:SERIAL], openni2[:URI], v4l2[:DEVICE] or replay:PATH (a recording as a camera)")
+    s.add_argument("--fps", type=float, help="camera frame rate (default: the camera's, 30)")
+    s.add_argument("--record", metavar="SESSION.mcap", help="also record every captured frame to this MCAP file")
+    s.add_argument("--loop", action="store_true", help="with --camera replay:PATH, replay in a loop")
+    s.add_argument("--out", required=True, help="output folder")
+    _add_live_args(s, viewer_default=True)
+    _add_engine_args(s)
+    s.set_defaults(func=cmd_scan)
+
+    r = sub.add_parser("live-replay", help="replay a recording or dataset folder through the live pipeline",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="Every frame is tracked in order (same trajectory as `profusion reconstruct`); "
+                                   "with --realtime frames come at the recorded pace and, like a camera, the newest "
+                                   "frame wins when tracking is slower (dropped frames are counted).")
+    r.add_argument("input", help="MCAP recording or dataset folder")
+    r.add_argument("--out", help="output folder (default out/<input name>)")
+    r.add_argument("--realtime", action="store_true", help="pace frames by their timestamps, drop late frames")
+    r.add_argument("--speed", type=float, default=1.0, help="with --realtime: playback speed factor")
+    _add_live_args(r, viewer_default=False)
+    _add_data_args(r)
+    _add_engine_args(r)
+    r.set_defaults(func=cmd_live_replay)

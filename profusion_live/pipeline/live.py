@@ -1,0 +1,597 @@
+"""The threaded live pipeline: capture -> tracking + fusion -> consumers (viewer, mesh snapshots).
+
+Threads and queues::
+
+    capture thread --FrameQueue--> tracking thread --(per consumer, size 2, drop oldest)--> consumers
+      source.read()                Reconstruction.step()                                  viewer, snapshots
+      recorder.submit()            map snapshot copy (every ``snapshot_every`` s)
+
+* ``mode="live"``: the capture queue holds one frame and the newest frame wins; replaced frames are
+  counted as dropped. ``mode="replay"``: the capture queue blocks the reader, every frame is tracked, in
+  order, so the trajectory equals :meth:`Reconstruction.run` over the same frames.
+* Consumers never block tracking: each has its own small queue that drops its oldest item when full.
+  The map is handed to them as a :class:`MapSnapshot`: the touched bricks copied on the tracking thread
+  between two frames (the copy is timed: ``snapshot_copy``); point clouds and meshes are built from the
+  copy on the consumer's thread.
+* Stopping: :meth:`LivePipeline.request_stop` (Ctrl-C in the main thread, ``duration``, ``max_frames``),
+  end of stream (replays: the tracking thread drains the queue first) or a worker exception. An exception
+  in any worker stops every stage; :meth:`LivePipeline.run` re-raises it as :class:`PipelineError` after
+  the threads are joined, so the caller still writes the outputs of what was processed.
+* A source that delivers nothing for ``stall_timeout`` s is reported (status line, log, report), the map is
+  kept, the source is reopened every ``reopen_interval`` s where it supports it (live cameras: ``reopen()``
+  or stop + start; replays are not reopened) and tracking continues when frames come back.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from profusion_live.config import Config
+from profusion_live.errors import DeviceError, ProfusionError
+from profusion_live.frame import RGBDFrame
+from profusion_live.pipeline.reconstruct import Reconstruction, write_outputs
+from profusion_live.pipeline.stats import PipelineStats
+from profusion_live.tracking.tracker import TrackResult
+
+log = logging.getLogger(__name__)
+
+MODES = ("live", "replay")
+
+
+class PipelineError(ProfusionError):
+    """A stage of the live pipeline failed; the pipeline stopped (outputs of the frames so far are kept)."""
+
+
+class Empty(Exception):
+    pass
+
+
+_END = object()
+
+
+class FrameQueue:
+    """Bounded queue. ``latest_wins``: a put into a full queue replaces the oldest item (counted in
+    ``dropped``) and never blocks; otherwise a put waits for room (until ``stop`` is set)."""
+
+    def __init__(self, maxsize: int, latest_wins: bool) -> None:
+        if maxsize < 1:
+            raise ValueError(f"queue size must be >= 1, got {maxsize}")
+        self.maxsize = maxsize
+        self.latest_wins = latest_wins
+        self.dropped = 0
+        self._q: deque[Any] = deque()
+        self._cv = threading.Condition()
+
+    def put(self, item: Any, stop: threading.Event | None = None) -> bool:
+        with self._cv:
+            if self.latest_wins:
+                while len(self._q) >= self.maxsize:
+                    self._q.popleft()
+                    self.dropped += 1
+            else:
+                while len(self._q) >= self.maxsize:
+                    if stop is not None and stop.is_set():
+                        return False
+                    self._cv.wait(0.05)
+            self._q.append(item)
+            self._cv.notify_all()
+            return True
+
+    def put_end(self) -> None:
+        """The end-of-stream marker: never dropped, never blocks (may exceed ``maxsize`` by one)."""
+        with self._cv:
+            self._q.append(_END)
+            self._cv.notify_all()
+
+    def get(self, timeout: float) -> Any:
+        with self._cv:
+            if not self._q:
+                self._cv.wait(timeout)
+            if not self._q:
+                raise Empty
+            item = self._q.popleft()
+            self._cv.notify_all()
+            return item
+
+    def __len__(self) -> int:
+        with self._cv:
+            return len(self._q)
+
+
+# ------------------------------------------------------------------------------------------- snapshots
+@dataclass
+class MapSnapshot:
+    """A copy of the touched bricks of the TSDF (8^3 voxels each), safe to read on any thread."""
+
+    frame_index: int
+    pose: np.ndarray
+    brick_ids: np.ndarray
+    tsdf: np.ndarray  # [n, 512] float16
+    weight: np.ndarray  # [n, 512] uint8
+    rgb: np.ndarray  # [n, 512, 3] uint8
+    brick_dims: tuple[int, int, int]
+    origin: np.ndarray
+    voxel_size: float
+    copy_ms: float = 0.0
+
+    @staticmethod
+    def of(volume: Any, frame_index: int, pose: np.ndarray) -> "MapSnapshot":
+        t0 = time.perf_counter()
+        ids = np.flatnonzero(volume.touched)
+        n = volume.n_bricks
+        tsdf = volume.tsdf[: n * 512].view(n, 512).numpy()[ids]  # fancy indexing copies
+        weight = volume.weight.view(n, 512).numpy()[ids]
+        rgb = volume.rgb.view(n, 512, 3).numpy()[ids]
+        ms = (time.perf_counter() - t0) * 1e3
+        return MapSnapshot(frame_index, np.array(pose, copy=True), ids, tsdf, weight, rgb, tuple(volume.brick_dims),
+                           np.array(volume.origin, copy=True), float(volume.voxel_size), ms)
+
+    def _voxel_coords(self, sel_b: np.ndarray, sel_v: np.ndarray) -> np.ndarray:
+        nbx, nby, nbz = self.brick_dims
+        b = self.brick_ids[sel_b]
+        bx, rem = np.divmod(b, nby * nbz)
+        by, bz = np.divmod(rem, nbz)
+        li, rem = np.divmod(sel_v, 64)
+        lj, lk = np.divmod(rem, 8)
+        return np.stack([bx * 8 + li, by * 8 + lj, bz * 8 + lk], axis=1)
+
+    def points(self, max_points: int = 200_000, band: float = 0.3, min_weight: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        """Surface voxels (|tsdf| < ``band``, observed): (xyz float32 [N,3] world, rgb uint8 [N,3])."""
+        ok = (self.weight >= min_weight) & (np.abs(self.tsdf.astype(np.float32)) < band)
+        sel_b, sel_v = np.nonzero(ok)
+        if sel_b.size > max_points:
+            keep = np.linspace(0, sel_b.size - 1, max_points).astype(np.int64)
+            sel_b, sel_v = sel_b[keep], sel_v[keep]
+        g = self._voxel_coords(sel_b, sel_v)
+        xyz = (self.origin + (g + 0.5) * self.voxel_size).astype(np.float32)
+        return xyz, self.rgb[sel_b, sel_v]
+
+    def mesh(self):
+        """Marching-cubes mesh of the copy (same extraction as the offline outputs)."""
+        from profusion_live.fusion.mesh import Mesh, extract_mesh
+
+        if self.brick_ids.size == 0:
+            return Mesh.empty()
+        nbx, nby, nbz = self.brick_dims
+        b = self.brick_ids
+        bc = np.stack([b // (nby * nbz), (b // nbz) % nby, b % nbz], axis=1)
+        lo, hi = bc.min(0), bc.max(0) + 1
+        sx, sy, sz = (hi - lo) * 8
+        t = np.ones((sx, sy, sz), np.float32)
+        w = np.zeros((sx, sy, sz), np.uint8)
+        c = np.zeros((sx, sy, sz, 3), np.uint8)
+        rel = bc - lo
+        for arr, src in ((t, self.tsdf), (w, self.weight), (c, self.rgb)):
+            v = arr.reshape(hi[0] - lo[0], 8, hi[1] - lo[1], 8, hi[2] - lo[2], 8, *arr.shape[3:])
+            v = v.transpose(0, 2, 4, 1, 3, 5, *range(6, v.ndim))
+            v[rel[:, 0], rel[:, 1], rel[:, 2]] = src.reshape(len(b), 8, 8, 8, *src.shape[2:])
+        return extract_mesh(t, w, c, self.origin + lo * 8 * self.voxel_size, self.voxel_size)
+
+
+# ------------------------------------------------------------------------------------------- consumers
+class Consumer(Protocol):
+    """A stage fed by the tracking thread. ``on_frame`` / ``on_snapshot`` run on the consumer's own thread."""
+
+    name: str
+    wants_frames: bool
+    wants_snapshots: bool
+
+    def start(self) -> None: ...
+
+    def on_frame(self, frame: RGBDFrame, result: TrackResult) -> None: ...
+
+    def on_snapshot(self, snap: MapSnapshot) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class _ConsumerThread:
+    def __init__(self, consumer: Any, pipe: "LivePipeline", maxsize: int = 2) -> None:
+        self.c = consumer
+        self.pipe = pipe
+        self.q = FrameQueue(maxsize, latest_wins=True)
+        self.thread = threading.Thread(target=self._run, name=f"profusion-{consumer.name}", daemon=True)
+
+    def _run(self) -> None:
+        p = self.pipe
+        try:
+            while True:
+                try:
+                    item = self.q.get(0.1)
+                except Empty:
+                    if p._consumers_stop.is_set():
+                        return
+                    continue
+                if item is _END:
+                    return
+                kind, payload = item
+                t0 = time.perf_counter()
+                if kind == "frame":
+                    self.c.on_frame(*payload)
+                    if self.c.name == "viewer":
+                        p.stats.add("viewer", (time.perf_counter() - t0) * 1e3)
+                else:
+                    self.c.on_snapshot(payload)
+                    p.stats.add("snapshot_build", (time.perf_counter() - t0) * 1e3)
+        except BaseException as e:  # noqa: BLE001 - surfaced by LivePipeline.run
+            p._fail(self.c.name, e)
+
+
+class SnapshotWriter:
+    """Consumer: writes the mesh of every map snapshot to ``path`` (atomically), for a peek during a scan."""
+
+    name = "mesh-snapshots"
+    wants_frames = False
+    wants_snapshots = True
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.written = 0
+
+    def start(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def on_frame(self, frame: RGBDFrame, result: TrackResult) -> None:
+        pass
+
+    def on_snapshot(self, snap: MapSnapshot) -> None:
+        from profusion_live.fusion.mesh import write_ply
+
+        m = snap.mesh()
+        if len(m.faces):
+            write_ply(self.path, m)
+            self.written += 1
+
+    def close(self) -> None:
+        pass
+
+
+# ------------------------------------------------------------------------------------------- pipeline
+@dataclass
+class LiveOptions:
+    mode: str = "live"
+    """'live' (size-1 capture queue, newest frame wins) or 'replay' (blocking queue, every frame)."""
+    replay_queue: int = 4
+    """Capture queue size in replay mode."""
+    read_timeout: float = 0.2
+    """Seconds one ``source.read`` waits for a frame."""
+    stall_timeout: float = 2.0
+    """No frame for this many seconds: the source is reported stalled (and reopened where possible)."""
+    reopen_interval: float = 2.0
+    """Seconds between reopen attempts while stalled."""
+    max_stall: float | None = None
+    """Give up (DeviceError) after this many seconds without frames; None: wait until stopped."""
+    duration: float | None = None
+    """Stop after this many seconds."""
+    max_frames: int | None = None
+    """Stop after the source delivered this many frames."""
+    snapshot_every: float = 2.0
+    """Seconds between map snapshots for the consumers that want them (0: none)."""
+    status_every: float = 0.5
+    """Seconds between status line refreshes."""
+    join_timeout: float = 30.0
+    """Seconds to wait for a stage thread at shutdown (the tracking thread finishes its frame)."""
+
+
+def _can_reopen(source: Any) -> bool:
+    if callable(getattr(source, "reopen", None)):
+        return True
+    if hasattr(source, "supports_reopen"):
+        return bool(source.supports_reopen)
+    try:
+        return not str(source.metadata.backend).startswith("replay")
+    except Exception:  # noqa: BLE001
+        return False
+
+
+def _reopen(source: Any) -> None:
+    fn = getattr(source, "reopen", None)
+    if callable(fn):
+        fn()
+        return
+    try:
+        source.stop()
+    finally:
+        source.start()
+
+
+class LivePipeline:
+    """Threads around one :class:`Reconstruction`. ``run()`` blocks until stopped, then ``write(out)``."""
+
+    def __init__(self, source: Any, cfg: Config, *, options: LiveOptions | None = None, layout: str | None = None,
+                 consumers: list[Any] | None = None, recorder: Any | None = None, progress: bool = True,
+                 first_pose: np.ndarray | None = None, on_result: Callable[[TrackResult], None] | None = None) -> None:
+        self.opt = options or LiveOptions()
+        if self.opt.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.opt.mode!r}")
+        self.source = source
+        self.rec = Reconstruction(cfg, layout, first_pose=first_pose)
+        self.consumers = [_ConsumerThread(c, self) for c in (consumers or [])]
+        self.recorder = recorder
+        self.progress = progress
+        self.on_result = on_result
+        live = self.opt.mode == "live"
+        self.queue = FrameQueue(1 if live else self.opt.replay_queue, latest_wins=live)
+        self.stats = PipelineStats()
+        self._stop = threading.Event()
+        self._consumers_stop = threading.Event()
+        self._tracking_done = threading.Event()
+        self.error: tuple[str, BaseException] | None = None
+        self._err_lock = threading.Lock()
+        self.stop_reason = ""
+        self.interrupted = False
+        self._want_snapshots = any(c.c.wants_snapshots for c in self.consumers) and self.opt.snapshot_every > 0
+        self._last_snapshot = 0.0
+        self._threads: list[threading.Thread] = []
+        self._last_log_status = time.monotonic()
+
+    # -- control ------------------------------------------------------------------------------
+    def request_stop(self, reason: str = "stopped") -> None:
+        if not self._stop.is_set():
+            self.stop_reason = self.stop_reason or reason
+            self._stop.set()
+
+    def _fail(self, stage: str, e: BaseException) -> None:
+        with self._err_lock:
+            if self.error is None:
+                self.error = (stage, e)
+                log.error("%s stage failed: %s: %s", stage, type(e).__name__, e,
+                          exc_info=log.isEnabledFor(logging.DEBUG))
+        self.request_stop(f"{stage} failed")
+        self._consumers_stop.set()
+
+    # -- stages -------------------------------------------------------------------------------
+    def _capture(self) -> None:
+        src, opt, st = self.source, self.opt, self.stats
+        can_reopen = _can_reopen(src) if opt.mode == "live" else False
+        last_frame = time.monotonic()
+        last_reopen = last_frame
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if opt.duration is not None and now - st.t_start >= opt.duration:
+                    self.request_stop(f"duration {opt.duration:g} s reached")
+                    break
+                if opt.max_frames is not None and st.captured >= opt.max_frames:
+                    self.queue.put_end()
+                    break
+                t0 = time.perf_counter()
+                f = src.read(opt.read_timeout)
+                t1 = time.perf_counter()
+                if f is None:
+                    if getattr(src, "end_of_stream", False):
+                        self.queue.put_end()
+                        break
+                    now = time.monotonic()
+                    idle = now - last_frame
+                    if idle >= opt.stall_timeout and st.stalled_since is None:
+                        st.stall_begin(last_frame)
+                        log.warning("no frame from the source for %.1f s; keeping the map%s", idle,
+                                    ", trying to reopen the source" if can_reopen else "")
+                    if opt.max_stall is not None and idle >= opt.max_stall:
+                        raise DeviceError(f"the source delivered no frame for {idle:.1f} s (limit {opt.max_stall:g} s)")
+                    if st.stalled_since is not None and can_reopen and now - last_reopen >= opt.reopen_interval:
+                        last_reopen = now
+                        st.reopens += 1
+                        try:
+                            _reopen(src)
+                            log.info("source reopened (attempt %d)", st.reopens)
+                        except Exception as e:  # noqa: BLE001 - a camera may be absent for a while
+                            st.reopen_failures += 1
+                            log.warning("reopening the source failed: %s", e)
+                    continue
+                last_frame = time.monotonic()
+                if st.stalled_since is not None:
+                    gap = st.stall_end(last_frame)
+                    log.warning("frames are back after %.1f s; tracking continues against the kept map", gap)
+                st.captured += 1
+                st.add("capture", (t1 - t0) * 1e3)
+                if self.recorder is not None:
+                    self.recorder.submit(f)
+                if not self.queue.put((f, t1), self._stop):
+                    break
+                st.dropped_capture = self.queue.dropped
+        except BaseException as e:  # noqa: BLE001 - surfaced by run()
+            self._fail("capture", e)
+
+    def _track(self) -> None:
+        rec, st = self.rec, self.stats
+        try:
+            while True:
+                try:
+                    item = self.queue.get(0.1)
+                except Empty:
+                    if self._stop.is_set():
+                        return
+                    continue
+                if item is _END:
+                    self.request_stop("end of stream")
+                    return
+                if self._stop.is_set():
+                    return  # interrupted, duration, failure: finish now, do not drain a replay's queue
+                frame, t_cap = item
+                t0 = time.perf_counter()
+                res = rec.step(frame)
+                t1 = time.perf_counter()
+                rec.load_ms.append((t0 - t_cap) * 1e3)
+                rec.frame_ms.append((t1 - t0) * 1e3)
+                st.add("queue", (t0 - t_cap) * 1e3)
+                st.add("track", (t1 - t0) * 1e3)
+                if res is None:
+                    continue
+                st.result(res.state, getattr(res, "quality", "GOOD"))
+                if self.on_result is not None:
+                    self.on_result(res)
+                for c in self.consumers:
+                    if c.c.wants_frames:
+                        before = c.q.dropped
+                        c.q.put(("frame", (frame, res)))
+                        st.dropped_viewer += c.q.dropped - before
+                st.add("e2e", (time.perf_counter() - t_cap) * 1e3)
+                if self._want_snapshots and rec.volume is not None and \
+                        time.monotonic() - self._last_snapshot >= self.opt.snapshot_every:
+                    self._last_snapshot = time.monotonic()
+                    snap = MapSnapshot.of(rec.volume, res.index, res.pose)
+                    st.add("snapshot_copy", snap.copy_ms)
+                    st.snapshots += 1
+                    for c in self.consumers:
+                        if c.c.wants_snapshots:
+                            before = c.q.dropped
+                            c.q.put(("snapshot", snap))
+                            st.dropped_snapshot += c.q.dropped - before
+        except BaseException as e:  # noqa: BLE001 - surfaced by run()
+            self._fail("tracking", e)
+        finally:
+            self._tracking_done.set()
+
+    # -- run ----------------------------------------------------------------------------------
+    def _status(self, final: bool = False) -> None:
+        if not self.progress:
+            return
+        line = self.stats.status_line()
+        if sys.stderr.isatty():
+            sys.stderr.write("\r\033[K" + line + ("\n" if final else ""))
+            sys.stderr.flush()
+        elif final or time.monotonic() - self._last_log_status >= 5.0:  # a log, not a refreshing line
+            self._last_log_status = time.monotonic()
+            sys.stderr.write(line + "\n")
+            sys.stderr.flush()
+
+    def run(self) -> "LivePipeline":
+        """Run until stopped (Ctrl-C, duration, end of stream, error). Raises PipelineError on a worker failure."""
+        self.source.start()
+        for c in self.consumers:
+            c.c.start()
+            c.thread.start()
+        self.stats = PipelineStats()
+        t_start = time.perf_counter()
+        cap = threading.Thread(target=self._capture, name="profusion-capture", daemon=True)
+        trk = threading.Thread(target=self._track, name="profusion-tracking", daemon=True)
+        self._threads = [cap, trk]
+        trk.start()
+        cap.start()
+        last_status = 0.0
+        try:
+            while not self._tracking_done.wait(0.05):
+                if time.monotonic() - last_status >= self.opt.status_every and self.progress:
+                    last_status = time.monotonic()
+                    self._status()
+        except KeyboardInterrupt:
+            self.interrupted = True
+            self.request_stop("interrupted")
+            log.warning("interrupted: stopping after the current frame and writing the outputs")
+        finally:
+            self._shutdown()
+            self.rec.wall_s = time.perf_counter() - t_start
+            self.rec.interrupted = self.interrupted
+            self._status(final=True)
+        if self.error is not None:
+            stage, e = self.error
+            raise PipelineError(f"the {stage} stage failed: {type(e).__name__}: {e}") from e
+        return self
+
+    def _shutdown(self) -> None:
+        import signal
+
+        prev = None
+        if threading.current_thread() is threading.main_thread():
+            try:  # a second Ctrl-C must not cut the output writing short
+                prev = signal.signal(signal.SIGINT, lambda *_: log.warning("still finishing; please wait"))
+            except ValueError:
+                prev = None
+        try:
+            self.request_stop("stopped")
+            for t in self._threads:
+                t.join(self.opt.join_timeout)
+                if t.is_alive():
+                    log.error("%s did not stop within %.0f s", t.name, self.opt.join_timeout)
+            for c in self.consumers:
+                c.q.put_end()
+            for c in self.consumers:
+                c.thread.join(self.opt.join_timeout)
+            self._consumers_stop.set()
+            for c in self.consumers:
+                try:
+                    c.c.close()
+                except Exception as e:  # noqa: BLE001
+                    log.warning("closing %s failed: %s", c.c.name, e)
+            try:
+                self.source.stop()
+            except Exception as e:  # noqa: BLE001
+                log.warning("stopping the source failed: %s", e)
+            self.stats.dropped_capture = self.queue.dropped
+            self.stats.finish()
+        finally:
+            if prev is not None:
+                signal.signal(signal.SIGINT, prev)
+
+    # -- outputs ------------------------------------------------------------------------------
+    def report(self, groundtruth: Any = None, source: str = "") -> dict[str, Any]:
+        rep = self.rec.report(groundtruth=groundtruth, skipped=[], source=source)
+        live = self.stats.as_dict()
+        live["mode"] = self.opt.mode
+        live["stop_reason"] = self.stop_reason
+        if self.error is not None:
+            live["error"] = f"{self.error[0]}: {type(self.error[1]).__name__}: {self.error[1]}"
+        info = {c.c.name: c.c.info() for c in self.consumers if callable(getattr(c.c, "info", None))}
+        if info:
+            live["consumers"] = info
+        rep["live"] = live
+        rep["interrupted"] = self.interrupted
+        return rep
+
+    def write(self, out_dir: str | Path, report: dict[str, Any], mesh: bool = True) -> dict[str, Path]:
+        return write_outputs(self.rec, Path(out_dir), report, mesh=mesh)
+
+
+def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOptions | None = None,
+             layout: str | None = None, consumers: list[Any] | None = None, recorder: Any | None = None,
+             groundtruth: Any = None, progress: bool = True, mesh: bool = True,
+             extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run the live pipeline on ``source`` and always write trajectory, mesh, config and report.
+
+    Returns the report. Re-raises a stage failure (:class:`PipelineError`) after the outputs are written.
+    """
+    pipe = LivePipeline(source, cfg, options=options, layout=layout, consumers=consumers, recorder=recorder,
+                        progress=progress)
+    err: PipelineError | None = None
+    try:
+        pipe.run()
+    except PipelineError as e:
+        err = e
+    rec_stats = None
+    if recorder is not None:
+        try:
+            rec_stats = recorder.stop(extra_stats={"interrupted": pipe.interrupted})
+        except Exception as e:  # noqa: BLE001 - the reconstruction outputs still get written
+            log.error("finishing the recording failed: %s", e)
+            rec_stats = None
+    if groundtruth is None and callable(getattr(source, "groundtruth", None)):
+        try:
+            groundtruth = source.groundtruth()
+        except Exception:  # noqa: BLE001
+            groundtruth = None
+    rep = pipe.report(groundtruth=groundtruth, source=str(getattr(source, "_arg", "")) or
+                      str(getattr(getattr(source, "metadata", None), "backend", "")))
+    if rec_stats is not None:
+        rep["recording"] = rec_stats.as_dict() if hasattr(rec_stats, "as_dict") else dict(rec_stats)
+    if extra:
+        rep.update(extra)
+    if pipe.rec.results or pipe.rec.volume is not None:
+        pipe.write(out_dir, rep, mesh=mesh)
+    else:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        pipe.write(out, rep, mesh=False)
+        log.warning("no frame was tracked; wrote an empty trajectory and the report to %s", out)
+    if err is not None:
+        raise err
+    return rep

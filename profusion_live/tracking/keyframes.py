@@ -1,0 +1,78 @@
+"""Keyframes for relocalisation: features + 3D points + pose of trusted (fused) frames.
+
+When tracking is LOST the current frame is matched against the stored keyframes; each good feature
+match gives a world pose hypothesis ``T_world_kf @ T_kf_cur`` which the tracker verifies with RO
+against the TSDF (seen from the keyframe's camera) before trusting it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from profusion_live.frame import Intrinsics
+from profusion_live.geometry import inv_se3, orthonormalize, rotation_angle
+from profusion_live.tracking.initialisers import FeatureFrame, RelPose, feature_relative_pose
+
+
+@dataclass
+class Keyframe:
+    index: int
+    pose: np.ndarray
+    """T_world_cam of the keyframe (refined, fused)."""
+    intr: Intrinsics
+    feats: FeatureFrame
+
+
+@dataclass
+class RelocHypothesis:
+    keyframe: Keyframe
+    rel: RelPose
+    pose: np.ndarray
+    """T_world_cam hypothesis of the current frame."""
+
+
+class KeyframeStore:
+    def __init__(self, every: int = 5, trans: float = 0.10, rot_deg: float = 10.0, max_size: int = 200) -> None:
+        self.every, self.trans, self.rot_deg, self.max_size = int(every), float(trans), float(rot_deg), int(max_size)
+        self.frames: list[Keyframe] = []
+        self._since = 0
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def maybe_add(self, index: int, pose: np.ndarray, intr: Intrinsics, feats: FeatureFrame | None) -> bool:
+        """Offer a fused frame; stored every ``every`` offers or after enough motion since the last keyframe."""
+        self._since += 1
+        if feats is None or len(feats) < 20:
+            return False
+        if self.frames:
+            last = self.frames[-1].pose
+            moved = np.linalg.norm(pose[:3, 3] - last[:3, 3])
+            turned = np.degrees(rotation_angle(pose[:3, :3] @ last[:3, :3].T))
+            if self._since < self.every and moved < self.trans and turned < self.rot_deg:
+                return False
+        self.frames.append(Keyframe(index, pose.copy(), intr, feats))
+        self._since = 0
+        if len(self.frames) > self.max_size:  # thin out: drop every other one of the older half
+            half = len(self.frames) // 2
+            self.frames = self.frames[:half][::2] + self.frames[half:]
+        return True
+
+    def query(self, feats: FeatureFrame | None, k: int = 3, **kw) -> list[RelocHypothesis]:
+        """The ``k`` keyframes whose feature pose to ``feats`` has the most RANSAC inliers (ok ones only)."""
+        if feats is None or len(feats) < 3 or not self.frames:
+            return []
+        hyps = []
+        for kf in self.frames:
+            rp = feature_relative_pose(kf.feats, feats, **kw)
+            if rp is not None and rp.ok:
+                hyps.append(RelocHypothesis(kf, rp, orthonormalize(kf.pose @ rp.T)))
+        hyps.sort(key=lambda h: -h.rel.inliers)
+        return hyps[:k]
+
+
+def pose_distance(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    """(translation metres, rotation degrees) between two poses."""
+    E = inv_se3(A) @ B
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(rotation_angle(E[:3, :3])))

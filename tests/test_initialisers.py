@@ -1,0 +1,113 @@
+"""Weight-free initialisers: feature relative pose on real pairs, IMU gyro integration, start modes, quality."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import shared_seq
+from profusion_live.config import TrackingConfig, VolumeConfig, load_config
+from profusion_live.fusion.volume import TSDFVolume
+from profusion_live.geometry import inv_se3, make_se3, quat_to_rot, rotation_angle
+from profusion_live.tracking.initialisers import (estimate_relative_pose, extract_features, feature_relative_pose,
+                                                  integrate_gyro)
+from profusion_live.tracking.tracker import START_MODES, Tracker
+
+
+def _rpy(n=13, stride=3):
+    from profusion_live.datasets import open_dataset
+
+    return list(open_dataset(shared_seq("tum_fr1_rpy_first40"), stride=stride, max_frames=n))
+
+
+def _err(A, B):
+    E = inv_se3(B) @ A
+    return np.linalg.norm(E[:3, 3]), np.degrees(rotation_angle(E[:3, :3]))
+
+
+def test_ransac_recovers_a_known_motion_with_outliers():
+    rng = np.random.default_rng(0)
+    pb = rng.uniform([-1, -1, 1], [1, 1, 3], (300, 3))
+    T = make_se3(quat_to_rot(np.r_[np.sin(0.2) * np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3]), np.cos(0.2)]),
+                 [0.1, -0.05, 0.2])
+    pa = pb @ T[:3, :3].T + T[:3, 3] + rng.normal(0, 0.003, pb.shape)
+    pa[:120] = rng.uniform([-1, -1, 1], [1, 1, 3], (120, 3))  # 40% outliers
+    rp = estimate_relative_pose(pa, pb)
+    assert rp.ok and 170 <= rp.inliers <= 185
+    et, er = _err(rp.T, T)
+    assert et < 0.005 and er < 0.3
+    assert 0.4 < rp.confidence <= 1.0
+
+
+def test_feature_pose_on_real_pairs_is_accurate():
+    fr = _rpy(8)
+    F = [extract_features(f) for f in fr]
+    assert all(len(x) > 300 for x in F)
+    rot = []
+    for a, b, fa, fb in zip(fr[:-1], fr[1:], F[:-1], F[1:]):
+        rp = feature_relative_pose(fa, fb)
+        assert rp.ok and rp.inliers >= 50
+        gt = inv_se3(a.T_world_cam_gt) @ b.T_world_cam_gt
+        et, er = _err(rp.T, gt)
+        assert et < 0.05 and er < 2.5, (et, er)
+        rot.append(er)
+    assert np.median(rot) < 1.0
+
+
+def test_gyro_integration_matches_ground_truth_rotation():
+    rng = np.random.default_rng(1)
+    w = np.array([0.3, -2.0, 0.5])  # rad/s, body frame
+    R_ci = quat_to_rot(rng.normal(size=4))
+    dt_ns = 5_000_000  # 200 Hz
+    samples = [(k * dt_ns, R_ci.T @ w, (0, 9.81, 0)) for k in range(0, 8)]
+    R = integrate_gyro(samples, 0, 7 * dt_ns + 1_000_000, R_cam_imu=R_ci)  # 36 ms
+    th = 0.036 * np.linalg.norm(w)
+    k = w / np.linalg.norm(w)
+    gt = quat_to_rot(np.r_[k * np.sin(th / 2), np.cos(th / 2)])
+    assert np.degrees(rotation_angle(R @ gt.T)) < 1e-4
+    assert integrate_gyro([], 0, 10) is None
+
+
+def test_start_modes_and_config_fields():
+    assert {"zero", "const_vel", "features", "imu", "mix"} <= set(START_MODES)
+    cfg = load_config()
+    assert cfg.tracking.start == "mix" and cfg.tracking.regressor_weights is None
+    with pytest.raises(ValueError):
+        Tracker(TSDFVolume.around_camera((64, 64, 64), 0.02, (0.5, 0.5, 0.1), np.eye(4), trunc=0.06),
+                TrackingConfig(start="nope"), VolumeConfig())
+
+
+def _imu_frames(fr):
+    """Attach gyro samples made from the ground truth: frame i at t = (i+1) * 100 ms carries one sample
+    (t = i * 100 ms, constant body rate, camera axes) covering the interval since frame i-1."""
+    import dataclasses
+
+    out = [dataclasses.replace(fr[0], meta={"t_ns": int(1e8)})]
+    for i in range(1, len(fr)):
+        R = fr[i - 1].T_world_cam_gt[:3, :3].T @ fr[i].T_world_cam_gt[:3, :3]
+        ang = rotation_angle(R)
+        ax = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(ang) + 1e-12)
+        out.append(dataclasses.replace(fr[i], meta={"t_ns": int((i + 1) * 1e8),
+                                                    "imu": [(int(i * 1e8), ax * ang / 0.1, (0.0, 0.0, 0.0))]}))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["features", "mix", "imu"])
+def test_tracker_modes_track_real_frames_and_report_quality(mode):
+    fr = _rpy(6)
+    if mode == "imu":
+        fr = _imu_frames(fr)
+    vol = TSDFVolume.around_camera((256, 256, 256), 0.01, (0.5, 0.5, 0.1), np.eye(4), trunc=0.04, depth_max=4.0)
+    tr = Tracker(vol, TrackingConfig(start=mode), VolumeConfig(depth_max=4.0))
+    G0 = inv_se3(fr[0].T_world_cam_gt)
+    won = set()
+    for f in fr:
+        r = tr.process(f)
+        assert r.quality in ("GOOD", "POOR", "LOST")
+        if r.state != "first":
+            won.add(r.start_mode)
+            assert r.quality == "GOOD" and r.fused, (r.state, r.stats)
+            assert r.stats["overlap"] > 0.5 and r.stats["inlier"] > 0.75
+            et, er = _err(r.pose, G0 @ f.T_world_cam_gt)
+            assert et < 0.05 and er < 3.0
+    assert won & {"features", "imu"}, won
+    assert len(tr.keyframes) >= 1
