@@ -61,6 +61,9 @@ class TrackingConfig:
     """Seed of the generated particle sets (20 sets per size, cached on disk)."""
     features: str = "orb"
     """Image features for the 'features' start and relocalisation: 'orb' or 'sift'."""
+    feature_policy: str = "on_demand"
+    """In 'mix': 'on_demand' matches features only when the cheap starts do not give a GOOD frame
+    (keeps the frame rate); 'always' adds the feature pose to every frame's candidates."""
     feature_count: int = 1000
     """Keypoints detected per frame."""
     feature_scale: float = 1.0

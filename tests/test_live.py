@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import shared_seq
+
 from profusion_live.capture.replay import DatasetSource
 from profusion_live.capture.source import RGBDSource, SourceMetadata, make_frame
 from profusion_live.config import load_config
@@ -30,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def fast_cfg():
     """Fewer RO iterations: these tests are about the threads, not the tracking accuracy."""
-    return load_config(None).with_overrides(tracking=dict(iterations=8))
+    return load_config(None).with_overrides(tracking={"iterations": 8})
 
 
 # ------------------------------------------------------------------------------------------- queues
@@ -110,10 +110,10 @@ class FlakyCamera(RGBDSource):
         now = time.monotonic()
         if self.i == self.hang_after and self.hung_at is None:
             self.hung_at = now
-        if self.hung_at is not None and self.i == self.hang_after:
-            if not (self.reopened_since_hang and now - self.hung_at >= self.hang_s):
-                time.sleep(timeout)
-                return None
+        hung = self.hung_at is not None and self.i == self.hang_after
+        if hung and not (self.reopened_since_hang and now - self.hung_at >= self.hang_s):
+            time.sleep(timeout)
+            return None
         if self.i >= len(self.frames):
             time.sleep(timeout)
             return None
@@ -171,8 +171,15 @@ def test_source_stall_is_survived_with_the_map_kept():
 
 
 class BrokenCamera(FlakyCamera):
+    """Fails for good once two frames were tracked (``tracked`` is counted by the test)."""
+
+    tracked = 0
+
     def _read(self, timeout: float):
         if self.i == 2:
+            if self.tracked < 2:
+                time.sleep(timeout)
+                return None
             raise RuntimeError("USB transfer error (simulated)")
         return super()._read(timeout)
 
@@ -184,7 +191,7 @@ def test_worker_exception_stops_pipeline_and_writes_outputs(tmp_path):
     t0 = time.monotonic()
     with pytest.raises(PipelineError, match="capture stage failed.*USB transfer error"):
         run_live(cam, tmp_path, fast_cfg(), options=LiveOptions(mode="replay"), layout=ds.layout,
-                 progress=False)
+                 progress=False, on_result=lambda r: setattr(cam, "tracked", cam.tracked + 1))
     assert time.monotonic() - t0 < 30
     rep = json.loads((tmp_path / "report.json").read_text())
     assert "USB transfer error" in rep["live"]["error"]
@@ -262,7 +269,7 @@ def test_sigint_live_replay_writes_outputs(tmp_path):
 
 def test_scan_without_camera_is_one_clear_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "profusion_live.cli.main", "scan", "--camera", "openni2",
-                        "--out", str(tmp_path / "x")], cwd=str(REPO), capture_output=True, text=True, timeout=60)
+                        "--out", str(tmp_path / "x")], cwd=str(REPO), capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 1
     err = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
     assert len(err) == 1 and err[0].startswith("profusion: error:"), r.stderr

@@ -65,7 +65,7 @@ def _run(a: argparse.Namespace, source: Any, out: Path, cfg: Any, mode: str, rec
     from profusion_live.cli.main import _summary
     from profusion_live.pipeline.live import LiveOptions, run_live
 
-    layout = getattr(getattr(source, "ds", None), "layout", None)
+    layout = _source_layout(getattr(source, "ds", None))
     opts = LiveOptions(mode=mode, duration=a.duration, stall_timeout=a.stall_timeout, max_stall=a.max_stall,
                        snapshot_every=_snapshot_every(a))
     rep = run_live(source, out, cfg, options=opts, layout=layout, consumers=_consumers(a, out), recorder=recorder,
@@ -73,6 +73,18 @@ def _run(a: argparse.Namespace, source: Any, out: Path, cfg: Any, mode: str, rec
     print(_summary(rep, out))
     print(_live_summary(rep))
     return rep
+
+
+def _source_layout(ds: Any) -> str | None:
+    """The dataset layout that sets the volume preset; for a recording, the layout it was recorded from."""
+    if ds is None:
+        return None
+    layout = getattr(ds, "layout", None)
+    if layout == "mcap":
+        dev = getattr(ds, "device_metadata", None)
+        meta = getattr(ds, "metadata", {}) or {}
+        layout = meta.get("source_dataset", {}).get("layout") or (dev.extra.get("layout") if dev else None)
+    return layout
 
 
 def _open(spec: str, **kw: Any) -> Any:
@@ -121,13 +133,29 @@ def cmd_live_replay(a: argparse.Namespace) -> int:
 
     _sigterm_as_interrupt()
     cfg = _config_from_args(a)
-    out = Path(a.out) if a.out else Path("out") / Path(a.input).resolve().name
+    inp = getattr(a, "input", None) or a.recording
+    out = Path(a.out) if a.out else Path("out") / Path(inp).resolve().name
     d = cfg.data
-    src = DatasetSource(a.input, realtime=a.realtime, speed=a.speed, stride=d.stride, drop=d.drop, seed=d.seed,
+    src = DatasetSource(inp, realtime=a.realtime, speed=a.speed, stride=d.stride, drop=d.drop, seed=d.seed,
                         max_frames=d.max_frames, depth_scale=d.depth_scale, intrinsics=d.intrinsics)
     src.open()
     rep = _run(a, src, out, cfg, mode="live" if a.realtime else "replay")
     return 130 if rep.get("interrupted") else 0
+
+
+def add_live_options(p: argparse.ArgumentParser, viewer_default: bool = False) -> None:
+    """The live-pipeline options, for another command that dispatches to :func:`cmd_live_replay` (e.g.
+    ``replay --live``): adds only the options ``p`` does not have yet. ``cmd_live_replay`` reads the path
+    from ``a.input`` or ``a.recording``."""
+    have = set(p._option_string_actions)
+    tmp = argparse.ArgumentParser(add_help=False)
+    _add_live_args(tmp, viewer_default)
+    tmp.add_argument("--realtime", action="store_true", help="pace frames by their timestamps, drop late frames")
+    tmp.add_argument("--speed", type=float, default=1.0, help="with --realtime: playback speed factor")
+    g = p.add_argument_group("live pipeline (with --live)")
+    for act in tmp._actions:
+        if act.option_strings and not (set(act.option_strings) & have):
+            g._add_action(act)
 
 
 def _add_live_args(p: argparse.ArgumentParser, viewer_default: bool) -> None:

@@ -46,8 +46,10 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--dims", type=int, nargs=3, metavar=("X", "Y", "Z"), help="grid size in voxels")
     g.add_argument("--depth-max", type=float, help="ignore depth beyond this many metres (default 8)")
     g = p.add_argument_group("tracking")
-    g.add_argument("--start", choices=["zero", "const_vel", "mix"],
-                   help="RO start pose: zero motion (ROSEFusion), constant velocity, or mix (best of both; default)")
+    g.add_argument("--start", choices=["zero", "const_vel", "features", "imu", "mix"],
+                   help="RO start pose: zero motion (= ROSEFusion), constant velocity, ORB features + RANSAC, IMU gyro, "
+                        "or mix (default: every available candidate, the best of one RO sweep continues; features "
+                        "only when the cheap starts fail, see tracking.feature_policy)")
     g.add_argument("--iterations", type=int, help="RO iterations per frame (default 20)")
     g.add_argument("--no-early-stop", action="store_true", help="always run all RO iterations")
     p.add_argument("--config", help="YAML config file (sections volume/tracking/data) applied over the defaults")

@@ -21,6 +21,7 @@ tracking:
   min_valid_depth: 0.5
   particle_seed: 2026
   features: orb           # orb | sift
+  feature_policy: on_demand   # on_demand | always (features in mix only when cheap starts fail)
   feature_count: 1000
   feature_scale: 1.0
   feature_ratio: 0.8

@@ -28,9 +28,10 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -123,7 +124,7 @@ class MapSnapshot:
     copy_ms: float = 0.0
 
     @staticmethod
-    def of(volume: Any, frame_index: int, pose: np.ndarray) -> "MapSnapshot":
+    def of(volume: Any, frame_index: int, pose: np.ndarray) -> MapSnapshot:
         t0 = time.perf_counter()
         ids = np.flatnonzero(volume.touched)
         n = volume.n_bricks
@@ -135,7 +136,7 @@ class MapSnapshot:
                            np.array(volume.origin, copy=True), float(volume.voxel_size), ms)
 
     def _voxel_coords(self, sel_b: np.ndarray, sel_v: np.ndarray) -> np.ndarray:
-        nbx, nby, nbz = self.brick_dims
+        _nbx, nby, nbz = self.brick_dims
         b = self.brick_ids[sel_b]
         bx, rem = np.divmod(b, nby * nbz)
         by, bz = np.divmod(rem, nbz)
@@ -160,7 +161,7 @@ class MapSnapshot:
 
         if self.brick_ids.size == 0:
             return Mesh.empty()
-        nbx, nby, nbz = self.brick_dims
+        _nbx, nby, nbz = self.brick_dims
         b = self.brick_ids
         bc = np.stack([b // (nby * nbz), (b // nbz) % nby, b % nbz], axis=1)
         lo, hi = bc.min(0), bc.max(0) + 1
@@ -194,7 +195,7 @@ class Consumer(Protocol):
 
 
 class _ConsumerThread:
-    def __init__(self, consumer: Any, pipe: "LivePipeline", maxsize: int = 2) -> None:
+    def __init__(self, consumer: Any, pipe: LivePipeline, maxsize: int = 2) -> None:
         self.c = consumer
         self.pipe = pipe
         self.q = FrameQueue(maxsize, latest_wins=True)
@@ -465,11 +466,22 @@ class LivePipeline:
             sys.stderr.write(line + "\n")
             sys.stderr.flush()
 
-    def run(self) -> "LivePipeline":
+    def run(self) -> LivePipeline:
         """Run until stopped (Ctrl-C, duration, end of stream, error). Raises PipelineError on a worker failure."""
-        self.source.start()
+        started: list[_ConsumerThread] = []
+        try:
+            for c in self.consumers:
+                c.c.start()
+                started.append(c)
+            self.source.start()
+        except BaseException:
+            for c in started:
+                try:
+                    c.c.close()
+                except Exception as e:  # noqa: BLE001 - the original error is the one to report
+                    log.debug("closing %s failed: %s", c.c.name, e)
+            raise
         for c in self.consumers:
-            c.c.start()
             c.thread.start()
         self.stats = PipelineStats()
         t_start = time.perf_counter()
@@ -555,13 +567,14 @@ class LivePipeline:
 def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOptions | None = None,
              layout: str | None = None, consumers: list[Any] | None = None, recorder: Any | None = None,
              groundtruth: Any = None, progress: bool = True, mesh: bool = True,
-             extra: dict[str, Any] | None = None) -> dict[str, Any]:
+             extra: dict[str, Any] | None = None,
+             on_result: Callable[[TrackResult], None] | None = None) -> dict[str, Any]:
     """Run the live pipeline on ``source`` and always write trajectory, mesh, config and report.
 
     Returns the report. Re-raises a stage failure (:class:`PipelineError`) after the outputs are written.
     """
     pipe = LivePipeline(source, cfg, options=options, layout=layout, consumers=consumers, recorder=recorder,
-                        progress=progress)
+                        progress=progress, on_result=on_result)
     err: PipelineError | None = None
     try:
         pipe.run()

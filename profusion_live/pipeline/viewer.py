@@ -97,8 +97,13 @@ class FoxgloveViewer:
                                  "or run with --no-viewer") from e
         self._fg = foxglove
         self.ctx = foxglove.Context()  # our own context: no other sink (e.g. an MCAP file) gets these
-        self.server = foxglove.start_server(name="profusion live", host=self.host, port=self.requested_port,
-                                            context=self.ctx)
+        try:
+            self.server = foxglove.start_server(name="profusion live", host=self.host, port=self.requested_port,
+                                                context=self.ctx)
+        except Exception as e:  # e.g. the port is taken
+            from profusion_live.errors import ProfusionError
+            raise ProfusionError(f"could not start the live viewer on {self.host}:{self.requested_port}: {e} "
+                                 "(choose another --port, 0 for any free one, or --no-viewer)") from e
         self.port = int(self.server.port)
         c = self.ctx
         self.ch_color = ch.CompressedImageChannel(TOPIC_COLOR, context=c)

@@ -41,17 +41,23 @@ class KeyframeStore:
     def __len__(self) -> int:
         return len(self.frames)
 
-    def maybe_add(self, index: int, pose: np.ndarray, intr: Intrinsics, feats: FeatureFrame | None) -> bool:
-        """Offer a fused frame; stored every ``every`` offers or after enough motion since the last keyframe."""
+    def maybe_add(self, index: int, pose: np.ndarray, intr: Intrinsics, feats) -> bool:
+        """Offer a fused frame; stored every ``every`` offers or after enough motion since the last keyframe.
+
+        ``feats`` is a FeatureFrame, None, or a callable returning one (features are then extracted
+        only when the frame is actually stored).
+        """
         self._since += 1
-        if feats is None or len(feats) < 20:
-            return False
         if self.frames:
             last = self.frames[-1].pose
             moved = np.linalg.norm(pose[:3, 3] - last[:3, 3])
             turned = np.degrees(rotation_angle(pose[:3, :3] @ last[:3, :3].T))
             if self._since < self.every and moved < self.trans and turned < self.rot_deg:
                 return False
+        if callable(feats):
+            feats = feats()
+        if feats is None or len(feats) < 20:
+            return False
         self.frames.append(Keyframe(index, pose.copy(), intr, feats))
         self._since = 0
         if len(self.frames) > self.max_size:  # thin out: drop every other one of the older half

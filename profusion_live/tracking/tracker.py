@@ -63,6 +63,21 @@ class TrackResult:
     regressor_used: bool = False
 
 
+class _LazyFeatures:
+    """Features of one frame, extracted on first use (ORB costs 10-25 ms per 640x480 frame here)."""
+
+    def __init__(self, fn, frame: RGBDFrame) -> None:
+        self._fn, self._frame = fn, frame
+        self._done = False
+        self._val: FeatureFrame | None = None
+
+    def __call__(self) -> FeatureFrame | None:
+        if not self._done:
+            self._val = self._fn(self._frame)
+            self._done, self._frame = True, None
+        return self._val
+
+
 class Tracker:
     """PROFusion tracking loop with weight-free initialisers, tracking states and relocalisation."""
 
@@ -93,7 +108,7 @@ class Tracker:
         self.ref_intr: Intrinsics | None = None
         self.keyframes = KeyframeStore(tcfg.keyframe_every, tcfg.keyframe_trans, tcfg.keyframe_rot_deg,
                                        tcfg.keyframe_max)
-        self.prev_feats: FeatureFrame | None = None
+        self.prev_feats: _LazyFeatures | None = None
         self.prev_feat_pose: np.ndarray | None = None
         self.prev_frame: RGBDFrame | None = None
         self.bad_run = 0
@@ -219,6 +234,14 @@ class Tracker:
         return extract_features(frame, c.features, c.feature_count, c.feature_scale, self.vcfg.depth_min,
                                 self.vcfg.depth_max)
 
+    def _match(self, feats: "_LazyFeatures") -> RelPose | None:
+        """Feature relative pose previous -> current frame (extracting either side's features if needed)."""
+        prev = self.prev_feats() if self.prev_feats is not None else None
+        cur = feats()
+        if prev is None or cur is None or len(prev) < 3 or len(cur) < 3:
+            return None
+        return feature_relative_pose(prev, cur, **self._feat_kw())
+
     def _feat_kw(self) -> dict:
         c = self.cfg
         return dict(ratio=c.feature_ratio, inlier_m=c.feature_inlier_m, iters=c.feature_ransac_iters,
@@ -227,8 +250,7 @@ class Tracker:
     def _remember(self, frame: RGBDFrame, pose: np.ndarray, ok: bool, feats: FeatureFrame | None) -> None:
         self.poses.append(pose)
         self.pose_ok.append(ok)
-        if feats is not None and len(feats) >= 3:
-            self.prev_feats, self.prev_feat_pose = feats, pose
+        self.prev_feats, self.prev_feat_pose = feats, pose
         self.prev_frame = frame
 
     # ------------------------------------------------------------------ main
@@ -237,10 +259,8 @@ class Tracker:
         c = self.cfg
         if not self.poses:
             pose = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
-            t0 = time.perf_counter()
-            feats = self._features(frame)
-            ms = {"features": (time.perf_counter() - t0) * 1e3}
-            ms["integrate"] = self._fuse(frame, pose, feats)
+            feats = _LazyFeatures(self._features, frame)
+            ms = {"integrate": self._fuse(frame, pose, feats)}
             self._remember(frame, pose, True, feats)
             return TrackResult(frame.index, frame.timestamp, pose, "first", True, 0.0, 0.0, "", vr, ms)
         if vr < c.min_valid_depth:
@@ -255,12 +275,15 @@ class Tracker:
                                quality="LOST" if self.lost else "POOR")
         t0 = time.perf_counter()
         fp = prepare_points(frame.depth, frame.intrinsics, self.vcfg.depth_min, self.vcfg.depth_max)
-        feats = self._features(frame)
+        feats = _LazyFeatures(self._features, frame)
         t1 = time.perf_counter()
         ms = {"prepare": (t1 - t0) * 1e3}
         if self.lost:
             return self._relocalise(frame, fp, feats, ms, vr)
-        self._feat = feature_relative_pose(self.prev_feats, feats, **self._feat_kw()) if self._uses("features") else None
+        # Features are matched up front in 'features' mode (or feature_policy 'always'); in 'mix' with the
+        # 'on_demand' policy only when the cheap candidates do not give a GOOD frame (retry below).
+        eager = c.start == "features" or (self._uses("features") and c.feature_policy == "always")
+        self._feat = self._match(feats) if eager else None
         cands = self.candidates(frame)
         reg_used = False
         if self.regressor is not None and (c.regressor_policy == "always" or self._cheap_disagree(cands)):
@@ -275,6 +298,18 @@ class Tracker:
         if self._feat is not None and self._feat.ok and self._feat.confidence >= 0.3 and self.prev_feat_pose is not None:
             feat_pose = self.prev_feat_pose @ self._feat.T
         quality, st = self.assess(res, fp, feat_pose)
+        if quality != "GOOD" and not eager and self._uses("features"):
+            # Cheap starts were not good enough: add the feature pose and score all candidates again.
+            self._feat = self._match(feats)
+            fc = [cd for cd in self.candidates(frame) if cd[0] == "features"]
+            if fc:
+                self.policy["feature_retries"] = self.policy.get("feature_retries", 0) + 1
+                cands2 = cands + fc
+                res2 = self.ro.optimize(fp, [p for _, p in cands2], self.ref_pose, self.ref_intr)
+                fpose = self.prev_feat_pose @ self._feat.T if self._feat.confidence >= 0.3 else None
+                q2, st2 = self.assess(res2, fp, fpose)
+                if q2 == "GOOD" or (res2.ok and not res.ok) or (res2.ok and res2.fit < res.fit):
+                    cands, res, quality, st, feat_pose = cands2, res2, q2, st2, fpose
         if quality != "GOOD" and self.regressor is not None and not reg_used and c.regressor_policy == "auto":
             rc = self._regressor_candidate(frame)  # cheap candidates scored badly: try the network
             if rc is not None:
@@ -340,7 +375,7 @@ class Tracker:
         c = self.cfg
         t0 = time.perf_counter()
         self.policy["reloc_attempts"] += 1
-        hyps = self.keyframes.query(feats, c.reloc_candidates, **self._feat_kw())
+        hyps = self.keyframes.query(feats(), c.reloc_candidates, **self._feat_kw())
         trials: list[tuple[str, np.ndarray, np.ndarray, Intrinsics]] = [
             (f"keyframe:{h.keyframe.index}", h.pose, h.keyframe.pose, h.keyframe.intr) for h in hyps]
         trials.append(("last_fused", self.last_fused_pose, self.last_fused_pose, self.last_fused_intr))
