@@ -42,6 +42,7 @@ import logging
 import math
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -310,7 +311,7 @@ def run_method(seq: Sequence_, frames: list, drop: float, method: str, args, plo
                 run.accuracy_cm = rm["accuracy_mean_cm"]
     except Exception as e:  # noqa: BLE001 - one broken run must not stop the suite
         log.warning("%s drop %.0f%% %s: %s", seq.name, drop * 100, method, e)
-        run.error = f"{type(e).__name__}: {e}"[:200]
+        run.error = re.sub(r"\x1b\[[0-9;]*m", "", f"{type(e).__name__}: {e}")[:200]
     judge(run, has_states=method != OPEN3D)
     if plot_dir is not None and poses is not None and not run.error and len(poses) >= 3:
         _plot_traj(plot_dir, run, t, poses, seq)

@@ -21,7 +21,15 @@ from profusion_live.capture.source import RGBDSource, SourceMetadata, make_frame
 from profusion_live.config import load_config
 from profusion_live.datasets import open_dataset
 from profusion_live.errors import DeviceError
-from profusion_live.pipeline.live import Empty, FrameQueue, LiveOptions, LivePipeline, PipelineError, run_live
+from profusion_live.pipeline.live import (
+    Empty,
+    FrameQueue,
+    LiveOptions,
+    LivePipeline,
+    MapSnapshot,
+    PipelineError,
+    run_live,
+)
 from profusion_live.pipeline.reconstruct import Reconstruction
 
 DESK = "tum_fr1_desk_first9"
@@ -80,6 +88,12 @@ def test_replay_through_live_pipeline_equals_offline():
     for stage in ("capture", "queue", "track", "e2e"):
         assert lv["stage_ms"][stage]["n"] == 6 and lv["stage_ms"][stage]["p95"] >= lv["stage_ms"][stage]["median"] > 0
     assert lv["fps"] > 0 and rep["ate"]["rmse_cm"] < 2.0
+    # a map snapshot (bricks copied off the volume) meshes exactly like the volume itself
+    snap = MapSnapshot.of(pipe.rec.volume, 0, np.eye(4))
+    m_snap, m_vol = snap.mesh(), pipe.rec.volume.extract_mesh()
+    assert len(m_vol.faces) > 10000
+    assert np.array_equal(m_snap.vertices, m_vol.vertices) and np.array_equal(m_snap.faces, m_vol.faces)
+    assert np.array_equal(m_snap.colors, m_vol.colors)
 
 
 # ------------------------------------------------------------------------------------------- stalls
@@ -342,3 +356,19 @@ def test_viewer_client_receives_poses_and_points():
     assert pc.point_stride == 16 and len(pc.data) // 16 > 1000
     xyz = np.frombuffer(pc.data, dtype=np.float32).reshape(-1, 4)[:, :3]
     assert np.all(np.isfinite(xyz)) and 0.3 < np.median(np.linalg.norm(xyz - res[-1].pose[:3, 3], axis=1)) < 5.0
+
+
+def test_live_mode_drops_late_frames_and_stops_at_duration():
+    seq = shared_seq(DESK)
+    src = DatasetSource(open_dataset(seq), realtime=True, fps=30, loop=True)
+    pipe = LivePipeline(src, fast_cfg(), layout="tum", progress=False,
+                        options=LiveOptions(mode="live", duration=2.0))
+    t0 = time.monotonic()
+    pipe.run()
+    assert time.monotonic() - t0 < 15
+    lv = pipe.report()["live"]
+    assert lv["stop_reason"].startswith("duration")
+    # tracking (>= tens of ms per frame here) is slower than 30 FPS: the newest frame wins, the rest are counted
+    assert lv["dropped"]["capture"] > 0 and lv["processed"] >= 1
+    assert lv["processed"] + lv["dropped"]["capture"] <= lv["captured"] <= lv["processed"] + lv["dropped"]["capture"] + 1
+    assert 0 < lv["dropped_share"] < 1

@@ -61,9 +61,10 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
                  p23 = _mm512_set1_ps(M[23]);
     const __m512 zero = _mm512_setzero_ps();
     const __m512 Wv = _mm512_set1_ps(c.W), Hv = _mm512_set1_ps(c.H);
-    const __m512 dxv = _mm512_set1_ps((float)c.dx), dyv = _mm512_set1_ps((float)c.dy),
-                 dzv = _mm512_set1_ps((float)c.dz);
     const __m512i nbyv = _mm512_set1_epi32(c.nby), nbzv = _mm512_set1_epi32(c.nbz), seven = _mm512_set1_epi32(7);
+    const __m512i dxi = _mm512_set1_epi32(c.dx), dyi = _mm512_set1_epi32(c.dy), dzi = _mm512_set1_epi32(c.dz);
+    const bool small_bricks = (int64_t)c.nby * c.nbz < 32768 && c.dx / 8 < 32768 && c.nby < 32768;
+    const __m512i mulv = _mm512_set1_epi32((int32_t)(((uint32_t)c.nbz << 16) | (uint32_t)(c.nby * c.nbz & 0xffff)));
     __m512 acc = _mm512_setzero_ps();
     int32_t n = 0;
     for (int64_t i = i0; i < i1; i += 16) {
@@ -81,15 +82,22 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
         const __m512 gx = _mm512_fmadd_ps(g02, z, _mm512_fmadd_ps(g01, y, _mm512_fmadd_ps(g00, x, g03)));
         const __m512 gy = _mm512_fmadd_ps(g12, z, _mm512_fmadd_ps(g11, y, _mm512_fmadd_ps(g10, x, g13)));
         const __m512 gz = _mm512_fmadd_ps(g22, z, _mm512_fmadd_ps(g21, y, _mm512_fmadd_ps(g20, x, g23)));
-        m = _mm512_mask_cmp_ps_mask(m, gx, zero, _CMP_GE_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, gx, dxv, _CMP_LT_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, gy, zero, _CMP_GE_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, gy, dyv, _CMP_LT_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, gz, zero, _CMP_GE_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, gz, dzv, _CMP_LT_OQ);
-        const __m512i ix = _mm512_cvttps_epi32(gx), iy = _mm512_cvttps_epi32(gy), iz = _mm512_cvttps_epi32(gz);
-        __m512i b = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srli_epi32(ix, 3), nbyv), _mm512_srli_epi32(iy, 3));
-        b = _mm512_add_epi32(_mm512_mullo_epi32(b, nbzv), _mm512_srli_epi32(iz, 3));
+        // floor() then one unsigned compare per axis: 0 <= g < dim <=> (unsigned)floor(g) < dim
+        // (NaN / out-of-range convert to INT_MIN, i.e. a huge unsigned value, and are rejected).
+        const __m512i ix = _mm512_cvt_roundps_epi32(gx, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        const __m512i iy = _mm512_cvt_roundps_epi32(gy, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        const __m512i iz = _mm512_cvt_roundps_epi32(gz, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        m = _mm512_mask_cmplt_epu32_mask(m, ix, dxi);
+        m = _mm512_mask_cmplt_epu32_mask(m, iy, dyi);
+        m = _mm512_mask_cmplt_epu32_mask(m, iz, dzi);
+        __m512i b;
+        if (small_bricks) {  // bx*(nby*nbz) + by*nbz in one vpmaddwd on packed 16-bit (bx, by)
+            const __m512i packed = _mm512_or_si512(_mm512_srli_epi32(ix, 3), _mm512_slli_epi32(_mm512_srli_epi32(iy, 3), 16));
+            b = _mm512_add_epi32(_mm512_madd_epi16(packed, mulv), _mm512_srli_epi32(iz, 3));
+        } else {
+            b = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srli_epi32(ix, 3), nbyv), _mm512_srli_epi32(iy, 3));
+            b = _mm512_add_epi32(_mm512_mullo_epi32(b, nbzv), _mm512_srli_epi32(iz, 3));
+        }
         const __m512i l = _mm512_or_si512(
             _mm512_or_si512(_mm512_slli_epi32(_mm512_and_si512(ix, seven), 6),
                             _mm512_slli_epi32(_mm512_and_si512(iy, seven), 3)),
