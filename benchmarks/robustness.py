@@ -525,9 +525,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--scenes", type=int, default=6, help="synthetic rooms (scene seeds 0..N-1)")
     ap.add_argument("--motions", nargs="*", default=list(MOTIONS), choices=MOTIONS)
     ap.add_argument("--sensors", nargs="*", default=list(SENSORS), choices=SENSORS)
-    ap.add_argument("--frames", type=int, default=20, help="frames per synthetic sequence (before dropping)")
-    ap.add_argument("--width", type=int, default=160)
-    ap.add_argument("--height", type=int, default=120)
+    ap.add_argument("--frames", type=int, default=30, help="frames per synthetic sequence (before dropping)")
+    ap.add_argument("--width", type=int, default=320, help="synthetic image width (RO strides scale with it)")
+    ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--drops", nargs="*", type=float, default=list(DROPS), help="frame-drop shares")
     ap.add_argument("--recon-drops", nargs="*", type=float, default=[0.0],
                     help="drop shares at which our meshes are scored against the reference (mesh extraction costs)")

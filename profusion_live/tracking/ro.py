@@ -36,7 +36,16 @@ class FramePoints:
         self._cache: dict[tuple[int, int], np.ndarray] = {}
 
     def sample(self, stride: int, offset: int) -> np.ndarray:
-        """Camera-frame points (N x 3 float32, raster order) of the usable pixels of one sub-grid."""
+        """Camera-frame points (N x 3 float32, raster order) of the usable pixels of one sub-grid.
+
+        ``stride`` and ``offset`` are given for 640-pixel-wide images (METHOD.md: 300 / 1200 / 4800
+        pixels at strides 32 / 16 / 8) and scaled with the image width, so that other resolutions
+        sample about the same number of points (identical at 640x480).
+        """
+        w_img = self.depth.shape[1]
+        if w_img != 640:
+            s_eff = max(1, int(round(stride * w_img / 640.0)))
+            offset, stride = (offset % stride) * s_eff // stride, s_eff
         o = offset % stride
         key = (stride, o)
         pts = self._cache.get(key)
