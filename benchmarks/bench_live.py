@@ -77,10 +77,11 @@ def main() -> int:
     logging.basicConfig(level=logging.WARNING)
     cfg = load_config(None).with_overrides(tracking={"iterations": a.iterations})
     seqs = a.seq or list(DEFAULT_SEQS)
-    # warm-up (particle sets, caches, first-call costs) so that the first timed mode is not penalised
+    # warm-up, untimed: particle sets, caches, first-touch memory of the volume. Measured: the first full run
+    # of a process is ~2x slower per frame than the following ones (a 3-frame warm-up was not enough).
     for s in seqs:
         if (DATA / s).is_dir():
-            w = open_dataset(DATA / s, max_frames=3)
+            w = open_dataset(DATA / s, max_frames=a.max_frames)
             Reconstruction(cfg, w.layout).run(w.iter_frames(), progress=False)
             break
     rows = []

@@ -88,6 +88,10 @@ def _volume_from_source_layout(a: argparse.Namespace, ds: Any) -> None:
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
+    if getattr(a, "live", False):
+        from profusion_live.cli.live_cmds import cmd_live_replay
+
+        return cmd_live_replay(a)
     from profusion_live.capture.replay import McapDataset
     from profusion_live.cli.main import _config_from_args, _summary
     from profusion_live.pipeline.reconstruct import reconstruct_dataset
@@ -172,6 +176,14 @@ def register(sub: Any) -> None:
     p.add_argument("-q", "--quiet", action="store_true")
     _add_data_args(p)
     _add_engine_args(p)
+    p.add_argument("--live", action="store_true",
+                   help="run the recording through the threaded live pipeline (the regression test of `scan`)")
+    try:
+        from profusion_live.cli.live_cmds import add_live_options
+    except ImportError:  # live pipeline unavailable: plain replay still works
+        pass
+    else:
+        add_live_options(p)  # adds only the options replay does not already have
     p.set_defaults(func=cmd_replay)
 
     v = sub.add_parser("recover", help="salvage every complete chunk of a crashed recording into a clean MCAP")

@@ -334,13 +334,20 @@ class PoseNet(nn.Module):
         self.void_pe_token = nn.Parameter(torch.zeros(1, 1, d))
         self.ponit_embedder = nn.Conv2d(3, d, kernel_size=cfg.patch, stride=cfg.patch)
         self.pose_downstream_head2 = PoseHead(d, cfg.head_dim, cfg.grid)
-        g = cfg.grid
-        rows, cols = torch.meshgrid(torch.arange(g), torch.arange(g), indexing="ij")
-        self.register_buffer("patch_pos", torch.stack([rows.flatten(), cols.flatten()], dim=1), persistent=False)
+        self.register_buffer("patch_pos", self._grid_positions(), persistent=False)
         self.encoded_images = 0
         """Images run through the encoder so far (the inference cache is tested with it)."""
         if self.void_pe_token.device.type != "meta":
             self._init_weights()
+
+    def _grid_positions(self, device: torch.device | str | None = None) -> torch.Tensor:
+        g = self.cfg.grid
+        rows, cols = torch.meshgrid(torch.arange(g, device=device), torch.arange(g, device=device), indexing="ij")
+        return torch.stack([rows.flatten(), cols.flatten()], dim=1)
+
+    def reset_buffers(self, device: torch.device | str = "cpu") -> None:
+        """Recreate the non-persistent buffers (after building on ``meta`` and loading weights)."""
+        self.patch_pos = self._grid_positions(device)
 
     def _init_weights(self) -> None:
         for m in self.modules():
