@@ -141,28 +141,13 @@ def visible_reference(seq_dir: Path, frames: list, gt_poses: np.ndarray, depth_m
 
     Cached as ``visible_ref.npy`` in the sequence folder.
     """
-    from scipy.spatial import cKDTree
-
-    from profusion_live.eval.reconstruction import load_points
+    from profusion_live.eval.reconstruction import load_points, visible_points
 
     cache = seq_dir / "visible_ref.npy"
     if cache.is_file():
         return np.load(cache)
     ref = load_points(seq_dir / "reference_mesh.ply", n_ref)
-    pts = []
-    for f, T in zip(frames, gt_poses):
-        K = f.intrinsics
-        d = f.depth[::2, ::2]
-        v, u = np.nonzero((d > 0.1) & (d <= depth_max))
-        z = d[v, u].astype(np.float64)
-        x = (u * 2 - K.cx) / K.fx * z
-        y = (v * 2 - K.cy) / K.fy * z
-        p = np.stack([x, y, z], 1) @ T[:3, :3].T + T[:3, 3]
-        pts.append(p)
-    seen = np.concatenate(pts) if pts else np.zeros((0, 3))
-    seen = np.unique(np.round(seen / 0.02).astype(np.int64), axis=0) * 0.02  # 2 cm grid: the union, compact
-    dist, _ = cKDTree(seen).query(ref, k=1, distance_upper_bound=VISIBLE_TOL_M + 0.02)
-    vis = ref[dist <= VISIBLE_TOL_M + 0.0173]  # + half a 2 cm cell diagonal: the grid rounding
+    vis = visible_points(ref, frames, gt_poses, depth_max, tol=VISIBLE_TOL_M)
     np.save(cache, vis)
     return vis
 

@@ -89,6 +89,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-frames", type=int, help="read at most N frames per folder")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast on CPU (faster on AMX CPUs)")
     p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--threads", type=int, help="torch CPU threads (1 is much faster on a CPU shared with other jobs)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_train_regressor)

@@ -105,3 +105,32 @@ def load_points(path: str | os.PathLike[str], n_points: int = 200_000, seed: int
     if len(pts) == 0:
         raise DatasetError(f"{path} holds no points or triangles")
     return pts
+
+
+def visible_points(ref_points: np.ndarray, frames, poses, depth_max: float = 8.0, tol: float = 0.05,
+                   cell: float = 0.02, step: int = 2) -> np.ndarray:
+    """The reference points a camera could have seen: within ``tol`` of the union of the frames'
+    depth maps back-projected with their (ground-truth) poses.
+
+    Completeness is only meaningful against this part of a reference mesh (a handheld sequence
+    never sees the whole room). ``frames`` yield RGBDFrame-like objects (``depth``, ``intrinsics``);
+    ``poses`` are the matching 4x4 ``T_world_cam``; depth maps are subsampled by ``step`` and the
+    union is kept on a ``cell`` grid (the rounding is added to the tolerance).
+    """
+    from scipy.spatial import cKDTree
+
+    pts = []
+    for f, T in zip(frames, poses):
+        K = f.intrinsics
+        d = f.depth[::step, ::step]
+        v, u = np.nonzero((d > 0.1) & (d <= depth_max))
+        z = d[v, u].astype(np.float64)
+        x = (u * step - K.cx) / K.fx * z
+        y = (v * step - K.cy) / K.fy * z
+        pts.append(np.stack([x, y, z], 1) @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3])
+    if not pts:
+        return np.zeros((0, 3))
+    seen = np.unique(np.round(np.concatenate(pts) / cell).astype(np.int64), axis=0) * cell
+    slack = tol + cell * np.sqrt(3) / 2
+    dist, _ = cKDTree(seen).query(ref_points, k=1, distance_upper_bound=slack + cell)
+    return np.asarray(ref_points)[dist <= slack]

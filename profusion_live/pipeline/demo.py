@@ -28,7 +28,7 @@ def run_demo(out: Path, cfg: Config, *, frames: int = 90, width: int = 640, heig
 
     from profusion_live.datasets import open_dataset
     from profusion_live.eval.plots import plot_trajectory_topdown, render_mesh_png
-    from profusion_live.eval.reconstruction import load_points, reconstruction_metrics, sample_points
+    from profusion_live.eval.reconstruction import load_points, reconstruction_metrics, sample_points, visible_points
     from profusion_live.eval.trajectory import ate
     from profusion_live.pipeline.reconstruct import Reconstruction, _atomic_write_text, write_outputs
     from profusion_live.synth import generate_sequence
@@ -76,8 +76,13 @@ def run_demo(out: Path, cfg: Config, *, frames: int = 90, width: int = 640, heig
     ref = seq_dir / "reference_mesh.ply"
     if ref.is_file() and len(F):
         rec_pts = sample_points(m, 100_000)
+        # Only the part of the room the camera saw can be complete: the reference points near the
+        # ground-truth-posed depth of every 3rd frame.
         ref_pts = load_points(ref, 100_000)
-        # Only the part of the room the camera saw can be complete: keep reference points near any camera frustum.
+        sub = open_dataset(seq_dir, stride=3)
+        seen = list(sub)
+        ref_pts = visible_points(ref_pts, seen, [f.T_world_cam_gt for f in seen], cfg.volume.depth_max)
         report["reconstruction"] = reconstruction_metrics(rec_pts, ref_pts)
+        report["reconstruction"]["reference"] = "reference mesh points seen by the ground-truth cameras"
         _atomic_write_text(paths["report"], json.dumps(report, indent=2))
     return report

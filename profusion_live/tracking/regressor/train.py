@@ -348,36 +348,30 @@ def train(cfg: TrainConfig, data: list[str | os.PathLike[str]] | list[Sequence],
     model.train()
     use_bf16 = cfg.bf16 and dev.type == "cpu"
     t0 = time.perf_counter()
-    # AdamW's second moments of tiny gradients become denormal floats, which made CPU steps ~15x
-    # slower (measured: 3.5 s vs 0.2 s per step of the "tiny" config); flush them to zero meanwhile.
-    torch.set_flush_denormal(True)
-    try:
-        while step < cfg.steps:
-            for g in opt.param_groups:
-                g["lr"] = _lr_at(step, cfg)
-            b = train_set.batch(rng.integers(0, len(train_set), cfg.batch), dev)
-            with torch.autocast("cpu", torch.bfloat16, enabled=use_bf16):
-                R, t = model(b["img1"], b["xyz1"], b["img2"], b["xyz2"])
-            loss, ang, terr = pose_loss(R, t, b["R"], b["t"], rot_weight=cfg.rot_weight,
-                                        trans_weight=cfg.trans_weight)
-            if not torch.isfinite(loss):
-                raise ConfigError(f"loss became {loss.item()} at step {step}; lower --lr")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            opt.step()
-            step += 1
-            lv = float(loss.detach())
-            losses.append(lv)
-            if progress:
-                progress(step, {"loss": lv, "rot_deg": float(np.degrees(ang.mean().item())),
-                                "trans_cm": 100 * float(terr.mean()), "lr": opt.param_groups[0]["lr"]})
-            if step % cfg.val_every == 0 or step == cfg.steps:
-                validate()
-            if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                checkpoint()
-    finally:
-        torch.set_flush_denormal(False)
+    while step < cfg.steps:
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, cfg)
+        b = train_set.batch(rng.integers(0, len(train_set), cfg.batch), dev)
+        with torch.autocast("cpu", torch.bfloat16, enabled=use_bf16):
+            R, t = model(b["img1"], b["xyz1"], b["img2"], b["xyz2"])
+        loss, ang, terr = pose_loss(R, t, b["R"], b["t"], rot_weight=cfg.rot_weight,
+                                    trans_weight=cfg.trans_weight)
+        if not torch.isfinite(loss):
+            raise ConfigError(f"loss became {loss.item()} at step {step}; lower --lr")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        lv = float(loss.detach())
+        losses.append(lv)
+        if progress:
+            progress(step, {"loss": lv, "rot_deg": float(np.degrees(ang.mean().item())),
+                            "trans_cm": 100 * float(terr.mean()), "lr": opt.param_groups[0]["lr"]})
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            validate()
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            checkpoint()
     if not ckpt.exists():  # resumed at or beyond cfg.steps
         checkpoint()
     final = out / "regressor.pth"
