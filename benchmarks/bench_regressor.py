@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import itertools
 import resource
 import time
 
@@ -34,7 +35,7 @@ def time_stream(reg: PoseRegressor, fr: list[RGBDFrame], warmup: int = 1) -> flo
     """Median ms per pair over consecutive pairs (after ``warmup`` pairs)."""
     reg.clear_cache()
     ts = []
-    for k, (a, b) in enumerate(zip(fr[:-1], fr[1:])):
+    for k, (a, b) in enumerate(itertools.pairwise(fr)):
         t0 = time.perf_counter()
         reg.relative_pose(a, b)
         if k >= warmup:
@@ -76,8 +77,8 @@ def main() -> None:
         del model, reg
         gc.collect()
     print()
-    print(f"| model | params | dtype | uncached ms/pair | cached ms/pair | speed-up | peak RSS so far |")
-    print(f"|---|---|---|---|---|---|---|")
+    print("| model | params | dtype | uncached ms/pair | cached ms/pair | speed-up | peak RSS so far |")
+    print("|---|---|---|---|---|---|---|")
     for arch, n, dt, u, c, rss in rows:
         print(f"| {arch} | {n / 1e6:.0f} M | {dt} | {u:.0f} | {c:.0f} | {u / c:.2f}x | {rss:.1f} GB |")
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import itertools
 from dataclasses import replace
 from pathlib import Path
 
@@ -11,11 +12,26 @@ import torch
 
 from profusion_live.errors import ConfigError
 from profusion_live.frame import Intrinsics, RGBDFrame
-from profusion_live.tracking.regressor import (CONFIGS, PoseNet, PoseRegressor, build_model, count_parameters,
-                                               default_dtype, load_regressor, preprocess, preprocess_full,
-                                               rotation_from_9d)
-from profusion_live.tracking.regressor.train import (TrainConfig, load_sequences, make_pairs, pose_loss,
-                                                     split_pairs, train)
+from profusion_live.tracking.regressor import (
+    CONFIGS,
+    PoseNet,
+    PoseRegressor,
+    build_model,
+    count_parameters,
+    default_dtype,
+    load_regressor,
+    preprocess,
+    preprocess_full,
+    rotation_from_9d,
+)
+from profusion_live.tracking.regressor.train import (
+    TrainConfig,
+    load_sequences,
+    make_pairs,
+    pose_loss,
+    split_pairs,
+    train,
+)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -202,7 +218,7 @@ def test_cached_inference_encodes_each_frame_once_and_matches_forward():
     with _threads(1):
         model = build_model("tiny")
         reg = PoseRegressor(model, device="cpu", dtype=torch.float32)
-        Ts = [reg.relative_pose(a, b) for a, b in zip(frames[:-1], frames[1:])]
+        Ts = [reg.relative_pose(a, b) for a, b in itertools.pairwise(frames)]
         assert model.encoded_images == 5 and reg.stats["encoded_frames"] == 5 and reg.stats["pairs"] == 4
         for T in Ts:
             assert T.shape == (4, 4) and T.dtype == np.float64
@@ -216,7 +232,7 @@ def test_cached_inference_encodes_each_frame_once_and_matches_forward():
         # without the cache every pair encodes both frames
         model.encoded_images = 0
         plain = PoseRegressor(model, device="cpu", dtype=torch.float32, cache=False)
-        Tp = [plain.relative_pose(a, b) for a, b in zip(frames[:-1], frames[1:])]
+        Tp = [plain.relative_pose(a, b) for a, b in itertools.pairwise(frames)]
         assert model.encoded_images == 8
         assert all(np.allclose(a, b, atol=1e-5) for a, b in zip(Ts, Tp))
 

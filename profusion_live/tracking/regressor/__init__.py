@@ -22,8 +22,14 @@ import torch
 
 from profusion_live.errors import ConfigError
 from profusion_live.frame import RGBDFrame
-from profusion_live.tracking.regressor.model import (CONFIGS, PoseNet, ReferenceMemory, RegressorConfig,
-                                                     count_parameters, rotation_from_9d)
+from profusion_live.tracking.regressor.model import (
+    CONFIGS,
+    PoseNet,
+    ReferenceMemory,
+    RegressorConfig,
+    count_parameters,
+    rotation_from_9d,
+)
 from profusion_live.tracking.regressor.preprocess import Preprocessed, preprocess, preprocess_full
 
 log = logging.getLogger(__name__)
@@ -140,7 +146,7 @@ def load_state_dict_into(model: PoseNet, sd: dict[str, torch.Tensor], *, assign:
 
 
 def load_regressor(weights_path: str | os.PathLike[str], arch: str = "vitl", *, device: str | torch.device | None = None,
-                   dtype: torch.dtype | None = None) -> "PoseRegressor":
+                   dtype: torch.dtype | None = None) -> PoseRegressor:
     """Build the network, load ``weights_path`` (``torch.load(weights_only=True)``), wrap it for inference.
 
     A checkpoint of ``profusion train-regressor`` carries its own config, which wins over ``arch``;

@@ -69,7 +69,7 @@ class RegressorConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RegressorConfig":
+    def from_dict(cls, d: dict[str, Any]) -> RegressorConfig:
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -290,7 +290,7 @@ class PoseHead(nn.Module):
         self.fc_rot = nn.Linear(width, 9)
 
     def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        b, n, _ = tokens.shape
+        b, _n, _ = tokens.shape
         x = self.proj(tokens).transpose(1, 2).reshape(b, -1, self.grid, self.grid)
         for blk in self.res_conv:
             x = blk(x)

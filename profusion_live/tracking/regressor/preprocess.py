@@ -38,8 +38,8 @@ def crop_box(intr: Intrinsics) -> tuple[int, int, int, int]:
     w, h = int(intr.width), int(intr.height)
     hw = min(intr.cx, w - intr.cx)
     hh = min(intr.cy, h - intr.cy)
-    x0, x1 = max(0, int(round(intr.cx - hw))), min(w, int(round(intr.cx + hw)))
-    y0, y1 = max(0, int(round(intr.cy - hh))), min(h, int(round(intr.cy + hh)))
+    x0, x1 = max(0, round(intr.cx - hw)), min(w, round(intr.cx + hw))
+    y0, y1 = max(0, round(intr.cy - hh)), min(h, round(intr.cy + hh))
     if x1 - x0 < 2 or y1 - y0 < 2:
         x0, y0, x1, y1 = 0, 0, w, h  # principal point on the border: use the whole image
     return x0, y0, x1, y1
@@ -66,7 +66,7 @@ def preprocess_full(frame: RGBDFrame, size: int = 224) -> Preprocessed:
     x0, y0, x1, y1 = crop_box(intr)
     cw, ch = x1 - x0, y1 - y0
     s = size / min(cw, ch)
-    nw, nh = max(size, int(round(cw * s))), max(size, int(round(ch * s)))
+    nw, nh = max(size, round(cw * s)), max(size, round(ch * s))
     sx, sy = nw / cw, nh / ch
     ox, oy = (nw - size) // 2, (nh - size) // 2
     box = (ox, oy, ox + size, oy + size)

@@ -16,9 +16,10 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -90,7 +91,7 @@ class TrainConfig:
             raise ConfigError(f"max_dist_m must be positive, got {self.max_dist_m}")
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         names = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -201,7 +202,7 @@ def split_pairs(seqs: list[Sequence], cfg: TrainConfig) -> tuple[PairSet, PairSe
     tr, va = [], []
     for s, q in enumerate(seqs):
         n = len(q)
-        n_val = int(round(n * cfg.val_split)) if cfg.val_split > 0 else 0
+        n_val = round(n * cfg.val_split) if cfg.val_split > 0 else 0
         if cfg.val_split > 0 and n_val < 2 and n >= 6:
             n_val = 2
         parts = [(tr, np.arange(0, n - n_val)), (va, np.arange(n - n_val, n))]
