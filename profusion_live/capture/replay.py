@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,6 +26,7 @@ from profusion_live.capture import mcap_io as mio
 from profusion_live.capture.source import RGBDSource, SourceMetadata, depth_to_metres, make_frame, now_ns
 from profusion_live.errors import DatasetError, RecordingError
 from profusion_live.frame import Intrinsics, RGBDFrame
+from profusion_live.util import prefetch as prefetch_items
 
 log = logging.getLogger(__name__)
 
@@ -257,58 +256,11 @@ class McapDataset:
         """The same frames as ``iter(self)``, decoded ``prefetch`` ahead in a background thread."""
         if isinstance(prefetch, bool) or not isinstance(prefetch, int) or prefetch < 1:
             raise DatasetError(f"prefetch must be an integer >= 1, got {prefetch!r}")
-        return _prefetch(iter(self), prefetch, f"profusion-mcap-{self.name}")
+        return prefetch_items(iter(self), prefetch, f"profusion-mcap-{self.name}", RecordingError)
 
 
 def _ns_to_s(t: np.ndarray) -> np.ndarray:
     return np.array([int(v) / 1_000_000_000 for v in t], dtype=np.float64)
-
-
-def _prefetch(it: Iterator[Any], depth: int, name: str) -> Iterator[Any]:
-    q: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=depth)
-    stop = threading.Event()
-
-    def put(item: tuple[str, Any]) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def work() -> None:
-        try:
-            for x in it:
-                if not put(("item", x)):
-                    return
-            put(("end", None))
-        except BaseException as e:  # noqa: BLE001 - surfaced in the consumer
-            put(("error", e))
-
-    t = threading.Thread(target=work, name=name, daemon=True)
-    t.start()
-    try:
-        while True:
-            try:
-                kind, x = q.get(timeout=0.5)
-            except queue.Empty:
-                if not t.is_alive() and q.empty():
-                    raise RecordingError(f"{name}: reader thread ended unexpectedly") from None
-                continue
-            if kind == "end":
-                return
-            if kind == "error":
-                raise x
-            yield x
-    finally:
-        stop.set()
-        while not q.empty():
-            try:
-                q.get_nowait()
-            except queue.Empty:
-                break
-        t.join(timeout=10.0)
 
 
 def open_recording(path: str | Path, **kw: Any) -> McapDataset:

@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
 import struct
-import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +18,7 @@ import numpy as np
 
 from profusion_live.errors import DatasetError
 from profusion_live.frame import Intrinsics, RGBDFrame
+from profusion_live.util import prefetch as prefetch_items
 
 logger = logging.getLogger(__name__)
 
@@ -266,58 +265,19 @@ class Dataset:
         if isinstance(prefetch, bool) or not isinstance(prefetch, int) or prefetch < 1:
             raise DatasetArgumentError(f"prefetch must be an integer >= 1, got {prefetch!r}")
         self.skipped = []
-        q: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=prefetch)
-        stop = threading.Event()
         records = list(self._records)
-
-        def put(item: tuple[str, Any]) -> bool:
-            while not stop.is_set():
-                try:
-                    q.put(item, timeout=0.05)
-                    return True
-                except queue.Full:
-                    continue
-            return False
-
-        def work() -> None:
-            try:
-                for rec in records:
-                    if stop.is_set() or not put(("frame", (rec, *self._decode(rec)))):
-                        return
-                put(("end", None))
-            except BaseException as e:  # surfaced in the consumer
-                put(("error", e))
-
-        t = threading.Thread(target=work, name=f"profusion-prefetch-{self.name}", daemon=True)
-        t.start()
+        decoded = ((rec, *self._decode(rec)) for rec in records)
         yielded = 0
+        gen = prefetch_items(decoded, prefetch, f"profusion-prefetch-{self.name}", DatasetError)
         try:
-            while True:
-                try:
-                    kind, payload = q.get(timeout=0.5)
-                except queue.Empty:
-                    if not t.is_alive() and q.empty():
-                        raise DatasetError(f"{self.name}: prefetch thread ended unexpectedly") from None
-                    continue
-                if kind == "end":
-                    break
-                if kind == "error":
-                    raise payload
+            for payload in gen:
                 frame = self._accept(*payload)
                 if frame is not None:
                     yielded += 1
                     yield frame
-            self._finish(yielded)
         finally:
-            stop.set()
-            while True:
-                try:
-                    q.get_nowait()
-                except queue.Empty:
-                    break
-            t.join(timeout=10.0)
-            if t.is_alive():  # pragma: no cover - a decode that hangs for > 10 s
-                logger.warning("%s: prefetch thread did not stop within 10 s", self.name)
+            gen.close()  # stops and joins the decoding thread, also when the consumer stops early
+        self._finish(yielded)
 
 
 def check_depth_scale(v: float | None, what: str = "depth_scale") -> float | None:

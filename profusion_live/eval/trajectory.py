@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ import numpy as np
 
 from profusion_live.errors import DatasetError
 from profusion_live.geometry.se3 import inv_se3, pose_to_tum, rotation_angle, tum_to_pose, umeyama
+from profusion_live.util import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -95,20 +95,7 @@ def write_tum(path: str | os.PathLike[str], timestamps: np.ndarray, poses: np.nd
         v = pose_to_tum(Ti)
         lines.append(f"{ti:.6f} " + " ".join(f"{x:.7f}" for x in v))
     data = "\n".join(lines) + ("\n" if lines else "")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write(path, data)
 
 
 # --------------------------------------------------------------------------------------- association

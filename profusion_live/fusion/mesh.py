@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from profusion_live.util import atomic_write
+
 log = logging.getLogger(__name__)
 
 __all__ = ["Mesh", "extract_mesh", "write_ply"]
@@ -188,19 +190,4 @@ def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> None:
     frec = np.empty(len(f), dtype=fdt)
     frec["n"] = 3
     frec["i"] = f
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(header)
-            fh.write(vrec.tobytes())
-            fh.write(frec.tobytes())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write(path, header + vrec.tobytes() + frec.tobytes())

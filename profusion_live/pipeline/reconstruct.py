@@ -24,6 +24,7 @@ from profusion_live.errors import DatasetError
 from profusion_live.frame import RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
 from profusion_live.tracking.tracker import Tracker, TrackResult
+from profusion_live.util import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -31,9 +32,7 @@ GATE_PROBE_FRAMES = 10
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, text)
 
 
 def _stats(values: list[float]) -> dict[str, float]:

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from profusion_live.errors import CalibrationError
 from profusion_live.frame import Intrinsics, RGBDFrame
 
 __all__ = ["Preprocessed", "crop_box", "preprocess", "preprocess_full", "xyz_map"]
@@ -62,7 +63,7 @@ def preprocess_full(frame: RGBDFrame, size: int = 224) -> Preprocessed:
     depth = np.asarray(frame.depth, dtype=np.float32)
     h, w = depth.shape
     if (w, h) != (int(intr.width), int(intr.height)):
-        raise ValueError(f"depth is {w}x{h} but intrinsics are for {intr.width}x{intr.height}")
+        raise CalibrationError(f"depth is {w}x{h} but intrinsics are for {intr.width}x{intr.height}")
     x0, y0, x1, y1 = crop_box(intr)
     cw, ch = x1 - x0, y1 - y0
     s = size / min(cw, ch)
