@@ -6,7 +6,6 @@ reference, and integrate (ms/frame, 640x480), on TUM fr1/desk frames (or a synth
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 import time
