@@ -64,6 +64,10 @@ class TrackingConfig:
     feature_policy: str = "on_demand"
     """In 'mix': 'on_demand' matches features only when the cheap starts do not give a GOOD frame
     (keeps the frame rate); 'always' adds the feature pose to every frame's candidates."""
+    feature_trigger_m: float = 0.03
+    """'on_demand' also matches features when RO moved the pose more than this from its start (metres)..."""
+    feature_trigger_deg: float = 3.0
+    """... or more than this many degrees."""
     feature_count: int = 1000
     """Keypoints detected per frame."""
     feature_scale: float = 1.0

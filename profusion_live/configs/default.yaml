@@ -22,6 +22,8 @@ tracking:
   particle_seed: 2026
   features: orb           # orb | sift
   feature_policy: on_demand   # on_demand | always (features in mix only when cheap starts fail)
+  feature_trigger_m: 0.03     # on_demand also when RO corrected the start by more than 3 cm ...
+  feature_trigger_deg: 3.0    # ... or 3 degrees (fast motion, dropped frames)
   feature_count: 1000
   feature_scale: 1.0
   feature_ratio: 0.8

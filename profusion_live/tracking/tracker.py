@@ -298,7 +298,11 @@ class Tracker:
         if self._feat is not None and self._feat.ok and self._feat.confidence >= 0.3 and self.prev_feat_pose is not None:
             feat_pose = self.prev_feat_pose @ self._feat.T
         quality, st = self.assess(res, fp, feat_pose)
-        if quality != "GOOD" and not eager and self._uses("features"):
+        # On-demand trigger: a non-GOOD frame, or a large correction from the winning start (fast motion,
+        # dropped frames: exactly where RO from a cheap start may settle in a wrong minimum).
+        moved_t, moved_r = pose_distance(res.pose, cands[res.start_index][1])
+        big_move = moved_t > c.feature_trigger_m or moved_r > c.feature_trigger_deg
+        if (quality != "GOOD" or big_move) and not eager and self._uses("features"):
             # Cheap starts were not good enough: add the feature pose and score all candidates again.
             self._feat = self._match(feats)
             fc = [cd for cd in self.candidates(frame) if cd[0] == "features"]
