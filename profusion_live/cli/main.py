@@ -7,7 +7,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 import time
 from pathlib import Path
@@ -212,10 +211,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    # OpenMP threads (torch's and our kernels') that spin while waiting steal the core another
-    # thread of ours (capture, decoding, viewer) or another process needs: on 2 cores under load
-    # this measured 7.0 -> 10.5 FPS (7-Scenes, 60 frames). Must be set before torch is imported.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     p = build_parser()
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
