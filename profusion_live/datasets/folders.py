@@ -17,9 +17,9 @@ import numpy as np
 
 from profusion_live.calib import check_size, find_folder_calibration, load_profile
 from profusion_live.datasets.base import FrameRecord, GroundTruth, LayoutIndex
+from profusion_live.datasets.tum import rows_to_trajectory
 from profusion_live.errors import CalibrationError
 from profusion_live.frame import Intrinsics
-from profusion_live.geometry.se3 import quat_to_rot
 
 FASTCAMO_DEPTH_RE = re.compile(r"^(\d+)\.png$")
 FEMTO_DEPTH_RE = re.compile(r"^depth_(\d+)\.png$")
@@ -69,14 +69,7 @@ def read_id_trajectory(path: Path) -> GroundTruth:
                 rows.append([float(t) for t in toks])
             except ValueError:
                 continue
-    a = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
-    a = a[np.isfinite(a).all(axis=1)]
-    a = a[np.argsort(a[:, 0], kind="stable")]
-    poses = np.tile(np.eye(4), (len(a), 1, 1))
-    if len(a):
-        poses[:, :3, :3] = quat_to_rot(a[:, 4:8])
-        poses[:, :3, 3] = a[:, 1:4]
-    return a[:, 0].copy(), poses
+    return rows_to_trajectory(np.asarray(rows, dtype=np.float64).reshape(-1, 8))
 
 
 def index_fastcamo(path: Path) -> LayoutIndex:

@@ -64,6 +64,11 @@ def read_tum_trajectory(path: Path) -> GroundTruth:
         a = np.array([[float(x) for x in t[:8]] for _, t in rows], dtype=np.float64).reshape(-1, 8)
     except ValueError as e:
         raise DatasetError(f"{path}: trajectory rows must be 't tx ty tz qx qy qz qw' numbers: {e}") from None
+    return rows_to_trajectory(a)
+
+
+def rows_to_trajectory(a: np.ndarray) -> GroundTruth:
+    """(times, 4x4 poses) from rows ``t tx ty tz qx qy qz qw``: non-finite rows dropped, sorted by time."""
     a = a[np.isfinite(a).all(axis=1)]
     a = a[np.argsort(a[:, 0], kind="stable")]
     poses = np.tile(np.eye(4), (len(a), 1, 1))
