@@ -154,6 +154,44 @@ def test_ro_fitness_random_volume(level):
 
 
 @needs_ext
+@pytest.mark.parametrize("level", LEVELS)
+def test_ro_fitness_points_at_the_bounds(level):
+    """Points within a few search radii of the frustum sides and the volume faces, particles on the unit shell:
+    the kernel's exact inner/edge split (inner points skip the bounds tests) must not change a single count."""
+    gen = torch.Generator().manual_seed(7)
+    dims = (64, 64, 64)
+    nvox = dims[0] * dims[1] * dims[2]
+    tsdf = ((torch.rand(nvox + 16, generator=gen) * 2 - 1)).half()
+    geom = f32([-1.6, -1.6, 0.0, 0.05])  # volume x, y in [-1.6, 1.6), z in [0, 3.2)
+    W, H, fx, cx = 64, 48, 60.0, 31.5
+    intr = f32([fx, fx, cx, 23.5])
+    eye = f32(np.eye(4))
+    K = 256
+    parts = random_particles(K, gen).double()
+    parts[1:] /= parts[1:].norm(dim=1, keepdim=True)  # on the shell: the bound is reached
+    parts = parts.float()
+    scale = f32([0.02, 0.02, 0.02, 0.01, 0.01, 0.01])
+    # Base positions (camera = reference = volume frame): near the u = 0 / u = W sides, near the z = 3.2 face
+    # and near x = +-1.6 faces, within +-3x the largest displacement 2*0.0173*|p| + 0.0346.
+    n = 3000
+    z = 0.5 + 2.6 * torch.rand(n, generator=gen)
+    r = 2 * 0.0174 * z * 1.2 + 0.035
+    side = torch.randint(0, 4, (n,), generator=gen)
+    jitter = (torch.rand(n, generator=gen) * 2 - 1) * 3 * r
+    x = torch.where(side == 0, (0 - cx) / fx * z, (W - cx) / fx * z) + jitter
+    y = (torch.rand(n, generator=gen) - 0.5) * 0.5 * z
+    z = torch.where(side == 2, 3.2 + jitter, z)
+    x = torch.where(side == 3, 1.6 + jitter, x)
+    pts = torch.stack([x, y, z], 1).contiguous()
+    sk, ck = ops.ro_fitness(pts, parts, scale, eye, eye, intr, (W, H), tsdf, dims, geom, simd=level)
+    sr, cr = ref.ro_fitness(pts, parts, scale, eye, eye, intr, (W, H), tsdf, dims, geom)
+    assert 0.3 * n < int(cr.min()) and int(cr.max()) < 0.9 * n  # both kept and rejected points near the bounds
+    compare_fitness(sk, ck, sr, cr, n)
+    if level == 0:
+        assert torch.equal(ck, cr)
+
+
+@needs_ext
 def test_ro_fitness_edge_cases():
     dims = (16, 16, 16)
     tsdf, _, _ = new_volume(dims)

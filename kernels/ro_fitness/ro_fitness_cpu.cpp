@@ -1,11 +1,20 @@
 // RO fitness on the CPU: OpenMP over particles; each thread walks point tiles of kTile points x all of
 // its particles (the particles of one point hit one brick neighbourhood, so tiles keep it in cache).
-// SIMD: AVX-512 (16 points/step, masked dword gather of f16 bits) and AVX2 (8 points/step), chosen at
-// run time. Accumulation: float32 per (particle, tile), added into a double per particle.
+// SIMD: AVX-512 (16 points/step, dword gather of f16 bits) and AVX2 (8 points/step), chosen at run time.
+// Accumulation: float32 per (particle, tile), added into a double per particle.
+//
+// Points are split once per call into "inner" points, whose every candidate position (any particle of the
+// set at this search size) lies well inside the reference frustum and the volume, and "edge" points. The
+// split is exact: a candidate moves a point by at most 2|qv||p| + |dt| (chord of the rotation plus the
+// translation), and a point counts as inner only if that ball, plus a margin far above float rounding,
+// is inside all 5 frustum half-spaces and the volume box. Inner points skip every bounds test and are
+// always kept (~94 % of the points once the search size has shrunk); edge points get the full test.
+// Counts are identical to testing every point; sums differ only by float summation order.
 #include <immintrin.h>
 #include <omp.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdlib>
 #include <stdexcept>
 #include <vector>
@@ -23,18 +32,22 @@ struct RoCtx {
     const float* px;
     const float* py;
     const float* pz;
-    int64_t n;  // real number of points (SoA arrays are padded to a multiple of 16 with zeros)
     const uint16_t* tsdf;
     int dx, dy, dz, nby, nbz;
     float W, H;
 };
 
-void tile_scalar(const RoCtx& c, const float* M, int64_t i0, int64_t i1, double* sum, int32_t* cnt) {
+template <bool kFrustum>
+void tile_scalar(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum, int32_t* cnt) {
     float s = 0.f;
     int32_t n = 0;
+    (void)end;  // scalar loops stop at i1 <= end
     for (int64_t i = i0; i < i1; ++i) {
         float v;
-        if (ro_point_lookup(M, c.px[i], c.py[i], c.pz[i], c.tsdf, c.dx, c.dy, c.dz, c.nby, c.nbz, c.W, c.H, &v)) {
+        const bool kept =
+            kFrustum ? ro_point_lookup(M, c.px[i], c.py[i], c.pz[i], c.tsdf, c.dx, c.dy, c.dz, c.nby, c.nbz, c.W, c.H, &v)
+                     : ro_grid_lookup(M, c.px[i], c.py[i], c.pz[i], c.tsdf, c.dx, c.dy, c.dz, c.nby, c.nbz, &v);
+        if (kept) {
             s += v;
             ++n;
         }
@@ -46,7 +59,10 @@ void tile_scalar(const RoCtx& c, const float* M, int64_t i0, int64_t i1, double*
 #define PF_AVX512 __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,fma,f16c,popcnt")))
 #define PF_AVX2 __attribute__((target("avx2,fma,f16c,popcnt")))
 
-PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i1, double* sum, int32_t* cnt) {
+// kFrustum: also test the reference frustum (edge points); the volume bounds are always tested.
+template <bool kFrustum>
+PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
+                           int32_t* cnt) {
     const __m512 g00 = _mm512_set1_ps(M[0]), g01 = _mm512_set1_ps(M[1]), g02 = _mm512_set1_ps(M[2]),
                  g03 = _mm512_set1_ps(M[3]);
     const __m512 g10 = _mm512_set1_ps(M[4]), g11 = _mm512_set1_ps(M[5]), g12 = _mm512_set1_ps(M[6]),
@@ -66,19 +82,22 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
     const bool small_bricks = (int64_t)c.nby * c.nbz < 32768 && c.dx / 8 < 32768 && c.nby < 32768;
     const __m512i mulv = _mm512_set1_epi32((int32_t)(((uint32_t)c.nbz << 16) | (uint32_t)(c.nby * c.nbz & 0xffff)));
     __m512 acc = _mm512_setzero_ps();
-    int32_t n = 0;
+    __m512i cntv = _mm512_setzero_si512();
+    const __m512i minus1 = _mm512_set1_epi32(-1);
     for (int64_t i = i0; i < i1; i += 16) {
-        const int64_t rem = c.n - i;
+        const int64_t rem = end - i;
         __mmask16 m = rem >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << rem) - 1u);
         const __m512 x = _mm512_loadu_ps(c.px + i), y = _mm512_loadu_ps(c.py + i), z = _mm512_loadu_ps(c.pz + i);
-        const __m512 pz = _mm512_fmadd_ps(p22, z, _mm512_fmadd_ps(p21, y, _mm512_fmadd_ps(p20, x, p23)));
-        const __m512 pu = _mm512_fmadd_ps(p02, z, _mm512_fmadd_ps(p01, y, _mm512_fmadd_ps(p00, x, p03)));
-        const __m512 pv = _mm512_fmadd_ps(p12, z, _mm512_fmadd_ps(p11, y, _mm512_fmadd_ps(p10, x, p13)));
-        m = _mm512_mask_cmp_ps_mask(m, pz, zero, _CMP_GT_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, pu, zero, _CMP_GE_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, pu, _mm512_mul_ps(Wv, pz), _CMP_LT_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, pv, zero, _CMP_GE_OQ);
-        m = _mm512_mask_cmp_ps_mask(m, pv, _mm512_mul_ps(Hv, pz), _CMP_LT_OQ);
+        if (kFrustum) {
+            const __m512 pz = _mm512_fmadd_ps(p22, z, _mm512_fmadd_ps(p21, y, _mm512_fmadd_ps(p20, x, p23)));
+            const __m512 pu = _mm512_fmadd_ps(p02, z, _mm512_fmadd_ps(p01, y, _mm512_fmadd_ps(p00, x, p03)));
+            const __m512 pv = _mm512_fmadd_ps(p12, z, _mm512_fmadd_ps(p11, y, _mm512_fmadd_ps(p10, x, p13)));
+            m = _mm512_mask_cmp_ps_mask(m, pz, zero, _CMP_GT_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, pu, zero, _CMP_GE_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, pu, _mm512_mul_ps(Wv, pz), _CMP_LT_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, pv, zero, _CMP_GE_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, pv, _mm512_mul_ps(Hv, pz), _CMP_LT_OQ);
+        }
         const __m512 gx = _mm512_fmadd_ps(g02, z, _mm512_fmadd_ps(g01, y, _mm512_fmadd_ps(g00, x, g03)));
         const __m512 gy = _mm512_fmadd_ps(g12, z, _mm512_fmadd_ps(g11, y, _mm512_fmadd_ps(g10, x, g13)));
         const __m512 gz = _mm512_fmadd_ps(g22, z, _mm512_fmadd_ps(g21, y, _mm512_fmadd_ps(g20, x, g23)));
@@ -106,13 +125,61 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
         const __m512i raw = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, idx, c.tsdf, 2);
         const __m512 v = _mm512_cvtph_ps(_mm512_cvtepi32_epi16(_mm512_and_si512(raw, _mm512_set1_epi32(0x7fff))));
         acc = _mm512_add_ps(acc, v);
-        n += _mm_popcnt_u32((unsigned)m);
+        cntv = _mm512_mask_sub_epi32(cntv, m, cntv, minus1);
     }
     *sum += (double)_mm512_reduce_add_ps(acc);
-    *cnt += n;
+    *cnt += _mm512_reduce_add_epi32(cntv);
 }
 
-PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, double* sum, int32_t* cnt) {
+
+// Inner points (every candidate position inside the reference frustum and the volume, see ro_fitness_cpu):
+// no bounds tests, every lookup is kept. The bricked index from packed 16-bit (ix, iy) pairs: one vpsrlw and
+// one vpmaddwd give bx*(nby*nbz) + by*nbz, one vpand and one vpmaddwd give lx*64 + ly*8.
+PF_AVX512 void tile_avx512_inner(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
+                                 int32_t* cnt) {
+    const __m512 g00 = _mm512_set1_ps(M[0]), g01 = _mm512_set1_ps(M[1]), g02 = _mm512_set1_ps(M[2]),
+                 g03 = _mm512_set1_ps(M[3]);
+    const __m512 g10 = _mm512_set1_ps(M[4]), g11 = _mm512_set1_ps(M[5]), g12 = _mm512_set1_ps(M[6]),
+                 g13 = _mm512_set1_ps(M[7]);
+    const __m512 g20 = _mm512_set1_ps(M[8]), g21 = _mm512_set1_ps(M[9]), g22 = _mm512_set1_ps(M[10]),
+                 g23 = _mm512_set1_ps(M[11]);
+    const __m512i mulb = _mm512_set1_epi32((int32_t)(((uint32_t)c.nbz << 16) | (uint32_t)(c.nby * c.nbz)));
+    const __m512i mull = _mm512_set1_epi32((int32_t)((8u << 16) | 64u));
+    const __m512i seven2 = _mm512_set1_epi32(0x00070007), seven = _mm512_set1_epi32(7);
+    // word k of the low 256 bits <- low word of dword k
+    const __m512i lowords = _mm512_set_epi16(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1, 30, 28, 26, 24,
+                                             22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+    __m512 acc = _mm512_setzero_ps();
+    const int64_t stop = std::min(i1, end);
+    for (int64_t i = i0; i < stop; i += 16) {
+        const __m512 x = _mm512_loadu_ps(c.px + i), y = _mm512_loadu_ps(c.py + i), z = _mm512_loadu_ps(c.pz + i);
+        const __m512 gx = _mm512_fmadd_ps(g02, z, _mm512_fmadd_ps(g01, y, _mm512_fmadd_ps(g00, x, g03)));
+        const __m512 gy = _mm512_fmadd_ps(g12, z, _mm512_fmadd_ps(g11, y, _mm512_fmadd_ps(g10, x, g13)));
+        const __m512 gz = _mm512_fmadd_ps(g22, z, _mm512_fmadd_ps(g21, y, _mm512_fmadd_ps(g20, x, g23)));
+        const __m512i ix = _mm512_cvt_roundps_epi32(gx, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        const __m512i iy = _mm512_cvt_roundps_epi32(gy, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        const __m512i iz = _mm512_cvt_roundps_epi32(gz, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+        const __m512i p = _mm512_or_si512(ix, _mm512_slli_epi32(iy, 16));
+        const __m512i b = _mm512_add_epi32(_mm512_madd_epi16(_mm512_srli_epi16(p, 3), mulb), _mm512_srli_epi32(iz, 3));
+        const __m512i l = _mm512_madd_epi16(_mm512_and_si512(p, seven2), mull);
+        const __m512i idx = _mm512_ternarylogic_epi32(_mm512_slli_epi32(b, 9), l, _mm512_and_si512(iz, seven), 0xfe);
+        __m512i raw;
+        if (stop - i >= 16) {
+            raw = _mm512_i32gather_epi32(idx, c.tsdf, 2);
+        } else {
+            const __mmask16 m = (__mmask16)((1u << (stop - i)) - 1u);
+            raw = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, idx, c.tsdf, 2);
+        }
+        const __m512i h = _mm512_permutexvar_epi16(lowords, raw);
+        acc = _mm512_add_ps(acc, _mm512_abs_ps(_mm512_cvtph_ps(_mm512_castsi512_si256(h))));
+    }
+    *sum += (double)_mm512_reduce_add_ps(acc);
+    *cnt += (int32_t)std::max<int64_t>(0, stop - i0);
+}
+
+template <bool kFrustum>
+PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
+                       int32_t* cnt) {
     const __m256 g00 = _mm256_set1_ps(M[0]), g01 = _mm256_set1_ps(M[1]), g02 = _mm256_set1_ps(M[2]),
                  g03 = _mm256_set1_ps(M[3]);
     const __m256 g10 = _mm256_set1_ps(M[4]), g11 = _mm256_set1_ps(M[5]), g12 = _mm256_set1_ps(M[6]),
@@ -138,18 +205,20 @@ PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, d
     __m256 acc = _mm256_setzero_ps();
     int32_t n = 0;
     for (int64_t i = i0; i < i1; i += 8) {
-        const int64_t rem = c.n - i;
+        const int64_t rem = end - i;
         __m256 m = rem >= 8 ? _mm256_castsi256_ps(_mm256_set1_epi32(-1))
                             : _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_set1_epi32((int)rem), lane_idx));
         const __m256 x = _mm256_loadu_ps(c.px + i), y = _mm256_loadu_ps(c.py + i), z = _mm256_loadu_ps(c.pz + i);
-        const __m256 pz = _mm256_fmadd_ps(p22, z, _mm256_fmadd_ps(p21, y, _mm256_fmadd_ps(p20, x, p23)));
-        const __m256 pu = _mm256_fmadd_ps(p02, z, _mm256_fmadd_ps(p01, y, _mm256_fmadd_ps(p00, x, p03)));
-        const __m256 pv = _mm256_fmadd_ps(p12, z, _mm256_fmadd_ps(p11, y, _mm256_fmadd_ps(p10, x, p13)));
-        m = _mm256_and_ps(m, _mm256_cmp_ps(pz, zero, _CMP_GT_OQ));
-        m = _mm256_and_ps(m, _mm256_cmp_ps(pu, zero, _CMP_GE_OQ));
-        m = _mm256_and_ps(m, _mm256_cmp_ps(pu, _mm256_mul_ps(Wv, pz), _CMP_LT_OQ));
-        m = _mm256_and_ps(m, _mm256_cmp_ps(pv, zero, _CMP_GE_OQ));
-        m = _mm256_and_ps(m, _mm256_cmp_ps(pv, _mm256_mul_ps(Hv, pz), _CMP_LT_OQ));
+        if (kFrustum) {
+            const __m256 pz = _mm256_fmadd_ps(p22, z, _mm256_fmadd_ps(p21, y, _mm256_fmadd_ps(p20, x, p23)));
+            const __m256 pu = _mm256_fmadd_ps(p02, z, _mm256_fmadd_ps(p01, y, _mm256_fmadd_ps(p00, x, p03)));
+            const __m256 pv = _mm256_fmadd_ps(p12, z, _mm256_fmadd_ps(p11, y, _mm256_fmadd_ps(p10, x, p13)));
+            m = _mm256_and_ps(m, _mm256_cmp_ps(pz, zero, _CMP_GT_OQ));
+            m = _mm256_and_ps(m, _mm256_cmp_ps(pu, zero, _CMP_GE_OQ));
+            m = _mm256_and_ps(m, _mm256_cmp_ps(pu, _mm256_mul_ps(Wv, pz), _CMP_LT_OQ));
+            m = _mm256_and_ps(m, _mm256_cmp_ps(pv, zero, _CMP_GE_OQ));
+            m = _mm256_and_ps(m, _mm256_cmp_ps(pv, _mm256_mul_ps(Hv, pz), _CMP_LT_OQ));
+        }
         const __m256 gx = _mm256_fmadd_ps(g02, z, _mm256_fmadd_ps(g01, y, _mm256_fmadd_ps(g00, x, g03)));
         const __m256 gy = _mm256_fmadd_ps(g12, z, _mm256_fmadd_ps(g11, y, _mm256_fmadd_ps(g10, x, g13)));
         const __m256 gz = _mm256_fmadd_ps(g22, z, _mm256_fmadd_ps(g21, y, _mm256_fmadd_ps(g20, x, g23)));
@@ -184,7 +253,62 @@ PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, d
     *cnt += n;
 }
 
-using TileFn = void (*)(const RoCtx&, const float*, int64_t, int64_t, double*, int32_t*);
+using TileFn = void (*)(const RoCtx&, const float*, int64_t, int64_t, int64_t, double*, int32_t*);
+
+// Marks the inner points (see the top of the file); returns how many. Candidate k maps camera point p to
+// dR_k R p + t + dt_k, at most 2|qv_k||p| + |dt_k| from the base R p + t (|dR v - v| = 2 sin(theta/2)|v|).
+int64_t classify_inner(const RoFitnessArgs& a, uint8_t* inner) {
+    const int64_t N = a.n_points, K = a.n_particles;
+    double dt_max = 0.0, qv_max = 0.0;
+    for (int64_t k = 0; k < K; ++k) {
+        const float* P = a.particles + 6 * k;
+        double t2 = 0.0, q2 = 0.0;
+        for (int j = 0; j < 3; ++j) {
+            const double t = (double)P[j] * a.scale[j], q = (double)P[3 + j] * a.scale[3 + j];
+            t2 += t * t;
+            q2 += q * q;
+        }
+        dt_max = std::max(dt_max, std::sqrt(t2));
+        qv_max = std::max(qv_max, std::sqrt(q2));
+    }
+    qv_max = std::min(qv_max, 1.0);
+    const double fx = a.ref_intr[0], fy = a.ref_intr[1], cx = a.ref_intr[2], cy = a.ref_intr[3];
+    const double W = a.ref_width, H = a.ref_height;
+    // Unit normals of the 5 half-spaces of the frustum in the reference camera frame.
+    double nrm[5][3] = {{0, 0, 1}, {fx, 0, cx}, {-fx, 0, W - cx}, {0, fy, cy}, {0, -fy, H - cy}};
+    for (auto& nv : nrm) {
+        const double l = std::sqrt(nv[0] * nv[0] + nv[1] * nv[1] + nv[2] * nv[2]);
+        for (double& x : nv) x /= l;
+    }
+    double C[12];  // reference camera <- base candidate camera
+    for (int r = 0; r < 3; ++r) {
+        for (int cc = 0; cc < 4; ++cc) {
+            double v = 0.0;
+            for (int j = 0; j < 3; ++j) v += (double)a.ref_cam_world[r * 4 + j] * a.pose[j * 4 + cc];
+            C[r * 4 + cc] = v + (cc == 3 ? (double)a.ref_cam_world[r * 4 + 3] : 0.0);
+        }
+    }
+    int64_t n_inner = 0;
+    for (int64_t i = 0; i < N; ++i) {
+        const double x = a.points[3 * i], y = a.points[3 * i + 1], z = a.points[3 * i + 2];
+        double c0[3];
+        for (int r = 0; r < 3; ++r) c0[r] = C[r * 4] * x + C[r * 4 + 1] * y + C[r * 4 + 2] * z + C[r * 4 + 3];
+        const double pn = std::sqrt(x * x + y * y + z * z), cn = std::sqrt(c0[0] * c0[0] + c0[1] * c0[1] + c0[2] * c0[2]);
+        const double need = 2.0 * qv_max * pn + dt_max + 1e-4 * (1.0 + cn);
+        bool in = true;
+        for (auto& nv : nrm) in = in && (nv[0] * c0[0] + nv[1] * c0[1] + nv[2] * c0[2] > need);
+        for (int r = 0; r < 3 && in; ++r) {  // volume box, same bound
+            const double w = (double)a.pose[r * 4] * x + (double)a.pose[r * 4 + 1] * y + (double)a.pose[r * 4 + 2] * z +
+                             (double)a.pose[r * 4 + 3] - (double)a.geom[r];
+            const double ext = (double)a.dim[r] * a.geom[3];
+            const double needw = 2.0 * qv_max * pn + dt_max + 1e-4 * (1.0 + std::fabs(w) + ext);
+            in = w > needw && ext - w > needw;
+        }
+        inner[i] = in;
+        n_inner += in;
+    }
+    return n_inner;
+}
 
 }  // namespace
 
@@ -215,22 +339,40 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     if (simd > cpu_simd_max()) throw std::runtime_error("requested SIMD level not supported by this CPU");
     const int64_t N = a.n_points, K = a.n_particles;
     if (K == 0) return;
-    const int64_t Npad = (N + 15) / 16 * 16;
-    // SoA copy of the points, padded with zeros (padding lanes are masked off).
-    std::vector<float> soa((size_t)(3 * Npad + 48), 0.f);
+    thread_local std::vector<uint8_t> inner;
+    inner.resize((size_t)N);
+    const int64_t n_inner = classify_inner(a, inner.data());
+    const int64_t n_edge = N - n_inner;
+    const int64_t e0 = (n_inner + 15) / 16 * 16;  // edge points start here (inner section padded)
+    const int64_t Npad = e0 + (n_edge + 15) / 16 * 16;
+    // SoA copy of the points, inner first then edge, each in raster order, padded with zeros. Scratch buffers
+    // are kept per thread between calls (no page faults on the hot path).
+    thread_local std::vector<float> soa;
+    soa.assign((size_t)(3 * Npad + 48), 0.f);
     float* px = soa.data();
     float* py = px + Npad + 16;
     float* pz = py + Npad + 16;
-    for (int64_t i = 0; i < N; ++i) {
-        px[i] = a.points[3 * i];
-        py[i] = a.points[3 * i + 1];
-        pz[i] = a.points[3 * i + 2];
+    {
+        int64_t ii = 0, ie = e0;
+        for (int64_t i = 0; i < N; ++i) {
+            const int64_t o = inner[(size_t)i] ? ii++ : ie++;
+            px[o] = a.points[3 * i];
+            py[o] = a.points[3 * i + 1];
+            pz[o] = a.points[3 * i + 2];
+        }
     }
-    RoCtx c{px, py, pz, N, a.tsdf, a.dim[0], a.dim[1], a.dim[2], a.dim[1] / 8, a.dim[2] / 8,
+    RoCtx c{px, py, pz, a.tsdf, a.dim[0], a.dim[1], a.dim[2], a.dim[1] / 8, a.dim[2] / 8,
             (float)a.ref_width, (float)a.ref_height};
-    const TileFn fn = simd == 2 ? tile_avx512 : simd == 1 ? tile_avx2 : tile_scalar;
-    std::vector<float> maps((size_t)K * kMapFloats);
-    std::vector<double> sums((size_t)K, 0.0);
+    const bool small_bricks = (int64_t)c.nby * c.nbz < 32768 && c.dx < 32768 && c.dy < 32768;
+    const TileFn fn_in = simd == 2 ? (small_bricks ? tile_avx512_inner : tile_avx512<false>)
+                                   : simd == 1 ? tile_avx2<false> : tile_scalar<false>;
+    const TileFn fn_edge = simd == 2 ? tile_avx512<true> : simd == 1 ? tile_avx2<true> : tile_scalar<true>;
+    thread_local std::vector<float> maps;
+    thread_local std::vector<double> sums;
+    maps.resize((size_t)K * kMapFloats);
+    sums.assign((size_t)K, 0.0);
+    float* maps_p = maps.data();
+    double* sums_p = sums.data();
     const int nthreads = (int)std::max<int64_t>(1, std::min<int64_t>(omp_get_max_threads(), K));
     // Particle chunks handed out dynamically (8 per thread): on a shared, busy machine a descheduled
     // thread then delays the call by at most one chunk. Each chunk walks all point tiles.
@@ -241,14 +383,20 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
         const int64_t k0 = ch * chunk, k1 = std::min<int64_t>(K, k0 + chunk);
         for (int64_t k = k0; k < k1; ++k) {
             ro_particle_maps(a.particles + 6 * k, a.scale, a.pose, a.ref_cam_world, a.ref_intr, a.geom,
-                             maps.data() + kMapFloats * k);
+                             maps_p + kMapFloats * k);
             count_out[k] = 0;
         }
-        for (int64_t i0 = 0; i0 < N; i0 += kTile) {
-            const int64_t i1 = std::min<int64_t>(N, i0 + kTile);
-            for (int64_t k = k0; k < k1; ++k) fn(c, maps.data() + kMapFloats * k, i0, i1, &sums[k], &count_out[k]);
+        for (int64_t i0 = 0; i0 < n_inner; i0 += kTile) {
+            const int64_t i1 = std::min<int64_t>(n_inner, i0 + kTile);
+            for (int64_t k = k0; k < k1; ++k)
+                fn_in(c, maps_p + kMapFloats * k, i0, i1, n_inner, &sums_p[k], &count_out[k]);
         }
-        for (int64_t k = k0; k < k1; ++k) sum_out[k] = (float)sums[k];
+        for (int64_t i0 = e0; i0 < e0 + n_edge; i0 += kTile) {
+            const int64_t i1 = std::min<int64_t>(e0 + n_edge, i0 + kTile);
+            for (int64_t k = k0; k < k1; ++k)
+                fn_edge(c, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k], &count_out[k]);
+        }
+        for (int64_t k = k0; k < k1; ++k) sum_out[k] = (float)sums_p[k];
     }
 }
 
