@@ -17,7 +17,7 @@ from profusion_live import ops
 from profusion_live.config import TrackingConfig
 from profusion_live.frame import Intrinsics
 from profusion_live.fusion.volume import TSDFVolume
-from profusion_live.geometry import inv_se3, orthonormalize, quat_to_rot, rotation_angle
+from profusion_live.geometry import inv_se3, orthonormalize, rotation_angle
 from profusion_live.tracking.particles import N_SETS, particle_sets
 
 
@@ -32,8 +32,27 @@ class FramePoints:
         d = np.asarray(depth, dtype=np.float32)
         self.depth = d
         self.intr = intr
-        self.valid = np.isfinite(d) & (d > depth_min) & (d <= depth_max)
+        self.depth_min, self.depth_max = depth_min, depth_max
+        self._usable: np.ndarray | None = None
         self._cache: dict[tuple[int, int], np.ndarray] = {}
+        self.ro_cache: dict = {}
+        """Per-frame memo of RO runs (see RandomizedOptimizer.optimize)."""
+
+    @property
+    def valid(self) -> np.ndarray:
+        d = self.depth
+        with np.errstate(invalid="ignore"):
+            return (d > self.depth_min) & (d <= self.depth_max)  # NaN compares False
+
+    @property
+    def usable(self) -> np.ndarray:
+        """Pixels with valid depth whose 4 neighbours have valid depth too (False on the image border)."""
+        if self._usable is None:
+            V = self.valid
+            U = np.zeros_like(V)
+            U[1:-1, 1:-1] = (V[1:-1, 1:-1] & V[:-2, 1:-1] & V[2:, 1:-1] & V[1:-1, :-2] & V[1:-1, 2:])
+            self._usable = U
+        return self._usable
 
     def sample(self, stride: int, offset: int) -> np.ndarray:
         """Camera-frame points (N x 3 float32, raster order) of the usable pixels of one sub-grid.
@@ -51,19 +70,16 @@ class FramePoints:
         pts = self._cache.get(key)
         if pts is not None:
             return pts
-        h, w = self.depth.shape
-        v0 = max(o, 1) if o >= 1 else o + stride
-        u0 = v0
-        vs = np.arange(v0, h - 1, stride)
-        us = np.arange(u0, w - 1, stride)
-        V = self.valid
-        m = (V[np.ix_(vs, us)] & V[np.ix_(vs - 1, us)] & V[np.ix_(vs + 1, us)]
-             & V[np.ix_(vs, us - 1)] & V[np.ix_(vs, us + 1)])
-        z = self.depth[np.ix_(vs, us)][m]
+        v0 = max(o, 1) if o >= 1 else o + stride  # first row/column (row 0 has no upper neighbour)
+        m = self.usable[v0::stride, v0::stride]
         vv, uu = np.nonzero(m)
-        x = (us[uu].astype(np.float32) - np.float32(self.intr.cx)) / np.float32(self.intr.fx) * z
-        y = (vs[vv].astype(np.float32) - np.float32(self.intr.cy)) / np.float32(self.intr.fy) * z
-        pts = np.ascontiguousarray(np.stack([x, y, z], axis=1), dtype=np.float32)
+        z = self.depth[v0::stride, v0::stride][vv, uu]
+        u = (uu * stride + v0).astype(np.float32)
+        v = (vv * stride + v0).astype(np.float32)
+        pts = np.empty((len(z), 3), dtype=np.float32)
+        pts[:, 0] = (u - np.float32(self.intr.cx)) / np.float32(self.intr.fx) * z
+        pts[:, 1] = (v - np.float32(self.intr.cy)) / np.float32(self.intr.fy) * z
+        pts[:, 2] = z
         self._cache[key] = pts
         return pts
 
@@ -110,12 +126,24 @@ def _deltas(P: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return dt, qv, qw
 
 
+def _quat_rot(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
+    """Rotation matrix of a unit quaternion (x, y, z, w), Hamilton convention (as the kernel)."""
+    return np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                     [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+                     [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+
+
 def apply_delta(pose: np.ndarray, dt: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """``R' = dR R``, ``t' = t + dt`` with dR from the unit quaternion (x, y, z, w)."""
-    out = np.eye(4)
-    out[:3, :3] = quat_to_rot(q) @ pose[:3, :3]
+    """``R' = dR R``, ``t' = t + dt`` with dR from the unit quaternion (x, y, z, w).
+
+    No re-orthonormalisation here: dR is orthonormal to 1e-16, so 20 iterations drift by ~1e-15;
+    :meth:`RandomizedOptimizer.optimize` projects its final pose onto SE(3) once.
+    """
+    out = np.empty((4, 4))
+    out[:3, :3] = _quat_rot(*(float(v) for v in q)) @ pose[:3, :3]
     out[:3, 3] = pose[:3, 3] + dt
-    return orthonormalize(out)
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
 
 
 class RandomizedOptimizer:
@@ -219,6 +247,6 @@ class RandomizedOptimizer:
             pose, fit_it, ok, delta = self._step(fit, cnt, self.sets_np[k][set_idx], s, pose)
             successes += int(ok)
             it += 1
-        return ROResult(pose=pose, fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
+        return ROResult(pose=orthonormalize(pose), fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
                         successes=successes, iterations=it, start_index=best, start_fits=start_fits,
                         coverage=int(coverage), n_points=n0, lookups=lookups)
