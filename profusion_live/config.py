@@ -98,6 +98,8 @@ class TrackingConfig:
     """... or turned this much (degrees)."""
     keyframe_max: int = 200
     """Keyframes kept (oldest thinned out beyond this)."""
+    keyframe_background: bool = True
+    """Extract keyframe features in a worker thread instead of on the tracking thread (same results)."""
     reloc_candidates: int = 3
     """Keyframes (most inliers) whose feature poses RO verifies per LOST frame."""
     reloc_confirm: int = 3

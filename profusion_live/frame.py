@@ -71,4 +71,4 @@ class RGBDFrame:
     def valid_ratio(self) -> float:
         """Share of pixels with valid (finite, > 0) depth."""
         d = self.depth
-        return float(np.count_nonzero(np.isfinite(d) & (d > 0))) / max(1, d.size)
+        return float(np.count_nonzero((d > 0) & (d < np.inf))) / max(1, d.size)  # NaN compares False

@@ -139,3 +139,23 @@ def test_on_demand_features_only_when_cheap_starts_fail():
     et, er = _err(r.pose, G0 @ fr[9].T_world_cam_gt)
     assert tr.policy.get("feature_retries", 0) == retries + 1 and r.start_mode == "features", (r.start_mode, tr.policy)
     assert et < 0.06 and er < 3.0, (et, er, r.stats)
+
+
+def test_background_keyframe_features_match_inline_extraction():
+    """Keyframe features extracted in the worker thread are the inline ones, and relocalisation queries see them."""
+    from profusion_live.tracking.keyframes import KeyframeStore
+    from profusion_live.tracking.tracker import _LazyFeatures
+
+    fr = _rpy(7, 1)
+    stores = {bg: KeyframeStore(every=2, background=bg) for bg in (False, True)}
+    for bg, store in stores.items():
+        for f in fr:
+            store.maybe_add(f.index, f.T_world_cam_gt, f.intrinsics, _LazyFeatures(extract_features, f))
+    a, b = stores[False].frames, stores[True].frames
+    assert [k.index for k in a] == [k.index for k in b] and len(a) >= 3
+    for ka, kb in zip(a, b):
+        assert np.array_equal(ka.feats.desc, kb.feats.desc) and np.array_equal(ka.feats.pts, kb.feats.pts)
+    q = extract_features(fr[-1])
+    ha, hb = stores[False].query(q, 2), stores[True].query(q, 2)
+    assert [h.keyframe.index for h in ha] == [h.keyframe.index for h in hb] and ha
+    stores[True].close()

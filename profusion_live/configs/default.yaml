@@ -39,6 +39,7 @@ tracking:
   keyframe_trans: 0.10
   keyframe_rot_deg: 10.0
   keyframe_max: 200
+  keyframe_background: true      # keyframe features extracted in a worker thread (same results)
   reloc_candidates: 3
   reloc_confirm: 3
   regressor_weights: null # path of profusion_pr.pth; null = weight-free starts only

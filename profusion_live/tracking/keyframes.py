@@ -6,7 +6,11 @@ against the TSDF (seen from the keyframe's camera) before trusting it.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
@@ -21,7 +25,19 @@ class Keyframe:
     pose: np.ndarray
     """T_world_cam of the keyframe (refined, fused)."""
     intr: Intrinsics
-    feats: FeatureFrame
+    source: Any = field(repr=False, default=None)
+    """A FeatureFrame, None, or a callable returning one (extracted on first use, thread-safe)."""
+
+    @property
+    def feats(self) -> FeatureFrame | None:
+        if callable(self.source):
+            self.source = self.source()
+        return self.source
+
+    @property
+    def usable(self) -> bool:
+        f = self.feats
+        return f is not None and len(f) >= 20
 
 
 @dataclass
@@ -33,19 +49,41 @@ class RelocHypothesis:
 
 
 class KeyframeStore:
-    def __init__(self, every: int = 5, trans: float = 0.10, rot_deg: float = 10.0, max_size: int = 200) -> None:
+    """Keyframes of trusted frames. With ``background`` the features of a new keyframe are extracted in one
+    worker thread (ORB: 10-25 ms per frame), off the tracking thread; :meth:`query` waits for them."""
+
+    def __init__(self, every: int = 5, trans: float = 0.10, rot_deg: float = 10.0, max_size: int = 200,
+                 background: bool = False) -> None:
         self.every, self.trans, self.rot_deg, self.max_size = int(every), float(trans), float(rot_deg), int(max_size)
         self.frames: list[Keyframe] = []
         self._since = 0
+        self.background = bool(background)
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def _submit(self, fn: Callable[[], Any]) -> None:
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="profusion-keyframes")
+                weakref.finalize(self, self._pool.shutdown, wait=False)  # a dropped store frees its thread
+            self._pool.submit(fn)
+
+    def close(self) -> None:
+        """Stop the worker thread (pending extractions finish first)."""
+        with self._pool_lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True)
 
     def maybe_add(self, index: int, pose: np.ndarray, intr: Intrinsics, feats) -> bool:
         """Offer a fused frame; stored every ``every`` offers or after enough motion since the last keyframe.
 
         ``feats`` is a FeatureFrame, None, or a callable returning one (features are then extracted
-        only when the frame is actually stored).
+        only when the frame is actually stored: at once, or in the worker thread with ``background``;
+        a keyframe whose extraction finds fewer than 20 features is never used).
         """
         self._since += 1
         if self.frames:
@@ -55,8 +93,11 @@ class KeyframeStore:
             if self._since < self.every and moved < self.trans and turned < self.rot_deg:
                 return False
         if callable(feats):
-            feats = feats()
-        if feats is None or len(feats) < 20:
+            if self.background:
+                self._submit(feats)
+            else:
+                feats = feats()
+        if not callable(feats) and (feats is None or len(feats) < 20):
             return False
         self.frames.append(Keyframe(index, pose.copy(), intr, feats))
         self._since = 0
@@ -71,6 +112,8 @@ class KeyframeStore:
             return []
         hyps = []
         for kf in self.frames:
+            if not kf.usable:
+                continue
             rp = feature_relative_pose(kf.feats, feats, **kw)
             if rp is not None and rp.ok:
                 hyps.append(RelocHypothesis(kf, rp, orthonormalize(kf.pose @ rp.T)))

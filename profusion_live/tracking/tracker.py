@@ -16,6 +16,7 @@ Per frame:
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -64,17 +65,24 @@ class TrackResult:
 
 
 class _LazyFeatures:
-    """Features of one frame, extracted on first use (ORB costs 10-25 ms per 640x480 frame here)."""
+    """Features of one frame, extracted on first use (ORB costs 10-25 ms per 640x480 frame here).
+
+    Thread-safe: the keyframe store may extract them in its background thread while the tracker asks
+    for them; the first caller computes, a concurrent caller waits for that result.
+    """
 
     def __init__(self, fn, frame: RGBDFrame) -> None:
         self._fn, self._frame = fn, frame
         self._done = False
         self._val: FeatureFrame | None = None
+        self._lock = threading.Lock()
 
     def __call__(self) -> FeatureFrame | None:
         if not self._done:
-            self._val = self._fn(self._frame)
-            self._done, self._frame = True, None
+            with self._lock:
+                if not self._done:
+                    self._val = self._fn(self._frame)
+                    self._done, self._frame = True, None
         return self._val
 
 
@@ -107,7 +115,7 @@ class Tracker:
         self.ref_pose: np.ndarray | None = None
         self.ref_intr: Intrinsics | None = None
         self.keyframes = KeyframeStore(tcfg.keyframe_every, tcfg.keyframe_trans, tcfg.keyframe_rot_deg,
-                                       tcfg.keyframe_max)
+                                       tcfg.keyframe_max, background=tcfg.keyframe_background)
         self.prev_feats: _LazyFeatures | None = None
         self.prev_feat_pose: np.ndarray | None = None
         self.prev_frame: RGBDFrame | None = None
@@ -221,7 +229,7 @@ class Tracker:
         t0 = time.perf_counter()
         depth = frame.depth
         if self.vcfg.depth_min > 0:
-            depth = np.where(depth >= self.vcfg.depth_min, depth, 0).astype(np.float32)
+            depth = np.where(depth >= np.float32(self.vcfg.depth_min), depth, np.float32(0))
         self.vol.integrate(depth, frame.color, frame.intrinsics, pose)
         self.last_fused_pose = pose
         self.last_fused_intr = frame.intrinsics
