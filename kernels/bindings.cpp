@@ -10,7 +10,9 @@
 
 #include <cstdint>
 #include <cstring>
+#include <algorithm>
 #include <tuple>
+#include <vector>
 
 #include "common/api.h"
 
@@ -85,6 +87,61 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
     return {sum, count};
 }
 
+// One RO iteration: fitness of every particle + the update (see kernels/ro_fitness/ro_step_cpu.cpp).
+// scale: float64 [6]; pose: float64 [4,4].
+// Returns float64 [27]: new pose (16, row-major), fit, ok, |delta| (6), fit0, count0, n_better.
+Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& scale,
+                  const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width,
+                  int64_t ref_height, const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z,
+                  const Tensor& geom, int64_t max_advantage, int64_t simd) {
+    check_f32(points, "points", {-1, 3}, "[N,3]");
+    check_f32(particles, "particles", {-1, 6}, "[K,6]");
+    TORCH_CHECK(scale.scalar_type() == at::kDouble && scale.dim() == 1 && scale.size(0) == 6 && scale.device().is_cpu(),
+                "scale must be [6] float64 on CPU, got ", scale.scalar_type(), " ", scale.sizes());
+    TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.dim() == 2 && pose.size(0) == 4 && pose.size(1) == 4 &&
+                    pose.device().is_cpu(),
+                "pose must be [4,4] float64 on CPU, got ", pose.scalar_type(), " ", pose.sizes());
+    check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
+    check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
+    TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
+                ref_height);
+    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
+    TORCH_CHECK(simd >= -1 && simd <= 2, "simd must be -1 (auto), 0 (scalar), 1 (avx2) or 2 (avx512), got ", simd);
+    TORCH_CHECK(simd <= pf::cpu_simd_max(), "simd level ", simd, " is not supported by this CPU (max ",
+                pf::cpu_simd_max(), ")");
+    const int64_t K = particles.size(0);
+    const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
+                 po = pose.contiguous(), rc = ref_cam_world.contiguous(), ri = ref_intr.contiguous(),
+                 ge = geom.contiguous();
+    pf::RoFitnessArgs a;
+    a.points = pts.data_ptr<float>();
+    a.n_points = pts.size(0);
+    a.particles = par.data_ptr<float>();
+    a.n_particles = K;
+    a.ref_cam_world = rc.data_ptr<float>();
+    a.ref_intr = ri.data_ptr<float>();
+    a.ref_width = (int)ref_width;
+    a.ref_height = (int)ref_height;
+    a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
+    a.dim[0] = (int)dim_x;
+    a.dim[1] = (int)dim_y;
+    a.dim[2] = (int)dim_z;
+    a.geom = ge.data_ptr<float>();
+    const pf::RoStep r = pf::ro_iterate_cpu(a, sc.data_ptr<double>(), po.data_ptr<double>(), (int)max_advantage,
+                                            (int)simd);
+    Tensor out = at::empty({27}, scale.options());
+    double* o = out.data_ptr<double>();
+    std::copy(r.pose, r.pose + 16, o);
+    o[16] = r.fit;
+    o[17] = r.ok ? 1.0 : 0.0;
+    std::copy(r.delta, r.delta + 6, o + 18);
+    o[24] = r.fit0;
+    o[25] = (double)r.count0;
+    o[26] = (double)r.n_better;
+    return out;
+}
+
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
@@ -157,6 +214,9 @@ TORCH_LIBRARY(profusion, m) {
     m.def("ro_fitness(Tensor points, Tensor particles, Tensor scale, Tensor pose, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
           "Tensor geom, int simd) -> (Tensor, Tensor)");
+    m.def("ro_iterate(Tensor points, Tensor particles, Tensor scale, Tensor pose, "
+          "Tensor ref_cam_world, Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, "
+          "int dim_z, Tensor geom, int max_advantage, int simd) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride) -> Tensor");
@@ -166,6 +226,7 @@ TORCH_LIBRARY(profusion, m) {
 
 TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_fitness", &ro_fitness);
+    m.impl("ro_iterate", &ro_iterate);
     m.impl("integrate", &integrate);
 }
 

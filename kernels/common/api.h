@@ -29,6 +29,19 @@ struct RoFitnessArgs {
 // Writes sum[K] (float32) and count[K] (int32). simd must be <= cpu_simd_max().
 void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum, int32_t* count);
 
+// One RO iteration (METHOD.md section 3): fitness of every particle, advantage set, weighted mean delta,
+// new pose. The kernel sees a.pose / a.scale (float32 copies); the update uses the double ones.
+struct RoStep {
+    double pose[16];   // new T_world_cam (row-major); the input pose when the iteration failed
+    double fit;        // weighted fitness of the advantage set, or fitness of particle 0 when it failed
+    bool ok;           // the advantage set was not empty
+    double delta[6];   // |mean dt|, |mean quaternion vector part| (zeros when it failed)
+    double fit0;       // fitness of particle 0 (the current pose)
+    int32_t count0;    // points kept by particle 0
+    int32_t n_better;  // size of the advantage set
+};
+RoStep ro_iterate_cpu(const RoFitnessArgs& a, const double* scale, const double* pose, int max_advantage, int simd);
+
 struct IntegrateArgs {
     const float* depth;  // [H,W]
     int height, width;

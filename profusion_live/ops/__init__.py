@@ -17,11 +17,12 @@ import os
 import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from profusion_live.ops import _reference
 
-__all__ = ["ro_fitness", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
+__all__ = ["ro_fitness", "ro_iterate", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +119,31 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
         raise RuntimeError(f"simd level {simd} requested but the C++ kernels are unavailable ({_WHY})")
     _check_ref_args(tsdf, dims, geom)
     return _reference.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, (W, H), tsdf, dims, geom)
+
+
+def ro_iterate(points: torch.Tensor, particles: torch.Tensor, scale: np.ndarray,
+               pose: np.ndarray, ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int],
+               tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor, max_advantage: int,
+               simd: int = -1) -> tuple[np.ndarray, float, bool, np.ndarray, float, int, int]:
+    """One RO iteration: :func:`ro_fitness` of every particle, then the update of METHOD.md section 3.
+
+    ``scale`` (6) and ``pose`` (4x4 T_world_cam) are float64 numpy; the kernel scores candidates with their
+    float32 copies, the update is computed in double. Returns (new pose, fit, ok, |delta| 6-vector, fit0, count0, n_better), as
+    :func:`profusion_live.ops._reference.ro_step`.
+    """
+    dims = _dims3(dims)
+    W, H = int(ref_size[0]), int(ref_size[1])
+    s64 = torch.from_numpy(np.ascontiguousarray(scale, dtype=np.float64))
+    p64 = torch.from_numpy(np.ascontiguousarray(pose, dtype=np.float64))
+    if _HAVE_EXT:
+        o = torch.ops.profusion.ro_iterate(points, particles, s64, p64,
+                                           ref_cam_world, ref_intr, W, H, tsdf, dims[0], dims[1], dims[2], geom,
+                                           int(max_advantage), int(simd)).numpy()
+        return (o[:16].reshape(4, 4).copy(), float(o[16]), bool(o[17]), o[18:24].copy(), float(o[24]), int(o[25]),
+                int(o[26]))
+    sums, counts = ro_fitness(points, particles, s64.float(), p64.float(), ref_cam_world, ref_intr, (W, H), tsdf,
+                              dims, geom, simd)
+    return _reference.ro_step(sums.numpy(), counts.numpy(), particles.numpy(), scale, pose, max_advantage)
 
 
 _EMPTY_U8 = torch.empty(0, dtype=torch.uint8)

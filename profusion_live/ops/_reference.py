@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
-__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "integrate"]
+__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate"]
 
 _F32 = torch.float32
 
@@ -88,6 +89,43 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
         sums[k0:k0 + chunk] = torch.zeros(M.shape[0], dtype=torch.float64).index_add_(0, kk, vals)
         counts[k0:k0 + chunk] = keep.sum(1).to(torch.int32)
     return sums.to(_F32), counts
+
+
+def ro_step(sums: np.ndarray, counts: np.ndarray, particles: np.ndarray, scale: np.ndarray, pose: np.ndarray,
+            max_advantage: int) -> tuple[np.ndarray, float, bool, np.ndarray, float, int, int]:
+    """One RO update from scored particles (METHOD.md section 3), in float64 numpy: the oracle of
+    ``ro_iterate``'s C++ step. Returns (new pose, fit, ok, |delta| 6-vector, fit0, count0, n_better)."""
+    cnt = np.asarray(counts).astype(np.int64)
+    fit = np.where(cnt > 0, np.asarray(sums).astype(np.float64) / np.maximum(cnt, 1), 1.0)
+    f0, c0 = float(fit[0]), int(cnt[0])
+    better = np.flatnonzero((fit[1:] < f0) & (cnt[1:] > c0 / 2))[:max_advantage] + 1
+    if better.size == 0:
+        return np.array(pose, dtype=np.float64), f0, False, np.zeros(6), f0, c0, 0
+    w = f0 - fit[better]
+    wsum = w.sum()
+    P = np.asarray(particles)[better].astype(np.float64)
+    s = np.asarray(scale, dtype=np.float64)
+    dt = P[:, :3] * s[:3]
+    qv = P[:, 3:] * s[3:]
+    n2 = (qv * qv).sum(1)
+    over = n2 > 1.0
+    if over.any():
+        qv[over] /= np.sqrt(n2[over])[:, None]
+        n2 = np.minimum(n2, 1.0)
+    qw = np.sqrt(np.maximum(0.0, 1.0 - n2))
+    dt_m = (w[:, None] * dt).sum(0) / wsum
+    q = np.concatenate([(w[:, None] * qv).sum(0) / wsum, [(w * qw).sum() / wsum]])
+    q /= np.linalg.norm(q)
+    x, y, z, qw_ = (float(v) for v in q)
+    dR = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * qw_), 2 * (x * z + y * qw_)],
+                   [2 * (x * y + z * qw_), 1 - 2 * (x * x + z * z), 2 * (y * z - x * qw_)],
+                   [2 * (x * z - y * qw_), 2 * (y * z + x * qw_), 1 - 2 * (x * x + y * y)]])
+    T = np.asarray(pose, dtype=np.float64)
+    out = np.eye(4)
+    out[:3, :3] = dR @ T[:3, :3]
+    out[:3, 3] = T[:3, 3] + dt_m
+    new_fit = float((w * fit[better]).sum() / wsum)
+    return out, new_fit, True, np.abs(np.concatenate([dt_m, q[:3]])), f0, c0, int(better.size)
 
 
 def _rigid_inverse_rows(cw: torch.Tensor) -> list[list[float]]:

@@ -8,6 +8,7 @@ advances on success and resets on failure.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,40 +113,6 @@ class ROResult:
     """Total point lookups (K x N summed over iterations), for throughput figures."""
 
 
-def _deltas(P: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Translation, quaternion vector and scalar parts of particles ``P`` scaled by ``s`` (as the kernel)."""
-    dt = P[:, :3] * s[:3]
-    qv = P[:, 3:] * s[3:]
-    n2 = (qv * qv).sum(1)
-    over = n2 > 1.0
-    if over.any():
-        qv = qv.copy()
-        qv[over] /= np.sqrt(n2[over])[:, None]
-        n2 = np.minimum(n2, 1.0)
-    qw = np.sqrt(np.maximum(0.0, 1.0 - n2))
-    return dt, qv, qw
-
-
-def _quat_rot(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (x, y, z, w), Hamilton convention (as the kernel)."""
-    return np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-                     [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-                     [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
-
-
-def apply_delta(pose: np.ndarray, dt: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """``R' = dR R``, ``t' = t + dt`` with dR from the unit quaternion (x, y, z, w).
-
-    No re-orthonormalisation here: dR is orthonormal to 1e-16, so 20 iterations drift by ~1e-15;
-    :meth:`RandomizedOptimizer.optimize` projects its final pose onto SE(3) once.
-    """
-    out = np.empty((4, 4))
-    out[:3, :3] = _quat_rot(*(float(v) for v in q)) @ pose[:3, :3]
-    out[:3, 3] = pose[:3, 3] + dt
-    out[3] = (0.0, 0.0, 0.0, 1.0)
-    return out
-
-
 class RandomizedOptimizer:
     """RO against one TSDF volume; stateless between frames (the tracker keeps the history)."""
 
@@ -157,32 +124,14 @@ class RandomizedOptimizer:
             raise ValueError("tracking.levels must not be empty")
         self.sets_np = {k: particle_sets(k, cfg.particle_seed) for k, _ in self.levels}
         self.sets_t = {k: torch.from_numpy(v) for k, v in self.sets_np.items()}
-        self._ref_key: tuple | None = None
 
-    def _fitness(self, pts: torch.Tensor, k: int, set_idx: int, s: np.ndarray, pose: np.ndarray,
-                 ref_cw: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-        sums, cnts = ops.ro_fitness(
-            pts, self.sets_t[k][set_idx], torch.from_numpy(s.astype(np.float32)),
-            torch.from_numpy(pose.astype(np.float32)), ref_cw, ref_intr, ref_size,
-            self.vol.tsdf, self.vol.dims, self.vol.geom)
-        cnt = cnts.numpy().astype(np.int64)
-        fit = np.where(cnt > 0, sums.numpy().astype(np.float64) / np.maximum(cnt, 1), 1.0)
-        return fit, cnt
-
-    def _step(self, fit: np.ndarray, cnt: np.ndarray, P: np.ndarray, s: np.ndarray, pose: np.ndarray):
-        """One RO update from scored particles: (new pose, fit, success, |delta| 6-vector)."""
-        f0, c0 = fit[0], cnt[0]
-        better = np.flatnonzero((fit[1:] < f0) & (cnt[1:] > c0 / 2))[: self.cfg.max_advantage] + 1
-        if better.size == 0:
-            return pose, float(f0), False, np.zeros(6)
-        w = f0 - fit[better]
-        wsum = w.sum()
-        dt, qv, qw = _deltas(P[better].astype(np.float64), s)
-        dt_m = (w[:, None] * dt).sum(0) / wsum
-        q = np.concatenate([(w[:, None] * qv).sum(0) / wsum, [(w * qw).sum() / wsum]])
-        q /= np.linalg.norm(q)
-        new_fit = float((w * fit[better]).sum() / wsum)
-        return apply_delta(pose, dt_m, q), new_fit, True, np.abs(np.concatenate([dt_m, q[:3]]))
+    def _iterate(self, pts: torch.Tensor, k: int, set_idx: int, s: np.ndarray, pose: np.ndarray,
+                 ref_cw: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int]):
+        """One RO iteration: (new pose, fit, success, |delta| 6-vector, fit of the pose, points it keeps)."""
+        new, fit, ok, delta, fit0, count0, _ = ops.ro_iterate(
+            pts, self.sets_t[k][set_idx], s, pose, ref_cw, ref_intr, ref_size,
+            self.vol.tsdf, self.vol.dims, self.vol.geom, self.cfg.max_advantage)
+        return new, fit, ok, delta, fit0, count0
 
     def optimize(self, fp: FramePoints, starts: list[np.ndarray], ref_pose: np.ndarray,
                  ref_intr: Intrinsics) -> ROResult:
@@ -200,16 +149,25 @@ class RandomizedOptimizer:
         n0 = int(pts.shape[0])
         if n0 == 0:
             return ROResult(starts[0], 1.0, 1.0, False, 0, 0, 0, [1.0] * len(starts), 0, 0, 0)
-        # Iteration 1 from every start pose ("mix"); the lowest fit continues.
-        P = self.sets_np[k][0]
+        # Iteration 1 from every start pose ("mix"); the lowest fit continues. Within one frame the trials and
+        # whole runs are memoised on ``fp`` (same volume, same points): re-scoring a candidate set with one more
+        # start (the tracker's on-demand feature retry) costs one sweep, and nothing more when it does not win.
+        ref_key = (ref_pose.tobytes(), ref_intr.as_tuple(), ref_size)
         trials = []
         for st in starts:
-            fit, cnt = self._fitness(pts, k, 0, s, st, ref_cw, ref_i, ref_size)
-            lookups += k * n0
-            trials.append((self._step(fit, cnt, P, s, st), fit[0], cnt[0]))
-        best = int(np.argmin([t[0][1] for t in trials]))
-        (pose, fit_it, ok, delta), start_fit, coverage = trials[best]
-        start_fits = [float(t[0][1]) for t in trials]
+            tkey = ("trial", ref_key, st.tobytes())
+            t = fp.ro_cache.get(tkey)
+            if t is None:
+                t = fp.ro_cache[tkey] = self._iterate(pts, k, 0, s, st, ref_cw, ref_i, ref_size)
+                lookups += k * n0
+            trials.append(t)
+        best = int(np.argmin([t[1] for t in trials]))
+        start_fits = [float(t[1]) for t in trials]
+        rkey = ("run", ref_key, starts[best].tobytes())
+        done = fp.ro_cache.get(rkey)
+        if done is not None:
+            return dataclasses.replace(done, start_index=best, start_fits=start_fits, lookups=lookups)
+        pose, fit_it, ok, delta, start_fit, coverage = trials[best]
         successes = int(ok)
         prev_ok, s_prev = False, s
         it = 1
@@ -242,11 +200,12 @@ class RandomizedOptimizer:
                 it += 1
                 continue
             set_idx = it % N_SETS
-            fit, cnt = self._fitness(pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size)
+            pose, fit_it, ok, delta, _, _ = self._iterate(pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size)
             lookups += k * int(pts.shape[0])
-            pose, fit_it, ok, delta = self._step(fit, cnt, self.sets_np[k][set_idx], s, pose)
             successes += int(ok)
             it += 1
-        return ROResult(pose=orthonormalize(pose), fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
-                        successes=successes, iterations=it, start_index=best, start_fits=start_fits,
-                        coverage=int(coverage), n_points=n0, lookups=lookups)
+        res = ROResult(pose=orthonormalize(pose), fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
+                       successes=successes, iterations=it, start_index=best, start_fits=start_fits,
+                       coverage=int(coverage), n_points=n0, lookups=lookups)
+        fp.ro_cache[rkey] = res
+        return res
