@@ -232,7 +232,7 @@ def test_kernels_on_real_frames():
     depth, _, T = frames[3]
     pts = backproject(depth, 8)
     gen = torch.Generator().manual_seed(3)
-    parts = random_particles(1024, gen)
+    parts = random_particles(1023, gen)  # odd: a chunk ends with an unpaired particle
     scale = f32([0.05] * 6)
     ref_cw = f32(np.linalg.inv(frames[2][2]))
     sr, cr = ref.ro_fitness(pts, parts, scale, f32(T), ref_cw, intr, (640, 480), tsdf, dims, geom)
@@ -258,7 +258,7 @@ def test_ro_iterate_matches_fitness_plus_python_step():
     depth, _, T = frames[3]
     ref_cw = f32(np.linalg.inv(frames[2][2]))
     gen = torch.Generator().manual_seed(11)
-    parts = random_particles(3072, gen)
+    parts = random_particles(3071, gen)
     pose0 = np.asarray(T, np.float64) @ make_pose([0.01, -0.01, 0.005], [0.02, 0.0, -0.01])
     seen_ok = set()
     for stride, s in ((16, [0.05] * 6), (8, [0.01, 0.02, 0.01, 0.005, 0.01, 0.02]), (16, [1e-6] * 6)):
