@@ -1,12 +1,15 @@
 """Live-pipeline throughput on real 640x480 recordings, and the share of frames dropped at 30 FPS input.
 
-For each sequence:
+Each sequence is replayed as its dataset folder (PNG colour + 16-bit PNG depth: ~13 ms of decoding per
+frame on this machine) and as an MCAP recording made from it with ``profusion convert`` (JPEG colour,
+zstd-compressed raw depth: what ``profusion scan --record`` writes; ~3 ms of decoding). For each:
   offline   Reconstruction.run over the frames (the baseline: no threads)
   replay    the live pipeline, blocking queue, every frame tracked: end-to-end FPS
   paced     the live pipeline fed at ``--fps`` (like a camera), size-1 latest-frame-wins queue:
             frames dropped, tracked FPS, end-to-end latency
 
-    /work/venv/bin/python benchmarks/bench_live.py                       # fr1_rpy_first40, 7-Scenes kitchen (60)
+    /work/venv/bin/python benchmarks/bench_live.py                       # fr1_rpy_first40, 7-Scenes kitchen (40)
+    /work/venv/bin/python benchmarks/bench_live.py --seq 7scenes_redkitchen_0000-0199 --max-frames 120 --format mcap
     /work/venv/bin/python benchmarks/bench_live.py --seq tum_fr1_desk_first9 --max-frames 9 --json out.json
 """
 from __future__ import annotations
@@ -16,13 +19,15 @@ import json
 import logging
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from profusion_live import ops
-from profusion_live.capture.replay import DatasetSource
+from profusion_live.capture.convert import convert_dataset
+from profusion_live.capture.replay import DatasetSource, is_recording, open_recording
 from profusion_live.config import load_config
 from profusion_live.datasets import open_dataset
 from profusion_live.pipeline.live import LiveOptions, LivePipeline
@@ -32,12 +37,15 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DEFAULT_SEQS = ("tum_fr1_rpy_first40", "7scenes_redkitchen_0000-0199")
 
 
-def bench_seq(name: str, max_frames: int, fps: float, offline: bool, cfg) -> list[dict]:
-    path = DATA / name
+def _open(path: Path, max_frames: int):
+    return open_recording(path, max_frames=max_frames) if is_recording(path) else open_dataset(path, max_frames=max_frames)
+
+
+def bench_seq(name: str, path: Path, fmt: str, max_frames: int, fps: float, offline: bool, cfg) -> list[dict]:
     rows = []
-    ds = open_dataset(path, max_frames=max_frames)
+    ds = _open(path, max_frames)
     w, h = ds.intrinsics.width, ds.intrinsics.height
-    base = {"sequence": name, "size": f"{w}x{h}", "frames": len(ds)}
+    base = {"sequence": name, "format": fmt, "size": f"{w}x{h}", "frames": len(ds)}
     if offline:
         rec = Reconstruction(cfg, ds.layout)
         t0 = time.perf_counter()
@@ -48,7 +56,7 @@ def bench_seq(name: str, max_frames: int, fps: float, offline: bool, cfg) -> lis
                      "dropped": 0, "dropped_pct": 0.0})
         offline_poses = rec.trajectory()[1]
     for mode in ("replay", "paced"):
-        src = DatasetSource(open_dataset(path, max_frames=max_frames), realtime=mode == "paced",
+        src = DatasetSource(_open(path, max_frames), realtime=mode == "paced",
                             fps=fps if mode == "paced" else None)
         pipe = LivePipeline(src, cfg, layout=ds.layout, progress=False,
                             options=LiveOptions(mode="replay" if mode == "replay" else "live", snapshot_every=0))
@@ -72,6 +80,8 @@ def main() -> int:
     ap.add_argument("--fps", type=float, default=30.0, help="paced input rate")
     ap.add_argument("--no-offline", action="store_true", help="skip the offline baseline")
     ap.add_argument("--iterations", type=int, help="RO iterations (default: the config's)")
+    ap.add_argument("--format", choices=("folder", "mcap", "both"), default="both",
+                    help="replay the dataset folder, an MCAP recording converted from it, or both (default)")
     ap.add_argument("--json", help="also write the rows to this JSON file")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -85,20 +95,26 @@ def main() -> int:
             Reconstruction(cfg, w.layout).run(w.iter_frames(), progress=False)
             break
     rows = []
-    for s in seqs:
-        if not (DATA / s).is_dir():
-            print(f"skipping {s}: {DATA / s} not found", file=sys.stderr)
-            continue
-        rows.extend(bench_seq(s, a.max_frames, a.fps, not a.no_offline, cfg))
+    with tempfile.TemporaryDirectory(prefix="bench_live_") as tmp:
+        for s in seqs:
+            if not (DATA / s).is_dir():
+                print(f"skipping {s}: {DATA / s} not found", file=sys.stderr)
+                continue
+            if a.format in ("folder", "both"):
+                rows.extend(bench_seq(s, DATA / s, "folder", a.max_frames, a.fps, not a.no_offline, cfg))
+            if a.format in ("mcap", "both"):
+                rec_path = Path(tmp) / f"{s}.mcap"
+                convert_dataset(DATA / s, rec_path, max_frames=a.max_frames)
+                rows.extend(bench_seq(s, rec_path, "mcap", a.max_frames, a.fps, not a.no_offline, cfg))
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} (shared machine: timings are noisy); "
           f"kernels {ops.backend()}; torch threads {__import__('torch').get_num_threads()}")
-    hdr = (f"{'sequence':32s} {'size':8s} {'mode':12s} {'frames':>6s} {'tracked':>7s} {'FPS':>6s} {'track ms':>8s} "
+    hdr = (f"{'sequence':30s} {'format':6s} {'size':8s} {'mode':12s} {'frames':>6s} {'tracked':>7s} {'FPS':>6s} {'track ms':>8s} "
            f"{'e2e ms':>7s} {'e2e p95':>7s} {'dropped':>7s} {'drop %':>6s}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
-        print(f"{r['sequence']:32s} {r['size']:8s} {r['mode']:12s} {r['frames']:6d} {r['tracked']:7d} {r['fps']:6.2f} "
+        print(f"{r['sequence']:30s} {r['format']:6s} {r['size']:8s} {r['mode']:12s} {r['frames']:6d} {r['tracked']:7d} {r['fps']:6.2f} "
               f"{r['track_ms']:8.0f} {r['e2e_ms']:7.0f} {r['e2e_p95_ms']:7.0f} {r['dropped']:7d} {r['dropped_pct']:6.1f}"
               + ("" if "same_as_offline" not in r else f"  same trajectory as offline: {r['same_as_offline']}"))
     if a.json:
