@@ -281,6 +281,73 @@ PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, i
     *cnt += n;
 }
 
+// ro_particle_maps for 8 particles at once in AVX-512 double lanes. The same operations in the same order
+// with no FMA contraction, so the maps are bit-identical to the scalar function.
+__attribute__((target("avx512f,avx512dq"), optimize("fp-contract=off")))
+void particle_maps8(const RoFitnessArgs& a, int64_t k, float* out) {
+    alignas(64) double p[6][8];
+    for (int j = 0; j < 8; ++j)
+        for (int d = 0; d < 6; ++d) p[d][j] = (double)a.particles[6 * (k + j) + d];
+    const __m512d one = _mm512_set1_pd(1.0), two = _mm512_set1_pd(2.0), zero = _mm512_setzero_pd();
+    const __m512d dt0 = _mm512_mul_pd(_mm512_load_pd(p[0]), _mm512_set1_pd((double)a.scale[0]));
+    const __m512d dt1 = _mm512_mul_pd(_mm512_load_pd(p[1]), _mm512_set1_pd((double)a.scale[1]));
+    const __m512d dt2 = _mm512_mul_pd(_mm512_load_pd(p[2]), _mm512_set1_pd((double)a.scale[2]));
+    __m512d qx = _mm512_mul_pd(_mm512_load_pd(p[3]), _mm512_set1_pd((double)a.scale[3]));
+    __m512d qy = _mm512_mul_pd(_mm512_load_pd(p[4]), _mm512_set1_pd((double)a.scale[4]));
+    __m512d qz = _mm512_mul_pd(_mm512_load_pd(p[5]), _mm512_set1_pd((double)a.scale[5]));
+    const __m512d n2 = _mm512_add_pd(_mm512_add_pd(_mm512_mul_pd(qx, qx), _mm512_mul_pd(qy, qy)), _mm512_mul_pd(qz, qz));
+    const __mmask8 big = _mm512_cmp_pd_mask(n2, one, _CMP_GT_OQ);
+    const __m512d inv = _mm512_div_pd(one, _mm512_sqrt_pd(n2));
+    qx = _mm512_mask_mul_pd(qx, big, qx, inv);
+    qy = _mm512_mask_mul_pd(qy, big, qy, inv);
+    qz = _mm512_mask_mul_pd(qz, big, qz, inv);
+    const __m512d qw = _mm512_mask_mov_pd(_mm512_sqrt_pd(_mm512_sub_pd(one, n2)), big, zero);
+#define M_(x, y) _mm512_mul_pd(x, y)
+#define A_(x, y) _mm512_add_pd(x, y)
+#define S_(x, y) _mm512_sub_pd(x, y)
+    const __m512d dR[9] = {S_(one, M_(two, A_(M_(qy, qy), M_(qz, qz)))), M_(two, S_(M_(qx, qy), M_(qz, qw))),
+                           M_(two, A_(M_(qx, qz), M_(qy, qw))),         M_(two, A_(M_(qx, qy), M_(qz, qw))),
+                           S_(one, M_(two, A_(M_(qx, qx), M_(qz, qz)))), M_(two, S_(M_(qy, qz), M_(qx, qw))),
+                           M_(two, S_(M_(qx, qz), M_(qy, qw))),         M_(two, A_(M_(qy, qz), M_(qx, qw))),
+                           S_(one, M_(two, A_(M_(qx, qx), M_(qy, qy))))};
+    __m512d R[9], t[3];
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            R[r * 3 + c] = A_(A_(M_(dR[r * 3 + 0], _mm512_set1_pd((double)a.pose[0 * 4 + c])),
+                                 M_(dR[r * 3 + 1], _mm512_set1_pd((double)a.pose[1 * 4 + c]))),
+                              M_(dR[r * 3 + 2], _mm512_set1_pd((double)a.pose[2 * 4 + c])));
+    t[0] = A_(_mm512_set1_pd((double)a.pose[3]), dt0);
+    t[1] = A_(_mm512_set1_pd((double)a.pose[7]), dt1);
+    t[2] = A_(_mm512_set1_pd((double)a.pose[11]), dt2);
+    const double inv_vs_s = 1.0 / (double)a.geom[3];
+    const __m512d inv_vs = _mm512_set1_pd(inv_vs_s);
+    alignas(64) float o[24][8];
+    for (int r = 0; r < 3; ++r) {
+        for (int c = 0; c < 3; ++c) _mm256_store_ps(o[r * 4 + c], _mm512_cvtpd_ps(M_(R[r * 3 + c], inv_vs)));
+        _mm256_store_ps(o[r * 4 + 3], _mm512_cvtpd_ps(M_(S_(t[r], _mm512_set1_pd((double)a.geom[r])), inv_vs)));
+    }
+    const float* rc = a.ref_cam_world;
+    __m512d C[12];
+    for (int r = 0; r < 3; ++r) {
+        const __m512d c0 = _mm512_set1_pd((double)rc[r * 4 + 0]), c1 = _mm512_set1_pd((double)rc[r * 4 + 1]),
+                      c2 = _mm512_set1_pd((double)rc[r * 4 + 2]), c3 = _mm512_set1_pd((double)rc[r * 4 + 3]);
+        for (int c = 0; c < 3; ++c) C[r * 4 + c] = A_(A_(M_(c0, R[0 * 3 + c]), M_(c1, R[1 * 3 + c])), M_(c2, R[2 * 3 + c]));
+        C[r * 4 + 3] = A_(A_(A_(M_(c0, t[0]), M_(c1, t[1])), M_(c2, t[2])), c3);
+    }
+    const __m512d fx = _mm512_set1_pd((double)a.ref_intr[0]), fy = _mm512_set1_pd((double)a.ref_intr[1]),
+                  cx = _mm512_set1_pd((double)a.ref_intr[2]), cy = _mm512_set1_pd((double)a.ref_intr[3]);
+    for (int c = 0; c < 4; ++c) {
+        _mm256_store_ps(o[12 + c], _mm512_cvtpd_ps(A_(M_(fx, C[0 * 4 + c]), M_(cx, C[2 * 4 + c]))));
+        _mm256_store_ps(o[16 + c], _mm512_cvtpd_ps(A_(M_(fy, C[1 * 4 + c]), M_(cy, C[2 * 4 + c]))));
+        _mm256_store_ps(o[20 + c], _mm512_cvtpd_ps(C[2 * 4 + c]));
+    }
+#undef M_
+#undef A_
+#undef S_
+    for (int j = 0; j < 8; ++j)
+        for (int e = 0; e < 24; ++e) out[kMapFloats * (k + j) + e] = o[e][j];
+}
+
 using TileFn = void (*)(const RoCtx&, const float*, int64_t, int64_t, int64_t, double*, int32_t*);
 
 // Marks the inner points (see the top of the file); returns how many. Candidate k maps camera point p to
@@ -410,11 +477,15 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
 #pragma omp parallel for num_threads(nthreads) schedule(dynamic, 1)
     for (int64_t ch = 0; ch < nchunks; ++ch) {
         const int64_t k0 = ch * chunk, k1 = std::min<int64_t>(K, k0 + chunk);
-        for (int64_t k = k0; k < k1; ++k) {
-            ro_particle_maps(a.particles + 6 * k, a.scale, a.pose, a.ref_cam_world, a.ref_intr, a.geom,
-                             maps_p + kMapFloats * k);
-            count_out[k] = 0;
+        {
+            int64_t k = k0;
+            if (simd == 2)
+                for (; k + 8 <= k1; k += 8) particle_maps8(a, k, maps_p);
+            for (; k < k1; ++k)
+                ro_particle_maps(a.particles + 6 * k, a.scale, a.pose, a.ref_cam_world, a.ref_intr, a.geom,
+                                 maps_p + kMapFloats * k);
         }
+        for (int64_t k = k0; k < k1; ++k) count_out[k] = 0;
         for (int64_t i0 = 0; i0 < n_inner; i0 += kTile) {
             const int64_t i1 = std::min<int64_t>(n_inner, i0 + kTile);
             int64_t k = k0;
