@@ -142,6 +142,19 @@ Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& s
     return out;
 }
 
+Tensor ro_sample_points(const Tensor& depth, int64_t stride, int64_t v0, double fx, double fy, double cx, double cy,
+                        double depth_min, double depth_max) {
+    check_f32(depth, "depth", {-1, -1}, "HxW");
+    TORCH_CHECK(stride >= 1 && v0 >= 1, "stride and v0 must be >= 1, got ", stride, ", ", v0);
+    const Tensor d = depth.contiguous();
+    std::vector<float> pts = pf::ro_sample_points_cpu(d.data_ptr<float>(), (int)d.size(0), (int)d.size(1), (int)stride,
+                                                      (int)v0, (float)fx, (float)fy, (float)cx, (float)cy,
+                                                      (float)depth_min, (float)depth_max);
+    Tensor out = at::empty({(int64_t)pts.size() / 3, 3}, depth.options());
+    if (!pts.empty()) std::memcpy(out.data_ptr<float>(), pts.data(), pts.size() * sizeof(float));
+    return out;
+}
+
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
@@ -217,6 +230,8 @@ TORCH_LIBRARY(profusion, m) {
     m.def("ro_iterate(Tensor points, Tensor particles, Tensor scale, Tensor pose, "
           "Tensor ref_cam_world, Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, "
           "int dim_z, Tensor geom, int max_advantage, int simd) -> Tensor");
+    m.def("ro_sample_points(Tensor depth, int stride, int v0, float fx, float fy, float cx, float cy, "
+          "float depth_min, float depth_max) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride) -> Tensor");
@@ -227,6 +242,7 @@ TORCH_LIBRARY(profusion, m) {
 TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_fitness", &ro_fitness);
     m.impl("ro_iterate", &ro_iterate);
+    m.impl("ro_sample_points", &ro_sample_points);
     m.impl("integrate", &integrate);
 }
 

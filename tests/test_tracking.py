@@ -130,3 +130,36 @@ def test_depth_gate_and_failure_rule():
     assert int(vol.weight.sum()) == w_before
     r3 = tr.process(frames[2])
     assert r3.state == "tracked" and r3.fused
+
+
+def test_point_sampling_kernel_matches_the_numpy_oracle():
+    """RO's sub-grid sampling (C++ when built) equals the numpy implementation on real depth with holes, NaN
+    and out-of-range depth, at every stride/offset RO uses, and at a resolution other than 640x480."""
+    from profusion_live import ops
+    from profusion_live.datasets import open_dataset
+    from profusion_live.frame import Intrinsics
+
+    if not ops.has_kernel("ro_sample_points"):
+        pytest.skip("C++ kernels not built: FramePoints.sample is the numpy implementation itself")
+    f = next(iter(open_dataset(shared_seq("tum_fr1_rpy_first40"), max_frames=1)))
+    d = f.depth.copy()
+    d[100:110, 200:300] = np.nan
+    d[300:320, :50] = 9.5  # beyond depth_max
+    d[::7, ::11] = 0.0
+    half = d[::2, ::2].copy()
+    K = f.intrinsics
+    cases = [(d, K), (half, Intrinsics(K.fx / 2, K.fy / 2, K.cx / 2, K.cy / 2, K.width // 2, K.height // 2))]
+    n = 0
+    for depth, intr in cases:
+        fp = prepare_points(depth, intr, 0.1, 8.0)
+        for stride in (32, 16, 8):
+            for offset in range(0, 40, 5):
+                got = fp.sample(stride, offset)
+                w = depth.shape[1]
+                s_eff = max(1, int(round(stride * w / 640.0))) if w != 640 else stride
+                o = ((offset % stride) * s_eff // stride if w != 640 else offset) % s_eff
+                v0 = max(o, 1) if o >= 1 else o + s_eff
+                want = prepare_points(depth, intr, 0.1, 8.0).sample_numpy(s_eff, v0)
+                assert got.dtype == np.float32 and np.array_equal(got, want), (depth.shape, stride, offset)
+                n += len(got)
+    assert n > 10000

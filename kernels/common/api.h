@@ -42,6 +42,10 @@ struct RoStep {
 };
 RoStep ro_iterate_cpu(const RoFitnessArgs& a, const double* scale, const double* pose, int max_advantage, int simd);
 
+// Usable pixels of one RO sub-grid (rows and columns v0, v0 + stride, ...; v0 >= 1) back-projected: [N*3].
+std::vector<float> ro_sample_points_cpu(const float* depth, int height, int width, int stride, int v0, float fx,
+                                        float fy, float cx, float cy, float depth_min, float depth_max);
+
 struct IntegrateArgs {
     const float* depth;  // [H,W]
     int height, width;

@@ -22,7 +22,7 @@ import torch
 
 from profusion_live.ops import _reference
 
-__all__ = ["ro_fitness", "ro_iterate", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
+__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,26 @@ def backend() -> str:
 def simd_levels() -> list[int]:
     """SIMD levels the C++ kernels support on this CPU (0 scalar, 1 avx2, 2 avx512); empty for the reference."""
     return list(range(_SIMD_MAX + 1)) if _HAVE_EXT else []
+
+
+def has_kernel(name: str) -> bool:
+    """Whether the C++ extension provides ``torch.ops.profusion.<name>`` (False on the reference backend)."""
+    if not _HAVE_EXT:
+        return False
+    try:
+        getattr(torch.ops.profusion, name)
+        return True
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def ro_sample_points(depth: torch.Tensor, stride: int, v0: int, fx: float, fy: float, cx: float, cy: float,
+                     depth_min: float, depth_max: float) -> torch.Tensor:
+    """Camera-frame points [N,3] float32 (raster order) of the pixels (v0 + i*stride, v0 + j*stride) whose depth
+    and 4-neighbour depths lie in (depth_min, depth_max]. C++ only: callers fall back to numpy
+    (:meth:`profusion_live.tracking.ro.FramePoints.sample_numpy`, the oracle) where :func:`has_kernel` is False."""
+    return torch.ops.profusion.ro_sample_points(depth, int(stride), int(v0), float(fx), float(fy), float(cx),
+                                                float(cy), float(depth_min), float(depth_max))
 
 
 def _dims3(dims) -> tuple[int, int, int]:

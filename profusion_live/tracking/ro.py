@@ -35,6 +35,7 @@ class FramePoints:
         self.intr = intr
         self.depth_min, self.depth_max = depth_min, depth_max
         self._usable: np.ndarray | None = None
+        self._dt: torch.Tensor | None = None
         self._cache: dict[tuple[int, int], np.ndarray] = {}
         self.ro_cache: dict = {}
         """Per-frame memo of RO runs (see RandomizedOptimizer.optimize)."""
@@ -72,6 +73,17 @@ class FramePoints:
         if pts is not None:
             return pts
         v0 = max(o, 1) if o >= 1 else o + stride  # first row/column (row 0 has no upper neighbour)
+        if ops.has_kernel("ro_sample_points"):
+            it = self.intr
+            pts = ops.ro_sample_points(self._depth_t, stride, v0, it.fx, it.fy, it.cx, it.cy, self.depth_min,
+                                       self.depth_max).numpy()
+        else:
+            pts = self.sample_numpy(stride, v0)
+        self._cache[key] = pts
+        return pts
+
+    def sample_numpy(self, stride: int, v0: int) -> np.ndarray:
+        """The numpy implementation of :meth:`sample` for sub-grid origin ``v0`` (fallback and test oracle)."""
         m = self.usable[v0::stride, v0::stride]
         vv, uu = np.nonzero(m)
         z = self.depth[v0::stride, v0::stride][vv, uu]
@@ -81,8 +93,13 @@ class FramePoints:
         pts[:, 0] = (u - np.float32(self.intr.cx)) / np.float32(self.intr.fx) * z
         pts[:, 1] = (v - np.float32(self.intr.cy)) / np.float32(self.intr.fy) * z
         pts[:, 2] = z
-        self._cache[key] = pts
         return pts
+
+    @property
+    def _depth_t(self) -> torch.Tensor:
+        if self._dt is None:
+            self._dt = torch.from_numpy(np.ascontiguousarray(self.depth))
+        return self._dt
 
 
 def prepare_points(depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, depth_max: float = 8.0) -> FramePoints:
