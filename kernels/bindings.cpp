@@ -155,6 +155,87 @@ Tensor ro_sample_points(const Tensor& depth, int64_t stride, int64_t v0, double 
     return out;
 }
 
+// The RO loop after the first sweep (kernels/ro_fitness/ro_loop_cpu.cpp). sets[l]: float32 [n_sets, K_l, 6];
+// pose float64 [4,4], delta float64 [6]. Returns float64 [20]: pose (16), fit, successes, iterations, lookups.
+Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, double depth_min, double depth_max,
+               at::TensorList sets, at::IntArrayRef strides, const Tensor& pose, const Tensor& delta, double fit,
+               bool ok, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
+               const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
+               int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
+               int64_t max_advantage, int64_t simd) {
+    check_f32(depth, "depth", {-1, -1}, "HxW");
+    TORCH_CHECK(!sets.empty() && sets.size() == strides.size(), "sets and strides must be non-empty and match");
+    const int64_t n_sets = sets[0].size(0);
+    std::vector<Tensor> sc;
+    std::vector<const float*> set_ptrs;
+    std::vector<int> ks, ss;
+    for (size_t l = 0; l < sets.size(); ++l) {
+        const Tensor& t = sets[l];
+        TORCH_CHECK(t.scalar_type() == at::kFloat && t.dim() == 3 && t.size(2) == 6 && t.size(0) == n_sets &&
+                        t.size(1) >= 1 && t.device().is_cpu(),
+                    "sets[", l, "] must be float32 [n_sets, K, 6] on CPU, got ", t.scalar_type(), " ", t.sizes());
+        TORCH_CHECK(strides[l] >= 1, "level strides must be >= 1, got ", strides[l]);
+        sc.push_back(t.contiguous());
+        set_ptrs.push_back(sc.back().data_ptr<float>());
+        ks.push_back((int)t.size(1));
+        ss.push_back((int)strides[l]);
+    }
+    TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.numel() == 16, "pose must be [4,4] float64");
+    TORCH_CHECK(delta.scalar_type() == at::kDouble && delta.numel() == 6, "delta must be [6] float64");
+    check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
+    check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
+    TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive");
+    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    TORCH_CHECK(max_advantage >= 1 && iterations >= 1, "max_advantage and iterations must be >= 1");
+    TORCH_CHECK(simd >= -1 && simd <= pf::cpu_simd_max(), "simd level ", simd, " is not supported by this CPU");
+    const Tensor d = depth.contiguous(), po = pose.contiguous(), de = delta.contiguous(),
+                 rc = ref_cam_world.contiguous(), ri = ref_intr.contiguous(), ge = geom.contiguous();
+    pf::RoLoopArgs L;
+    L.fitness.ref_cam_world = rc.data_ptr<float>();
+    L.fitness.ref_intr = ri.data_ptr<float>();
+    L.fitness.ref_width = (int)ref_width;
+    L.fitness.ref_height = (int)ref_height;
+    L.fitness.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
+    L.fitness.dim[0] = (int)dim_x;
+    L.fitness.dim[1] = (int)dim_y;
+    L.fitness.dim[2] = (int)dim_z;
+    L.fitness.geom = ge.data_ptr<float>();
+    L.depth = d.data_ptr<float>();
+    L.height = (int)d.size(0);
+    L.width = (int)d.size(1);
+    L.intr[0] = (float)fx;
+    L.intr[1] = (float)fy;
+    L.intr[2] = (float)cx;
+    L.intr[3] = (float)cy;
+    L.depth_min = (float)depth_min;
+    L.depth_max = (float)depth_max;
+    L.n_levels = (int)sets.size();
+    L.level_k = ks.data();
+    L.level_stride = ss.data();
+    L.sets = set_ptrs.data();
+    L.n_sets = (int)n_sets;
+    L.pose = po.data_ptr<double>();
+    L.delta = de.data_ptr<double>();
+    L.fit = fit;
+    L.ok = ok;
+    L.s0 = s0;
+    L.iterations = (int)iterations;
+    L.early_stop = early_stop;
+    L.early_trans = early_trans;
+    L.early_rot_deg = early_rot_deg;
+    L.max_advantage = (int)max_advantage;
+    L.simd = (int)simd;
+    const pf::RoLoopResult r = pf::ro_loop_cpu(L);
+    Tensor out = at::empty({20}, pose.options());
+    double* o = out.data_ptr<double>();
+    std::copy(r.pose, r.pose + 16, o);
+    o[16] = r.fit;
+    o[17] = (double)r.successes;
+    o[18] = (double)r.iterations;
+    o[19] = (double)r.lookups;
+    return out;
+}
+
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
@@ -232,6 +313,11 @@ TORCH_LIBRARY(profusion, m) {
           "int dim_z, Tensor geom, int max_advantage, int simd) -> Tensor");
     m.def("ro_sample_points(Tensor depth, int stride, int v0, float fx, float fy, float cx, float cy, "
           "float depth_min, float depth_max) -> Tensor");
+    m.def("ro_loop(Tensor depth, float fx, float fy, float cx, float cy, float depth_min, float depth_max, "
+          "Tensor[] sets, int[] strides, Tensor pose, Tensor delta, float fit, bool ok, Tensor ref_cam_world, "
+          "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
+          "Tensor geom, float s0, int iterations, bool early_stop, float early_trans, float early_rot_deg, "
+          "int max_advantage, int simd) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride) -> Tensor");
@@ -243,6 +329,7 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_fitness", &ro_fitness);
     m.impl("ro_iterate", &ro_iterate);
     m.impl("ro_sample_points", &ro_sample_points);
+    m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
 }
 

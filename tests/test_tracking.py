@@ -163,3 +163,27 @@ def test_point_sampling_kernel_matches_the_numpy_oracle():
                 assert got.dtype == np.float32 and np.array_equal(got, want), (depth.shape, stride, offset)
                 n += len(got)
     assert n > 10000
+
+
+def test_kernel_ro_loop_matches_the_python_loop():
+    """The C++ RO loop (ops.ro_loop) and the Python loop it mirrors give the same poses and iteration counts on
+    real frames (up to float rounding of the step's sums)."""
+    from profusion_live import ops
+    from profusion_live.config import load_config
+    from profusion_live.datasets import open_dataset
+    from profusion_live.pipeline.reconstruct import Reconstruction
+
+    if not ops.has_kernel("ro_loop"):
+        pytest.skip("C++ kernels not built: the Python loop is the only one")
+    ds = open_dataset(shared_seq("tum_fr1_rpy_first40"), max_frames=14)
+    frames = list(ds)
+    out = {}
+    for kernel in (True, False):
+        rec = Reconstruction(load_config(None), ds.layout)
+        rec.tracker.ro.use_kernel_loop = kernel
+        rec.run(iter(frames), progress=False)
+        out[kernel] = (rec.trajectory()[1], [r.ro.iterations for r in rec.results if r.ro],
+                       [r.ro.successes for r in rec.results if r.ro], [r.fused for r in rec.results])
+    (pa, ia, sa, fa), (pb, ib, sb, fb) = out[True], out[False]
+    assert ia == ib and sa == sb and fa == fb and len(ia) == 13
+    assert max(np.abs(pa - pb).max(axis=(1, 2))) < 1e-9

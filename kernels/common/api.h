@@ -46,6 +46,39 @@ RoStep ro_iterate_cpu(const RoFitnessArgs& a, const double* scale, const double*
 std::vector<float> ro_sample_points_cpu(const float* depth, int height, int width, int stride, int v0, float fx,
                                         float fy, float cx, float cy, float depth_min, float depth_max);
 
+// RO loop after the first sweep (see kernels/ro_fitness/ro_loop_cpu.cpp). fitness: reference camera, volume and
+// grid fields (points / particles are set per iteration); sets[l]: [n_sets, level_k[l], 6] particles of level l.
+struct RoLoopArgs {
+    RoFitnessArgs fitness;
+    const float* depth;
+    int height, width;
+    float intr[4];  // fx fy cx cy of the frame
+    float depth_min, depth_max;
+    int n_levels;
+    const int* level_k;
+    const int* level_stride;
+    const float* const* sets;
+    int n_sets;
+    const double* pose;   // [16] pose after the first sweep
+    const double* delta;  // [6] its |delta|
+    double fit;
+    bool ok;
+    double s0;
+    int iterations;
+    bool early_stop;
+    double early_trans, early_rot_deg;
+    int max_advantage;
+    int simd;
+};
+struct RoLoopResult {
+    double pose[16];
+    double fit;
+    int successes;   // successful iterations in the loop (the first sweep not included)
+    int iterations;  // iterations in all, the first sweep included
+    int64_t lookups; // point lookups in the loop
+};
+RoLoopResult ro_loop_cpu(const RoLoopArgs& a);
+
 struct IntegrateArgs {
     const float* depth;  // [H,W]
     int height, width;

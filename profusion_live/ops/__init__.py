@@ -22,7 +22,7 @@ import torch
 
 from profusion_live.ops import _reference
 
-__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
+__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +100,27 @@ def ro_sample_points(depth: torch.Tensor, stride: int, v0: int, fx: float, fy: f
     (:meth:`profusion_live.tracking.ro.FramePoints.sample_numpy`, the oracle) where :func:`has_kernel` is False."""
     return torch.ops.profusion.ro_sample_points(depth, int(stride), int(v0), float(fx), float(fy), float(cx),
                                                 float(cy), float(depth_min), float(depth_max))
+
+
+def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets: list[torch.Tensor],
+            strides: list[int], pose: np.ndarray, delta: np.ndarray, fit: float, ok: bool, ref_cam_world: torch.Tensor,
+            ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor, dims: tuple[int, int, int],
+            geom: torch.Tensor, s0: float, iterations: int, early_stop: bool, early_trans: float,
+            early_rot_deg: float, max_advantage: int, simd: int = -1) -> tuple[np.ndarray, float, int, int, int]:
+    """RO iterations after the first sweep, in C++ (mirrors ``RandomizedOptimizer._loop``, the oracle; C++ only).
+
+    ``sets[l]`` float32 [n_sets, K_l, 6] with pixel stride ``strides[l]``; ``pose``/``delta``/``fit``/``ok``:
+    the state after the first sweep. Returns (pose, fit, successes after the first sweep, iterations in all,
+    point lookups after the first sweep)."""
+    dims = _dims3(dims)
+    o = torch.ops.profusion.ro_loop(
+        depth, float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), float(depth_min), float(depth_max),
+        list(sets), [int(x) for x in strides], torch.from_numpy(np.ascontiguousarray(pose, dtype=np.float64)),
+        torch.from_numpy(np.ascontiguousarray(delta, dtype=np.float64)), float(fit), bool(ok), ref_cam_world,
+        ref_intr, int(ref_size[0]), int(ref_size[1]), tsdf, dims[0], dims[1], dims[2], geom, float(s0),
+        int(iterations), bool(early_stop), float(early_trans), float(early_rot_deg), int(max_advantage),
+        int(simd)).numpy()
+    return o[:16].reshape(4, 4).copy(), float(o[16]), int(o[17]), int(o[18]), int(o[19])
 
 
 def _dims3(dims) -> tuple[int, int, int]:

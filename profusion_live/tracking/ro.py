@@ -141,6 +141,10 @@ class RandomizedOptimizer:
             raise ValueError("tracking.levels must not be empty")
         self.sets_np = {k: particle_sets(k, cfg.particle_seed) for k, _ in self.levels}
         self.sets_t = {k: torch.from_numpy(v) for k, v in self.sets_np.items()}
+        if any(st < 1 for _, st in self.levels):
+            raise ValueError(f"tracking.levels strides must be >= 1, got {self.levels}")
+        self.use_kernel_loop = True
+        """Run the iterations after the first sweep in C++ (``ops.ro_loop``) when built; False: the Python loop."""
 
     def _iterate(self, pts: torch.Tensor, k: int, set_idx: int, s: np.ndarray, pose: np.ndarray,
                  ref_cw: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int]):
@@ -185,6 +189,28 @@ class RandomizedOptimizer:
         if done is not None:
             return dataclasses.replace(done, start_index=best, start_fits=start_fits, lookups=lookups)
         pose, fit_it, ok, delta, start_fit, coverage = trials[best]
+        if ops.has_kernel("ro_loop") and self.use_kernel_loop:
+            pose, fit_it, succ, it, lk = ops.ro_loop(
+                fp._depth_t, fp.intr, fp.depth_min, fp.depth_max, [self.sets_t[k] for k, _ in self.levels],
+                [st for _, st in self.levels], pose, delta, fit_it, ok, ref_cw, ref_i, ref_size, self.vol.tsdf,
+                self.vol.dims, self.vol.geom, cfg.s0, cfg.iterations, cfg.early_stop, cfg.early_stop_trans,
+                cfg.early_stop_rot_deg, cfg.max_advantage)
+            successes = int(ok) + succ
+        else:
+            pose, fit_it, successes, it, lk = self._loop(fp, pose, fit_it, ok, delta, ref_cw, ref_i, ref_size)
+        res = ROResult(pose=orthonormalize(pose), fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
+                       successes=successes, iterations=it, start_index=best, start_fits=start_fits,
+                       coverage=int(coverage), n_points=n0, lookups=lookups + lk)
+        fp.ro_cache[rkey] = res
+        return res
+
+    def _loop(self, fp: FramePoints, pose: np.ndarray, fit_it: float, ok: bool, delta: np.ndarray,
+              ref_cw: torch.Tensor, ref_i: torch.Tensor, ref_size: tuple[int, int]):
+        """The iterations after the first sweep, in Python (the C++ ``ro_loop`` mirrors it; fallback and
+        oracle). Returns (pose, fit, successes incl. the first sweep's, iterations, lookups after the first)."""
+        cfg = self.cfg
+        s = np.full(6, cfg.s0)
+        level, offset, lookups = 0, 5, 0
         successes = int(ok)
         prev_ok, s_prev = False, s
         it = 1
@@ -221,8 +247,4 @@ class RandomizedOptimizer:
             lookups += k * int(pts.shape[0])
             successes += int(ok)
             it += 1
-        res = ROResult(pose=orthonormalize(pose), fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
-                       successes=successes, iterations=it, start_index=best, start_fits=start_fits,
-                       coverage=int(coverage), n_points=n0, lookups=lookups)
-        fp.ro_cache[rkey] = res
-        return res
+        return pose, fit_it, successes, it, lookups
