@@ -8,8 +8,8 @@ baseline checkout and this one alternate ``--reps`` times, so both see the same 
     git worktree add /tmp/base <commit> && (cd /tmp/base && python setup.py build_ext --inplace)
     /work/venv/bin/python benchmarks/bench_tracking.py --baseline /tmp/base --reps 3
 
-Columns: FPS over the timed frames, ms per frame, RO kernel ms per frame (``ro_iterate`` / ``ro_fitness``
-calls: fitness + update), RO calls per frame, G point lookups/s inside those calls, the rest of the RO phase
+Columns: FPS over the timed frames, ms per frame, RO kernel ms per frame (``ro_fitness`` / ``ro_iterate`` /
+``ro_loop`` calls: fitness, update, and the C++ loop), RO iterations per frame, G point lookups/s inside those calls, the rest of the RO phase
 (Python glue, quality probe) and everything else (integration, start poses, keyframes).
 """
 from __future__ import annotations
@@ -47,6 +47,13 @@ def wrap(fn):
 for name in ("ro_fitness", "ro_iterate"):
     if hasattr(ro.ops, name):
         setattr(ro.ops, name, wrap(getattr(ops, name)))
+if hasattr(ops, "ro_loop"):  # the C++ loop after the first sweep: its iterations and lookups
+    _loop = ops.ro_loop
+    def loop(*a, **k):
+        t0 = time.perf_counter(); r = _loop(*a, **k)
+        acc["t"] += time.perf_counter() - t0; acc["n"] += r[3] - 1; acc["lk"] += r[4]
+        return r
+    ro.ops.ro_loop = loop
 rec = Reconstruction(load_config(None), ds.layout)
 rec.run(iter(frames[:warm]), progress=False)
 acc.update(t=0.0, n=0, lk=0)
