@@ -198,13 +198,18 @@ def _first_gt_pose(seq: Sequence_, frames: list) -> np.ndarray | None:
     return np.asarray(T if T is not None else seq.gt[1][0], dtype=np.float64)
 
 
+CONFIG_PATH: str | None = None
+"""--config: a YAML applied over the defaults for every run of ours (e.g. to compare tracking settings)."""
+
+
 def run_ours(seq: Sequence_, frames: list, mode: str, voxel: float, depth_max: float, recon: bool,
              n_rec: int = 50_000):
     from profusion_live.config import load_config
     from profusion_live.eval.reconstruction import reconstruction_metrics, sample_points
     from profusion_live.pipeline.reconstruct import Reconstruction
 
-    cfg = load_config().with_overrides(volume=_volume_overrides(seq, voxel, depth_max), tracking={"start": mode})
+    cfg = load_config(CONFIG_PATH).with_overrides(volume=_volume_overrides(seq, voxel, depth_max),
+                                                  tracking={"start": mode})
     rec = Reconstruction(cfg, seq.layout, first_pose=_first_gt_pose(seq, frames))
     rec.run(frames, total=len(frames), progress=False)
     t, p = rec.trajectory()
@@ -223,7 +228,7 @@ def run_start_only(seq: Sequence_, frames: list, depth_max: float):
     from profusion_live.config import load_config
     from profusion_live.tracking.initialisers import extract_features, feature_relative_pose
 
-    c = load_config().tracking
+    c = load_config(CONFIG_PATH).tracking
     pose = _first_gt_pose(seq, frames)
     pose = np.eye(4) if pose is None else pose
     poses, tracked = [pose], 1
@@ -531,6 +536,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--write-results", action="store_true", help="also write benchmarks/RESULTS.md")
     ap.add_argument("--results-path", type=Path, default=ROOT / "benchmarks" / "RESULTS.md")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--config", help="YAML config applied over the defaults for our runs (e.g. tracking settings)")
     ap.add_argument("--note", default="", help="a line written at the top of the tables (e.g. why a run is reduced)")
     a = ap.parse_args(argv)
     if a.quick:
@@ -662,7 +668,9 @@ def write_outputs(out: Path, res: dict[str, Any], args: argparse.Namespace) -> N
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    global CONFIG_PATH
     args = parse_args(argv)
+    CONFIG_PATH = args.config
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         import open3d as o3d

@@ -11,6 +11,7 @@ Volume layout (shared with ``profusion_live.fusion``): 8^3 bricks, ``tsdf`` floa
 """
 from __future__ import annotations
 
+import functools
 import glob
 import logging
 import os
@@ -82,6 +83,7 @@ def simd_levels() -> list[int]:
     return list(range(_SIMD_MAX + 1)) if _HAVE_EXT else []
 
 
+@functools.lru_cache(maxsize=None)
 def has_kernel(name: str) -> bool:
     """Whether the C++ extension provides ``torch.ops.profusion.<name>`` (False on the reference backend)."""
     if not _HAVE_EXT:

@@ -75,7 +75,7 @@ class FramePoints:
         v0 = max(o, 1) if o >= 1 else o + stride  # first row/column (row 0 has no upper neighbour)
         if ops.has_kernel("ro_sample_points"):
             it = self.intr
-            pts = ops.ro_sample_points(self._depth_t, stride, v0, it.fx, it.fy, it.cx, it.cy, self.depth_min,
+            pts = ops.ro_sample_points(self.depth_tensor, stride, v0, it.fx, it.fy, it.cx, it.cy, self.depth_min,
                                        self.depth_max).numpy()
         else:
             pts = self.sample_numpy(stride, v0)
@@ -96,7 +96,8 @@ class FramePoints:
         return pts
 
     @property
-    def _depth_t(self) -> torch.Tensor:
+    def depth_tensor(self) -> torch.Tensor:
+        """The depth as a float32 torch tensor sharing memory with :attr:`depth` (for the C++ kernels)."""
         if self._dt is None:
             self._dt = torch.from_numpy(np.ascontiguousarray(self.depth))
         return self._dt
@@ -164,9 +165,9 @@ class RandomizedOptimizer:
         ref_i = torch.tensor(ref_intr.as_tuple(), dtype=torch.float32)
         ref_size = (ref_intr.width, ref_intr.height)
         s = np.full(6, cfg.s0)
-        level, offset, lookups = 0, 5, 0
+        lookups = 0
         k, stride = self.levels[0]
-        pts = torch.from_numpy(fp.sample(stride, offset))
+        pts = torch.from_numpy(fp.sample(stride, 5))  # the first sweep's offset (then +5 per iteration)
         n0 = int(pts.shape[0])
         if n0 == 0:
             return ROResult(starts[0], 1.0, 1.0, False, 0, 0, 0, [1.0] * len(starts), 0, 0, 0)
@@ -191,7 +192,7 @@ class RandomizedOptimizer:
         pose, fit_it, ok, delta, start_fit, coverage = trials[best]
         if ops.has_kernel("ro_loop") and self.use_kernel_loop:
             pose, fit_it, succ, it, lk = ops.ro_loop(
-                fp._depth_t, fp.intr, fp.depth_min, fp.depth_max, [self.sets_t[k] for k, _ in self.levels],
+                fp.depth_tensor, fp.intr, fp.depth_min, fp.depth_max, [self.sets_t[kl] for kl, _ in self.levels],
                 [st for _, st in self.levels], pose, delta, fit_it, ok, ref_cw, ref_i, ref_size, self.vol.tsdf,
                 self.vol.dims, self.vol.geom, cfg.s0, cfg.iterations, cfg.early_stop, cfg.early_stop_trans,
                 cfg.early_stop_rot_deg, cfg.max_advantage)
