@@ -4,6 +4,7 @@
 #include <omp.h>
 
 #include <cstdlib>
+#include <cstring>
 
 #include <cmath>
 #include <vector>
@@ -103,6 +104,76 @@ void integrate_brick_avx512(const IntegrateParams& p, int bx, int by, int bz, in
     }
 }
 
+// AVX-512 marking of one pixel row (pixels u = 0, st, 2 st, ...; 16 per step): the operations of
+// integrate_mark_pixel in the same order (no FMA), so exactly the same bricks are marked.
+__attribute__((target("avx512f,avx512bw,avx512vl,avx512dq"), optimize("fp-contract=off")))
+void mark_row_avx512(const IntegrateParams& p, int v, int st, uint8_t* mk) {
+    const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    const __m512 zero = _mm512_setzero_ps(), eighth = _mm512_set1_ps(8.f);
+    const __m512 cx = _mm512_set1_ps(p.cx), fx = _mm512_set1_ps(p.fx), dmax = _mm512_set1_ps(p.depth_max);
+    const __m512 tr = _mm512_set1_ps(p.trunc), vs = _mm512_set1_ps(p.vs);
+    const float y0s = ((float)v - p.cy) / p.fy;
+    const __m512 y0 = _mm512_set1_ps(y0s);
+    const float steps = (2.f * p.trunc) / (float)(p.n_samples - 1);
+    const __m512 step = _mm512_set1_ps(steps);
+    __m512 wc[12];
+    for (int q = 0; q < 12; ++q) wc[q] = _mm512_set1_ps(p.wc[q]);
+    const __m512 o0 = _mm512_set1_ps(p.origin[0]), o1 = _mm512_set1_ps(p.origin[1]), o2 = _mm512_set1_ps(p.origin[2]);
+    const __m512 nb0 = _mm512_set1_ps((float)p.nb[0]), nb1 = _mm512_set1_ps((float)p.nb[1]),
+                 nb2 = _mm512_set1_ps((float)p.nb[2]);
+    const __m512i nb1i = _mm512_set1_epi32(p.nb[1]), nb2i = _mm512_set1_epi32(p.nb[2]);
+    const float* row = p.depth + (int64_t)v * p.width;
+    alignas(64) int32_t ids[16];
+    for (int u0 = 0; u0 < p.width; u0 += 16 * st) {
+        const __m512i ui = _mm512_add_epi32(_mm512_set1_epi32(u0), _mm512_mullo_epi32(lane, _mm512_set1_epi32(st)));
+        const __mmask16 inrow = _mm512_cmplt_epi32_mask(ui, _mm512_set1_epi32(p.width));
+        const __m512 d = _mm512_mask_i32gather_ps(zero, inrow, ui, row, 4);
+        // depth_valid: d > 0 && d <= dmax (NaN compares false)
+        const __mmask16 valid = _mm512_mask_cmp_ps_mask(_mm512_cmp_ps_mask(d, zero, _CMP_GT_OQ), d, dmax, _CMP_LE_OQ) &
+                                inrow;
+        if (!valid) continue;
+        const __m512 x0 = _mm512_div_ps(_mm512_sub_ps(_mm512_cvtepi32_ps(ui), cx), fx);
+        const __m512 zstart = _mm512_sub_ps(d, tr);
+        for (int sidx = 0; sidx < p.n_samples; ++sidx) {
+            const __m512 z = _mm512_add_ps(zstart, _mm512_mul_ps(_mm512_set1_ps((float)sidx), step));
+            const __m512 X = _mm512_mul_ps(x0, z), Y = _mm512_mul_ps(y0, z);
+            const __m512 wx = _mm512_add_ps(
+                _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(wc[0], X), _mm512_mul_ps(wc[1], Y)), _mm512_mul_ps(wc[2], z)),
+                wc[3]);
+            const __m512 wy = _mm512_add_ps(
+                _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(wc[4], X), _mm512_mul_ps(wc[5], Y)), _mm512_mul_ps(wc[6], z)),
+                wc[7]);
+            const __m512 wz = _mm512_add_ps(
+                _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(wc[8], X), _mm512_mul_ps(wc[9], Y)), _mm512_mul_ps(wc[10], z)),
+                wc[11]);
+            const __m512 bx = _mm512_floor_ps(_mm512_div_ps(_mm512_div_ps(_mm512_sub_ps(wx, o0), vs), eighth));
+            const __m512 by = _mm512_floor_ps(_mm512_div_ps(_mm512_div_ps(_mm512_sub_ps(wy, o1), vs), eighth));
+            const __m512 bz = _mm512_floor_ps(_mm512_div_ps(_mm512_div_ps(_mm512_sub_ps(wz, o2), vs), eighth));
+            __mmask16 m = valid;
+            m = _mm512_mask_cmp_ps_mask(m, bx, zero, _CMP_GE_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, bx, nb0, _CMP_LT_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, by, zero, _CMP_GE_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, by, nb1, _CMP_LT_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, bz, zero, _CMP_GE_OQ);
+            m = _mm512_mask_cmp_ps_mask(m, bz, nb2, _CMP_LT_OQ);
+            if (!m) continue;
+            const __m512i id = _mm512_add_epi32(
+                _mm512_mullo_epi32(_mm512_add_epi32(_mm512_mullo_epi32(_mm512_cvttps_epi32(bx), nb1i),
+                                                    _mm512_cvttps_epi32(by)),
+                                   nb2i),
+                _mm512_cvttps_epi32(bz));
+            const int n = _mm_popcnt_u32((unsigned)m);
+            _mm512_mask_compressstoreu_epi32(ids, m, id);
+            int32_t last = -1;
+            for (int q = 0; q < n; ++q)
+                if (ids[q] != last) {  // neighbouring pixels mostly hit the same brick
+                    last = ids[q];
+                    __atomic_store_n(mk + last, (uint8_t)1, __ATOMIC_RELAXED);
+                }
+        }
+    }
+}
+
 }  // namespace
 
 std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
@@ -143,9 +214,16 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
     uint8_t* mk = marks.data();
     const int st = p.mark_stride;
     const int rows = (p.height + st - 1) / st;
+    // AVX-512 marking needs 32-bit brick ids and pixel offsets (always true for real frames and volumes).
+    const bool simd_mark = cpu_simd_default() >= 2 && nbricks < (int64_t(1) << 31) && p.width < (1 << 24) &&
+                           p.n_samples >= 2;
 #pragma omp parallel for schedule(dynamic, 8)
     for (int r = 0; r < rows; ++r) {
         const int v = r * st;
+        if (simd_mark) {
+            mark_row_avx512(p, v, st, mk);
+            continue;
+        }
         for (int u = 0; u < p.width; u += st)
             integrate_mark_pixel(p, u, v, [mk](int64_t b) { __atomic_store_n(mk + b, (uint8_t)1, __ATOMIC_RELAXED); });
     }
