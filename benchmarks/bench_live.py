@@ -5,8 +5,10 @@ frame on this machine) and as an MCAP recording made from it with ``profusion co
 zstd-compressed raw depth: what ``profusion scan --record`` writes; ~3 ms of decoding). For each:
   offline   Reconstruction.run over the frames (the baseline: no threads)
   replay    the live pipeline, blocking queue, every frame tracked: end-to-end FPS
-  paced     the live pipeline fed at ``--fps`` (like a camera), size-1 latest-frame-wins queue:
-            frames dropped, tracked FPS, end-to-end latency
+  paced     the live pipeline fed at ``--fps`` (like a camera), size-1 latest-frame-wins queue, with the
+            default frame budget (RO refinement cut after 75 % of the frame period, ``cut`` frames):
+            frames dropped, tracked FPS, end-to-end latency, ATE
+  paced-nob the same without a frame budget (the baseline: every frame refined to convergence)
 
     /work/venv/bin/python benchmarks/bench_live.py                       # fr1_rpy_first40, 7-Scenes kitchen (40)
     /work/venv/bin/python benchmarks/bench_live.py --seq 7scenes_redkitchen_0000-0199 --max-frames 120 --format mcap
@@ -30,6 +32,7 @@ from profusion_live.capture.convert import convert_dataset
 from profusion_live.capture.replay import DatasetSource, is_recording, open_recording
 from profusion_live.config import load_config
 from profusion_live.datasets import open_dataset
+from profusion_live.eval.trajectory import ate
 from profusion_live.pipeline.live import LiveOptions, LivePipeline
 from profusion_live.pipeline.reconstruct import Reconstruction
 
@@ -39,6 +42,17 @@ DEFAULT_SEQS = ("tum_fr1_rpy_first40", "7scenes_redkitchen_0000-0199")
 
 def _open(path: Path, max_frames: int):
     return open_recording(path, max_frames=max_frames) if is_recording(path) else open_dataset(path, max_frames=max_frames)
+
+
+def _ate_cm(rec, ds) -> float:
+    gt = ds.groundtruth()
+    if gt is None or len(rec.results) < 3:
+        return float("nan")
+    try:
+        t, P = rec.trajectory()
+        return 100 * ate(t, P, gt[0], gt[1]).rmse_m
+    except Exception:  # noqa: BLE001 - too few matched poses: no figure
+        return float("nan")
 
 
 def bench_seq(name: str, path: Path, fmt: str, max_frames: int, fps: float, offline: bool, cfg) -> list[dict]:
@@ -53,20 +67,23 @@ def bench_seq(name: str, path: Path, fmt: str, max_frames: int, fps: float, offl
         el = time.perf_counter() - t0
         rows.append({**base, "mode": "offline", "tracked": len(rec.results), "fps": len(rec.results) / el,
                      "track_ms": float(np.median(rec.frame_ms)), "e2e_ms": float("nan"), "e2e_p95_ms": float("nan"),
-                     "dropped": 0, "dropped_pct": 0.0})
+                     "dropped": 0, "dropped_pct": 0.0, "budget_cut": 0, "ate_cm": _ate_cm(rec, ds)})
         offline_poses = rec.trajectory()[1]
-    for mode in ("replay", "paced"):
-        src = DatasetSource(_open(path, max_frames), realtime=mode == "paced",
-                            fps=fps if mode == "paced" else None)
-        pipe = LivePipeline(src, cfg, layout=ds.layout, progress=False,
-                            options=LiveOptions(mode="replay" if mode == "replay" else "live", snapshot_every=0))
+    for mode in ("replay", "paced", "paced-nobudget"):
+        paced = mode != "replay"
+        src = DatasetSource(_open(path, max_frames), realtime=paced, fps=fps if paced else None)
+        opts = LiveOptions(mode="live" if paced else "replay", snapshot_every=0,
+                           frame_budget_ms=0 if mode == "paced-nobudget" else None)
+        pipe = LivePipeline(src, cfg, layout=ds.layout, progress=False, options=opts)
         pipe.run()
         lv = pipe.report()["live"]
         sm = lv["stage_ms"]
-        row = {**base, "mode": f"{mode}@{fps:g}fps" if mode == "paced" else mode, "tracked": lv["processed"],
+        label = {"replay": "replay", "paced": f"paced@{fps:g}", "paced-nobudget": f"paced@{fps:g}-nob"}[mode]
+        row = {**base, "mode": label, "tracked": lv["processed"],
                "fps": lv["fps"], "track_ms": sm["track"]["median"], "e2e_ms": sm["e2e"]["median"],
                "e2e_p95_ms": sm["e2e"]["p95"], "dropped": lv["dropped"]["capture"],
-               "dropped_pct": 100 * lv["dropped_share"]}
+               "dropped_pct": 100 * lv["dropped_share"], "budget_cut": lv["budget_stops"],
+               "ate_cm": _ate_cm(pipe.rec, ds)}
         if mode == "replay" and offline:
             row["same_as_offline"] = bool(np.array_equal(pipe.rec.trajectory()[1], offline_poses))
         rows.append(row)
@@ -110,12 +127,13 @@ def main() -> int:
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f} (shared machine: timings are noisy); "
           f"kernels {ops.backend()}; torch threads {__import__('torch').get_num_threads()}")
     hdr = (f"{'sequence':30s} {'format':6s} {'size':8s} {'mode':12s} {'frames':>6s} {'tracked':>7s} {'FPS':>6s} {'track ms':>8s} "
-           f"{'e2e ms':>7s} {'e2e p95':>7s} {'dropped':>7s} {'drop %':>6s}")
+           f"{'e2e ms':>7s} {'e2e p95':>7s} {'dropped':>7s} {'drop %':>6s} {'cut':>4s} {'ATE cm':>6s}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         print(f"{r['sequence']:30s} {r['format']:6s} {r['size']:8s} {r['mode']:12s} {r['frames']:6d} {r['tracked']:7d} {r['fps']:6.2f} "
-              f"{r['track_ms']:8.0f} {r['e2e_ms']:7.0f} {r['e2e_p95_ms']:7.0f} {r['dropped']:7d} {r['dropped_pct']:6.1f}"
+              f"{r['track_ms']:8.0f} {r['e2e_ms']:7.0f} {r['e2e_p95_ms']:7.0f} {r['dropped']:7d} {r['dropped_pct']:6.1f} "
+              f"{r['budget_cut']:4d} {r['ate_cm']:6.2f}"
               + ("" if "same_as_offline" not in r else f"  same trajectory as offline: {r['same_as_offline']}"))
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=2))

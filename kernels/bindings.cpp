@@ -156,13 +156,14 @@ Tensor ro_sample_points(const Tensor& depth, int64_t stride, int64_t v0, double 
 }
 
 // The RO loop after the first sweep (kernels/ro_fitness/ro_loop_cpu.cpp). sets[l]: float32 [n_sets, K_l, 6];
-// pose float64 [4,4], delta float64 [6]. Returns float64 [20]: pose (16), fit, successes, iterations, lookups.
+// pose float64 [4,4], delta float64 [6]; budget_s > 0: stop after that many seconds (not before
+// budget_min_iterations). Returns float64 [21]: pose (16), fit, successes, iterations, lookups, budget stop.
 Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, double depth_min, double depth_max,
                at::TensorList sets, at::IntArrayRef strides, const Tensor& pose, const Tensor& delta, double fit,
                bool ok, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
-               int64_t max_advantage, int64_t simd) {
+               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations) {
     check_f32(depth, "depth", {-1, -1}, "HxW");
     TORCH_CHECK(!sets.empty() && sets.size() == strides.size(), "sets and strides must be non-empty and match");
     const int64_t n_sets = sets[0].size(0);
@@ -225,14 +226,17 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
     L.early_rot_deg = early_rot_deg;
     L.max_advantage = (int)max_advantage;
     L.simd = (int)simd;
+    L.budget_s = budget_s;
+    L.budget_min_iterations = (int)budget_min_iterations;
     const pf::RoLoopResult r = pf::ro_loop_cpu(L);
-    Tensor out = at::empty({20}, pose.options());
+    Tensor out = at::empty({21}, pose.options());
     double* o = out.data_ptr<double>();
     std::copy(r.pose, r.pose + 16, o);
     o[16] = r.fit;
     o[17] = (double)r.successes;
     o[18] = (double)r.iterations;
     o[19] = (double)r.lookups;
+    o[20] = r.budget_stop ? 1.0 : 0.0;
     return out;
 }
 
@@ -317,7 +321,7 @@ TORCH_LIBRARY(profusion, m) {
           "Tensor[] sets, int[] strides, Tensor pose, Tensor delta, float fit, bool ok, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
           "Tensor geom, float s0, int iterations, bool early_stop, float early_trans, float early_rot_deg, "
-          "int max_advantage, int simd) -> Tensor");
+          "int max_advantage, int simd, float budget_s, int budget_min_iterations) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride) -> Tensor");

@@ -21,6 +21,7 @@ from profusion_live.capture.source import RGBDSource, SourceMetadata, make_frame
 from profusion_live.config import load_config
 from profusion_live.datasets import open_dataset
 from profusion_live.errors import DeviceError
+from profusion_live.eval.trajectory import ate
 from profusion_live.pipeline.live import (
     Empty,
     FrameQueue,
@@ -362,13 +363,40 @@ def test_live_mode_drops_late_frames_and_stops_at_duration():
     seq = shared_seq(DESK)
     src = DatasetSource(open_dataset(seq), realtime=True, fps=30, loop=True)
     pipe = LivePipeline(src, fast_cfg(), layout="tum", progress=False,
-                        options=LiveOptions(mode="live", duration=2.0))
+                        options=LiveOptions(mode="live", duration=2.0, frame_budget_ms=0))  # no frame budget
     t0 = time.monotonic()
     pipe.run()
     assert time.monotonic() - t0 < 15
     lv = pipe.report()["live"]
-    assert lv["stop_reason"].startswith("duration")
+    assert lv["stop_reason"].startswith("duration") and lv["frame_budget_ms"] is None
     # tracking (>= tens of ms per frame here) is slower than 30 FPS: the newest frame wins, the rest are counted
     assert lv["dropped"]["capture"] > 0 and lv["processed"] >= 1
     assert lv["processed"] + lv["dropped"]["capture"] <= lv["captured"] <= lv["processed"] + lv["dropped"]["capture"] + 1
     assert 0 < lv["dropped_share"] < 1
+
+
+def test_live_frame_budget_cuts_refinement_not_frames():
+    """Live mode's frame budget: RO stops refining once the budget is spent (after one level cycle), frames keep
+    being tracked and fused; the default budget follows the source's rate; replay mode has none."""
+    seq = shared_seq("tum_fr1_rpy_first40")
+    frames = list(open_dataset(seq, max_frames=16))
+    gt = np.stack([f.T_world_cam_gt for f in frames])
+    src = DatasetSource(open_dataset(seq, max_frames=16), realtime=True, fps=10)
+    pipe = LivePipeline(src, load_config(None), layout="tum", progress=False,
+                        options=LiveOptions(mode="live", frame_budget_ms=1.0, snapshot_every=0))
+    pipe.run()
+    lv = pipe.report()["live"]
+    res = [r for r in pipe.rec.results if r.ro is not None]
+    assert lv["frame_budget_ms"] == 1.0 and lv["budget_stops"] >= len(res) // 2 > 0
+    assert all(r.ro.iterations >= 4 for r in res if r.ro.budget_stop)  # first sweep + one full level cycle
+    assert sum(r.fused for r in pipe.rec.results) >= 12  # refinement was cut, not the frames
+    t, P = pipe.rec.trajectory()
+    a = ate(t, P, np.array([f.timestamp for f in frames]), gt)
+    assert a.rmse_m < 0.10
+    # the default budget is 75 % of the source's frame period; replay mode never has one
+    auto = LivePipeline(DatasetSource(open_dataset(seq, max_frames=2), realtime=True, fps=20), load_config(None),
+                        layout="tum", progress=False, options=LiveOptions(mode="live"))
+    assert abs(auto._frame_budget() - 0.0375) < 1e-9
+    rp = LivePipeline(DatasetSource(open_dataset(seq, max_frames=2)), load_config(None), layout="tum",
+                      progress=False, options=LiveOptions(mode="replay", frame_budget_ms=5.0))
+    assert rp._frame_budget() is None

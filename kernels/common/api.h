@@ -69,6 +69,8 @@ struct RoLoopArgs {
     double early_trans, early_rot_deg;
     int max_advantage;
     int simd;
+    double budget_s = 0.0;       // > 0: stop once this many seconds have passed (live frame budget) ...
+    int budget_min_iterations = 4;  // ... but not before this many iterations (first sweep + one level cycle)
 };
 struct RoLoopResult {
     double pose[16];
@@ -76,6 +78,7 @@ struct RoLoopResult {
     int successes;   // successful iterations in the loop (the first sweep not included)
     int iterations;  // iterations in all, the first sweep included
     int64_t lookups; // point lookups in the loop
+    bool budget_stop;  // stopped by budget_s
 };
 RoLoopResult ro_loop_cpu(const RoLoopArgs& a);
 

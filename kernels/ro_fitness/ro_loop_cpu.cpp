@@ -4,6 +4,7 @@
 // loop is the fallback and the test oracle); each iteration is one ro_iterate_cpu call on points sampled by
 // ro_sample_points_cpu. Running the loop here keeps ~12 Python round trips per frame (and the GIL) out of it.
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <map>
 #include <utility>
@@ -42,6 +43,7 @@ RoLoopResult ro_loop_cpu(const RoLoopArgs& L) {
     int level = 0, offset = 5, it = 1, successes = 0;
     int64_t lookups = 0;
     std::map<std::pair<int, int>, std::vector<float>> samples;  // (stride, v0) -> points, as FramePoints caches
+    const auto t_start = std::chrono::steady_clock::now();
     while (true) {
         // Search-size rule and level schedule after every iteration.
         double a[6], an = 0.0;
@@ -75,6 +77,11 @@ RoLoopResult ro_loop_cpu(const RoLoopArgs& L) {
             std::copy(pose, pose + 16, cycle);
         }
         if (it >= L.iterations) break;
+        if (L.budget_s > 0.0 && it >= L.budget_min_iterations &&
+            std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start).count() >= L.budget_s) {
+            res.budget_stop = true;
+            break;
+        }
         const int k_level = L.level_k[level], stride_level = L.level_stride[level];
         offset = stride_level > 0 ? (offset + 5) % stride_level : 0;
         int stride, v0;

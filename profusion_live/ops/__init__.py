@@ -108,12 +108,14 @@ def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets:
             strides: list[int], pose: np.ndarray, delta: np.ndarray, fit: float, ok: bool, ref_cam_world: torch.Tensor,
             ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor, dims: tuple[int, int, int],
             geom: torch.Tensor, s0: float, iterations: int, early_stop: bool, early_trans: float,
-            early_rot_deg: float, max_advantage: int, simd: int = -1) -> tuple[np.ndarray, float, int, int, int]:
+            early_rot_deg: float, max_advantage: int, simd: int = -1, budget_s: float = 0.0,
+            budget_min_iterations: int = 4) -> tuple[np.ndarray, float, int, int, int, bool]:
     """RO iterations after the first sweep, in C++ (mirrors ``RandomizedOptimizer._loop``, the oracle; C++ only).
 
     ``sets[l]`` float32 [n_sets, K_l, 6] with pixel stride ``strides[l]``; ``pose``/``delta``/``fit``/``ok``:
-    the state after the first sweep. Returns (pose, fit, successes after the first sweep, iterations in all,
-    point lookups after the first sweep)."""
+    the state after the first sweep; ``budget_s`` > 0: stop once that many seconds have passed, but not before
+    ``budget_min_iterations`` iterations. Returns (pose, fit, successes after the first sweep, iterations in
+    all, point lookups after the first sweep, stopped by the budget)."""
     dims = _dims3(dims)
     o = torch.ops.profusion.ro_loop(
         depth, float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), float(depth_min), float(depth_max),
@@ -121,8 +123,8 @@ def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets:
         torch.from_numpy(np.ascontiguousarray(delta, dtype=np.float64)), float(fit), bool(ok), ref_cam_world,
         ref_intr, int(ref_size[0]), int(ref_size[1]), tsdf, dims[0], dims[1], dims[2], geom, float(s0),
         int(iterations), bool(early_stop), float(early_trans), float(early_rot_deg), int(max_advantage),
-        int(simd)).numpy()
-    return o[:16].reshape(4, 4).copy(), float(o[16]), int(o[17]), int(o[18]), int(o[19])
+        int(simd), float(budget_s), int(budget_min_iterations)).numpy()
+    return o[:16].reshape(4, 4).copy(), float(o[16]), int(o[17]), int(o[18]), int(o[19]), bool(o[20])
 
 
 def _dims3(dims) -> tuple[int, int, int]:

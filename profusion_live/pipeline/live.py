@@ -280,6 +280,11 @@ class LiveOptions:
     """Seconds between status line refreshes."""
     join_timeout: float = 30.0
     """Seconds to wait for a stage thread at shutdown (the tracking thread finishes its frame)."""
+    frame_budget_ms: float | None = None
+    """Live mode: once this many ms of a frame's tracking have passed, RO stops refining (after at least one
+    full level cycle) and the optional retries are skipped, so that tracking keeps the camera's pace instead
+    of dropping frames. None: 75 % of the source's frame period (the rest is left for fusion); 0: no budget.
+    Replay mode never uses a budget (its results equal offline processing)."""
 
 
 def _can_reopen(source: Any) -> bool:
@@ -329,6 +334,7 @@ class LivePipeline:
         self._err_lock = threading.Lock()
         self.stop_reason = ""
         self.interrupted = False
+        self._budget_s: float | None = None
         self._want_snapshots = any(c.c.wants_snapshots for c in self.consumers) and self.opt.snapshot_every > 0
         self._last_snapshot = 0.0
         self._threads: list[threading.Thread] = []
@@ -420,7 +426,7 @@ class LivePipeline:
                     return  # interrupted, duration, failure: finish now, do not drain a replay's queue
                 frame, t_cap = item
                 t0 = time.perf_counter()
-                res = rec.step(frame)
+                res = rec.step(frame, None if self._budget_s is None else t0 + self._budget_s)
                 t1 = time.perf_counter()
                 rec.load_ms.append((t0 - t_cap) * 1e3)
                 rec.frame_ms.append((t1 - t0) * 1e3)
@@ -429,6 +435,8 @@ class LivePipeline:
                 if res is None:
                     continue
                 st.result(res.state, getattr(res, "quality", "GOOD"))
+                if res.ro is not None and res.ro.budget_stop:
+                    st.budget_stops += 1
                 if self.on_result is not None:
                     self.on_result(res)
                 for c in self.consumers:
@@ -466,6 +474,22 @@ class LivePipeline:
             sys.stderr.write(line + "\n")
             sys.stderr.flush()
 
+    def _frame_budget(self) -> float | None:
+        """Seconds of tracking per frame in live mode (see LiveOptions.frame_budget_ms); None: unlimited."""
+        if self.opt.mode != "live":
+            return None
+        ms = self.opt.frame_budget_ms
+        if ms is None:
+            fps = None
+            try:
+                fps = float(getattr(self.source, "fps", None) or self.source.metadata.fps)
+            except Exception:  # noqa: BLE001 - a source without metadata: no budget
+                fps = None
+            if not fps or not np.isfinite(fps) or fps <= 0:
+                return None
+            return 0.75 / fps
+        return ms / 1e3 if ms > 0 else None
+
     def run(self) -> LivePipeline:
         """Run until stopped (Ctrl-C, duration, end of stream, error). Raises PipelineError on a worker failure."""
         started: list[_ConsumerThread] = []
@@ -484,6 +508,8 @@ class LivePipeline:
         for c in self.consumers:
             c.thread.start()
         self.stats = PipelineStats()
+        self._budget_s = self._frame_budget()
+        self.stats.frame_budget_ms = None if self._budget_s is None else round(self._budget_s * 1e3, 2)
         t_start = time.perf_counter()
         cap = threading.Thread(target=self._capture, name="profusion-capture", daemon=True)
         trk = threading.Thread(target=self._track, name="profusion-tracking", daemon=True)

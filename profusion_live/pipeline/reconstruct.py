@@ -76,8 +76,9 @@ class Reconstruction:
         self.tracker = Tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
 
-    def step(self, frame: RGBDFrame) -> TrackResult | None:
-        """Process one frame. Before the world is defined, frames without usable depth are skipped."""
+    def step(self, frame: RGBDFrame, deadline: float | None = None) -> TrackResult | None:
+        """Process one frame. Before the world is defined, frames without usable depth are skipped.
+        ``deadline``: see :meth:`Tracker.process` (the live pipeline's frame budget; None offline)."""
         first_pose = self.first_pose
         if not self._started:
             if _in_range_ratio(frame, self.vcfg.depth_min, self.vcfg.depth_max) < 0.05:
@@ -93,7 +94,7 @@ class Reconstruction:
                 log.warning("frame %d: no usable depth before the first fused frame; skipped", frame.index)
                 return None
             self._started = True
-        res = self.tracker.process(frame, first_pose)
+        res = self.tracker.process(frame, first_pose, deadline)
         self.results.append(res)
         return res
 

@@ -63,6 +63,9 @@ class PipelineStats:
         """Frames replaced in the size-1 capture queue before tracking took them (live mode)."""
         self.dropped_viewer = 0
         self.dropped_snapshot = 0
+        self.budget_stops = 0
+        """Frames whose RO refinement the live frame budget cut short."""
+        self.frame_budget_ms: float | None = None
         self.states: Counter[str] = Counter()
         self.qualities: Counter[str] = Counter()
         self.stalls: list[dict[str, float]] = []
@@ -118,6 +121,7 @@ class PipelineStats:
         q = self.qualities
         parts = [f"{self.elapsed:6.1f}s", f"frames {self.processed}/{self.captured}", f"{self.fps():.1f} fps",
                  f"track {tr['median']:.0f}ms", f"e2e p95 {e2e['p95']:.0f}ms", f"dropped {self.dropped_capture}",
+                 *([f"budget-cut {self.budget_stops}"] if self.budget_stops else []),
                  f"GOOD {q.get('GOOD', 0)} POOR {q.get('POOR', 0)} LOST {q.get('LOST', 0)}"]
         if self.last_state:
             parts.append(self.last_state)
@@ -144,4 +148,6 @@ class PipelineStats:
             "reopens": self.reopens,
             "reopen_failures": self.reopen_failures,
             "snapshots": self.snapshots,
+            "frame_budget_ms": self.frame_budget_ms,
+            "budget_stops": self.budget_stops,
         }

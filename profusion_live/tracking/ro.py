@@ -9,6 +9,7 @@ advances on success and resets on failure.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -129,6 +130,8 @@ class ROResult:
     """Points sampled in the first iteration."""
     lookups: int = 0
     """Total point lookups (K x N summed over iterations), for throughput figures."""
+    budget_stop: bool = False
+    """Stopped by the time budget (live frame budget) before converging."""
 
 
 class RandomizedOptimizer:
@@ -156,8 +159,11 @@ class RandomizedOptimizer:
         return new, fit, ok, delta, fit0, count0
 
     def optimize(self, fp: FramePoints, starts: list[np.ndarray], ref_pose: np.ndarray,
-                 ref_intr: Intrinsics) -> ROResult:
-        """Refine the best of ``starts`` (list of 4x4 T_world_cam) against the volume."""
+                 ref_intr: Intrinsics, deadline: float | None = None) -> ROResult:
+        """Refine the best of ``starts`` (list of 4x4 T_world_cam) against the volume.
+
+        ``deadline`` (a ``time.perf_counter()`` time, live mode): after the first sweep and one full level
+        cycle, the iterations stop once it has passed (``ROResult.budget_stop``); None: no time limit."""
         if not starts:
             raise ValueError("at least one start pose is needed")
         cfg = self.cfg
@@ -190,26 +196,35 @@ class RandomizedOptimizer:
         if done is not None:
             return dataclasses.replace(done, start_index=best, start_fits=start_fits, lookups=lookups)
         pose, fit_it, ok, delta, start_fit, coverage = trials[best]
+        budget = 0.0 if deadline is None else max(1e-6, deadline - time.perf_counter())
+        min_it = 1 + len(self.levels)  # the first sweep and one full level cycle before a budget stop
         if ops.has_kernel("ro_loop") and self.use_kernel_loop:
-            pose, fit_it, succ, it, lk = ops.ro_loop(
+            loop = ops.ro_loop(
                 fp.depth_tensor, fp.intr, fp.depth_min, fp.depth_max, [self.sets_t[kl] for kl, _ in self.levels],
                 [st for _, st in self.levels], pose, delta, fit_it, ok, ref_cw, ref_i, ref_size, self.vol.tsdf,
                 self.vol.dims, self.vol.geom, cfg.s0, cfg.iterations, cfg.early_stop, cfg.early_stop_trans,
-                cfg.early_stop_rot_deg, cfg.max_advantage)
+                cfg.early_stop_rot_deg, cfg.max_advantage, budget_s=budget, budget_min_iterations=min_it)
+            pose, fit_it, succ, it, lk, bstop = loop
             successes = int(ok) + succ
         else:
-            pose, fit_it, successes, it, lk = self._loop(fp, pose, fit_it, ok, delta, ref_cw, ref_i, ref_size)
+            pose, fit_it, successes, it, lk, bstop = self._loop(fp, pose, fit_it, ok, delta, ref_cw, ref_i, ref_size,
+                                                                budget, min_it)
         res = ROResult(pose=orthonormalize(pose), fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
                        successes=successes, iterations=it, start_index=best, start_fits=start_fits,
-                       coverage=int(coverage), n_points=n0, lookups=lookups + lk)
-        fp.ro_cache[rkey] = res
+                       coverage=int(coverage), n_points=n0, lookups=lookups + lk, budget_stop=bstop)
+        if not bstop:  # a budget-stopped run is not the run the same start would give again
+            fp.ro_cache[rkey] = res
         return res
 
     def _loop(self, fp: FramePoints, pose: np.ndarray, fit_it: float, ok: bool, delta: np.ndarray,
-              ref_cw: torch.Tensor, ref_i: torch.Tensor, ref_size: tuple[int, int]):
+              ref_cw: torch.Tensor, ref_i: torch.Tensor, ref_size: tuple[int, int], budget: float = 0.0,
+              min_it: int = 4):
         """The iterations after the first sweep, in Python (the C++ ``ro_loop`` mirrors it; fallback and
-        oracle). Returns (pose, fit, successes incl. the first sweep's, iterations, lookups after the first)."""
+        oracle). Returns (pose, fit, successes incl. the first sweep's, iterations, lookups after the first,
+        stopped by the time budget)."""
         cfg = self.cfg
+        t_start = time.perf_counter()
+        bstop = False
         s = np.full(6, cfg.s0)
         level, offset, lookups = 0, 5, 0
         successes = int(ok)
@@ -236,6 +251,9 @@ class RandomizedOptimizer:
                 cycle_start = pose.copy()
             if it >= cfg.iterations:
                 break
+            if budget > 0 and it >= min_it and time.perf_counter() - t_start >= budget:
+                bstop = True
+                break
             offset = (offset + 5) % self.levels[level][1] if self.levels[level][1] > 0 else 0
             k, stride = self.levels[level]
             pts = torch.from_numpy(fp.sample(stride, offset))
@@ -248,4 +266,4 @@ class RandomizedOptimizer:
             lookups += k * int(pts.shape[0])
             successes += int(ok)
             it += 1
-        return pose, fit_it, successes, it, lookups
+        return pose, fit_it, successes, it, lookups, bstop

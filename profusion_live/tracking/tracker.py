@@ -262,7 +262,11 @@ class Tracker:
         self.prev_frame = frame
 
     # ------------------------------------------------------------------ main
-    def process(self, frame: RGBDFrame, first_pose: np.ndarray | None = None) -> TrackResult:
+    def process(self, frame: RGBDFrame, first_pose: np.ndarray | None = None,
+                deadline: float | None = None) -> TrackResult:
+        """Track (and maybe fuse) one frame. ``deadline`` (``time.perf_counter()`` time; the live pipeline's
+        frame budget): RO stops refining once it has passed (after one full level cycle), and the optional
+        retries (feature matching, the regressor) are skipped past it. None: no time limit (offline)."""
         vr = frame.valid_ratio
         c = self.cfg
         if not self.poses:
@@ -301,7 +305,7 @@ class Tracker:
                 reg_used = True
         t2 = time.perf_counter()
         ms["candidates"] = (t2 - t1) * 1e3
-        res = self.ro.optimize(fp, [p for _, p in cands], self.ref_pose, self.ref_intr)
+        res = self.ro.optimize(fp, [p for _, p in cands], self.ref_pose, self.ref_intr, deadline)
         feat_pose = None
         if self._feat is not None and self._feat.ok and self._feat.confidence >= 0.3 and self.prev_feat_pose is not None:
             feat_pose = self.prev_feat_pose @ self._feat.T
@@ -310,23 +314,28 @@ class Tracker:
         # dropped frames: exactly where RO from a cheap start may settle in a wrong minimum).
         moved_t, moved_r = pose_distance(res.pose, cands[res.start_index][1])
         big_move = moved_t > c.feature_trigger_m or moved_r > c.feature_trigger_deg
-        if (quality != "GOOD" or big_move) and not eager and self._uses("features"):
+        late = deadline is not None and time.perf_counter() >= deadline
+        want_retry = (quality != "GOOD" or big_move) and not eager and self._uses("features")
+        if want_retry and late:
+            self.policy["budget_skipped_retries"] = self.policy.get("budget_skipped_retries", 0) + 1
+        if want_retry and not late:
             # Cheap starts were not good enough: add the feature pose and score all candidates again.
             self._feat = self._match(feats)
             fc = [cd for cd in self.candidates(frame) if cd[0] == "features"]
             if fc:
                 self.policy["feature_retries"] = self.policy.get("feature_retries", 0) + 1
                 cands2 = cands + fc
-                res2 = self.ro.optimize(fp, [p for _, p in cands2], self.ref_pose, self.ref_intr)
+                res2 = self.ro.optimize(fp, [p for _, p in cands2], self.ref_pose, self.ref_intr, deadline)
                 fpose = self.prev_feat_pose @ self._feat.T if self._feat.confidence >= 0.3 else None
                 q2, st2 = self.assess(res2, fp, fpose)
                 if q2 == "GOOD" or (res2.ok and not res.ok) or (res2.ok and res2.fit < res.fit):
                     cands, res, quality, st, feat_pose = cands2, res2, q2, st2, fpose
-        if quality != "GOOD" and self.regressor is not None and not reg_used and c.regressor_policy == "auto":
+        if quality != "GOOD" and self.regressor is not None and not reg_used and c.regressor_policy == "auto" \
+                and not late:
             rc = self._regressor_candidate(frame)  # cheap candidates scored badly: try the network
             if rc is not None:
                 reg_used = True
-                res2 = self.ro.optimize(fp, [rc[1]], self.ref_pose, self.ref_intr)
+                res2 = self.ro.optimize(fp, [rc[1]], self.ref_pose, self.ref_intr, deadline)
                 q2, st2 = self.assess(res2, fp, None)
                 if q2 == "GOOD":
                     cands, res, quality, st = [rc], res2, q2, st2
