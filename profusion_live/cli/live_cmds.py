@@ -33,6 +33,8 @@ def _live_summary(rep: dict[str, Any]) -> str:
             f"{lv.get('dropped', {}).get('capture', 0)} dropped ({100 * lv.get('dropped_share', 0):.1f}%), "
             f"end-to-end latency median {st.get('e2e', {}).get('median', 0):.0f} ms / "
             f"p95 {st.get('e2e', {}).get('p95', 0):.0f} ms")
+    if lv.get("budget_stops"):
+        line += f"; {lv['budget_stops']} frame(s) refined within the {lv.get('frame_budget_ms')} ms frame budget"
     if lv.get("stalls"):
         line += f"; {len(lv['stalls'])} stall(s), {lv.get('reopens', 0)} reopen attempt(s)"
     if lv.get("stop_reason"):
@@ -67,7 +69,7 @@ def _run(a: argparse.Namespace, source: Any, out: Path, cfg: Any, mode: str, rec
 
     layout = _source_layout(getattr(source, "ds", None))
     opts = LiveOptions(mode=mode, duration=a.duration, stall_timeout=a.stall_timeout, max_stall=a.max_stall,
-                       snapshot_every=_snapshot_every(a))
+                       snapshot_every=_snapshot_every(a), frame_budget_ms=getattr(a, "frame_budget_ms", None))
     rep = run_live(source, out, cfg, options=opts, layout=layout, consumers=_consumers(a, out), recorder=recorder,
                    progress=not a.quiet)
     print(_summary(rep, out))
@@ -170,6 +172,10 @@ def _add_live_args(p: argparse.ArgumentParser, viewer_default: bool) -> None:
     g.add_argument("--stall-timeout", type=float, default=2.0,
                    help="seconds without frames before the source is reported stalled and reopened")
     g.add_argument("--max-stall", type=float, help="give up after this many seconds without frames (default: wait)")
+    g.add_argument("--frame-budget-ms", type=float, default=None,
+                   help="live mode (cameras, paced replays): stop refining a frame's pose after this many ms (after "
+                        "one full RO level cycle) rather than fall behind and drop frames; default: 75%% of the "
+                        "frame period; 0: off. Unpaced replays never cut refinement (results equal offline)")
     g.add_argument("-q", "--quiet", action="store_true", help="no status line")
 
 
