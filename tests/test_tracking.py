@@ -187,3 +187,33 @@ def test_kernel_ro_loop_matches_the_python_loop():
     (pa, ia, sa, fa), (pb, ib, sb, fb) = out[True], out[False]
     assert ia == ib and sa == sb and fa == fb and len(ia) == 13
     assert max(np.abs(pa - pb).max(axis=(1, 2))) < 1e-9
+
+
+def test_ro_deadline_stops_after_one_level_cycle_in_both_loops():
+    """A passed deadline stops RO right after the first sweep plus one full level cycle (4 iterations), in the
+    C++ loop and in the Python loop alike; without a deadline the run goes on to convergence."""
+    import time
+
+    from profusion_live import ops
+    from profusion_live.config import load_config
+    from profusion_live.datasets import open_dataset
+    from profusion_live.pipeline.reconstruct import Reconstruction
+    from profusion_live.tracking.ro import prepare_points
+
+    frames = list(open_dataset(shared_seq("tum_fr1_rpy_first40"), max_frames=6))
+    rec = Reconstruction(load_config(None), "tum")
+    rec.run(iter(frames[:5]), progress=False)
+    tr = rec.tracker
+    f = frames[5]
+    loops = (True, False) if ops.has_kernel("ro_loop") else (False,)
+    for kernel in loops:
+        tr.ro.use_kernel_loop = kernel
+        fp = prepare_points(f.depth, f.intrinsics, 0.1, 8.0)
+        late = tr.ro.optimize(fp, [tr.poses[-1]], tr.ref_pose, tr.ref_intr, deadline=time.perf_counter() - 1.0)
+        assert late.budget_stop and late.iterations == 1 + len(tr.ro.levels)
+        full = tr.ro.optimize(prepare_points(f.depth, f.intrinsics, 0.1, 8.0), [tr.poses[-1]], tr.ref_pose,
+                              tr.ref_intr)
+        assert not full.budget_stop and full.iterations > late.iterations
+        # a budget-stopped run is not memoised as the frame's result
+        again = tr.ro.optimize(fp, [tr.poses[-1]], tr.ref_pose, tr.ref_intr)
+        assert not again.budget_stop and again.iterations == full.iterations
