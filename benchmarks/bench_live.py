@@ -29,7 +29,7 @@ import numpy as np
 
 from profusion_live import ops
 from profusion_live.capture.convert import convert_dataset
-from profusion_live.capture.replay import DatasetSource, is_recording, open_recording
+from profusion_live.capture.replay import DatasetSource
 from profusion_live.config import load_config
 from profusion_live.datasets import open_dataset
 from profusion_live.eval.trajectory import ate
@@ -41,7 +41,10 @@ DEFAULT_SEQS = ("tum_fr1_rpy_first40", "7scenes_redkitchen_0000-0199")
 
 
 def _open(path: Path, max_frames: int):
-    return open_recording(path, max_frames=max_frames) if is_recording(path) else open_dataset(path, max_frames=max_frames)
+    """The dataset (folder or recording) behind a replay source of ``path``."""
+    src = DatasetSource(path, max_frames=max_frames)
+    src.open()
+    return src.ds
 
 
 def _ate_cm(rec, ds) -> float:
@@ -71,7 +74,7 @@ def bench_seq(name: str, path: Path, fmt: str, max_frames: int, fps: float, offl
         offline_poses = rec.trajectory()[1]
     for mode in ("replay", "paced", "paced-nobudget"):
         paced = mode != "replay"
-        src = DatasetSource(_open(path, max_frames), realtime=paced, fps=fps if paced else None)
+        src = DatasetSource(path, realtime=paced, fps=fps if paced else None, max_frames=max_frames)
         opts = LiveOptions(mode="live" if paced else "replay", snapshot_every=0,
                            frame_budget_ms=0 if mode == "paced-nobudget" else None)
         pipe = LivePipeline(src, cfg, layout=ds.layout, progress=False, options=opts)

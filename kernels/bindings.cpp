@@ -45,6 +45,35 @@ void check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const 
     check_f32(geom, "geom", {4}, "[4] (origin xyz, voxel size)");
 }
 
+void check_simd(int64_t simd) {
+    TORCH_CHECK(simd >= -1 && simd <= 2, "simd must be -1 (auto), 0 (scalar), 1 (avx2) or 2 (avx512), got ", simd);
+    TORCH_CHECK(simd <= pf::cpu_simd_max(), "simd level ", simd, " is not supported by this CPU (max ",
+                pf::cpu_simd_max(), ")");
+}
+
+// The reference camera and volume of the RO ops: checked, made contiguous (kept alive in keep[]) and set in a.
+void set_ref_and_volume(pf::RoFitnessArgs& a, Tensor* keep, const Tensor& ref_cam_world, const Tensor& ref_intr,
+                        int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
+                        int64_t dim_z, const Tensor& geom) {
+    check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
+    check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
+    TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
+                ref_height);
+    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    keep[0] = ref_cam_world.contiguous();
+    keep[1] = ref_intr.contiguous();
+    keep[2] = geom.contiguous();
+    a.ref_cam_world = keep[0].data_ptr<float>();
+    a.ref_intr = keep[1].data_ptr<float>();
+    a.ref_width = (int)ref_width;
+    a.ref_height = (int)ref_height;
+    a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
+    a.dim[0] = (int)dim_x;
+    a.dim[1] = (int)dim_y;
+    a.dim[2] = (int)dim_z;
+    a.geom = keep[2].data_ptr<float>();
+}
+
 std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& particles, const Tensor& scale,
                                       const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
                                       int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
@@ -53,36 +82,21 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
     check_f32(particles, "particles", {-1, 6}, "[K,6]");
     check_f32(scale, "scale", {6}, "[6]");
     check_f32(pose, "pose", {4, 4}, "[4,4]");
-    check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
-    check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
-    TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
-                ref_height);
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
-    TORCH_CHECK(simd >= -1 && simd <= 2, "simd must be -1 (auto), 0 (scalar), 1 (avx2) or 2 (avx512), got ", simd);
-    TORCH_CHECK(simd <= pf::cpu_simd_max(), "simd level ", simd, " is not supported by this CPU (max ",
-                pf::cpu_simd_max(), ")");
+    pf::RoFitnessArgs a;
+    Tensor keep[3];
+    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom);
+    check_simd(simd);
     const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
-                 po = pose.contiguous(), rc = ref_cam_world.contiguous(), ri = ref_intr.contiguous(),
-                 ge = geom.contiguous();
+                 po = pose.contiguous();
     const int64_t K = par.size(0);
     Tensor sum = at::empty({K}, points.options());
     Tensor count = at::empty({K}, points.options().dtype(at::kInt));
-    pf::RoFitnessArgs a;
     a.points = pts.data_ptr<float>();
     a.n_points = pts.size(0);
     a.particles = par.data_ptr<float>();
     a.n_particles = K;
     a.scale = sc.data_ptr<float>();
     a.pose = po.data_ptr<float>();
-    a.ref_cam_world = rc.data_ptr<float>();
-    a.ref_intr = ri.data_ptr<float>();
-    a.ref_width = (int)ref_width;
-    a.ref_height = (int)ref_height;
-    a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
-    a.dim[0] = (int)dim_x;
-    a.dim[1] = (int)dim_y;
-    a.dim[2] = (int)dim_z;
-    a.geom = ge.data_ptr<float>();
     pf::ro_fitness_cpu(a, (int)simd, sum.data_ptr<float>(), count.data_ptr<int32_t>());
     return {sum, count};
 }
@@ -101,33 +115,17 @@ Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& s
     TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.dim() == 2 && pose.size(0) == 4 && pose.size(1) == 4 &&
                     pose.device().is_cpu(),
                 "pose must be [4,4] float64 on CPU, got ", pose.scalar_type(), " ", pose.sizes());
-    check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
-    check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
-    TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
-                ref_height);
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
-    TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
-    TORCH_CHECK(simd >= -1 && simd <= 2, "simd must be -1 (auto), 0 (scalar), 1 (avx2) or 2 (avx512), got ", simd);
-    TORCH_CHECK(simd <= pf::cpu_simd_max(), "simd level ", simd, " is not supported by this CPU (max ",
-                pf::cpu_simd_max(), ")");
-    const int64_t K = particles.size(0);
-    const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
-                 po = pose.contiguous(), rc = ref_cam_world.contiguous(), ri = ref_intr.contiguous(),
-                 ge = geom.contiguous();
     pf::RoFitnessArgs a;
+    Tensor keep[3];
+    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom);
+    TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
+    check_simd(simd);
+    const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
+                 po = pose.contiguous();
     a.points = pts.data_ptr<float>();
     a.n_points = pts.size(0);
     a.particles = par.data_ptr<float>();
-    a.n_particles = K;
-    a.ref_cam_world = rc.data_ptr<float>();
-    a.ref_intr = ri.data_ptr<float>();
-    a.ref_width = (int)ref_width;
-    a.ref_height = (int)ref_height;
-    a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
-    a.dim[0] = (int)dim_x;
-    a.dim[1] = (int)dim_y;
-    a.dim[2] = (int)dim_z;
-    a.geom = ge.data_ptr<float>();
+    a.n_particles = par.size(0);
     const pf::RoStep r = pf::ro_iterate_cpu(a, sc.data_ptr<double>(), po.data_ptr<double>(), (int)max_advantage,
                                             (int)simd);
     Tensor out = at::empty({27}, scale.options());
@@ -183,24 +181,13 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
     }
     TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.numel() == 16, "pose must be [4,4] float64");
     TORCH_CHECK(delta.scalar_type() == at::kDouble && delta.numel() == 6, "delta must be [6] float64");
-    check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
-    check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
-    TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive");
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
-    TORCH_CHECK(max_advantage >= 1 && iterations >= 1, "max_advantage and iterations must be >= 1");
-    TORCH_CHECK(simd >= -1 && simd <= pf::cpu_simd_max(), "simd level ", simd, " is not supported by this CPU");
-    const Tensor d = depth.contiguous(), po = pose.contiguous(), de = delta.contiguous(),
-                 rc = ref_cam_world.contiguous(), ri = ref_intr.contiguous(), ge = geom.contiguous();
     pf::RoLoopArgs L;
-    L.fitness.ref_cam_world = rc.data_ptr<float>();
-    L.fitness.ref_intr = ri.data_ptr<float>();
-    L.fitness.ref_width = (int)ref_width;
-    L.fitness.ref_height = (int)ref_height;
-    L.fitness.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
-    L.fitness.dim[0] = (int)dim_x;
-    L.fitness.dim[1] = (int)dim_y;
-    L.fitness.dim[2] = (int)dim_z;
-    L.fitness.geom = ge.data_ptr<float>();
+    Tensor keep[3];
+    set_ref_and_volume(L.fitness, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z,
+                       geom);
+    TORCH_CHECK(max_advantage >= 1 && iterations >= 1, "max_advantage and iterations must be >= 1");
+    check_simd(simd);
+    const Tensor d = depth.contiguous(), po = pose.contiguous(), de = delta.contiguous();
     L.depth = d.data_ptr<float>();
     L.height = (int)d.size(0);
     L.width = (int)d.size(1);

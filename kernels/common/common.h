@@ -76,6 +76,19 @@ struct VolumeGeom {
     float voxel_size;
 };
 
+// Rotation matrix (row-major) of the unit quaternion (x, y, z, w), Hamilton convention, in double.
+PF_HD PF_INLINE void quat_to_rot_d(double qx, double qy, double qz, double qw, double* R) {
+    R[0] = 1 - 2 * (qy * qy + qz * qz);
+    R[1] = 2 * (qx * qy - qz * qw);
+    R[2] = 2 * (qx * qz + qy * qw);
+    R[3] = 2 * (qx * qy + qz * qw);
+    R[4] = 1 - 2 * (qx * qx + qz * qz);
+    R[5] = 2 * (qy * qz - qx * qw);
+    R[6] = 2 * (qx * qz - qy * qw);
+    R[7] = 2 * (qy * qz + qx * qw);
+    R[8] = 1 - 2 * (qx * qx + qy * qy);
+}
+
 // Bricked linear voxel index: b = (bx*nby + by)*nbz + bz; l = (lx*8 + ly)*8 + lz; idx = b*512 + l.
 PF_HD PF_INLINE int64_t brick_voxel_index(int i, int j, int k, int nby, int nbz) {
     const int64_t b = ((int64_t)(i >> 3) * nby + (j >> 3)) * nbz + (k >> 3);

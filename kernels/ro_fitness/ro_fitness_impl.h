@@ -24,10 +24,8 @@ PF_HD inline void ro_particle_maps(const float* particle, const float* scale, co
     } else {
         qw = sqrt(1.0 - n2);
     }
-    // Hamilton unit quaternion -> rotation matrix.
-    const double dR[9] = {1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw),
-                          2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw),
-                          2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)};
+    double dR[9];
+    quat_to_rot_d(qx, qy, qz, qw, dR);
     double R[9], t[3];
     for (int r = 0; r < 3; ++r) {
         for (int c = 0; c < 3; ++c)

@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "common/api.h"
+#include "common/common.h"
 
 namespace pf {
 
@@ -71,10 +72,8 @@ RoStep ro_iterate_cpu(const RoFitnessArgs& a0, const double* scale, const double
     const double qn = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
     for (double& v : q) v /= qn;
     const double dtm[3] = {dt[0] / wsum, dt[1] / wsum, dt[2] / wsum};
-    const double x = q[0], y = q[1], z = q[2], w = q[3];
-    const double dR[9] = {1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                          2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                          2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)};
+    double dR[9];
+    quat_to_rot_d(q[0], q[1], q[2], q[3], dR);
     for (int i = 0; i < 3; ++i) {
         for (int j = 0; j < 3; ++j)
             r.pose[i * 4 + j] = dR[i * 3 + 0] * pose[0 * 4 + j] + dR[i * 3 + 1] * pose[1 * 4 + j] +

@@ -11,6 +11,8 @@ import math
 import numpy as np
 import torch
 
+from profusion_live.geometry import quat_to_rot
+
 __all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate"]
 
 _F32 = torch.float32
@@ -116,13 +118,9 @@ def ro_step(sums: np.ndarray, counts: np.ndarray, particles: np.ndarray, scale: 
     dt_m = (w[:, None] * dt).sum(0) / wsum
     q = np.concatenate([(w[:, None] * qv).sum(0) / wsum, [(w * qw).sum() / wsum]])
     q /= np.linalg.norm(q)
-    x, y, z, qw_ = (float(v) for v in q)
-    dR = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * qw_), 2 * (x * z + y * qw_)],
-                   [2 * (x * y + z * qw_), 1 - 2 * (x * x + z * z), 2 * (y * z - x * qw_)],
-                   [2 * (x * z - y * qw_), 2 * (y * z + x * qw_), 1 - 2 * (x * x + y * y)]])
     T = np.asarray(pose, dtype=np.float64)
     out = np.eye(4)
-    out[:3, :3] = dR @ T[:3, :3]
+    out[:3, :3] = quat_to_rot(q) @ T[:3, :3]
     out[:3, 3] = T[:3, 3] + dt_m
     new_fit = float((w * fit[better]).sum() / wsum)
     return out, new_fit, True, np.abs(np.concatenate([dt_m, q[:3]])), f0, c0, int(better.size)
