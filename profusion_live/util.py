@@ -1,7 +1,10 @@
-"""Small shared helpers with no engine dependencies: atomic file writes and a prefetch thread."""
+"""Small shared helpers with no engine dependencies: atomic file writes, a prefetch thread, and the one
+way the package imports Open3D (with a bundled libusb when the system has none)."""
 from __future__ import annotations
 
 import logging
+import ctypes
+import ctypes.util
 import os
 import queue
 import tempfile
@@ -14,15 +17,31 @@ T = TypeVar("T")
 log = logging.getLogger(__name__)
 
 
+def _umask() -> int:
+    """The process umask (read without changing it for other threads where the OS allows)."""
+    try:  # Linux: /proc/self/status has "Umask:\t0022"
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
+
+
 def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same folder, fsync, then rename.
 
     An existing file is replaced whole or not at all; the temporary file is removed on error.
+    The file gets the permissions a plain ``open(path, "w")`` would (0666 minus the umask), not
+    mkstemp's private 0600.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
@@ -34,6 +53,46 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
         except OSError:
             pass
         raise
+
+
+_LIBUSB_LOADED: str | None = None
+
+
+def libusb_path() -> str | None:
+    """Path of a usable libusb-1.0: the system's when it has one, else the ``libusb-package`` wheel's.
+
+    ``None`` when neither exists. The bundled copy is loaded once, globally, so that libraries linked
+    against ``libusb-1.0.so.0`` (Open3D's wheel, pyusb) find the already-loaded soname.
+    """
+    global _LIBUSB_LOADED
+    if _LIBUSB_LOADED is not None:
+        return _LIBUSB_LOADED
+    system = ctypes.util.find_library("usb-1.0")
+    if system:
+        _LIBUSB_LOADED = system
+        return system
+    try:
+        import libusb_package  # type: ignore[import-untyped]
+    except ImportError:
+        return None
+    path = libusb_package.get_library_path()
+    if path is None:
+        return None
+    ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+    _LIBUSB_LOADED = str(path)
+    log.debug("loaded bundled libusb from %s", path)
+    return _LIBUSB_LOADED
+
+
+def import_open3d() -> Any:
+    """``import open3d`` through the one door: makes sure a libusb is loaded first (see ``libusb_path``).
+
+    Raises ``ImportError`` with a one-line reason when Open3D cannot be imported.
+    """
+    libusb_path()
+    import open3d  # noqa: PLC0415 - lazy on purpose: heavy, and only some commands need it
+
+    return open3d
 
 
 def prefetch(items: Iterable[T], depth: int, name: str, error: type[Exception] = RuntimeError) -> Iterator[T]:

@@ -341,7 +341,9 @@ def test_plot_trajectory_topdown(tmp_path):
 
 
 def test_render_mesh_png(tmp_path):
-    pytest.importorskip("open3d")
+    from profusion_live.util import import_open3d
+
+    import_open3d()
     import cv2
 
     from profusion_live.eval.plots import render_mesh_png

@@ -141,7 +141,9 @@ def test_empty_inputs():
 
 
 def test_ply_round_trip_open3d(sphere, tmp_path):
-    o3d = pytest.importorskip("open3d")
+    from profusion_live.util import import_open3d
+
+    o3d = import_open3d()
     *_, mesh = sphere
     p = tmp_path / "mesh.ply"
     p.write_bytes(b"old content")

@@ -35,7 +35,9 @@ def test_reconstruct_fr1_rpy_first40(tmp_path, start):
     assert rep["rpe"]["rot_median_deg"] < 1.0 and rep["rpe"]["trans_max_cm"] < 3.0, rep["rpe"]
     t, p = read_tum(out / "trajectory.txt")
     assert len(t) == 40 and np.allclose(t[0], 1305031229.528748)
-    import open3d as o3d
+    from profusion_live.util import import_open3d
+
+    o3d = import_open3d()
     m = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
     assert len(m.triangles) > 10000 and m.has_vertex_colors()
     for k in ("frames", "failed", "unfused_frames", "stage_ms", "fps", "ate"):
@@ -59,7 +61,9 @@ def test_reconstruct_fr1_desk_first9_and_eval(tmp_path, capsys):
     assert ev["ate"]["rmse_m"] == pytest.approx(rep["ate"]["rmse_cm"] / 100, abs=1e-4)
     # Re-extract the mesh from the saved volume: same mesh as the run wrote.
     assert _run(["mesh", str(out / "volume.npz"), "--out", str(tmp_path / "again.ply")]) == 0
-    import open3d as o3d
+    from profusion_live.util import import_open3d
+
+    o3d = import_open3d()
     a = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
     b = o3d.io.read_triangle_mesh(str(tmp_path / "again.ply"))
     assert len(a.triangles) == len(b.triangles) > 1000

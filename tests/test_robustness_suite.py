@@ -22,7 +22,9 @@ def _suite():
 
 @pytest.fixture(scope="module")
 def suite_run(tmp_path_factory):
-    pytest.importorskip("open3d")
+    from profusion_live.util import import_open3d
+
+    import_open3d()
     rb = _suite()
     out = tmp_path_factory.mktemp("robustness")
     args = rb.parse_args(["--out", str(out), "--scenes", "2", "--motions", "smooth", "--sensors", "raw",

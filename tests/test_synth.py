@@ -6,7 +6,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import open3d as o3d
+from profusion_live.util import import_open3d
+
+o3d = import_open3d()
 import pytest
 
 from profusion_live.errors import DatasetError

@@ -74,6 +74,24 @@ class DeviceReport:
         return bool(self.usb) or any(self.backends.values())
 
 
+def _usb_backend() -> Any | None:
+    """pyusb's libusb1 backend on the bundled ``libusb-package`` library when the system has no libusb.
+
+    pyusb's own lookup ignores already-loaded libraries, so without a system libusb it must be handed
+    the backend explicitly. ``None`` = let pyusb find the system's.
+    """
+    import ctypes.util
+
+    if ctypes.util.find_library("usb-1.0"):
+        return None
+    try:
+        import libusb_package  # type: ignore[import-untyped]
+
+        return libusb_package.get_libusb1_backend()
+    except Exception:  # noqa: BLE001 - no bundled library either: pyusb reports NoBackendError below
+        return None
+
+
 def scan_usb(usb_core: Any | None = None) -> tuple[list[UsbCamera], list[str]]:
     """Orbbec cameras on the USB bus (pyusb); notes explain a missing library or permissions."""
     notes: list[str] = []
@@ -82,8 +100,12 @@ def scan_usb(usb_core: Any | None = None) -> tuple[list[UsbCamera], list[str]]:
             import usb.core as usb_core  # type: ignore[import-untyped,no-redef]
     except ImportError:
         return [], ["pyusb is not installed (`pip install pyusb`): USB devices were not listed"]
+    kw: dict[str, Any] = {}
+    backend = _usb_backend()
+    if backend is not None:
+        kw["backend"] = backend
     try:
-        devs = list(usb_core.find(find_all=True, idVendor=ORBBEC_VID) or [])
+        devs = list(usb_core.find(find_all=True, idVendor=ORBBEC_VID, **kw) or [])
     except Exception as e:  # noqa: BLE001 - NoBackendError when libusb is missing, and friends
         name = type(e).__name__
         hint = " (install libusb: `sudo apt install libusb-1.0-0`)" if "Backend" in name else ""

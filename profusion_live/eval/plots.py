@@ -149,7 +149,9 @@ def render_mesh_png(path_png: str | os.PathLike[str], vertices: np.ndarray, face
     renders at k-times the resolution and box-filters down (anti-aliasing).
     """
     import cv2
-    import open3d as o3d
+    from profusion_live.util import import_open3d
+
+    o3d = import_open3d()
 
     V = np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1, 3)
     F = np.ascontiguousarray(faces, dtype=np.uint32).reshape(-1, 3)

@@ -90,7 +90,9 @@ def sample_points(mesh: Any, n_points: int = 200_000, seed: int = 0) -> np.ndarr
 
 def load_points(path: str | os.PathLike[str], n_points: int = 200_000, seed: int = 0) -> np.ndarray:
     """Points of a mesh or point-cloud file (PLY/OBJ/...) via Open3D; meshes are area-sampled."""
-    import open3d as o3d
+    from profusion_live.util import import_open3d
+
+    o3d = import_open3d()
 
     path = Path(path)
     if not path.is_file():

@@ -61,7 +61,9 @@ def run_demo(out: Path, cfg: Config, *, frames: int = 90, width: int = 640, heig
     report["synth"] = {k: v for k, v in info.items() if k in ("motion_stats", "room_size", "motion", "n_frames")}
     paths = write_outputs(rec, out, report)
     # Pictures a person would rather look at than read.
-    import open3d as o3d
+    from profusion_live.util import import_open3d
+
+    o3d = import_open3d()
 
     m = o3d.io.read_triangle_mesh(str(paths["mesh"]))
     V, F = np.asarray(m.vertices), np.asarray(m.triangles)

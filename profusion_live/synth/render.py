@@ -13,7 +13,10 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-import open3d as o3d
+
+from profusion_live.util import import_open3d
+
+o3d = import_open3d()
 
 from profusion_live.frame import Intrinsics
 from profusion_live.synth.scene import Scene

@@ -15,7 +15,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
+
+from profusion_live.util import import_open3d
+
+o3d = import_open3d()
 
 # Pattern kinds (Surface.kind)
 NOISE, CHECKER, TILES, BRICKS, WOOD, WALLPAPER = range(6)

@@ -27,7 +27,10 @@ from typing import Callable, Iterator
 
 import cv2
 import numpy as np
-import open3d as o3d
+
+from profusion_live.util import import_open3d
+
+o3d = import_open3d()
 
 from profusion_live.errors import DatasetError
 from profusion_live.frame import Intrinsics, RGBDFrame
