@@ -320,7 +320,8 @@ def test_viewer_client_receives_poses_and_points():
             await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                 {"id": 1, "channelId": chans["/scan/pose"]["id"]},
                 {"id": 2, "channelId": chans["/scan/points"]["id"]}]}))
-            await asyncio.sleep(0.3)  # let the server register the subscription before frames flow
+            loop = asyncio.get_running_loop()  # frames flow once the server has registered the subscriptions
+            assert await loop.run_in_executor(None, viewer.wait_subscribed, ["/scan/pose", "/scan/points"])
             th = threading.Thread(target=pipe.run, daemon=True)
             th.start()
             deadline = time.monotonic() + 40

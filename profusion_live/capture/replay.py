@@ -284,6 +284,9 @@ class DatasetSource(RGBDSource):
     ``fps`` when given; ``loop``: start again at the end (indices and timestamps keep increasing).
     Frames get ``device_ts_ns`` from the dataset's timestamp (µs precision, so the seconds round-trip
     exactly) and ``host_ts_ns`` = ``device_ts_ns`` unless ``host_clock`` (then the arrival time).
+    Data without timestamps (frame indices, e.g. 7-Scenes) runs on a synthetic clock at the declared fps
+    (the recording's, else 30): ``meta["stamp_ns"]`` = index / fps, which also paces ``realtime`` replays;
+    ``frame.timestamp`` stays the index, the time base of such data's ground truth.
     """
 
     def __init__(self, path_or_ds: str | Path | Any, *, realtime: bool = False, speed: float = 1.0,
@@ -306,6 +309,8 @@ class DatasetSource(RGBDSource):
         self._t0_data: int | None = None
         self._last_ns = 0
         self._max_index = -1
+        self._period_ns = int(round(1e9 / 30.0))
+        self._synthetic = False
 
     def _open(self) -> SourceMetadata:
         a = self._arg
@@ -326,13 +331,18 @@ class DatasetSource(RGBDSource):
         if len(ds) == 0:
             raise DatasetError(f"{ds.name}: no frames to replay")
         ts = np.asarray(getattr(ds, "timestamps", []), dtype=np.float64)
+        dev = getattr(ds, "device_metadata", None)
         fps = self.fps
         if fps is None:
             fps = 30.0
             if ds.has_timestamps and ts.size > 1 and np.all(np.diff(ts) > 0):
                 fps = float(1.0 / np.median(np.diff(ts)))
+            elif not ds.has_timestamps and dev is not None and dev.fps and np.isfinite(dev.fps) and dev.fps > 0:
+                fps = float(dev.fps)  # the recording's declared rate (30 unless the camera said otherwise)
         self._period_ns = int(round(1e9 / fps))
-        dev = getattr(ds, "device_metadata", None)
+        # data without timestamps (frame indices): a synthetic clock at that rate paces replays and stamps
+        # the viewer's messages (frame.meta["stamp_ns"]); frame.timestamp stays the index (the ground truth's)
+        self._synthetic = not ds.has_timestamps
         base = dict(model=ds.layout, serial=str(getattr(ds, "path", ds.name)))
         if dev is not None:
             base = dict(model=dev.model, serial=dev.serial, firmware=dev.firmware)
@@ -382,13 +392,14 @@ class DatasetSource(RGBDSource):
                 self._first_of_lap = False
             t_ns = self._lap_offset_ns + (t_ns - self._lap_base_ns)
         index = f.index + self._lap_index_offset
+        clock_ns = index * self._period_ns if self._synthetic else t_ns
         if self.realtime:
             if self._t0_wall is None:
-                self._t0_wall, self._t0_data = time.monotonic(), t_ns
+                self._t0_wall, self._t0_data = time.monotonic(), clock_ns
             if self.fps is not None:
                 due = self._t0_wall + self._count / self.fps
             else:
-                due = self._t0_wall + (t_ns - (self._t0_data or 0)) / 1e9 / self.speed
+                due = self._t0_wall + (clock_ns - (self._t0_data or 0)) / 1e9 / self.speed
             wait = due - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
@@ -396,7 +407,9 @@ class DatasetSource(RGBDSource):
         self._last_ns = t_ns
         self._max_index = max(self._max_index, index)
         host = now_ns() if self.host_clock else t_ns
-        meta = {k: v for k, v in f.meta.items() if k not in ("device_ts_ns", "host_ts_ns", "seq")}
+        meta = {k: v for k, v in f.meta.items() if k not in ("device_ts_ns", "host_ts_ns", "seq", "stamp_ns")}
+        if self._synthetic:
+            meta["stamp_ns"] = clock_ns
         out = make_frame(index, f.depth, f.color, f.intrinsics, device_ts_ns=t_ns, host_ts_ns=host, **meta)
         if f.T_world_cam_gt is not None:
             out = RGBDFrame(out.index, out.timestamp, out.depth, out.color, out.intrinsics,

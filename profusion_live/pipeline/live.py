@@ -40,6 +40,7 @@ from profusion_live.errors import DeviceError, ProfusionError
 from profusion_live.frame import RGBDFrame
 from profusion_live.pipeline.reconstruct import Reconstruction, write_outputs
 from profusion_live.pipeline.stats import PipelineStats
+from profusion_live.pipeline.viewer import frame_stamp_ns
 from profusion_live.tracking.tracker import TrackResult
 
 log = logging.getLogger(__name__)
@@ -122,9 +123,11 @@ class MapSnapshot:
     origin: np.ndarray
     voxel_size: float
     copy_ms: float = 0.0
+    stamp_ns: int | None = None
+    """Capture time of the frame the snapshot was taken after (the viewers' time base), ns."""
 
     @staticmethod
-    def of(volume: Any, frame_index: int, pose: np.ndarray) -> MapSnapshot:
+    def of(volume: Any, frame_index: int, pose: np.ndarray, stamp_ns: int | None = None) -> MapSnapshot:
         t0 = time.perf_counter()
         ids = np.flatnonzero(volume.touched)
         n = volume.n_bricks
@@ -133,7 +136,7 @@ class MapSnapshot:
         rgb = volume.rgb.view(n, 512, 3).numpy()[ids]
         ms = (time.perf_counter() - t0) * 1e3
         return MapSnapshot(frame_index, np.array(pose, copy=True), ids, tsdf, weight, rgb, tuple(volume.brick_dims),
-                           np.array(volume.origin, copy=True), float(volume.voxel_size), ms)
+                           np.array(volume.origin, copy=True), float(volume.voxel_size), ms, stamp_ns)
 
     def _voxel_coords(self, sel_b: np.ndarray, sel_v: np.ndarray) -> np.ndarray:
         _nbx, nby, nbz = self.brick_dims
@@ -448,7 +451,7 @@ class LivePipeline:
                 if self._want_snapshots and rec.volume is not None and \
                         time.monotonic() - self._last_snapshot >= self.opt.snapshot_every:
                     self._last_snapshot = time.monotonic()
-                    snap = MapSnapshot.of(rec.volume, res.index, res.pose)
+                    snap = MapSnapshot.of(rec.volume, res.index, res.pose, frame_stamp_ns(frame))
                     st.add("snapshot_copy", snap.copy_ms)
                     st.snapshots += 1
                     for c in self.consumers:
