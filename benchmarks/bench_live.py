@@ -13,6 +13,15 @@ zstd-compressed raw depth: what ``profusion scan --record`` writes; ~3 ms of dec
     /work/venv/bin/python benchmarks/bench_live.py                       # fr1_rpy_first40, 7-Scenes kitchen (40)
     /work/venv/bin/python benchmarks/bench_live.py --seq 7scenes_redkitchen_0000-0199 --max-frames 120 --format mcap
     /work/venv/bin/python benchmarks/bench_live.py --seq tum_fr1_desk_first9 --max-frames 9 --json out.json
+
+``--viewer``: instead, the cost of the Foxglove live view on a long scan. The sequence is fed at ``--fps``
+(live mode, default frame budget) with no viewer, then with a viewer whose trajectory was preloaded with
+0 / 2000 / 4000 / 10000 synthetic poses (``--preload``) and one real WebSocket client subscribed to every
+topic and reading everything: tracked FPS, drops, tracking and viewer ms per frame, bytes received.
+
+    /work/venv/bin/python benchmarks/bench_live.py --viewer --seq 7scenes_redkitchen_0000-0199 --max-frames 150
+    git show <rev>:profusion_live/pipeline/viewer.py > /tmp/old_viewer.py    # before / after, interleaved
+    /work/venv/bin/python benchmarks/bench_live.py --viewer --compare-viewer /tmp/old_viewer.py ...
 """
 from __future__ import annotations
 
@@ -22,8 +31,10 @@ import logging
 import os
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -93,6 +104,146 @@ def bench_seq(name: str, path: Path, fmt: str, max_frames: int, fps: float, offl
     return rows
 
 
+class _ViewerClient:
+    """A real WebSocket client on its own thread: subscribes to every advertised topic, reads all."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.bytes = 0
+        self.messages = 0
+        self.ready = threading.Event()
+        self.error: BaseException | None = None
+        self._stop: Any = None
+        self._loop: Any = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        import asyncio
+
+        asyncio.run(self._main())
+
+    async def _main(self) -> None:
+        import asyncio
+
+        import websockets
+
+        SUBPROTOCOL = "foxglove.sdk.v1"
+
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        try:
+            async with websockets.connect(f"ws://127.0.0.1:{self.port}", subprotocols=[SUBPROTOCOL], max_size=None,
+                                          close_timeout=0.5) as ws:
+                chans: dict[str, Any] = {}
+                while len(chans) < 7:
+                    m = json.loads(await asyncio.wait_for(ws.recv(), 20))
+                    if m["op"] == "advertise":
+                        chans.update({c["topic"]: c for c in m["channels"]})
+                await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                    {"id": i + 1, "channelId": c["id"]} for i, c in enumerate(chans.values())]}))
+                self.ready.set()
+
+                async def read() -> None:
+                    async for msg in ws:
+                        self.bytes += len(msg)
+                        self.messages += 1
+                rx = asyncio.ensure_future(read())
+                await self._stop.wait()
+                rx.cancel()
+        except BaseException as e:  # noqa: BLE001 - reported by the benchmark
+            self.error = e
+            self.ready.set()
+
+    def start(self) -> _ViewerClient:
+        self.thread.start()
+        self.ready.wait(30)
+        if self.error is not None:
+            raise self.error
+        return self
+
+    def close(self) -> None:
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self.thread.join(10)
+
+
+def _synthetic_poses(n: int) -> list[np.ndarray]:
+    """A long walk around a room (a slow helix), standing in for a long scan's trajectory."""
+    out = []
+    for i in range(n):
+        a = 2 * np.pi * i / 3000.0
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        T[:3, 3] = [2 * np.sin(a), 0.1 * np.sin(i / 50.0), 2 * np.cos(a)]
+        out.append(T)
+    return out
+
+
+def _viewer_class(path: str | None) -> Any:
+    """FoxgloveViewer of this checkout, or of the ``viewer.py`` file at ``path`` (e.g. the version before
+    issue 21, ``git show <rev>:profusion_live/pipeline/viewer.py > old_viewer.py``), loaded beside it."""
+    if path is None:
+        from profusion_live.pipeline.viewer import FoxgloveViewer
+
+        return FoxgloveViewer
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("profusion_bench_old_viewer", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.FoxgloveViewer
+
+
+def bench_viewer(name: str, path: Path, max_frames: int, fps: float, preloads: list[int], cfg,
+                 compare: str | None = None) -> list[dict]:
+    impls = [("", _viewer_class(None))] + ([("old ", _viewer_class(compare))] if compare else [])
+    rows = []
+    ds = _open(path, max_frames)
+    runs = [(None, "", None)] + [(n, label, cls) for n in preloads for label, cls in impls]
+    for n, label, cls in runs:  # new and old interleaved per length: the same machine load for both
+        src = DatasetSource(path, realtime=True, fps=fps, max_frames=max_frames)
+        viewer, client = None, None
+        if n is not None:
+            viewer = cls(port=0)
+            viewer.start()
+            client = _ViewerClient(viewer.port).start()
+            if hasattr(viewer, "preload_trajectory"):
+                viewer.preload_trajectory(_synthetic_poses(n))
+                if not viewer.wait_subscribed(["/scan/pose", "/scan/trajectory"], 20):
+                    raise RuntimeError("the benchmark client did not subscribe")
+            else:  # the viewer of earlier versions (PYTHONPATH=an older checkout): the before/after table
+                viewer._traj.extend(_synthetic_poses(n))
+                time.sleep(1.0)
+        pipe = LivePipeline(src, cfg, layout=ds.layout, progress=False, consumers=[viewer] if viewer else [],
+                            options=LiveOptions(mode="live", snapshot_every=2.0 if viewer else 0))
+        try:
+            pipe.run()
+        finally:
+            if client is not None:
+                client.close()
+        lv = pipe.report()["live"]
+        sm = lv["stage_ms"]
+        rows.append({"sequence": name, "frames": len(ds), "viewer": "none" if n is None else f"{label}{n} poses",
+                     "tracked": lv["processed"], "fps": lv["fps"], "track_ms": sm["track"]["median"],
+                     "track_p95_ms": sm["track"]["p95"], "e2e_ms": sm["e2e"]["median"],
+                     "viewer_ms": sm.get("viewer", {}).get("median", float("nan")),
+                     "viewer_p95_ms": sm.get("viewer", {}).get("p95", float("nan")),
+                     "dropped": lv["dropped"]["capture"], "dropped_pct": 100 * lv["dropped_share"],
+                     "client_mb": (client.bytes / 2**20) if client else 0.0})
+    return rows
+
+
+def _print_viewer(rows: list[dict]) -> None:
+    hdr = (f"{'sequence':30s} {'viewer':16s} {'frames':>6s} {'tracked':>7s} {'FPS':>6s} {'track ms':>8s} {'p95':>5s} "
+           f"{'e2e ms':>6s} {'viewer ms':>9s} {'p95':>5s} {'dropped':>7s} {'drop %':>6s} {'client MB':>9s}")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        print(f"{r['sequence']:30s} {r['viewer']:16s} {r['frames']:6d} {r['tracked']:7d} {r['fps']:6.2f} "
+              f"{r['track_ms']:8.1f} {r['track_p95_ms']:5.0f} {r['e2e_ms']:6.0f} {r['viewer_ms']:9.2f} "
+              f"{r['viewer_p95_ms']:5.1f} {r['dropped']:7d} {r['dropped_pct']:6.1f} {r['client_mb']:9.1f}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seq", action="append", help="sequence folder name under ../shared/data (repeatable)")
@@ -103,6 +254,11 @@ def main() -> int:
     ap.add_argument("--format", choices=("folder", "mcap", "both"), default="both",
                     help="replay the dataset folder, an MCAP recording converted from it, or both (default)")
     ap.add_argument("--json", help="also write the rows to this JSON file")
+    ap.add_argument("--viewer", action="store_true", help="measure the live viewer's cost instead (see above)")
+    ap.add_argument("--preload", type=int, nargs="+", default=[0, 2000, 4000, 10000],
+                    help="with --viewer: trajectory lengths to preload")
+    ap.add_argument("--compare-viewer", metavar="VIEWER.py",
+                    help="with --viewer: also run the FoxgloveViewer of this file (an older viewer.py), interleaved")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     cfg = load_config(None).with_overrides(tracking={"iterations": a.iterations})
@@ -115,6 +271,17 @@ def main() -> int:
             Reconstruction(cfg, w.layout).run(w.iter_frames(), progress=False)
             break
     rows = []
+    if a.viewer:
+        for s in seqs:
+            if (DATA / s).is_dir():
+                rows.extend(bench_viewer(s, DATA / s, a.max_frames, a.fps, a.preload, cfg, a.compare_viewer))
+        load = os.getloadavg()
+        print(f"machine: {os.cpu_count()} cores, load average {load[0]:.1f}; kernels {ops.backend()}; "
+              f"input paced at {a.fps:g} FPS, one WebSocket client reading every topic")
+        _print_viewer(rows)
+        if a.json:
+            Path(a.json).write_text(json.dumps(rows, indent=2))
+        return 0
     with tempfile.TemporaryDirectory(prefix="bench_live_") as tmp:
         for s in seqs:
             if not (DATA / s).is_dir():

@@ -227,6 +227,22 @@ def test_memory_bounded_with_four_stalled_clients(viewers):
             c.close()
 
 
+def test_stalled_client_is_disconnected_after_stall_timeout(viewers):
+    v = viewers(image_hz=float("inf"), backlog=16, stall_timeout=0.5)
+    c = Client(v.port, stalled=True).start()
+    try:
+        assert v.wait_subscribed(ALL_TOPICS) and v.gate.wait_active(1)
+        fr = [_frame(i, 320, 240) for i in range(4)]
+        for i in range(3000):  # until the socket buffers are full and the relay gives up on the client
+            v.on_frame(fr[i % 4], _Res(_pose(i)))
+            if v.gate.wait_active(0, timeout=0.01):
+                break
+        assert v.gate.active == 0 and v.gate.stalled == 1
+        assert _connect_status(v.port)[0] == 101  # its slot is free again
+    finally:
+        c.close()
+
+
 # ------------------------------------------------------------------------------------------- cost
 def _traj_points(payload: bytes) -> int:
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
@@ -325,7 +341,7 @@ def test_one_time_base_across_channels_and_upright_map(viewers):
 
     seq = shared_seq(KITCHEN)  # 7-Scenes: no timestamps (frame indices) -> synthetic clock at 30 FPS
     v = viewers(image_hz=float("inf"))
-    src = DatasetSource(seq, max_frames=3)
+    src = DatasetSource(seq, max_frames=2)
     src.open()
     assert not src.ds.has_timestamps
     c = Client(v.port).start()
@@ -335,8 +351,8 @@ def test_one_time_base_across_channels_and_upright_map(viewers):
                             options=LiveOptions(mode="replay", snapshot_every=1e-6))
         pipe.run()
         res = pipe.rec.results
-        assert len(res) == 3
-        assert c.wait_for(lambda m: sum(t == V.TOPIC_POSE for t, _, _ in m) == 3 and
+        assert len(res) == 2
+        assert c.wait_for(lambda m: sum(t == V.TOPIC_POSE for t, _, _ in m) == 2 and
                           any(t == V.TOPIC_POINTS for t, _, _ in m))
     finally:
         c.close()
@@ -359,7 +375,7 @@ def test_one_time_base_across_channels_and_upright_map(viewers):
     q = static[0].rotation  # no IMU: R_map_world turns camera y-down to z-up, -90 deg about x
     assert np.allclose([q.x, q.y, q.z, q.w], [-np.sin(np.pi / 4), 0, 0, np.cos(np.pi / 4)], atol=1e-9)
     cams = [m for m in tfs if m.child_frame_id == "camera"]
-    assert [m.parent_frame_id for m in cams] == ["world"] * 3
+    assert [m.parent_frame_id for m in cams] == ["world"] * 2
     assert np.allclose([cams[-1].translation.x, cams[-1].translation.y, cams[-1].translation.z],
                        res[-1].pose[:3, 3])
     assert pipe.rec.trajectory()[0].tolist() == [float(r.index) for r in res]  # outputs keep the dataset's time

@@ -52,7 +52,8 @@ def _consumers(a: argparse.Namespace, out: Path) -> list[Any]:
     if getattr(a, "viewer", False):
         from profusion_live.pipeline.viewer import FoxgloveViewer
 
-        cons.append(FoxgloveViewer(host=a.host, port=a.port))
+        cons.append(FoxgloveViewer(host=a.host, port=a.port, allow_origins=getattr(a, "viewer_allow_origin", None) or (),
+                                   max_clients=getattr(a, "viewer_max_clients", 4)))
     if getattr(a, "mesh_every", 0):
         cons.append(SnapshotWriter(out / "live_mesh.ply"))
     return cons
@@ -166,6 +167,10 @@ def _add_live_args(p: argparse.ArgumentParser, viewer_default: bool) -> None:
                    help="serve a Foxglove WebSocket live view (open ws://HOST:PORT in the Foxglove app)")
     g.add_argument("--host", default="127.0.0.1", help="viewer address to bind (127.0.0.1: this machine only)")
     g.add_argument("--port", type=int, default=8765, help="viewer port (0: any free port)")
+    g.add_argument("--viewer-allow-origin", action="append", metavar="ORIGIN",
+                   help="also accept browser clients from this origin, e.g. http://localhost:8080 (repeatable; '*': any). "
+                        "By default only non-browser clients and https://app.foxglove.dev / studio.foxglove.dev")
+    g.add_argument("--viewer-max-clients", type=int, default=4, help="most viewer clients served at once")
     g.add_argument("--duration", type=float, help="stop after this many seconds")
     g.add_argument("--mesh-every", type=float, default=0.0,
                    help="write OUT/live_mesh.ply from a map snapshot every this many seconds (0: off)")

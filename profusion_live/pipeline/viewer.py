@@ -70,6 +70,7 @@ MAP = "map"
 WORLD = "world"
 CAMERA = "camera"
 SUBPROTOCOL = "foxglove.sdk.v1"
+ALL_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_CALIB, TOPIC_TF, TOPIC_POSE, TOPIC_TRAJ, TOPIC_POINTS)
 
 #: Browser origins accepted by default: the Foxglove web app (old and new address).
 FOXGLOVE_ORIGINS = ("https://app.foxglove.dev", "https://studio.foxglove.dev")
@@ -223,6 +224,8 @@ class ViewerGate:
         self._server: asyncio.base_events.Server | None = None
         self._thread: threading.Thread | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
+        self._writers: set[asyncio.StreamWriter] = set()
+        self._closing = False
 
     # -- lifecycle ----------------------------------------------------------------------------
     def start(self) -> ViewerGate:
@@ -267,12 +270,15 @@ class ViewerGate:
         self._loop = self._thread = None
 
     async def _close_all(self) -> None:
+        self._closing = True
         if self._server is not None:
             self._server.close()
+        for w in list(self._writers):  # reads then end at once (a cancel alone can be lost in wait_for, 3.11)
+            w.transport.abort()
         for t in list(self._tasks):
             t.cancel()
         if self._tasks:
-            await asyncio.gather(*self._tasks, return_exceptions=True)
+            await asyncio.wait(list(self._tasks), timeout=2.0)
 
     def wait_active(self, n: int, timeout: float = 10.0) -> bool:
         """Wait until exactly ``n`` clients are connected (for tests and benchmarks)."""
@@ -304,6 +310,7 @@ class ViewerGate:
         task = asyncio.current_task()
         if task is not None:
             self._tasks.add(task)
+        self._writers.add(writer)
         peer = writer.get_extra_info("peername")
         counted = False
         try:
@@ -332,16 +339,20 @@ class ViewerGate:
             except OSError as e:
                 await _respond(writer, 503, f"the viewer's server is not reachable: {e}")
                 return
+            self._writers.add(bw)
             bw.write(head)
             up = asyncio.ensure_future(self._pipe(reader, bw, client_side=False))
             down = asyncio.ensure_future(self._pipe(br, writer, client_side=True))
             try:
                 await asyncio.wait({up, down}, return_when=asyncio.FIRST_COMPLETED)
             finally:
+                for w in (bw, writer):  # both reads end now, whichever side finished first
+                    w.transport.abort()
                 for t in (up, down):
                     t.cancel()
                 await asyncio.gather(up, down, return_exceptions=True)
                 bw.close()
+                self._writers.discard(bw)
         except asyncio.CancelledError:
             pass
         finally:
@@ -351,24 +362,27 @@ class ViewerGate:
                     self._cv.notify_all()
                 log.info("live viewer: client %s disconnected", _peer(peer))
             writer.close()
+            self._writers.discard(writer)
             if task is not None:
                 self._tasks.discard(task)
 
     async def _pipe(self, r: asyncio.StreamReader, w: asyncio.StreamWriter, client_side: bool) -> None:
         try:
-            while True:
+            while not self._closing:
                 data = await r.read(_RELAY_CHUNK)
                 if not data:
                     return
                 w.write(data)
                 if client_side:
-                    try:
-                        await asyncio.wait_for(w.drain(), self.stall_timeout)
-                    except asyncio.TimeoutError:
+                    d = asyncio.ensure_future(w.drain())
+                    done, _ = await asyncio.wait({d}, timeout=self.stall_timeout)  # (wait_for can lose a cancel)
+                    if not done:
+                        d.cancel()
                         self.stalled += 1
                         log.warning("live viewer: a client accepted nothing for %.0f s; disconnecting it",
                                     self.stall_timeout)
                         return
+                    d.result()
                 else:
                     await w.drain()
         except (ConnectionError, OSError):
