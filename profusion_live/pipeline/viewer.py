@@ -375,6 +375,7 @@ class ViewerGate:
                 w.write(data)
                 if client_side:
                     d = asyncio.ensure_future(w.drain())
+                    d.add_done_callback(_consume)
                     done, _ = await asyncio.wait({d}, timeout=self.stall_timeout)  # (wait_for can lose a cancel)
                     if not done:
                         d.cancel()
@@ -387,6 +388,12 @@ class ViewerGate:
                     await w.drain()
         except (ConnectionError, OSError):
             return
+
+
+def _consume(f: asyncio.Future[Any]) -> None:
+    """Retrieve a finished drain's outcome (a connection reset after the relay moved on is expected)."""
+    if not f.cancelled():
+        f.exception()
 
 
 def _norm_origin(o: str) -> str:
