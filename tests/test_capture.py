@@ -13,18 +13,12 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import shared_seq
 from profusion_live.capture.replay import DatasetSource
 from profusion_live.cli.main import main
 from profusion_live.errors import DeviceError
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
-
-def shared_seq(name: str) -> Path:
-    p = SHARED / name
-    if not p.is_dir():
-        pytest.skip(f"shared data {p} not found (these tests need ../shared/data/{name} beside the checkout)")
-    return p
 
 
 # ------------------------------------------------------------------------------------- devices
@@ -582,11 +576,14 @@ def _fake_openni2(*, orbbec_params: bool = True):
     return n2
 
 
-def test_openni2_backend_against_fake_binding():
+def test_openni2_backend_against_fake_binding(tmp_path):
     from profusion_live.capture.openni2 import OpenNI2Source, list_openni2
 
     n2 = _fake_openni2()
-    src = OpenNI2Source(binding=n2, redist="/opt/OpenNI")
+    redist = tmp_path / "OpenNI2-redist"  # the fake binding stands in for the library too: an empty redist folder
+    redist.mkdir()
+    (redist / "libOpenNI2.so").write_bytes(b"")
+    src = OpenNI2Source(binding=n2, redist=str(redist))
     with src:
         f = src.read(0.5)
     m = src.metadata
@@ -600,7 +597,7 @@ def test_openni2_backend_against_fake_binding():
     assert f.meta["device_ts_ns"] == 33_000_000 and f.index == 1
     assert list_openni2(binding=n2)[0]["uri"] == "2bc5/0401@1/5"
     # without Orbbec's property: intrinsics from the field of view
-    src2 = OpenNI2Source(binding=_fake_openni2(orbbec_params=False), register=False)
+    src2 = OpenNI2Source(binding=_fake_openni2(orbbec_params=False), register=False, redist=str(redist))
     src2.open()
     assert src2.metadata.intrinsics.fx == pytest.approx(320 / np.tan(1.0226 / 2))
     src2.stop()

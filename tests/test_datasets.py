@@ -1,4 +1,4 @@
-"""Dataset readers and camera profiles, on the real sequences in ../shared/data and on tmp copies."""
+"""Dataset readers and camera profiles, on the shipped real sequences (tests/data), the extended set and tmp copies."""
 from __future__ import annotations
 
 import logging
@@ -17,12 +17,12 @@ from profusion_live.datasets import (
 from profusion_live.errors import CalibrationError, DatasetError
 from profusion_live.frame import Intrinsics
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from conftest import extended_root, seven_scenes_folder, shared_seq
 
-RPY = SHARED / "tum_fr1_rpy_first40"
-DESK = SHARED / "tum_fr1_desk_first9"
-KITCHEN = SHARED / "7scenes_redkitchen_0000-0199"
-CABINET = SHARED / "tum_fr3_cabinet_keyframes58"
+RPY = "tum_fr1_rpy_first20"  # shipped; the 40-frame extended version is checked by test_shared_sequence_opens
+DESK = "tum_fr1_desk_first9"
+KITCHEN = "7scenes_redkitchen_0000-0199"
+CABINET = "tum_fr3_cabinet_keyframes58"
 
 FR1 = (517.3, 516.5, 318.6, 255.3)
 FR3 = (535.4, 539.2, 320.1, 247.6)
@@ -30,17 +30,22 @@ SEVEN = (585.0, 585.0, 320.0, 240.0)
 
 SEQUENCES = [
     # folder, layout, frames, (fx fy cx cy), has_timestamps
-    (RPY, "tum", 40, FR1, True),
+    (RPY, "tum", 20, FR1, True),
+    ("tum_fr1_rpy_first40", "tum", 40, FR1, True),
     (DESK, "tum", 9, FR1, True),
     (KITCHEN, "7scenes", 200, SEVEN, False),
     (CABINET, "tum_keyframes", 58, FR3, True),
 ]
 
 
-def need(path: Path) -> Path:
-    if not path.is_dir():
-        pytest.skip(f"shared test data {path} is not present (expected beside the repository, see shared/data)")
-    return path
+def need(name: str) -> Path:
+    return shared_seq(name)
+
+
+@pytest.fixture
+def kitchen(tmp_path: Path) -> Path:
+    """A 200-frame 7-Scenes-layout folder (the real kitchen when the extended set is here, else shipped TUM frames)."""
+    return seven_scenes_folder(tmp_path / "kitchen", 200)
 
 
 def prefetch_threads() -> list[threading.Thread]:
@@ -49,9 +54,10 @@ def prefetch_threads() -> list[threading.Thread]:
 
 # --- the shared sequences --------------------------------------------------------------------------
 
-@pytest.mark.parametrize("folder,layout,n,k,stamps", SEQUENCES, ids=lambda v: v.name if isinstance(v, Path) else None)
-def test_shared_sequence_opens(folder: Path, layout: str, n: int, k: tuple, stamps: bool) -> None:
-    ds = open_dataset(need(folder))
+@pytest.mark.parametrize("name,layout,n,k,stamps", SEQUENCES, ids=lambda v: v if isinstance(v, str) and "_" in v else None)
+def test_shared_sequence_opens(name: str, layout: str, n: int, k: tuple, stamps: bool) -> None:
+    folder = need(name)
+    ds = open_dataset(folder)
     assert isinstance(ds, Dataset)
     assert detect_layout(folder) == layout and ds.layout == layout
     assert ds.name == folder.name
@@ -91,9 +97,10 @@ def test_shared_sequence_opens(folder: Path, layout: str, n: int, k: tuple, stam
 
 
 def test_tum_association_matches_associate_py() -> None:
-    ds = open_dataset(need(RPY))
-    ref = [line.split() for line in (RPY / "associations.txt").read_text().splitlines() if line.strip()]
-    assert len(ref) == 40
+    rpy = need(RPY)
+    ds = open_dataset(rpy)
+    ref = [line.split() for line in (rpy / "associations.txt").read_text().splitlines() if line.strip()]
+    assert len(ref) == len(ds) == 20
     for f, (t_rgb, rgb, t_dep, dep) in zip(ds, ref):
         assert abs(f.meta["timestamp_rgb"] - f.timestamp) < 0.02
         assert f.timestamp == pytest.approx(float(t_dep), abs=1e-9)
@@ -112,13 +119,18 @@ def test_associate_is_greedy_one_to_one() -> None:
     assert associate([0.0], [0.02]) == []  # strictly below max_difference
 
 
-def test_seven_scenes_pose_file_and_keyframe_rows() -> None:
-    ds = open_dataset(need(KITCHEN), stride=50)
+def test_seven_scenes_pose_file(kitchen: Path) -> None:
+    ds = open_dataset(kitchen, stride=50)
+    assert len(ds) == 4
     for f in ds:
-        T = np.loadtxt(KITCHEN / f"frame-{f.index:06d}.pose.txt")
+        T = np.loadtxt(kitchen / f"frame-{f.index:06d}.pose.txt")
         assert np.allclose(f.T_world_cam_gt, T) and f.timestamp == float(f.index)
-    cab = open_dataset(need(CABINET), max_frames=3)
-    rows = np.loadtxt(CABINET / "truth_cam_poses.txt")
+
+
+def test_keyframe_rows() -> None:
+    cabinet = need(CABINET)
+    cab = open_dataset(cabinet, max_frames=3)
+    rows = np.loadtxt(cabinet / "truth_cam_poses.txt")
     for f in cab:
         assert f.timestamp == rows[f.index, 0]
         assert np.allclose(f.T_world_cam_gt[:3, 3], rows[f.index, 1:4])
@@ -126,8 +138,8 @@ def test_seven_scenes_pose_file_and_keyframe_rows() -> None:
 
 # --- selection -------------------------------------------------------------------------------------
 
-def test_stride_drop_max_frames() -> None:
-    need(KITCHEN)
+def test_stride_drop_max_frames(kitchen: Path) -> None:
+    KITCHEN = kitchen
     ds = open_dataset(KITCHEN, stride=3)
     assert len(ds) == 67 and ds.indices[:3] == [0, 3, 6] and ds.indices[-1] == 198
     a = open_dataset(KITCHEN, drop=0.5, seed=7)
@@ -147,15 +159,16 @@ def test_stride_drop_max_frames() -> None:
         assert isinstance(ei.value, ValueError) and isinstance(ei.value, DatasetError)
 
 
-def test_overrides() -> None:
-    need(KITCHEN)
+def test_overrides(kitchen: Path) -> None:
+    KITCHEN = kitchen
     base = open_dataset(KITCHEN, max_frames=1)[0]
     half = open_dataset(KITCHEN, max_frames=1, depth_scale=2000)[0]
     assert np.allclose(half.depth, base.depth / 2)
     intr = Intrinsics(600.0, 601.0, 321.0, 241.0, 640, 480)
     assert open_dataset(KITCHEN, intrinsics=intr).intrinsics == intr
     assert open_dataset(KITCHEN, intrinsics="tum_fr3").intrinsics.as_tuple() == pytest.approx(FR3)
-    assert open_dataset(CABINET, layout="tum_keyframes").layout == "tum_keyframes"
+    if (extended_root() / CABINET).is_dir():
+        assert open_dataset(extended_root() / CABINET, layout="tum_keyframes").layout == "tum_keyframes"
     with pytest.raises(CalibrationError, match="640x480"):
         open_dataset(KITCHEN, intrinsics=intr.scaled(0.5))
 
@@ -163,11 +176,7 @@ def test_overrides() -> None:
 # --- corrupt and odd frames ------------------------------------------------------------------------
 
 def copy_7scenes(dst: Path, n: int) -> Path:
-    dst.mkdir()
-    for i in range(n):
-        for suffix in ("color.jpg", "depth.png", "pose.txt"):
-            shutil.copy(KITCHEN / f"frame-{i:06d}.{suffix}", dst / f"frame-{i:06d}.{suffix}")
-    return dst
+    return seven_scenes_folder(dst, n)
 
 
 def test_corrupt_frames_are_skipped(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
@@ -194,7 +203,6 @@ def test_corrupt_frames_are_skipped(tmp_path: Path, caplog: pytest.LogCaptureFix
 
 
 def test_all_frames_unreadable_raises(tmp_path: Path) -> None:
-    need(KITCHEN)
     seq = copy_7scenes(tmp_path / "bad", 2)
     for i in range(2):
         (seq / f"frame-{i:06d}.depth.png").write_bytes(b"junk")
@@ -223,7 +231,7 @@ def test_path_errors(tmp_path: Path) -> None:
 
 
 def test_tum_errors(tmp_path: Path) -> None:
-    need(RPY)
+    RPY = need("tum_fr1_rpy_first20")
     seq = tmp_path / "unnamed_sequence"
     shutil.copytree(RPY / "depth", seq / "depth")
     shutil.copytree(RPY / "rgb", seq / "rgb")
@@ -250,8 +258,8 @@ def test_tum_errors(tmp_path: Path) -> None:
         open_dataset(seq, intrinsics="tum_fr1")
 
 
-def test_nan_and_bad_profiles(tmp_path: Path) -> None:
-    need(KITCHEN)
+def test_nan_and_bad_profiles(tmp_path: Path, kitchen: Path) -> None:
+    KITCHEN = kitchen
     good = tmp_path / "good.yaml"
     save_profile(good, Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480), camera_name="k", depth_scale=1000)
     assert load_profile(good) == (Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480), 1000.0)
@@ -277,8 +285,8 @@ def test_profiles() -> None:
         assert intr.fx > 0 and scale in (1000.0, 5000.0)
     assert load_profile("tum_fr3")[0].as_tuple() == FR3 and load_profile("tum_fr2.yaml")[0].cx == 325.1
     assert load_profile("fastcamo_synth")[0].as_tuple() == (320.0, 320.0, 319.5, 239.5)
-    if CABINET.is_dir():  # OpenCV/ORB-SLAM style file with '%YAML:1.0' and Camera.fx keys, no size
-        intr, scale = load_profile(CABINET / "TUM3.yaml", size=(640, 480))
+    if (extended_root() / CABINET).is_dir():  # OpenCV/ORB-SLAM style file with '%YAML:1.0' and Camera.fx keys, no size
+        intr, scale = load_profile(extended_root() / CABINET / "TUM3.yaml", size=(640, 480))
         assert intr.as_tuple() == FR3 and scale == 5000.0
 
 
@@ -289,7 +297,7 @@ def _pose_line(i: int) -> str:
 
 
 def test_eth3d_fastcamo_femto_layouts(tmp_path: Path) -> None:
-    need(KITCHEN)
+    KITCHEN = seven_scenes_folder(tmp_path / "k3", 3)
     depth = [cv2.imread(str(KITCHEN / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED) for i in range(3)]
     color = [cv2.imread(str(KITCHEN / f"frame-{i:06d}.color.jpg")) for i in range(3)]
 

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import shared_seq
 from profusion_live.errors import ProfusionError
 from profusion_live.eval.reconstruction import reconstruction_metrics, sample_points
 from profusion_live.eval.trajectory import (
@@ -13,8 +14,7 @@ from profusion_live.eval.trajectory import (
 )
 from profusion_live.geometry.se3 import inv_se3, make_se3, quat_to_rot
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-RPY_GT = DATA / "tum_fr1_rpy_first40" / "groundtruth.txt"
+RPY_GT = Path(__file__).resolve().parent / "data" / "tum_fr1_rpy_first20" / "groundtruth.txt"  # shipped
 
 
 def _rand_rot(rng: np.random.Generator, max_angle: float | None = None) -> np.ndarray:
@@ -225,7 +225,6 @@ def _perturbed_copy(tmp_path: Path) -> Path:
     return p
 
 
-@pytest.mark.skipif(not RPY_GT.is_file(), reason=f"shared TUM data not found at {RPY_GT}")
 def test_ate_and_rpe_agree_with_evo(tmp_path):
     evo_sync = pytest.importorskip("evo.core.sync")
     from evo.core import metrics
@@ -264,15 +263,15 @@ def test_ate_and_rpe_agree_with_evo(tmp_path):
     json.dumps(d)
 
 
-@pytest.mark.skipif(not RPY_GT.is_file(), reason=f"shared TUM data not found at {RPY_GT}")
 def test_static_camera_on_fr1_rpy_scores_about_3_7_cm(tmp_path):
     """METHOD.md §6: a camera that never moves scores 3.7 cm on fr1_rpy's first 40 frames."""
-    t, gt = read_tum(RPY_GT)
-    rgb = (DATA / "tum_fr1_rpy_first40" / "rgb.txt").read_text().split("\n")
+    seq = shared_seq("tum_fr1_rpy_first40")
+    t, gt = read_tum(seq / "groundtruth.txt")
+    rgb = (seq / "rgb.txt").read_text().split("\n")
     ts = np.array([float(line.split()[0]) for line in rgb if line.strip() and not line.startswith("#")])
     p = tmp_path / "static.txt"
     write_tum(p, ts, np.repeat(np.eye(4)[None], len(ts), 0))
-    d = evaluate_files(p, RPY_GT)
+    d = evaluate_files(p, seq / "groundtruth.txt")
     assert d["ate"]["rmse_cm"] == pytest.approx(3.7, abs=0.05)
     assert d["ate"]["rot_rmse_rotalign_deg"] > 5.0  # the orientation error is what shows the failure
 

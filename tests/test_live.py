@@ -378,7 +378,7 @@ def test_live_mode_drops_late_frames_and_stops_at_duration():
 def test_live_frame_budget_cuts_refinement_not_frames():
     """Live mode's frame budget: RO stops refining once the budget is spent (after one level cycle), frames keep
     being tracked and fused; the default budget follows the source's rate; replay mode has none."""
-    seq = shared_seq("tum_fr1_rpy_first40")
+    seq = shared_seq("tum_fr1_rpy_first20")
     frames = list(open_dataset(seq, max_frames=16))
     gt = np.stack([f.T_world_cam_gt for f in frames])
     src = DatasetSource(open_dataset(seq, max_frames=16), realtime=True, fps=10)

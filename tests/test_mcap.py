@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import shared_seq
 from profusion_live.capture import mcap_io
 from profusion_live.capture.convert import convert_dataset
 from profusion_live.capture.recorder import Recorder, record
@@ -21,16 +22,9 @@ from profusion_live.cli.main import main
 from profusion_live.datasets import open_dataset
 from profusion_live.errors import RecordingError
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 DESK = "tum_fr1_desk_first9"
 REPO = Path(__file__).resolve().parents[1]
 
-
-def shared_seq(name: str) -> Path:
-    p = SHARED / name
-    if not p.is_dir():
-        pytest.skip(f"shared data {p} not found (these tests need ../shared/data/{name} beside the checkout)")
-    return p
 
 
 @pytest.fixture(scope="module")

@@ -14,12 +14,11 @@ import torch
 from profusion_live import ops
 from profusion_live.ops import _reference as ref
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-TUM = DATA / "tum_fr1_desk_first9"
+TUM = Path(__file__).resolve().parent / "data" / "tum_fr1_desk_first9"  # shipped with the repository
 TUM_INTR = (517.3, 516.5, 318.6, 255.3)
 
 LEVELS = ops.simd_levels()
-needs_ext = pytest.mark.skipif(not LEVELS, reason="profusion_live._C not built (pip install --no-build-isolation -e .)")
+needs_ext = pytest.mark.usefixtures("kernels")  # skips without profusion_live._C (fails with CI=true)
 
 
 # ----------------------------------------------------------------------------------------------- helpers

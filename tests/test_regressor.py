@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import shared_seq
 from profusion_live.errors import ConfigError
 from profusion_live.frame import Intrinsics, RGBDFrame
 from profusion_live.tracking.regressor import (
@@ -33,14 +34,6 @@ from profusion_live.tracking.regressor.train import (
     train,
 )
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-
-def _shared(name: str) -> Path:
-    p = SHARED / name
-    if not p.is_dir():
-        pytest.skip(f"shared data {p} not found (real-frame tests need ../shared/data beside the checkout)")
-    return p
 
 
 @contextlib.contextmanager
@@ -145,7 +138,7 @@ def _frame(depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics, index:
 def test_preprocess_real_frame_centres_principal_point_and_backprojects():
     from profusion_live.datasets import open_dataset
 
-    fr = open_dataset(_shared("tum_fr1_desk_first9"))[0]
+    fr = open_dataset(shared_seq("tum_fr1_desk_first9"))[0]
     pre = preprocess_full(fr)
     img, xyz = preprocess(fr)
     assert img.shape == (3, 224, 224) and xyz.shape == (3, 224, 224)
@@ -302,7 +295,7 @@ def test_make_pairs_respects_limits():
 
 
 def test_training_tiny_loss_falls_then_resumes(tmp_path):
-    seqs = load_sequences([_shared("tum_fr1_desk_first9")])
+    seqs = load_sequences([shared_seq("tum_fr1_desk_first9")])
     cfg = TrainConfig(arch="tiny", steps=40, batch=4, lr=1e-3, warmup=4, max_angle_deg=30, max_dist_m=0.5,
                       val_split=0.25, val_every=40, ckpt_every=20)
     tr, va = split_pairs(seqs, cfg)
@@ -332,7 +325,7 @@ def test_cli_train_regressor_reports_user_errors_in_one_line(tmp_path, capsys):
     assert main(["train-regressor", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("profusion: error:") and "\n" not in err
-    data = _shared("tum_fr1_desk_first9")
+    data = shared_seq("tum_fr1_desk_first9")
     assert main(["train-regressor", str(data), "--out", str(tmp_path / "o"), "--arch", "huge"]) == 1
     assert "unknown --arch" in capsys.readouterr().err
     assert main(["train-regressor", str(data), "--out", str(tmp_path / "o"), "--max-angle-deg", "0.001",

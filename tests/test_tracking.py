@@ -141,7 +141,7 @@ def test_point_sampling_kernel_matches_the_numpy_oracle():
 
     if not ops.has_kernel("ro_sample_points"):
         pytest.skip("C++ kernels not built: FramePoints.sample is the numpy implementation itself")
-    f = next(iter(open_dataset(shared_seq("tum_fr1_rpy_first40"), max_frames=1)))
+    f = next(iter(open_dataset(shared_seq("tum_fr1_rpy_first20"), max_frames=1)))
     d = f.depth.copy()
     d[100:110, 200:300] = np.nan
     d[300:320, :50] = 9.5  # beyond depth_max
@@ -175,7 +175,7 @@ def test_kernel_ro_loop_matches_the_python_loop():
 
     if not ops.has_kernel("ro_loop"):
         pytest.skip("C++ kernels not built: the Python loop is the only one")
-    ds = open_dataset(shared_seq("tum_fr1_rpy_first40"), max_frames=14)
+    ds = open_dataset(shared_seq("tum_fr1_rpy_first20"), max_frames=14)
     frames = list(ds)
     out = {}
     for kernel in (True, False):
@@ -200,7 +200,7 @@ def test_ro_deadline_stops_after_one_level_cycle_in_both_loops():
     from profusion_live.pipeline.reconstruct import Reconstruction
     from profusion_live.tracking.ro import prepare_points
 
-    frames = list(open_dataset(shared_seq("tum_fr1_rpy_first40"), max_frames=6))
+    frames = list(open_dataset(shared_seq("tum_fr1_rpy_first20"), max_frames=6))
     rec = Reconstruction(load_config(None), "tum")
     rec.run(iter(frames[:5]), progress=False)
     tr = rec.tracker
