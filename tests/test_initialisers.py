@@ -16,7 +16,9 @@ from profusion_live.tracking.tracker import START_MODES, Tracker
 def _rpy(n=13, stride=3):
     from profusion_live.datasets import open_dataset
 
-    return list(open_dataset(shared_seq("tum_fr1_rpy_first40"), stride=stride, max_frames=n))
+    # the shipped 20-frame slice when it is long enough, else the extended set's 40 frames
+    name = "tum_fr1_rpy_first20" if (n - 1) * stride < 20 else "tum_fr1_rpy_first40"
+    return list(open_dataset(shared_seq(name), stride=stride, max_frames=n))
 
 
 def _err(A, B):
@@ -39,7 +41,7 @@ def test_ransac_recovers_a_known_motion_with_outliers():
 
 
 def test_feature_pose_on_real_pairs_is_accurate():
-    fr = _rpy(8)
+    fr = _rpy(7)
     F = [extract_features(f) for f in fr]
     assert all(len(x) > 300 for x in F)
     rot = []
