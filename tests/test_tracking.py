@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from conftest import shared_seq
+from conftest import need_kernels, shared_seq
 from profusion_live.config import TrackingConfig, VolumeConfig
 from profusion_live.fusion.volume import TSDFVolume
 from profusion_live.geometry import inv_se3, quat_to_rot, rotation_angle
@@ -139,8 +139,8 @@ def test_point_sampling_kernel_matches_the_numpy_oracle():
     from profusion_live.datasets import open_dataset
     from profusion_live.frame import Intrinsics
 
-    if not ops.has_kernel("ro_sample_points"):
-        pytest.skip("C++ kernels not built: FramePoints.sample is the numpy implementation itself")
+    need_kernels()  # without them FramePoints.sample is the numpy implementation itself
+    assert ops.has_kernel("ro_sample_points")
     f = next(iter(open_dataset(shared_seq("tum_fr1_rpy_first20"), max_frames=1)))
     d = f.depth.copy()
     d[100:110, 200:300] = np.nan
@@ -173,8 +173,8 @@ def test_kernel_ro_loop_matches_the_python_loop():
     from profusion_live.datasets import open_dataset
     from profusion_live.pipeline.reconstruct import Reconstruction
 
-    if not ops.has_kernel("ro_loop"):
-        pytest.skip("C++ kernels not built: the Python loop is the only one")
+    need_kernels()  # without them the Python loop is the only one
+    assert ops.has_kernel("ro_loop")
     ds = open_dataset(shared_seq("tum_fr1_rpy_first20"), max_frames=14)
     frames = list(ds)
     out = {}
