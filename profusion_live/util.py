@@ -7,6 +7,7 @@ import ctypes
 import ctypes.util
 import os
 import queue
+import sys
 import tempfile
 import threading
 from collections.abc import Iterable, Iterator
@@ -53,6 +54,14 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
         except OSError:
             pass
         raise
+
+
+def progress_enabled(requested: bool = True) -> bool:
+    """Whether to show a progress bar: asked for, and stderr is a terminal (logs and pipes stay readable)."""
+    try:
+        return bool(requested) and sys.stderr.isatty()
+    except (AttributeError, ValueError):  # closed or replaced stderr
+        return False
 
 
 _LIBUSB_LOADED: str | None = None

@@ -56,7 +56,7 @@ def test_reconstruct_fr1_desk_first9_and_eval(tmp_path, capsys):
     assert rep["ate"]["rmse_cm"] < 2.0, rep["ate"]
     assert rep["ate"]["rot_rmse_deg"] < 1.5, rep["ate"]
     capsys.readouterr()
-    assert _run(["eval", str(out / "trajectory.txt"), str(seq / "groundtruth.txt"), "--json"]) == 0
+    assert _run(["eval", str(seq / "groundtruth.txt"), str(out / "trajectory.txt"), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["ate"]["rmse_m"] == pytest.approx(rep["ate"]["rmse_cm"] / 100, abs=1e-4)
     # Re-extract the mesh from the saved volume: same mesh as the run wrote.

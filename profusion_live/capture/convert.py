@@ -30,6 +30,8 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
     """
     from tqdm import tqdm
 
+    from profusion_live.util import progress_enabled
+
     src = DatasetSource(path, **open_kw)
     src.open()
     ds = src.ds
@@ -48,7 +50,7 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
     n = 0
     try:
         with src:
-            for f in tqdm(src.frames(), total=len(ds), unit="frame", disable=not progress):
+            for f in tqdm(src.frames(), total=len(ds), unit="frame", disable=not progress_enabled(progress)):
                 t = int(f.meta["device_ts_ns"])
                 while gt is not None and gi < len(gt_ns) and gt_ns[gi] <= t:
                     w.write_groundtruth(gt_ns[gi], gt[1][gi])

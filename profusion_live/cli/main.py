@@ -19,14 +19,14 @@ EPILOG = """examples:
   profusion demo                                   # synthetic fast-motion scene, no camera, no download
   profusion reconstruct ../shared/data/tum_fr1_rpy_first40 --out out/rpy
   profusion reconstruct ../shared/data/7scenes_redkitchen_0000-0199 --out out/kitchen --stride 2
-  profusion eval out/rpy/trajectory.txt ../shared/data/tum_fr1_rpy_first40/groundtruth.txt
+  profusion eval ../shared/data/tum_fr1_rpy_first40/groundtruth.txt out/rpy/trajectory.txt
   profusion mesh out/rpy/volume.npz --out out/rpy/mesh_again.ply
 """
 
 
 # Each module has ``register(subparsers)`` adding its subcommands (with ``set_defaults(func=...)``).
 EXTRA_COMMAND_MODULES = ("profusion_live.cli.capture_cmds", "profusion_live.cli.train_cmds",
-                         "profusion_live.cli.live_cmds", "profusion_live.cli.bench_cmds")
+                         "profusion_live.cli.live_cmds")
 
 
 def _add_data_args(p: argparse.ArgumentParser) -> None:
@@ -144,7 +144,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="profusion", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
         description="Robust dense RGB-D reconstruction: randomized-optimization tracking against a TSDF, "
                     "TSDF fusion, colored mesh output.")
-    p.add_argument("-v", "--verbose", action="store_true", help="log debug details")
+    from profusion_live import __version__
+
+    p.add_argument("--version", action="version", version=f"profusion {__version__}")
+    _add_verbosity(p, top=True)
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND")
 
     r = sub.add_parser("reconstruct", help="reconstruct a dataset folder (TUM, ETH3D, 7-Scenes, FastCaMo, Femto Bolt)",
@@ -160,9 +163,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_engine_args(r)
     r.set_defaults(func=cmd_reconstruct)
 
-    e = sub.add_parser("eval", help="ATE / RPE of a TUM trajectory against ground truth")
+    e = sub.add_parser("eval", help="ATE / RPE of a TUM trajectory against ground truth (REF EST, as evo_ape)",
+                       description="ATE (SE(3)-aligned), orientation and RPE of an estimated trajectory against a "
+                                   "reference. Ground truth first, like `evo_ape tum REF EST`.")
+    e.add_argument("groundtruth", help="reference / ground-truth trajectory (TUM format)")
     e.add_argument("estimate", help="estimated trajectory (TUM format)")
-    e.add_argument("groundtruth", help="ground-truth trajectory (TUM format)")
     e.add_argument("--max-diff", type=float, default=0.02, help="timestamp association tolerance in seconds")
     e.add_argument("--json", action="store_true", help="print JSON")
     e.set_defaults(func=cmd_eval)
@@ -200,26 +205,37 @@ def build_parser() -> argparse.ArgumentParser:
     # Subcommands that live in their own modules (capture/recording, training, live scanning).
     import importlib
 
-    for mod in EXTRA_COMMAND_MODULES:
-        try:
-            m = importlib.import_module(mod)
-        except ImportError as e:  # an optional part missing must not break the rest of the CLI
-            log.debug("commands of %s unavailable: %s", mod, e)
-            continue
-        m.register(sub)
+    for mod in EXTRA_COMMAND_MODULES:  # an ImportError here is a bug: it is raised, never swallowed
+        importlib.import_module(mod).register(sub)
+    for sp in sub.choices.values():  # -v / -q accepted after the subcommand too
+        _add_verbosity(sp, top=False)
     return p
+
+
+def _add_verbosity(p: argparse.ArgumentParser, *, top: bool) -> None:
+    """``-v/--verbose`` and ``-q/--quiet`` on ``p`` (skipping either where the subcommand defines it itself).
+
+    On subcommands the default is SUPPRESS, so a flag given before the subcommand is not reset after it.
+    """
+    have = {o for a in p._actions for o in a.option_strings}
+    kw = {} if top else {"default": argparse.SUPPRESS}
+    if "-v" not in have and "--verbose" not in have:
+        p.add_argument("-v", "--verbose", action="store_true", help="log debug details", **kw)
+    if "-q" not in have and "--quiet" not in have:
+        p.add_argument("-q", "--quiet", action="store_true", help="no progress bars, warnings and errors only", **kw)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if a.verbose else logging.INFO,
-                        format="%(levelname)s %(name)s: %(message)s" if a.verbose else "%(message)s")
+    verbose, quiet = bool(getattr(a, "verbose", False)), bool(getattr(a, "quiet", False))
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s" if verbose else "%(message)s")
     for noisy in ("matplotlib", "PIL", "numba"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     if not getattr(a, "cmd", None):
-        p.print_help()
-        return 0
+        p.print_help(sys.stderr)
+        return 2
     try:
         return int(a.func(a) or 0)
     except ProfusionError as e:

@@ -21,6 +21,7 @@ def cmd_train_regressor(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from profusion_live.tracking.regressor.train import TrainConfig, train
+    from profusion_live.util import progress_enabled
 
     for d in a.data:
         if not Path(d).is_dir():
@@ -39,7 +40,8 @@ def cmd_train_regressor(a: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(a.threads)
-    bar = tqdm(total=cfg.steps, desc="train-regressor", unit="step", dynamic_ncols=True)
+    bar = tqdm(total=cfg.steps, desc="train-regressor", unit="step", dynamic_ncols=True,
+               disable=not progress_enabled())
 
     def progress(step: int, m: dict[str, float]) -> None:
         if bar.n < step:

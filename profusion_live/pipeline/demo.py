@@ -26,6 +26,8 @@ def run_demo(out: Path, cfg: Config, *, frames: int = 90, width: int = 640, heig
              motion: str = "fast", progress: bool = True, scene_seed: int = 0) -> dict:
     from tqdm import tqdm
 
+    from profusion_live.util import progress_enabled
+
     from profusion_live.datasets import open_dataset
     from profusion_live.eval.plots import plot_trajectory_topdown, render_mesh_png
     from profusion_live.eval.reconstruction import load_points, reconstruction_metrics, sample_points, visible_points
@@ -37,7 +39,7 @@ def run_demo(out: Path, cfg: Config, *, frames: int = 90, width: int = 640, heig
     seq_dir = out / "sequence"
     if seq_dir.exists():
         shutil.rmtree(seq_dir)
-    bar = tqdm(total=frames, unit="frame", desc="render", disable=not progress, leave=False)
+    bar = tqdm(total=frames, unit="frame", desc="render", disable=not progress_enabled(progress), leave=False)
     info = generate_sequence(seq_dir, scene_seed=scene_seed, room_size=ROOM, motion=motion, n_frames=frames,
                              width=width, height=height, progress=lambda k, n: bar.update(1))
     bar.close()

@@ -102,7 +102,9 @@ class Reconstruction:
             on_result: Callable[[TrackResult], None] | None = None) -> None:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, unit="frame", disable=not progress, dynamic_ncols=True, leave=True)
+        from profusion_live.util import progress_enabled
+
+        bar = tqdm(total=total, unit="frame", disable=not progress_enabled(progress), dynamic_ncols=True, leave=True)
         t_start = time.perf_counter()
         t_prev = t_start
         it = iter(frames)
