@@ -37,10 +37,11 @@ def desk_mcap(tmp_path_factory) -> Path:
 
 
 def test_record_replay_roundtrip_lossless_depth(tmp_path):
+    """32FC1 metres (REP 118 float) keeps any source's depth exactly."""
     seq = shared_seq(DESK)
     out = tmp_path / "s.mcap"
     src = DatasetSource(seq, max_frames=5)
-    stats = record(src, out, chunk_size=1 * 2**20)
+    stats = record(src, out, chunk_size=1 * 2**20, depth_format="float")
     assert stats.written == 5 and stats.dropped == 0
     assert out.is_file() and not (tmp_path / "s.mcap.partial").exists()
     assert mcap_io.has_footer(out)
@@ -48,7 +49,7 @@ def test_record_replay_roundtrip_lossless_depth(tmp_path):
     rec = McapDataset(out)
     assert rec.layout == "mcap" and len(rec) == 5 and rec.indices == ref.indices
     assert rec.intrinsics == ref.intrinsics  # calibration (incl. distortion) preserved
-    assert rec.depth_scale == ref.depth_scale == 5000.0
+    assert ref.depth_scale == 5000.0 and rec.metadata["profusion"]["source_depth_scale"] == "5000.0"
     assert rec.walk.complete and not rec.walk.bad_chunks
     n = 0
     for a, b in zip(ref, rec.iter_frames(prefetch=2)):
@@ -63,6 +64,34 @@ def test_record_replay_roundtrip_lossless_depth(tmp_path):
     dev = rec.device_metadata
     assert dev is not None and dev.backend == "replay-folder" and dev.intrinsics == ref.intrinsics
     assert "recording_stats" in rec.metadata and rec.metadata["recording_stats"]["written"] == "5"
+
+
+def test_default_depth_is_rep118_millimetres(tmp_path):
+    """Default recordings store depth as 16UC1 millimetres (REP 118): TUM's 0.2 mm units round to 1 mm."""
+    from mcap.reader import make_reader
+
+    seq = shared_seq(DESK)
+    out = tmp_path / "mm.mcap"
+    r = convert_dataset(seq, out, max_frames=3)
+    assert r["depth_scale"] == 1000.0 and r["depth_format"] == "mm"
+    ref = list(open_dataset(seq, max_frames=3))
+    got = list(McapDataset(out))
+    for a, b in zip(ref, got):
+        assert np.array_equal(a.depth > 0, b.depth > 0)
+        assert np.abs(a.depth - b.depth).max() <= 0.0005 + 1e-6  # half a millimetre of rounding
+        assert not np.array_equal(a.depth, b.depth)  # really quantised
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        enc = {ch.topic: ch.metadata.get("encoding") for ch in reader.get_summary().channels.values()}
+        f.seek(0)
+        from mcap_protobuf.decoder import DecoderFactory
+
+        msgs = [m for _, ch, _, m in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=[mcap_io.TOPIC_DEPTH])]
+    assert enc[mcap_io.TOPIC_DEPTH] == "16UC1"
+    assert {m.encoding for m in msgs} == {"16UC1"} and len(msgs) == 3
+    raw = np.frombuffer(msgs[0].data, "<u2").reshape(480, 640)
+    assert abs(int(raw[240, 320]) - round(ref[0].depth[240, 320] * 1000)) <= 1  # millimetres
 
 
 def test_raw_color_is_lossless_and_opens_with_mcap_reader(tmp_path):
@@ -110,7 +139,7 @@ def test_sigkill_mid_recording_then_recover(tmp_path):
     seq = shared_seq(DESK)
     out = tmp_path / "k.mcap"
     cmd = [sys.executable, "-m", "profusion_live.cli.main", "record", "--camera", f"replay:{seq}", "--fps", "10",
-           "--loop", "--out", str(out), "--chunk-mib", "4"]
+           "--loop", "--out", str(out), "--chunk-mib", "4", "--depth-format", "float"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
     captured = 0
@@ -157,7 +186,7 @@ def _truncate(src: Path, dst: Path, frac: float) -> None:
 def test_truncated_recording_replays_with_warning(tmp_path, caplog):
     seq = shared_seq(DESK)
     full = tmp_path / "full.mcap"
-    convert_dataset(seq, full, chunk_size=256 * 1024, color="raw")  # small chunks: several per file
+    convert_dataset(seq, full, chunk_size=256 * 1024, color="raw", depth_format="float")  # small chunks
     cut = tmp_path / "cut.mcap"
     _truncate(full, cut, 0.6)
     with caplog.at_level("WARNING"):
@@ -220,7 +249,7 @@ def test_converted_recording_reconstructs_with_same_ate(tmp_path, desk_mcap):
 
     seq = shared_seq(DESK)
     raw = tmp_path / "raw.mcap"
-    assert main(["convert", str(seq), "--out", str(raw), "--color", "raw", "-q"]) == 0
+    assert main(["convert", str(seq), "--out", str(raw), "--color", "raw", "--depth-format", "float", "-q"]) == 0
     cfg = load_config().with_overrides(volume=dict(voxel_size=0.02, dims=(128, 128, 128)))
     a = reconstruct_dataset(open_dataset(seq), tmp_path / "folder", cfg, progress=False, mesh=False)
     b = reconstruct_dataset(McapDataset(raw), tmp_path / "raw", cfg, progress=False, mesh=False)

@@ -21,12 +21,15 @@ def _s_to_ns(t: float) -> int:
 
 def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", jpeg_quality: int = 90,
                     chunk_size: int = 2 * 2**20, compression: str = "zstd", config_yaml: str | None = None,
-                    progress: bool = False, **open_kw: Any) -> dict[str, Any]:
+                    progress: bool = False, depth_format: str = "mm", **open_kw: Any) -> dict[str, Any]:
     """Write the (selected) frames of a dataset folder and its ground truth into ``out``.
 
     ``open_kw`` are :func:`profusion_live.datasets.open_dataset` arguments (stride, max_frames, ...).
-    The ground-truth poses (all of them, not only those of the kept frames) go to ``/groundtruth``
-    interleaved by time, so a replay reports the same ATE as the folder.
+    The ground-truth poses within the images' time range (plus 1 s on each side; not only those of the
+    kept frames) go to ``/groundtruth`` (``world`` -> ``camera_color_gt``) interleaved by time, so a replay
+    reports the same ATE as the folder; each frame's own ground-truth pose also places ``camera_color`` in
+    ``world`` on ``/tf``. ``depth_format="mm"`` (default, REP 118 16UC1) quantises depth to 1 mm (TUM's
+    units are 0.2 mm); ``"float"`` (32FC1 metres) keeps it exactly.
     """
     from tqdm import tqdm
 
@@ -40,10 +43,16 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")
     gt = ds.groundtruth()
+    if gt is not None:  # only within the images' time range (+ 1 s): no timeline stretched by unused poses
+        stamps = [_s_to_ns(t) for t in ds.timestamps]
+        lo, hi = min(stamps) - 1_000_000_000, max(stamps) + 1_000_000_000
+        keep = [i for i, t in enumerate(gt[0]) if lo <= _s_to_ns(t) <= hi]
+        gt = (gt[0][keep], gt[1][keep]) if keep else None
     gt_ns: list[int] = [] if gt is None else [_s_to_ns(t) for t in gt[0]]
     gi = 0
     w = McapFrameWriter(tmp, meta, color=color, jpeg_quality=jpeg_quality, chunk_size=chunk_size,
                         compression=compression, config_yaml=config_yaml, gt=gt is not None,
+                        depth_format=depth_format, poses="frames" if gt is not None else "static",
                         extra_metadata={"source_dataset": {"path": str(Path(path).resolve()), "layout": ds.layout,
                                                            "name": ds.name, "frames": str(len(ds))}})
     w.add_metadata("profusion_dataset", {"has_timestamps": str(bool(ds.has_timestamps))})
@@ -55,7 +64,8 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
                 while gt is not None and gi < len(gt_ns) and gt_ns[gi] <= t:
                     w.write_groundtruth(gt_ns[gi], gt[1][gi])
                     gi += 1
-                if f.T_world_cam_gt is not None:  # per-frame GT is already in /groundtruth
+                if f.T_world_cam_gt is not None:  # per-frame GT is already in /groundtruth; it places the camera
+                    w.write_pose(t, f.T_world_cam_gt)
                     f = type(f)(f.index, f.timestamp, f.depth, f.color, f.intrinsics, None, f.meta)
                 w.write_frame(f)
                 n += 1
@@ -70,6 +80,7 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
         raise
     os.replace(tmp, out)
     return {"output": str(out), "frames": n, "groundtruth_poses": gi, "bytes": out.stat().st_size,
-            "skipped": list(ds.skipped), "depth_scale": meta.depth_scale, "dataset": ds.name,
+            "skipped": list(ds.skipped), "depth_scale": w.depth_scale, "depth_format": depth_format,
+            "dataset": ds.name,
             "intrinsics": meta.intrinsics,
             "gt_first_last": None if gt is None else (float(gt[0][0]), float(np.max(gt[0])))}

@@ -7,15 +7,23 @@ topic                           schema                       contents
 ==============================  ===========================  ========================================
 ``/camera/color/compressed``    ``foxglove.CompressedImage``  JPEG colour (``--color jpeg``, default)
 ``/camera/color/image_raw``     ``foxglove.RawImage``         ``rgb8`` colour (``--color raw``)
-``/camera/depth/image``         ``foxglove.RawImage``         ``16UC1`` depth, lossless; raw units per
-                                                             metre in the channel metadata
-                                                             ``depth_scale`` (1000 = mm, Foxglove's
-                                                             convention; datasets keep their own)
+``/camera/depth/image``         ``foxglove.RawImage``         depth as ROS REP 118: ``16UC1`` millimetres
+                                                             (default) or ``32FC1`` metres
+                                                             (``depth_format="float"``, lossless for any
+                                                             source); ``depth_scale`` in the channel
+                                                             metadata (1000; older files: the dataset's)
 ``/camera/color/calibration``   ``foxglove.CameraCalibration``
 ``/camera/depth/calibration``   ``foxglove.CameraCalibration``
 ``/imu``                        JSON                         ``{"t_ns", "kind", "x", "y", "z"}``
-``/groundtruth``                ``foxglove.FrameTransform``   ``world`` -> ``camera_gt`` poses
+``/tf``                         ``foxglove.FrameTransform``   the frame tree: ``world`` -> ``camera_color``
+                                                             (tracked pose, ground truth in converted
+                                                             datasets, identity when neither) and
+                                                             ``camera_color`` -> ``camera_depth``
+``/groundtruth``                ``foxglove.FrameTransform``   ``world`` -> ``camera_color_gt`` poses
 ==============================  ===========================  ========================================
+
+Every ``frame_id`` an image or calibration uses is reachable from ``world`` through ``/tf``, so
+Foxglove's 3D panel places the camera. Colour and depth messages carry their own capture times.
 
 The messages of one frame share the MCAP ``sequence`` (the frame index). Message ``timestamp``
 fields and ``publish_time`` hold the device time, ``log_time`` the host time of arrival.
@@ -52,8 +60,12 @@ TOPIC_COLOR_CALIB = "/camera/color/calibration"
 TOPIC_DEPTH_CALIB = "/camera/depth/calibration"
 TOPIC_IMU = "/imu"
 TOPIC_GT = "/groundtruth"
+TOPIC_TF = "/tf"
+FRAME_WORLD = "world"
 FRAME_COLOR = "camera_color"
 FRAME_DEPTH = "camera_depth"
+FRAME_COLOR_GT = "camera_color_gt"
+DEPTH_FORMATS = ("mm", "float")  # REP 118: 16UC1 millimetres, 32FC1 metres
 MAGIC = b"\x89MCAP0\r\n"
 
 IMU_JSON_SCHEMA = json.dumps({
@@ -110,16 +122,43 @@ def intrinsics_from_calibration(m: Any) -> Intrinsics:
 
 
 def _rot_to_quat(R: np.ndarray) -> tuple[float, float, float, float]:
-    from scipy.spatial.transform import Rotation
+    from profusion_live.geometry import rot_to_quat
 
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    x, y, z, w = rot_to_quat(np.asarray(R, dtype=np.float64))
     return float(x), float(y), float(z), float(w)
 
 
 def _quat_to_rot(x: float, y: float, z: float, w: float) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    from profusion_live.geometry import quat_to_rot
 
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
+    return quat_to_rot(np.array([x, y, z, w], dtype=np.float64))
+
+
+def transform_msg(parent: str, child: str, t_ns: int, T_parent_child: np.ndarray) -> Any:
+    """``foxglove.FrameTransform`` placing ``child`` in ``parent`` (the 4x4 maps child to parent coordinates)."""
+    m = _pb()["foxglove.FrameTransform"]()
+    _set_ts(m, t_ns)
+    m.parent_frame_id, m.child_frame_id = parent, child
+    T = np.asarray(T_parent_child, dtype=np.float64)
+    m.translation.x, m.translation.y, m.translation.z = (float(v) for v in T[:3, 3])
+    m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = _rot_to_quat(T[:3, :3])
+    return m
+
+
+def transform_from_msg(m: Any) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = _quat_to_rot(m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w)
+    T[:3, 3] = (m.translation.x, m.translation.y, m.translation.z)
+    return T
+
+
+def color_time_ns(frame: RGBDFrame, depth_ns: int) -> int:
+    """The colour image's own capture time: ``color_ts_ns`` / ``timestamp_rgb`` in the frame's meta, else depth's."""
+    if "color_ts_ns" in frame.meta:
+        return int(frame.meta["color_ts_ns"])
+    if "timestamp_rgb" in frame.meta:
+        return int(round(float(frame.meta["timestamp_rgb"]) * 1e6)) * 1000
+    return depth_ns
 
 
 def depth_to_raw(depth_m: np.ndarray, units_per_m: float) -> np.ndarray:
@@ -138,7 +177,12 @@ class McapFrameWriter:
 
     def __init__(self, path: str | Path, meta: SourceMetadata, *, color: str = "jpeg", jpeg_quality: int = 90,
                  chunk_size: int = 2 * 2**20, compression: str = "zstd", config_yaml: str | None = None,
-                 extra_metadata: dict[str, dict[str, str]] | None = None, gt: bool = False) -> None:
+                 extra_metadata: dict[str, dict[str, str]] | None = None, gt: bool = False,
+                 depth_format: str = "mm", poses: str = "static") -> None:
+        """``depth_format``: ``"mm"`` (16UC1 millimetres, REP 118; a source with finer units is quantised to
+        1 mm) or ``"float"`` (32FC1 metres, lossless). ``poses``: ``"static"`` places ``camera_color`` at the
+        origin of ``world`` once (a plain recording, nothing tracked); ``"frames"``: the caller gives a pose per
+        frame with :meth:`write_pose` (tracked poses, or the ground truth of a converted dataset)."""
         try:
             from mcap.writer import CompressionType, Writer
             from mcap_protobuf.schema import build_file_descriptor_set
@@ -151,13 +195,20 @@ class McapFrameWriter:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}.get(compression)
         if comp is None:
             raise RecordingError(f"compression must be zstd, lz4 or none, got {compression!r}")
+        if depth_format not in DEPTH_FORMATS:
+            raise RecordingError(f"depth format must be mm (16UC1) or float (32FC1), got {depth_format!r}")
+        if poses not in ("static", "frames"):
+            raise RecordingError(f"poses must be static or frames, got {poses!r}")
         self.path = Path(path)
         self.meta = meta
         self.color = color if meta.has_color else "none"
         self.jpeg_quality = int(jpeg_quality)
-        self.depth_scale = float(meta.depth_scale)
+        self.depth_format = depth_format
+        self.depth_scale = 1000.0  # 16UC1 is millimetres (REP 118); 32FC1 is metres
+        self.poses = poses
+        self._tree_started = False
         self._f: BinaryIO = open(self.path, "wb")
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=comp)
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=comp, enable_data_crcs=True)
         self._w.start(profile="", library="profusion_live")
         pb = _pb()
         sid = {}
@@ -170,7 +221,9 @@ class McapFrameWriter:
         dframe = FRAME_COLOR if meta.registered else FRAME_DEPTH
         self.depth_frame_id = dframe
         ch[TOPIC_DEPTH] = self._w.register_channel(TOPIC_DEPTH, "protobuf", sid["foxglove.RawImage"],
-                                                   {"depth_scale": repr(self.depth_scale), "frame_id": dframe})
+                                                   {"depth_scale": repr(self.depth_scale), "frame_id": dframe,
+                                                    "encoding": "16UC1" if depth_format == "mm" else "32FC1"})
+        ch[TOPIC_TF] = self._w.register_channel(TOPIC_TF, "protobuf", sid["foxglove.FrameTransform"])
         ch[TOPIC_DEPTH_CALIB] = self._w.register_channel(TOPIC_DEPTH_CALIB, "protobuf",
                                                          sid["foxglove.CameraCalibration"])
         if self.color == "jpeg":
@@ -188,7 +241,8 @@ class McapFrameWriter:
         self._cframe = cframe
         self._w.add_metadata("profusion", {"format_version": FORMAT_VERSION, "color": self.color,
                                            "jpeg_quality": str(self.jpeg_quality),
-                                           "depth_scale": repr(self.depth_scale),
+                                           "depth_scale": repr(self.depth_scale), "depth_format": depth_format,
+                                           "source_depth_scale": repr(float(meta.depth_scale)),
                                            "chunk_size": str(chunk_size), "compression": compression})
         self._w.add_metadata("device", meta.to_strings())
         if config_yaml is None:  # the defaults, so that every recording says what it was made with
@@ -209,13 +263,19 @@ class McapFrameWriter:
         host = int(frame.meta.get("host_ts_ns", dev))
         seq = int(frame.index) & 0xFFFFFFFF
         pb = self._pb
-        raw = depth_to_raw(frame.depth, self.depth_scale)
-        h, w = raw.shape
+        if not self._tree_started:
+            self._start_tree(dev)
         dm = pb["foxglove.RawImage"]()
         _set_ts(dm, dev)
         dm.frame_id = self.depth_frame_id
-        dm.width, dm.height, dm.encoding, dm.step = w, h, "16UC1", 2 * w
-        dm.data = raw.astype("<u2").tobytes()
+        h, w = frame.depth.shape
+        if self.depth_format == "mm":
+            dm.width, dm.height, dm.encoding, dm.step = w, h, "16UC1", 2 * w
+            dm.data = depth_to_raw(frame.depth, self.depth_scale).astype("<u2").tobytes()
+        else:
+            d = np.nan_to_num(np.asarray(frame.depth, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+            dm.width, dm.height, dm.encoding, dm.step = w, h, "32FC1", 4 * w
+            dm.data = np.maximum(d, 0.0).astype("<f4").tobytes()
         self._add(TOPIC_DEPTH, dm, host, dev, seq)
         self._add(TOPIC_DEPTH_CALIB, calibration_msg(frame.intrinsics, self.depth_frame_id, dev), host, dev, seq)
         if self.color != "none" and frame.color is not None:
@@ -232,13 +292,14 @@ class McapFrameWriter:
                 cm = pb["foxglove.RawImage"]()
                 cm.width, cm.height, cm.encoding, cm.step = c.shape[1], c.shape[0], "rgb8", 3 * c.shape[1]
                 cm.data = c.tobytes()
-            _set_ts(cm, dev)
+            t_color = color_time_ns(frame, dev)
+            _set_ts(cm, t_color)
             cm.frame_id = self._cframe
-            self._add("color", cm, host, dev, seq)
+            self._add("color", cm, host, t_color, seq)
             cintr = frame.intrinsics
             if not self.meta.registered and self.meta.color_intrinsics is not None:
                 cintr = self.meta.color_intrinsics
-            self._add(TOPIC_COLOR_CALIB, calibration_msg(cintr, self._cframe, dev), host, dev, seq)
+            self._add(TOPIC_COLOR_CALIB, calibration_msg(cintr, self._cframe, t_color), host, t_color, seq)
         if frame.T_world_cam_gt is not None:
             self.write_groundtruth(dev, frame.T_world_cam_gt)
         imu = frame.meta.get("imu")
@@ -254,15 +315,30 @@ class McapFrameWriter:
         self._w.add_message(self._ch[TOPIC_IMU], log_time=int(host_ns if host_ns is not None else t), data=data,
                             publish_time=t)
 
+    def _start_tree(self, t_ns: int) -> None:
+        """The static part of the frame tree, at the first frame's time: ``camera_color`` -> ``camera_depth``
+        (the extrinsic; identity when registered) and, for a plain recording, ``world`` -> ``camera_color``."""
+        self._tree_started = True
+        T_cd = np.eye(4) if self.meta.registered or self.meta.T_color_depth is None else self.meta.T_color_depth
+        self._tf(FRAME_COLOR, FRAME_DEPTH, t_ns, T_cd)
+        if self.poses == "static":
+            self._tf(FRAME_WORLD, FRAME_COLOR, t_ns, np.eye(4))
+
+    def _tf(self, parent: str, child: str, t_ns: int, T: np.ndarray) -> None:
+        m = transform_msg(parent, child, t_ns, T)
+        self._w.add_message(self._ch[TOPIC_TF], log_time=int(t_ns), data=m.SerializeToString(), publish_time=int(t_ns))
+
+    def write_pose(self, t_ns: int, T_world_cam: np.ndarray) -> None:
+        """``world`` -> ``camera_color`` at ``t_ns`` (a tracked pose, or a converted dataset's ground truth)."""
+        if not self._tree_started:
+            self._start_tree(int(t_ns))
+        self._tf(FRAME_WORLD, FRAME_COLOR, int(t_ns), T_world_cam)
+
     def write_groundtruth(self, t_ns: int, T_world_cam: np.ndarray) -> None:
+        """A ground-truth pose on ``/groundtruth``: ``world`` -> ``camera_color_gt``."""
         if TOPIC_GT not in self._ch:  # registered on first use (a Channel record may come mid-file)
             self._ch[TOPIC_GT] = self._w.register_channel(TOPIC_GT, "protobuf", self._sid["foxglove.FrameTransform"])
-        m = self._pb["foxglove.FrameTransform"]()
-        _set_ts(m, t_ns)
-        m.parent_frame_id, m.child_frame_id = "world", "camera_gt"
-        T = np.asarray(T_world_cam, dtype=np.float64)
-        m.translation.x, m.translation.y, m.translation.z = (float(v) for v in T[:3, 3])
-        m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w = _rot_to_quat(T[:3, :3])
+        m = transform_msg(FRAME_WORLD, FRAME_COLOR_GT, int(t_ns), T_world_cam)
         self._w.add_message(self._ch[TOPIC_GT], log_time=int(t_ns), data=m.SerializeToString(), publish_time=int(t_ns))
 
     def _add(self, key: str, msg: Any, log_ns: int, pub_ns: int, seq: int) -> None:

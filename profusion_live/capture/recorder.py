@@ -55,7 +55,7 @@ class Recorder:
         self.meta = meta
         self.flush_interval = float(flush_interval)
         self._writer_kw = writer_kw
-        self._q: queue.Queue[RGBDFrame | None] = queue.Queue(maxsize=queue_size)
+        self._q: queue.Queue[Any] = queue.Queue(maxsize=queue_size)
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
         self._writer: McapFrameWriter | None = None
@@ -89,6 +89,18 @@ class Recorder:
                 self.stats.dropped += 1
             return False
 
+    def submit_pose(self, t_ns: int, T_world_cam: Any) -> bool:
+        """Queue a tracked pose (``world`` -> ``camera_color`` at the frame's device time ``t_ns``).
+
+        Needs ``poses="frames"`` at construction; never blocks (a full queue drops the pose, not a frame)."""
+        if self._error is not None:
+            return False
+        try:
+            self._q.put_nowait(("pose", int(t_ns), T_world_cam))
+            return True
+        except queue.Full:
+            return False
+
     def _run(self) -> None:
         w = self._writer
         assert w is not None
@@ -101,7 +113,9 @@ class Recorder:
                     item = False  # type: ignore[assignment]
                 if item is None:
                     break
-                if item is not False:
+                if isinstance(item, tuple):  # ("pose", t_ns, T)
+                    w.write_pose(item[1], item[2])
+                elif item is not False:
                     w.write_frame(item)
                     self.stats.written += 1
                 if time.monotonic() - last_flush >= self.flush_interval:

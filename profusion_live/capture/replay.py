@@ -61,6 +61,8 @@ class McapDataset:
         self._scan()
         prof = self.metadata.get("profusion", {})
         ch_scale = self._depth_channel_scale
+        # 16UC1 raw units per metre: the channel's (older files keep the dataset's, e.g. 5000), else REP 118 mm.
+        # 32FC1 depth is metres and ignores it.
         recorded = float(ch_scale or prof.get("depth_scale", 1000.0))
         self.depth_scale = float(depth_scale) if depth_scale is not None else recorded
         if intrinsics is not None:
@@ -180,10 +182,15 @@ class McapDataset:
         pb = mio._pb()
         dm = pb["foxglove.RawImage"]()
         dm.ParseFromString(parts["depth"].data)
-        if dm.encoding not in ("16UC1", "mono16"):
-            raise RecordingError(f"depth encoding {dm.encoding!r} is not supported (expected 16UC1)")
-        raw = np.frombuffer(dm.data, dtype="<u2").reshape(dm.height, dm.step // 2)[:, : dm.width]
-        depth = depth_to_metres(raw, self.depth_scale)
+        if dm.encoding in ("16UC1", "mono16"):
+            raw = np.frombuffer(dm.data, dtype="<u2").reshape(dm.height, dm.step // 2)[:, : dm.width]
+            depth = depth_to_metres(raw, self.depth_scale)
+        elif dm.encoding == "32FC1":
+            d = np.frombuffer(dm.data, dtype="<f4").reshape(dm.height, dm.step // 4)[:, : dm.width]
+            depth = np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+            depth[depth < 0] = 0.0
+        else:
+            raise RecordingError(f"depth encoding {dm.encoding!r} is not supported (expected 16UC1 or 32FC1)")
         color = None
         c = parts.get("color")
         if c is not None:

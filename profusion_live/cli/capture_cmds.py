@@ -21,6 +21,9 @@ def _add_output_format(p: argparse.ArgumentParser) -> None:
     g.add_argument("--jpeg-quality", type=int, default=90)
     g.add_argument("--chunk-mib", type=float, default=2.0, help="MCAP chunk size in MiB (1-4 keeps crash losses small)")
     g.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
+    g.add_argument("--depth-format", default="mm", choices=["mm", "float"],
+                   help="depth as ROS REP 118: 16UC1 millimetres (Orbbec's native units; finer data such as TUM's "
+                        "0.2 mm is quantised to 1 mm) or 32FC1 metres (lossless for any source)")
 
 
 def cmd_devices(a: argparse.Namespace) -> int:
@@ -65,7 +68,8 @@ def cmd_record(a: argparse.Namespace) -> int:
               f" @ {m.fps:.0f} fps); writing {out}.partial", flush=True)
         stats = record(src, out, duration=a.duration, max_frames=a.max_frames, progress=progress,
                        queue_size=a.queue, color=a.color, jpeg_quality=a.jpeg_quality,
-                       chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, config_yaml=_config_yaml(a))
+                       chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, config_yaml=_config_yaml(a),
+                       depth_format=a.depth_format)
     finally:
         signal.signal(signal.SIGTERM, old)
     print(f"wrote {out}: {stats.written} frames in {stats.seconds:.1f} s ({stats.dropped} dropped), "
@@ -130,9 +134,16 @@ def cmd_convert(a: argparse.Namespace) -> int:
 
     kw = {k: v for k, v in dict(stride=a.stride, drop=a.drop, seed=a.seed, max_frames=a.max_frames,
                                 depth_scale=a.depth_scale, intrinsics=a.intrinsics).items() if v is not None}
+    if getattr(a, "to", "mcap") == "ros2":
+        from profusion_live.capture.rosbag import convert_to_ros2
+
+        r = convert_to_ros2(a.dataset, a.out, depth_format=a.depth_format, progress=not a.quiet, **kw)
+        print(f"wrote {r['output']} (rosbag2, MCAP storage): {r['frames']} frames, {r['groundtruth_poses']} "
+              f"ground-truth poses, {r['bytes'] / 2**20:.1f} MiB")
+        return 0
     r = convert_dataset(a.dataset, a.out, color=a.color, jpeg_quality=a.jpeg_quality,
                         chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, progress=not a.quiet,
-                        config_yaml=_config_yaml(a), **kw)
+                        config_yaml=_config_yaml(a), depth_format=a.depth_format, **kw)
     print(f"wrote {r['output']}: {r['frames']} frames, {r['groundtruth_poses']} ground-truth poses, "
           f"{r['bytes'] / 2**20:.1f} MiB")
     return 0
@@ -191,10 +202,16 @@ def register(sub: Any) -> None:
     v.add_argument("--out", help="output (default: the name without .partial, or NAME.recovered.mcap)")
     v.set_defaults(func=cmd_recover)
 
-    c = sub.add_parser("convert", help="convert a dataset folder (with ground truth) to an MCAP recording",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    c = sub.add_parser("convert", help="convert a dataset folder (with ground truth) to an MCAP recording or rosbag2",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       description="Depth is written as ROS REP 118: 16UC1 millimetres by default, so data with finer "
+                                   "units (TUM: 0.2 mm) is quantised to 1 mm; --depth-format float keeps it exactly "
+                                   "(32FC1 metres).")
     c.add_argument("dataset", help="dataset folder (layout auto-detected)")
-    c.add_argument("--out", required=True, help="output .mcap")
+    c.add_argument("--out", required=True, help="output .mcap (--to mcap) or bag folder (--to ros2)")
+    c.add_argument("--to", default="mcap", choices=["mcap", "ros2"],
+                   help="mcap: Foxglove-protobuf recording; ros2: rosbag2 (MCAP storage, CDR) with sensor_msgs "
+                        "images, camera_info, tf and ground truth as tf (needs `pip install rosbags`)")
     c.add_argument("-q", "--quiet", action="store_true")
     c.add_argument("--config", help=argparse.SUPPRESS)
     _add_data_args(c)

@@ -110,7 +110,7 @@ def _recorder(path: str | None, source: Any) -> Any:
     except ImportError as e:
         print(f"profusion: --record skipped: the MCAP recorder is not available ({e})")
         return None
-    return Recorder(path, source.metadata).start()
+    return Recorder(path, source.metadata, poses="frames").start()  # the tracked poses place the camera
 
 
 def cmd_scan(a: argparse.Namespace) -> int:

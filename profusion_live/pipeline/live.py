@@ -435,6 +435,9 @@ class LivePipeline:
                 if res is None:
                     continue
                 st.result(res.state, getattr(res, "quality", "GOOD"))
+                if self.recorder is not None and res.pose is not None and hasattr(self.recorder, "submit_pose"):
+                    self.recorder.submit_pose(int(frame.meta.get("device_ts_ns", round(frame.timestamp * 1e9))),
+                                              res.pose)
                 if res.ro is not None and res.ro.budget_stop:
                     st.budget_stops += 1
                 if self.on_result is not None:
