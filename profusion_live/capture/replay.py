@@ -270,8 +270,12 @@ def _ns_to_s(t: np.ndarray) -> np.ndarray:
     return np.array([int(v) / 1_000_000_000 for v in t], dtype=np.float64)
 
 
-def open_recording(path: str | Path, **kw: Any) -> McapDataset:
-    """Open an MCAP recording (also a ``.partial`` left by a crash) as a dataset."""
+def open_recording(path: str | Path, **kw: Any) -> Any:
+    """Open an MCAP recording (also a ``.partial`` left by a crash) or a ROS 2 bag folder as a dataset."""
+    from profusion_live.capture.rosbag import RosbagDataset, is_rosbag
+
+    if is_rosbag(path):
+        return RosbagDataset(path, **kw)
     return McapDataset(path, **kw)
 
 
@@ -318,9 +322,14 @@ class DatasetSource(RGBDSource):
         a = self._arg
         if isinstance(a, (str, Path)):
             p = Path(a)
+            from profusion_live.capture.rosbag import RosbagDataset, is_rosbag
+
             if is_recording(p):
                 self.ds = McapDataset(p, **self._open_kw)
                 backend = "replay-mcap"
+            elif is_rosbag(p):
+                self.ds = RosbagDataset(p, **self._open_kw)
+                backend = "replay-rosbag2"
             else:
                 from profusion_live.datasets import open_dataset
 

@@ -97,13 +97,25 @@ def cmd_replay(a: argparse.Namespace) -> int:
 
         return cmd_live_replay(a)
     from profusion_live.capture.replay import McapDataset
+    from profusion_live.capture.rosbag import RosbagDataset, is_rosbag
     from profusion_live.cli.main import _config_from_args, _summary
     from profusion_live.pipeline.reconstruct import reconstruct_dataset
 
     cfg = _config_from_args(a)
     d = cfg.data
-    ds = McapDataset(a.recording, stride=d.stride, drop=d.drop, seed=d.seed, max_frames=d.max_frames,
-                     depth_scale=d.depth_scale, intrinsics=d.intrinsics)
+    sel = dict(stride=d.stride, drop=d.drop, seed=d.seed, max_frames=d.max_frames, depth_scale=d.depth_scale,
+               intrinsics=d.intrinsics)
+    if is_rosbag(a.recording):  # a ROS 2 bag (OrbbecSDK_ROS2, realsense-ros, `convert --to ros2`)
+        rb = RosbagDataset(a.recording, topics=getattr(a, "topics", None), **sel)
+        cfg = _config_from_args(a)
+        out = Path(a.out) if a.out else Path("out") / rb.name
+        extra = {"recording": {"path": str(a.recording), "format": "rosbag2", "frames_in_file": rb.frames_total,
+                               "topics": {"depth": rb.depth_topic, "color": rb.color_topic, "info": rb.info_topic}}}
+        rep = reconstruct_dataset(rb, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh,
+                                  extra=extra)
+        print(_summary(rep, out))
+        return 130 if rep.get("interrupted") else 0
+    ds = McapDataset(a.recording, **sel)
     _volume_from_source_layout(a, ds)
     cfg = _config_from_args(a)
     out = Path(a.out) if a.out else Path("out") / ds.name
@@ -180,7 +192,10 @@ def register(sub: Any) -> None:
 
     p = sub.add_parser("replay", help="reconstruct an MCAP recording (same outputs as reconstruct)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("recording", help=".mcap recording (a .partial or truncated file replays what is readable)")
+    p.add_argument("recording", help=".mcap recording (a .partial or truncated file replays what is readable) or a "
+                                     "ROS 2 bag folder (rosbag2, MCAP or sqlite3 storage)")
+    p.add_argument("--topics", help="ROS 2 bags: depth=/TOPIC,color=/TOPIC,info=/TOPIC (default: OrbbecSDK_ROS2 and "
+                                    "realsense-ros names are detected, aligned depth preferred)")
     p.add_argument("--out", help="output folder (default out/<recording name>)")
     p.add_argument("--save-volume", action="store_true")
     p.add_argument("--no-mesh", action="store_true")
