@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import shared_seq
+from conftest import seven_scenes_folder
 
 from profusion_live.capture.source import make_frame
 from profusion_live.frame import Intrinsics
@@ -22,7 +22,6 @@ pytest.importorskip("foxglove")
 from profusion_live.pipeline import viewer as V  # noqa: E402
 from profusion_live.pipeline.viewer import FoxgloveViewer  # noqa: E402
 
-KITCHEN = "7scenes_redkitchen_0000-0199"
 ALL_TOPICS = (V.TOPIC_COLOR, V.TOPIC_DEPTH, V.TOPIC_CALIB, V.TOPIC_TF, V.TOPIC_POSE, V.TOPIC_TRAJ, V.TOPIC_POINTS)
 
 
@@ -329,7 +328,7 @@ def test_map_from_world_is_z_up():
 
 
 # ------------------------------------------------------------------------------------------- time base
-def test_one_time_base_across_channels_and_upright_map(viewers):
+def test_one_time_base_across_channels_and_upright_map(viewers, tmp_path):
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
     from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
@@ -339,7 +338,7 @@ def test_one_time_base_across_channels_and_upright_map(viewers):
     from profusion_live.pipeline.live import LiveOptions, LivePipeline
     from test_live import fast_cfg
 
-    seq = shared_seq(KITCHEN)  # 7-Scenes: no timestamps (frame indices) -> synthetic clock at 30 FPS
+    seq = seven_scenes_folder(tmp_path / "kitchen", 2)  # no timestamps (frame indices): synthetic clock, 30 FPS
     v = viewers(image_hz=float("inf"))
     src = DatasetSource(seq, max_frames=2)
     src.open()
@@ -405,7 +404,7 @@ def test_replay_without_timestamps_paced_at_declared_fps(monkeypatch, tmp_path):
     from profusion_live.capture.convert import convert_dataset
     from profusion_live.capture.replay import DatasetSource
 
-    seq = shared_seq(KITCHEN)
+    seq = seven_scenes_folder(tmp_path / "kitchen", 4)
     rec = tmp_path / "k.mcap"
     convert_dataset(seq, rec, max_frames=4)
     for path in (seq, rec):  # the folder and its recording: frame numbers are not seconds
