@@ -19,8 +19,8 @@ from profusion_live.frame import Intrinsics
 websockets = pytest.importorskip("websockets")
 pytest.importorskip("foxglove")
 
-from profusion_live.pipeline import viewer as V  # noqa: E402
-from profusion_live.pipeline.viewer import FoxgloveViewer  # noqa: E402
+from profusion_live.pipeline import viewer as V
+from profusion_live.pipeline.viewer import FoxgloveViewer
 
 ALL_TOPICS = (V.TOPIC_COLOR, V.TOPIC_DEPTH, V.TOPIC_CALIB, V.TOPIC_TF, V.TOPIC_POSE, V.TOPIC_TRAJ, V.TOPIC_POINTS)
 
@@ -333,10 +333,10 @@ def test_one_time_base_across_channels_and_upright_map(viewers, tmp_path):
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
     from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
     from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from test_live import fast_cfg
 
     from profusion_live.capture.replay import DatasetSource
     from profusion_live.pipeline.live import LiveOptions, LivePipeline
-    from test_live import fast_cfg
 
     seq = seven_scenes_folder(tmp_path / "kitchen", 2)  # no timestamps (frame indices): synthetic clock, 30 FPS
     v = viewers(image_hz=float("inf"))

@@ -50,7 +50,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -119,7 +119,7 @@ def frame_stamp_ns(frame: RGBDFrame) -> int:
         if v is not None:
             return max(0, int(v))
     t = float(frame.timestamp)
-    return max(0, int(round(t * 1e9))) if np.isfinite(t) else 0
+    return max(0, round(t * 1e9)) if np.isfinite(t) else 0
 
 
 def _accel_samples(samples: Iterable[Any]) -> np.ndarray:
@@ -141,7 +141,7 @@ def map_from_world(R_world_cam: np.ndarray, up_cam: np.ndarray | None = None) ->
     camera's -y (OpenCV y points down), which gives map = (x, z, -y) of an upright first camera."""
     R = np.asarray(R_world_cam, dtype=np.float64)[:3, :3]
     up = np.array([0.0, -1.0, 0.0]) if up_cam is None else np.asarray(up_cam, dtype=np.float64)
-    n = np.linalg.norm(up)
+    n = float(np.linalg.norm(up))
     if not np.isfinite(n) or n < 1e-9:
         up, n = np.array([0.0, -1.0, 0.0]), 1.0
     z = R @ (up / n)
@@ -512,14 +512,14 @@ class FoxgloveViewer:
         try:
             try:
                 self.server = foxglove.start_server(name="profusion live", host=backend_host, port=0,
-                                                    context=self.ctx, server_listener=self.subs,
+                                                    context=self.ctx, server_listener=cast(Any, self.subs),
                                                     message_backlog_size=self.backlog)
             except Exception:  # noqa: BLE001 - a system without 127/8 routing: the plain loopback
                 backend_host = "127.0.0.1"
                 self.server = foxglove.start_server(name="profusion live", host=backend_host, port=0,
-                                                    context=self.ctx, server_listener=self.subs,
+                                                    context=self.ctx, server_listener=cast(Any, self.subs),
                                                     message_backlog_size=self.backlog)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             raise ViewerError(f"could not start the live viewer's Foxglove server: {e}") from e
         try:
             self.gate = ViewerGate(self.host, self.requested_port, (backend_host, int(self.server.port)),
