@@ -32,9 +32,9 @@ has an IMU, else the camera's y-down axis. Outputs (trajectory, mesh) stay in ``
 
 **Safe by default** (:class:`ViewerGate`): the Foxglove SDK server listens on a private loopback address;
 the port users connect to is a small relay that checks each WebSocket handshake first. It accepts
-clients without an ``Origin`` header (non-browser clients, e.g. Foxglove desktop's native WebSocket or
-scripts) and browsers on Foxglove's own origins (:data:`FOXGLOVE_ORIGINS`); ``allow_origins`` widens
-that (``"*"``: any). It caps the clients (``max_clients``, default 4: HTTP 503 beyond), answers clients
+clients without an ``Origin`` header (non-browser clients: scripts, bridges) and browsers on Foxglove's
+own origins (:data:`FOXGLOVE_ORIGINS`); ``allow_origins`` widens that (``"*"``: any; e.g. for a Foxglove
+desktop build that sends an origin of its own — not verified here, the refusal is logged with the origin). It caps the clients (``max_clients``, default 4: HTTP 503 beyond), answers clients
 asking for another subprotocol with a clear HTTP 400, and bounds what each client can hold up: the SDK
 drops the oldest data messages beyond ``backlog`` per client, the relay keeps at most ~64 KiB per client
 and disconnects a client that accepts nothing for ``stall_timeout`` s. A ``host`` other than loopback
