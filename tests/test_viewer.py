@@ -161,6 +161,8 @@ def test_origin_check_and_subprotocol_message(viewers):
     status, body = _connect_status(v.port, protocol="foxglove.websocket.v1")
     assert status == 400 and b"foxglove.sdk.v1" in body
     assert v.gate.refused["origin"] == 1 and v.gate.refused["subprotocol"] == 1
+    v.close()
+    assert v.info()["clients"]["refused"]["origin"] == 1  # the report, written after the run, keeps the counts
 
     wide = viewers(allow_origins=["http://localhost:3000"])
     assert _connect_status(wide.port, origin="http://localhost:3000")[0] == 101

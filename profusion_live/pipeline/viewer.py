@@ -490,6 +490,7 @@ class FoxgloveViewer:
         self._last_static = -np.inf
         self._R_map_world: np.ndarray | None = None
         self._last_stamp = 0
+        self._gate_info: dict[str, Any] | None = None
         self.sent = {"pose": 0, "images": 0, "points": 0, "trajectory_strips": 0, "trajectory_resends": 0}
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -545,6 +546,7 @@ class FoxgloveViewer:
         try:
             if self.gate is not None:
                 self.gate.stop()
+                self._gate_info = self.gate.info()  # for the report written after the run
         finally:
             self.gate = None
             if self.server is not None:
@@ -556,8 +558,9 @@ class FoxgloveViewer:
     def info(self) -> dict[str, Any]:
         out: dict[str, Any] = {"host": self.host, "port": self.port, "sent": dict(self.sent),
                                "trajectory_poses": len(self._points3)}
-        if self.gate is not None:
-            out["clients"] = self.gate.info()
+        gi = self.gate.info() if self.gate is not None else self._gate_info
+        if gi is not None:
+            out["clients"] = gi
         return out
 
     def wait_subscribed(self, topics: Iterable[str], timeout: float = 10.0) -> bool:
