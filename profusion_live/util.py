@@ -56,6 +56,15 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
         raise
 
 
+def cache_dir() -> Path:
+    """The package's cache folder: ``$PROFUSION_CACHE_DIR`` when set and non-empty, else ``~/.cache/profusion_live``.
+
+    The one definition (particle sets, the JIT-built kernels, SDK logs and shims). Not created here.
+    """
+    env = os.environ.get("PROFUSION_CACHE_DIR", "").strip()
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "profusion_live"
+
+
 def progress_enabled(requested: bool = True) -> bool:
     """Whether to show a progress bar: asked for, and stderr is a terminal (logs and pipes stay readable)."""
     try:

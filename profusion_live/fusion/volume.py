@@ -7,6 +7,7 @@ surface as the all-voxel reference).
 """
 from __future__ import annotations
 
+import io
 import logging
 import os
 from pathlib import Path
@@ -160,12 +161,13 @@ class TSDFVolume:
         t = self.tsdf[:nvox].view(self.n_bricks, 512).numpy()[ids]
         w = self.weight.view(self.n_bricks, 512).numpy()[ids]
         c = self.rgb.view(self.n_bricks, 512, 3).numpy()[ids]
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, format="profusion-tsdf-v1", dims=np.array(self.dims), voxel_size=self.voxel_size,
-                                origin=self.origin, trunc=self.trunc, max_weight=self.max_weight,
-                                depth_max=self.depth_max, bricks=ids, tsdf=t, weight=w, rgb=c)
-        os.replace(tmp, path)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, format="profusion-tsdf-v1", dims=np.array(self.dims), voxel_size=self.voxel_size,
+                            origin=self.origin, trunc=self.trunc, max_weight=self.max_weight,
+                            depth_max=self.depth_max, bricks=ids, tsdf=t, weight=w, rgb=c)
+        from profusion_live.util import atomic_write
+
+        atomic_write(path, buf.getvalue())
 
     @classmethod
     def load(cls, path: str | Path) -> "TSDFVolume":

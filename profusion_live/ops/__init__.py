@@ -39,7 +39,9 @@ def _jit_load() -> None:
     sources = sorted(glob.glob(str(root / "**" / "*.cpp"), recursive=True))
     if not sources:
         raise ImportError(f"no kernel sources under {root}")
-    build_dir = Path.home() / ".cache" / "profusion_live" / "ext"
+    from profusion_live.util import cache_dir
+
+    build_dir = cache_dir() / "ext"
     build_dir.mkdir(parents=True, exist_ok=True)
     cpp_extension.load(name="profusion_live_C", sources=sources, extra_include_paths=[str(root)],
                        extra_cflags=["-O3", "-fopenmp", "-fno-math-errno", "-Wno-unused-function"],

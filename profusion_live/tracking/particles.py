@@ -8,23 +8,21 @@ Sets are cached in ``$PROFUSION_CACHE_DIR`` (default ``~/.cache/profusion_live``
 from __future__ import annotations
 
 import hashlib
+import io
 import logging
-import os
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from profusion_live.util import atomic_write, cache_dir
+
 log = logging.getLogger(__name__)
 
 N_SETS = 20
 SHELL_MIN = 0.95
 GENERATOR_VERSION = 1
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("PROFUSION_CACHE_DIR", Path.home() / ".cache" / "profusion_live"))
 
 
 def generate_set(k: int, seed: int, relax_iters: int = 4) -> np.ndarray:
@@ -76,11 +74,9 @@ def particle_sets(k: int, seed: int = 2026) -> np.ndarray:
     log.info("generating %d particle sets of %d (cached in %s)", N_SETS, k, path.parent)
     arr = np.stack([generate_set(k, seed * 1000 + i) for i in range(N_SETS)])
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            np.save(f, arr)
-        os.replace(tmp, path)
+        buf = io.BytesIO()
+        np.save(buf, arr)
+        atomic_write(path, buf.getvalue())
     except OSError as e:  # read-only home: fine, just not cached
         log.warning("could not cache particle sets in %s: %s", path.parent, e)
     return arr
