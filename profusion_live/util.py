@@ -2,9 +2,9 @@
 way the package imports Open3D (with a bundled libusb when the system has none)."""
 from __future__ import annotations
 
-import logging
 import ctypes
 import ctypes.util
+import logging
 import os
 import queue
 import sys
@@ -108,7 +108,7 @@ def import_open3d() -> Any:
     Raises ``ImportError`` with a one-line reason when Open3D cannot be imported.
     """
     libusb_path()
-    import open3d  # noqa: PLC0415 - lazy on purpose: heavy, and only some commands need it
+    import open3d
 
     return open3d
 

@@ -10,8 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import logging
-from functools import lru_cache
-from pathlib import Path
+from functools import cache
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -59,7 +58,7 @@ def generate_set(k: int, seed: int, relax_iters: int = 4) -> np.ndarray:
     return out
 
 
-@lru_cache(maxsize=None)
+@cache
 def particle_sets(k: int, seed: int = 2026) -> np.ndarray:
     """``N_SETS`` sets of ``k`` particles, float32 [N_SETS, k, 6], loaded from cache or generated."""
     key = hashlib.sha1(f"v{GENERATOR_VERSION}-{k}-{seed}-{N_SETS}".encode()).hexdigest()[:12]
