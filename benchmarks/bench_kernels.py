@@ -15,19 +15,13 @@ import numpy as np
 import torch
 
 from profusion_live import ops
+from profusion_live.geometry import quat_to_rot
 from profusion_live.ops import _reference as ref
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr1_desk_first9"
 TUM_INTR = (517.3, 516.5, 318.6, 255.3)
 HUGEPAGES = True
 SIZES = [(10240, 32), (3072, 16), (1024, 8)]  # (K, pixel stride) -> N ~ 300 / 1200 / 4800
-
-
-def quat_to_rot(qx, qy, qz, qw):
-    return np.array([
-        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-        [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-        [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
 
 
 def load_frames(n):
@@ -49,7 +43,7 @@ def load_frames(n):
             c = cv2.imread(str(DATA / rgb[int(np.abs(rgb_t - t).argmin())][1]), cv2.IMREAD_UNCHANGED)[:, :, ::-1]
             g = [float(x) for x in gt[int(np.abs(gt_t - t).argmin())][1:]]
             T = np.eye(4)
-            T[:3, :3] = quat_to_rot(*g[3:7])
+            T[:3, :3] = quat_to_rot(g[3:7])
             T[:3, 3] = g[:3]
             out.append((torch.from_numpy(d), torch.from_numpy(np.ascontiguousarray(c)), T))
         return out, "TUM fr1/desk"

@@ -8,10 +8,26 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from profusion_live.errors import CalibrationError
+
+INVALID_RAW_DEPTH = (0, 65535)
+"""Raw uint16 depth values treated as invalid (0 m) everywhere: no reading, and the saturated 16-bit value
+that 7-Scenes and several sensors (Orbbec among them) use for "no depth"."""
+
+
+def depth_to_metres(raw: np.ndarray, units_per_m: float) -> np.ndarray:
+    """Raw uint16 depth -> float32 metres (``raw / units_per_m``), 0 where the raw value is invalid
+    (:data:`INVALID_RAW_DEPTH`). The one conversion of datasets, replays and cameras."""
+    d = raw.astype(np.float32) / np.float32(units_per_m)
+    invalid = raw == INVALID_RAW_DEPTH[0]
+    for v in INVALID_RAW_DEPTH[1:]:
+        invalid |= raw == v
+    d[invalid] = 0.0
+    return d
 
 
 @dataclass(frozen=True)
@@ -49,6 +65,19 @@ class Intrinsics:
 
     def as_tuple(self) -> tuple[float, float, float, float]:
         return (self.fx, self.fy, self.cx, self.cy)
+
+    def camera_info(self) -> dict[str, Any]:
+        """The ROS ``CameraInfo`` / Foxglove ``CameraCalibration`` fields of these intrinsics (row-major lists):
+        ``width``, ``height``, ``distortion_model`` (``plumb_bob`` for up to 5 coefficients, else
+        ``rational_polynomial``), ``D`` (zeros when undistorted), ``K`` (3x3), ``R`` (identity), ``P`` (3x4).
+        The one builder of these lists (recordings and the live view)."""
+        d = [float(x) for x in self.dist]
+        return {"width": int(self.width), "height": int(self.height),
+                "distortion_model": "rational_polynomial" if len(d) > 5 else "plumb_bob",
+                "D": d or [0.0] * 5,
+                "K": [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0],
+                "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                "P": [self.fx, 0.0, self.cx, 0.0, 0.0, self.fy, self.cy, 0.0, 0.0, 0.0, 1.0, 0.0]}
 
 
 @dataclass(frozen=True)

@@ -362,6 +362,7 @@ def _fake_pyorbbecsdk(tmp_path: Path, *, n_devices: int = 1, color_format: str =
             dh, dw = 288, 320
             depth = (np.arange(dh * dw, dtype=np.uint16).reshape(dh, dw) % 4000 + 500).astype(np.uint16)
             depth[0, 0] = 0
+            depth[0, 2] = 65535  # out of range: invalid, like 0
             color = np.zeros((360, 640, 3), np.uint8)
             color[..., 0] = 200  # red
             if color_format == "MJPG":
@@ -421,6 +422,7 @@ def test_orbbec_backend_against_fake_sdk(tmp_path, monkeypatch):
     f = frames[0]
     assert f.depth.shape == (360, 640) and f.depth.dtype == np.float32 and f.depth[0, 0] == 0.0
     assert f.depth[0, 2] == pytest.approx(0.501)  # raw 501 (1 mm per unit) after the 2x nearest upsampling
+    assert f.depth[0, 4] == 0.0 and f.depth[0, 6] == pytest.approx(0.503)  # raw 65535 is no depth (not 65.5 m)
     assert f.color.shape == (360, 640, 3) and abs(int(f.color[100, 100, 0]) - 200) < 8  # MJPG decoded to RGB
     assert f.meta["device_ts_ns"] == (1_000_000 + 33_333) * 1000 and f.timestamp == pytest.approx(1.033333)
     assert f.meta["host_ts_ns"] > 1.6e18 and f.meta["seq"] == 1

@@ -389,3 +389,15 @@ def test_iter_frames_prefetch_identical_and_closes() -> None:
     assert not prefetch_threads()
     with pytest.raises(DatasetArgumentError):
         next(ds.iter_frames(prefetch=0))
+
+
+def test_depth_to_metres_is_the_one_conversion():
+    """Datasets, replays and cameras share one raw -> metres conversion: 0 and 65535 are invalid."""
+    from profusion_live.capture import source
+    from profusion_live.frame import depth_to_metres
+
+    raw = np.array([[0, 1, 5000, 65535, 65534]], np.uint16)
+    d = depth_to_metres(raw, 5000.0)
+    assert d.dtype == np.float32
+    np.testing.assert_array_equal(d, np.array([[0, 1 / 5000, 1.0, 0, 65534 / 5000]], np.float32))
+    assert source.depth_to_metres is depth_to_metres

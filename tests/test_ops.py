@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from profusion_live import ops
+from profusion_live.geometry import quat_to_rot
 from profusion_live.ops import _reference as ref
 
 TUM = Path(__file__).resolve().parent / "data" / "tum_fr1_desk_first9"  # shipped with the repository
@@ -22,15 +23,6 @@ needs_ext = pytest.mark.usefixtures("kernels")  # skips without profusion_live._
 
 
 # ----------------------------------------------------------------------------------------------- helpers
-def quat_to_rot(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
-    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-    qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
-    return np.array([
-        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-        [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-        [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
-
-
 def make_pose(rotvec, t) -> np.ndarray:
     rv = np.asarray(rotvec, dtype=np.float64)
     th = np.linalg.norm(rv)
@@ -100,7 +92,7 @@ def load_tum(n: int):
         c = np.ascontiguousarray(c[:, :, ::-1])
         g = [float(x) for x in gts[int(np.abs(gt_t - t).argmin())][1]]
         T = np.eye(4)
-        T[:3, :3] = quat_to_rot(*g[3:7])
+        T[:3, :3] = quat_to_rot(g[3:7])
         T[:3, 3] = g[:3]
         frames.append((torch.from_numpy(d), torch.from_numpy(c), T))
     return frames

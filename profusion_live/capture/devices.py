@@ -6,7 +6,6 @@ line of advice.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,12 +23,6 @@ ORBBEC_MODELS: dict[int, str] = {
 LEGACY_OPENNI = {0x0401, 0x0402, 0x0403, 0x0404}
 RULE_NAME = "99-profusion-orbbec.rules"
 DRIVERS_DIR = Path(__file__).resolve().parents[2] / "drivers"
-
-
-def cache_dir() -> Path:
-    d = Path(os.environ.get("PROFUSION_CACHE_DIR") or Path.home() / ".cache" / "profusion_live")
-    d.mkdir(parents=True, exist_ok=True)
-    return d
 
 
 def model_name(pid: int) -> str:

@@ -101,13 +101,10 @@ def calibration_msg(intr: Intrinsics, frame_id: str, t_ns: int) -> Any:
     m = _pb()["foxglove.CameraCalibration"]()
     _set_ts(m, t_ns)
     m.frame_id = frame_id
-    m.width, m.height = int(intr.width), int(intr.height)
-    d = list(intr.dist)
-    m.distortion_model = "rational_polynomial" if len(d) > 5 else "plumb_bob"
-    m.D.extend(float(x) for x in (d or [0.0] * 5))
-    m.K.extend([intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0])
-    m.R.extend([1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0])
-    m.P.extend([intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+    info = intr.camera_info()
+    m.width, m.height, m.distortion_model = info["width"], info["height"], info["distortion_model"]
+    for k in ("D", "K", "R", "P"):
+        getattr(m, k).extend(info[k])
     return m
 
 

@@ -86,7 +86,7 @@ def _shim_dir(libdir: Path) -> Path | None:
     OpenNI2 loads its drivers from ``OpenNI2/Drivers`` beside the library it was loaded from, and the
     binding loads ``<dir>/libOpenNI2.so``, which only the -dev package provides.
     """
-    from profusion_live.capture.devices import cache_dir
+    from profusion_live.util import cache_dir
 
     so0, drivers = libdir / "libOpenNI2.so.0", libdir / "OpenNI2"
     if not so0.is_file() or not (drivers / "Drivers").is_dir():

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from profusion_live.capture.source import RGBDSource, SourceMetadata, make_frame, now_ns
+from profusion_live.capture.source import RGBDSource, SourceMetadata, depth_to_metres, make_frame, now_ns
 from profusion_live.errors import DeviceError
 from profusion_live.frame import Intrinsics, RGBDFrame
 
@@ -36,7 +36,7 @@ def import_sdk() -> Any:
 
 def _nonet_config(ob: Any) -> str | None:
     """A copy of the SDK's bundled OrbbecSDKConfig*.xml with network enumeration off (None if not found)."""
-    from profusion_live.capture.devices import cache_dir
+    from profusion_live.util import cache_dir
 
     base = Path(getattr(ob, "__file__", "") or ".").resolve().parent
     for d in (base, base / "config", base / "shared", base / "pyorbbecsdk" / "config"):
@@ -48,6 +48,7 @@ def _nonet_config(ob: Any) -> str | None:
             text = re.sub(r"<EnumerateNetDevice>\s*true\s*</EnumerateNetDevice>",
                           "<EnumerateNetDevice>false</EnumerateNetDevice>", text, flags=re.IGNORECASE)
             out = cache_dir() / "orbbec_nonet.xml"
+            out.parent.mkdir(parents=True, exist_ok=True)
             out.write_text(text)
             return str(out)
     return None
@@ -277,8 +278,7 @@ class OrbbecSource(RGBDSource):
         w, h = int(df.get_width()), int(df.get_height())
         raw = np.frombuffer(df.get_data(), dtype=np.uint16).reshape(h, w)
         mm_per_unit = float(df.get_depth_scale())
-        depth = raw.astype(np.float32) * np.float32(mm_per_unit / 1000.0)
-        depth[raw == 0] = 0.0
+        depth = depth_to_metres(raw, 1000.0 / mm_per_unit)  # 65535 (out of range) is invalid too
         color = self._color_rgb(cf) if cf is not None else None
         intr = self._frame_intr
         if intr is None or (intr.width, intr.height) != (w, h):

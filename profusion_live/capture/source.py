@@ -22,7 +22,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from profusion_live.frame import Intrinsics, RGBDFrame
+from profusion_live.frame import Intrinsics, RGBDFrame, depth_to_metres  # noqa: F401 - re-exported for the sources
 
 
 @dataclass(frozen=True)
@@ -105,13 +105,6 @@ def make_frame(index: int, depth_m: np.ndarray, color: np.ndarray | None, intrin
     m = {"device_ts_ns": dev, "host_ts_ns": host, "seq": int(index), **meta}
     return RGBDFrame(index=int(index), timestamp=dev / 1_000_000_000, depth=depth_m, color=color,
                      intrinsics=intrinsics, meta=m)
-
-
-def depth_to_metres(raw: np.ndarray, units_per_m: float) -> np.ndarray:
-    """uint16 raw depth -> float32 metres (0 and 65535 invalid), the datasets' convention."""
-    d = raw.astype(np.float32) / np.float32(units_per_m)
-    d[(raw == 0) | (raw == 65535)] = 0.0
-    return d
 
 
 class RGBDSource(ABC):

@@ -17,14 +17,10 @@ import cv2
 import numpy as np
 
 from profusion_live.errors import DatasetError
-from profusion_live.frame import Intrinsics, RGBDFrame
+from profusion_live.frame import INVALID_RAW_DEPTH, Intrinsics, RGBDFrame, depth_to_metres  # noqa: F401
 from profusion_live.util import prefetch as prefetch_items
 
 logger = logging.getLogger(__name__)
-
-#: Raw depth values treated as invalid (set to 0 m) in every layout: no reading, and the
-#: saturated 16-bit value that 7-Scenes (and several sensors) use for "no depth".
-INVALID_RAW_DEPTH = (0, 65535)
 
 GroundTruth = tuple[np.ndarray, np.ndarray]
 
@@ -212,11 +208,7 @@ class Dataset:
                 return None, (f"colour {rec.color_path} is {bgr.shape[1]}x{bgr.shape[0]} but depth is {w}x{h} "
                               "(colour must be registered to depth)")
             color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        depth = raw.astype(np.float32) / np.float32(self.depth_scale)
-        invalid = raw == INVALID_RAW_DEPTH[0]
-        for v in INVALID_RAW_DEPTH[1:]:
-            invalid |= raw == v
-        depth[invalid] = 0.0
+        depth = depth_to_metres(raw, self.depth_scale)
         pose = rec.pose
         if pose is None and rec.pose_path is not None:
             pose = read_pose_txt(rec.pose_path)

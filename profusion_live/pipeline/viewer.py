@@ -56,6 +56,7 @@ import numpy as np
 
 from profusion_live.errors import ProfusionError
 from profusion_live.frame import RGBDFrame
+from profusion_live.geometry import rot_to_quat  # x y z w, w >= 0 (np.float64 is a float)
 
 log = logging.getLogger(__name__)
 
@@ -86,29 +87,6 @@ class ViewerError(ProfusionError):
 
 
 # ------------------------------------------------------------------------------------------- helpers
-def rot_to_quat(R: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation matrix (Shepperd's method), w >= 0."""
-    m = np.asarray(R, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        w, x, y, z = (m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        w, x, y, z = (m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        w, x, y, z = (m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s
-    q = np.array([x, y, z, w])
-    q /= np.linalg.norm(q)
-    if q[3] < 0:
-        q = -q
-    return float(q[0]), float(q[1]), float(q[2]), float(q[3])
-
-
 def frame_stamp_ns(frame: RGBDFrame) -> int:
     """The time base of every viewer message about ``frame``, in ns: ``meta["stamp_ns"]`` (a replay's
     synthetic clock for data without timestamps), else the capture time ``meta["device_ts_ns"]``, else
@@ -672,12 +650,7 @@ class FoxgloveViewer:
 
         intr = frame.intrinsics
         if self.ch_calib.has_sinks():
-            K = [intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0]
-            P = [intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-            self.ch_calib.log(CameraCalibration(timestamp=ts, frame_id=CAMERA, width=int(intr.width),
-                                                height=int(intr.height), distortion_model="plumb_bob",
-                                                D=list(intr.dist) or [0.0] * 5, K=K,
-                                                R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], P=P), log_time=stamp)
+            self.ch_calib.log(CameraCalibration(timestamp=ts, frame_id=CAMERA, **intr.camera_info()), log_time=stamp)
         if frame.color is not None and self.ch_color.has_sinks():
             import cv2
 
