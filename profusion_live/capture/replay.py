@@ -307,7 +307,7 @@ class DatasetSource(RGBDSource):
         self._open_kw = open_kw
         self.realtime = realtime or fps is not None
         self.speed = float(speed)
-        self.fps = fps
+        self._fps_req = fps
         self.loop = loop
         self.host_clock = host_clock
         self.ds: Any = None
@@ -348,7 +348,7 @@ class DatasetSource(RGBDSource):
             raise DatasetError(f"{ds.name}: no frames to replay")
         ts = np.asarray(getattr(ds, "timestamps", []), dtype=np.float64)
         dev = getattr(ds, "device_metadata", None)
-        fps = self.fps
+        fps = self._fps_req
         if fps is None:
             fps = 30.0
             if ds.has_timestamps and ts.size > 1 and np.all(np.diff(ts) > 0):
@@ -368,9 +368,20 @@ class DatasetSource(RGBDSource):
                               extra={"dataset": ds.name, "layout": ds.layout, "frames": len(ds),
                                      "has_timestamps": bool(ds.has_timestamps)}, **base)
 
+    supports_reopen = False  # a replay is not a device: a gap in it is the data's
+
     def groundtruth(self) -> tuple[np.ndarray, np.ndarray] | None:
         self.open()
         return self.ds.groundtruth()
+
+    @property
+    def skipped(self) -> list[tuple[int, str]]:
+        """The dataset's unreadable frames (``(index, reason)``) met so far."""
+        return list(self.ds.skipped) if self.ds is not None else []
+
+    def describe(self) -> str:
+        """The path replayed (or the dataset given)."""
+        return str(self._arg)
 
     def _start(self) -> None:
         self.end_of_stream = False
@@ -412,8 +423,8 @@ class DatasetSource(RGBDSource):
         if self.realtime:
             if self._t0_wall is None:
                 self._t0_wall, self._t0_data = time.monotonic(), clock_ns
-            if self.fps is not None:
-                due = self._t0_wall + self._count / self.fps
+            if self._fps_req is not None:
+                due = self._t0_wall + self._count / self._fps_req
             else:
                 due = self._t0_wall + (clock_ns - (self._t0_data or 0)) / 1e9 / self.speed
             wait = due - time.monotonic()

@@ -12,6 +12,10 @@ manager (``with source: ...`` opens, starts and stops). Units are converted once
   previous frame where the source has an IMU stream.
 
 Replay sources set ``end_of_stream`` once every frame has been read; ``read`` then returns None.
+Every source also answers, with defaults here: ``fps`` (frames per second it delivers), ``supports_reopen``
+and ``reopen()`` (close and open the device again after a stall; replays cannot), ``groundtruth()`` (None, or
+``(timestamps, T_world_cam poses)`` for replays of data with ground truth), ``skipped`` (the ``(index,
+reason)`` of frames that could not be read) and ``describe()`` (one line naming the source for reports).
 """
 from __future__ import annotations
 
@@ -112,6 +116,8 @@ class RGBDSource(ABC):
 
     #: replay sources: True once every frame was read.
     end_of_stream: bool = False
+    #: a stalled source may be closed and opened again (:meth:`reopen`); replays set False.
+    supports_reopen: bool = True
 
     def __init__(self) -> None:
         self._opened = False
@@ -154,6 +160,32 @@ class RGBDSource(ABC):
             finally:
                 self._started = False
                 self._opened = False
+
+    @property
+    def fps(self) -> float:
+        """Frames per second the source delivers (its metadata's rate)."""
+        return float(self.metadata.fps)
+
+    def reopen(self) -> None:
+        """Close the device and open it again (after a stall); the default is :meth:`stop` then :meth:`start`."""
+        try:
+            self.stop()
+        finally:
+            self.start()
+
+    def groundtruth(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(timestamps s, T_world_cam [N,4,4])`` where the source has ground truth (replays), else None."""
+        return None
+
+    @property
+    def skipped(self) -> list[tuple[int, str]]:
+        """``(index, reason)`` of the frames that could not be read (replays of damaged data); [] for cameras."""
+        return []
+
+    def describe(self) -> str:
+        """One line naming the source in reports: backend, model and serial."""
+        m = self.metadata
+        return " ".join(x for x in (m.backend, m.model if m.model != "unknown" else "", m.serial) if x)
 
     def frames(self, timeout: float = 1.0, max_idle: float = 5.0) -> Iterator[RGBDFrame]:
         """Iterate frames until end of stream (replays) or ``max_idle`` seconds without a frame."""

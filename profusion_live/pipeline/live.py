@@ -18,8 +18,14 @@ Threads and queues::
   in any worker stops every stage; :meth:`LivePipeline.run` re-raises it as :class:`PipelineError` after
   the threads are joined, so the caller still writes the outputs of what was processed.
 * A source that delivers nothing for ``stall_timeout`` s is reported (status line, log, report), the map is
-  kept, the source is reopened every ``reopen_interval`` s where it supports it (live cameras: ``reopen()``
-  or stop + start; replays are not reopened) and tracking continues when frames come back.
+  kept, the source is reopened every ``reopen_interval`` s where it supports it (``source.supports_reopen``:
+  live cameras, through ``source.reopen()``; replays are not reopened) and tracking continues when frames
+  come back.
+* A recorder (``recorder=``) is a stage too (:class:`RecordingStage`): frames go to it from the capture
+  thread, tracked poses from the tracking thread; a writer failure stops the recording with one clear error
+  (log and report, the partial file kept) and never the scan.
+* Shutdown joins every thread within one overall deadline (``join_timeout``), then finishes the recording,
+  stops the keyframe worker and the source.
 """
 from __future__ import annotations
 
@@ -31,10 +37,11 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from profusion_live.capture.source import RGBDSource
 from profusion_live.config import Config
 from profusion_live.errors import DeviceError, ProfusionError
 from profusion_live.frame import RGBDFrame
@@ -42,6 +49,9 @@ from profusion_live.pipeline.reconstruct import Reconstruction, write_outputs
 from profusion_live.pipeline.stats import PipelineStats
 from profusion_live.pipeline.viewer import frame_stamp_ns
 from profusion_live.tracking.tracker import TrackResult
+
+if TYPE_CHECKING:
+    from profusion_live.capture.recorder import Recorder
 
 log = logging.getLogger(__name__)
 
@@ -182,9 +192,13 @@ class MapSnapshot:
 
 # ------------------------------------------------------------------------------------------- consumers
 class Consumer(Protocol):
-    """A stage fed by the tracking thread. ``on_frame`` / ``on_snapshot`` run on the consumer's own thread."""
+    """A stage fed by the tracking thread. ``on_frame`` / ``on_snapshot`` run on the consumer's own thread.
+
+    ``name`` names its thread and its entry in the report; ``stage`` is the latency stage its ``on_frame``
+    time is recorded under (None: not timed); ``on_snapshot`` time goes to ``snapshot_build``."""
 
     name: str
+    stage: str | None
     wants_frames: bool
     wants_snapshots: bool
 
@@ -220,8 +234,8 @@ class _ConsumerThread:
                 t0 = time.perf_counter()
                 if kind == "frame":
                     self.c.on_frame(*payload)
-                    if self.c.name == "viewer":
-                        p.stats.add("viewer", (time.perf_counter() - t0) * 1e3)
+                    if self.c.stage:
+                        p.stats.add(self.c.stage, (time.perf_counter() - t0) * 1e3)
                 else:
                     self.c.on_snapshot(payload)
                     p.stats.add("snapshot_build", (time.perf_counter() - t0) * 1e3)
@@ -233,6 +247,7 @@ class SnapshotWriter:
     """Consumer: writes the mesh of every map snapshot to ``path`` (atomically), for a peek during a scan."""
 
     name = "mesh-snapshots"
+    stage = None
     wants_frames = False
     wants_snapshots = True
 
@@ -290,33 +305,60 @@ class LiveOptions:
     Replay mode never uses a budget (its results equal offline processing)."""
 
 
-def _can_reopen(source: Any) -> bool:
-    if callable(getattr(source, "reopen", None)):
-        return True
-    if hasattr(source, "supports_reopen"):
-        return bool(source.supports_reopen)
-    try:
-        return not str(source.metadata.backend).startswith("replay")
-    except Exception:  # noqa: BLE001
-        return False
+class RecordingStage:
+    """The recorder (:class:`~profusion_live.capture.recorder.Recorder`) as a stage of the pipeline.
 
+    ``on_capture`` (capture thread) queues every frame the source delivers, ``on_result`` (tracking thread)
+    the tracked pose. Neither blocks. When the writer fails the recording stops: one error in the log and
+    in the report (``recording.error``, the ``.partial`` file kept), and the scan goes on."""
 
-def _reopen(source: Any) -> None:
-    fn = getattr(source, "reopen", None)
-    if callable(fn):
-        fn()
-        return
-    try:
-        source.stop()
-    finally:
-        source.start()
+    name = "recorder"
+
+    def __init__(self, recorder: Recorder) -> None:
+        self.recorder = recorder
+        self.error: str | None = None
+        self.stats: dict[str, Any] | None = None
+
+    def _failed(self, e: BaseException) -> None:
+        if self.error is None:
+            self.error = f"{type(e).__name__}: {e}" if not isinstance(e, ProfusionError) else str(e)
+            log.error("recording stopped: %s; the scan goes on", self.error)
+
+    def on_capture(self, frame: RGBDFrame) -> None:
+        if self.error is not None:
+            return
+        try:
+            self.recorder.submit(frame)
+        except Exception as e:  # noqa: BLE001 - a full disk, a failed writer: the scan must not stop
+            self._failed(e)
+
+    def on_result(self, frame: RGBDFrame, res: TrackResult) -> None:
+        if self.error is not None or res.pose is None:
+            return
+        try:
+            self.recorder.submit_pose(int(frame.meta.get("device_ts_ns", round(frame.timestamp * 1e9))), res.pose)
+        except Exception as e:  # noqa: BLE001
+            self._failed(e)
+
+    def close(self, extra_stats: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Finish the file (drain, footer, fsync, rename); the recording's figures for the report."""
+        try:
+            self.recorder.stop(extra_stats=extra_stats)
+        except Exception as e:  # noqa: BLE001 - the reconstruction outputs still get written
+            self._failed(e)
+        out = self.recorder.stats.as_dict()
+        if self.error is not None:
+            out["error"] = self.error
+            out["partial"] = str(self.recorder.partial)
+        self.stats = out
+        return out
 
 
 class LivePipeline:
     """Threads around one :class:`Reconstruction`. ``run()`` blocks until stopped, then ``write(out)``."""
 
-    def __init__(self, source: Any, cfg: Config, *, options: LiveOptions | None = None, layout: str | None = None,
-                 consumers: list[Any] | None = None, recorder: Any | None = None, progress: bool = True,
+    def __init__(self, source: RGBDSource, cfg: Config, *, options: LiveOptions | None = None, layout: str | None = None,
+                 consumers: list[Any] | None = None, recorder: Recorder | None = None, progress: bool = True,
                  first_pose: np.ndarray | None = None, on_result: Callable[[TrackResult], None] | None = None) -> None:
         self.opt = options or LiveOptions()
         if self.opt.mode not in MODES:
@@ -325,6 +367,7 @@ class LivePipeline:
         self.rec = Reconstruction(cfg, layout, first_pose=first_pose)
         self.consumers = [_ConsumerThread(c, self) for c in (consumers or [])]
         self.recorder = recorder
+        self.recording = RecordingStage(recorder) if recorder is not None else None
         self.progress = progress
         self.on_result = on_result
         live = self.opt.mode == "live"
@@ -361,7 +404,7 @@ class LivePipeline:
     # -- stages -------------------------------------------------------------------------------
     def _capture(self) -> None:
         src, opt, st = self.source, self.opt, self.stats
-        can_reopen = _can_reopen(src) if opt.mode == "live" else False
+        can_reopen = src.supports_reopen if opt.mode == "live" else False
         last_frame = time.monotonic()
         last_reopen = last_frame
         try:
@@ -377,7 +420,7 @@ class LivePipeline:
                 f = src.read(opt.read_timeout)
                 t1 = time.perf_counter()
                 if f is None:
-                    if getattr(src, "end_of_stream", False):
+                    if src.end_of_stream:
                         self.queue.put_end()
                         break
                     now = time.monotonic()
@@ -392,7 +435,7 @@ class LivePipeline:
                         last_reopen = now
                         st.reopens += 1
                         try:
-                            _reopen(src)
+                            src.reopen()
                             log.info("source reopened (attempt %d)", st.reopens)
                         except Exception as e:  # noqa: BLE001 - a camera may be absent for a while
                             st.reopen_failures += 1
@@ -404,8 +447,8 @@ class LivePipeline:
                     log.warning("frames are back after %.1f s; tracking continues against the kept map", gap)
                 st.captured += 1
                 st.add("capture", (t1 - t0) * 1e3)
-                if self.recorder is not None:
-                    self.recorder.submit(f)
+                if self.recording is not None:
+                    self.recording.on_capture(f)
                 if not self.queue.put((f, t1), self._stop):
                     break
                 st.dropped_capture = self.queue.dropped
@@ -438,9 +481,8 @@ class LivePipeline:
                 if res is None:
                     continue
                 st.result(res.state, getattr(res, "quality", "GOOD"))
-                if self.recorder is not None and res.pose is not None and hasattr(self.recorder, "submit_pose"):
-                    self.recorder.submit_pose(int(frame.meta.get("device_ts_ns", round(frame.timestamp * 1e9))),
-                                              res.pose)
+                if self.recording is not None:
+                    self.recording.on_result(frame, res)
                 if res.ro is not None and res.ro.budget_stop:
                     st.budget_stops += 1
                 if self.on_result is not None:
@@ -486,12 +528,8 @@ class LivePipeline:
             return None
         ms = self.opt.frame_budget_ms
         if ms is None:
-            fps = None
-            try:
-                fps = float(getattr(self.source, "fps", None) or self.source.metadata.fps)
-            except Exception:  # noqa: BLE001 - a source without metadata: no budget
-                fps = None
-            if not fps or not np.isfinite(fps) or fps <= 0:
+            fps = float(self.source.fps)
+            if not np.isfinite(fps) or fps <= 0:
                 return None
             return 0.75 / fps
         return ms / 1e3 if ms > 0 else None
@@ -513,7 +551,7 @@ class LivePipeline:
             raise
         for c in self.consumers:
             c.thread.start()
-        self.stats = PipelineStats()
+        self.stats.begin()
         self._budget_s = self._frame_budget()
         self.stats.frame_budget_ms = None if self._budget_s is None else round(self._budget_s * 1e3, 2)
         t_start = time.perf_counter()
@@ -551,22 +589,30 @@ class LivePipeline:
                 prev = signal.signal(signal.SIGINT, lambda *_: log.warning("still finishing; please wait"))
             except ValueError:
                 prev = None
+        deadline = time.monotonic() + self.opt.join_timeout  # one deadline for all the threads together
+
+        def join(t: threading.Thread) -> None:
+            t.join(max(0.0, deadline - time.monotonic()))
+            if t.is_alive():
+                log.error("%s did not stop within %.0f s of the stop", t.name, self.opt.join_timeout)
+
         try:
             self.request_stop("stopped")
             for t in self._threads:
-                t.join(self.opt.join_timeout)
-                if t.is_alive():
-                    log.error("%s did not stop within %.0f s", t.name, self.opt.join_timeout)
+                join(t)
             for c in self.consumers:
                 c.q.put_end()
             for c in self.consumers:
-                c.thread.join(self.opt.join_timeout)
+                join(c.thread)
             self._consumers_stop.set()
             for c in self.consumers:
                 try:
                     c.c.close()
                 except Exception as e:  # noqa: BLE001
                     log.warning("closing %s failed: %s", c.c.name, e)
+            if self.recording is not None:  # capture and tracking are done: nothing more is submitted
+                self.recording.close(extra_stats={"interrupted": self.interrupted})
+            self.rec.close()
             try:
                 self.source.stop()
             except Exception as e:  # noqa: BLE001
@@ -579,7 +625,7 @@ class LivePipeline:
 
     # -- outputs ------------------------------------------------------------------------------
     def report(self, groundtruth: Any = None, source: str = "") -> dict[str, Any]:
-        rep = self.rec.report(groundtruth=groundtruth, skipped=[], source=source)
+        rep = self.rec.report(groundtruth=groundtruth, skipped=self.source.skipped, source=source)
         live = self.stats.as_dict()
         live["mode"] = self.opt.mode
         live["stop_reason"] = self.stop_reason
@@ -589,6 +635,8 @@ class LivePipeline:
         if info:
             live["consumers"] = info
         rep["live"] = live
+        if self.recording is not None and self.recording.stats is not None:
+            rep["recording"] = self.recording.stats
         rep["interrupted"] = self.interrupted
         return rep
 
@@ -596,7 +644,7 @@ class LivePipeline:
         return write_outputs(self.rec, Path(out_dir), report, mesh=mesh)
 
 
-def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOptions | None = None,
+def run_live(source: RGBDSource, out_dir: str | Path, cfg: Config, *, options: LiveOptions | None = None,
              layout: str | None = None, consumers: list[Any] | None = None, recorder: Any | None = None,
              groundtruth: Any = None, progress: bool = True, mesh: bool = True,
              extra: dict[str, Any] | None = None,
@@ -609,25 +657,16 @@ def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOpti
                         progress=progress, on_result=on_result)
     err: PipelineError | None = None
     try:
-        pipe.run()
+        pipe.run()  # the recording, when there is one, is finished by the pipeline's shutdown
     except PipelineError as e:
         err = e
-    rec_stats = None
-    if recorder is not None:
-        try:
-            rec_stats = recorder.stop(extra_stats={"interrupted": pipe.interrupted})
-        except Exception as e:  # noqa: BLE001 - the reconstruction outputs still get written
-            log.error("finishing the recording failed: %s", e)
-            rec_stats = None
-    if groundtruth is None and callable(getattr(source, "groundtruth", None)):
+    if groundtruth is None:
         try:
             groundtruth = source.groundtruth()
-        except Exception:  # noqa: BLE001
+        except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
+            log.warning("reading the source's ground truth failed: %s", e)
             groundtruth = None
-    rep = pipe.report(groundtruth=groundtruth, source=str(getattr(source, "_arg", "")) or
-                      str(getattr(getattr(source, "metadata", None), "backend", "")))
-    if rec_stats is not None:
-        rep["recording"] = rec_stats.as_dict() if hasattr(rec_stats, "as_dict") else dict(rec_stats)
+    rep = pipe.report(groundtruth=groundtruth, source=source.describe())
     if extra:
         rep.update(extra)
     if pipe.rec.results or pipe.rec.volume is not None:

@@ -98,6 +98,12 @@ class Reconstruction:
         self.results.append(res)
         return res
 
+    def close(self) -> None:
+        """Stop the tracker's keyframe worker thread (pending feature extractions finish first). The
+        reconstruction stays usable: a later keyframe starts the worker again."""
+        if self.tracker is not None:
+            self.tracker.keyframes.close()
+
     def run(self, frames: Iterable[RGBDFrame], total: int | None = None, progress: bool = True,
             on_result: Callable[[TrackResult], None] | None = None) -> None:
         from tqdm import tqdm
@@ -134,6 +140,7 @@ class Reconstruction:
             if close is not None:
                 close()
             bar.close()
+            self.close()
             self.wall_s = time.perf_counter() - t_start
 
     # ------------------------------------------------------------------ outputs

@@ -78,8 +78,17 @@ class PipelineStats:
         self._lock = threading.Lock()
 
     # -- writers -----------------------------------------------------------------------------
+    def begin(self) -> None:
+        """Start the clock (the pipeline's threads start now): elapsed time and stall offsets count from here."""
+        self.t_start = time.monotonic()
+        self.t_end = None
+
     def add(self, stage: str, ms: float) -> None:
-        self.stage[stage].add(ms)
+        """One latency sample (ms) of ``stage`` (one of :data:`STAGES`, or a consumer's own ``stage``)."""
+        lat = self.stage.get(stage)
+        if lat is None:
+            lat = self.stage.setdefault(stage, Latency())
+        lat.add(ms)
 
     def result(self, state: str, quality: str) -> None:
         with self._lock:

@@ -436,6 +436,7 @@ class FoxgloveViewer:
     """
 
     name = "viewer"
+    stage = "viewer"  # the live pipeline's latency stage for on_frame
     wants_frames = True
     wants_snapshots = True
 

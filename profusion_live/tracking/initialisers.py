@@ -12,7 +12,9 @@ Frame times for the integration window come from ``frame.meta["t_ns"]`` or the f
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -63,7 +65,17 @@ def _detector(kind: str, n: int):
     raise ValueError(f"feature type must be 'orb' or 'sift', got {kind!r}")
 
 
-_DET_CACHE: dict[tuple[str, int], object] = {}
+_LOCAL = threading.local()
+"""Per-thread OpenCV objects (``detectors``, ``matchers``): the tracking thread and the keyframe worker
+each use their own (an ORB or BFMatcher object is not safe to share between threads)."""
+
+
+def _thread_cache(name: str) -> dict[Any, Any]:
+    d = getattr(_LOCAL, name, None)
+    if d is None:
+        d = {}
+        setattr(_LOCAL, name, d)
+    return d
 
 
 def extract_features(frame: RGBDFrame, kind: str = "orb", n_features: int = 1000, scale: float = 1.0,
@@ -75,9 +87,10 @@ def extract_features(frame: RGBDFrame, kind: str = "orb", n_features: int = 1000
         return None
     t0 = time.perf_counter()
     key = (kind, int(n_features))
-    det = _DET_CACHE.get(key)
+    dets = _thread_cache("detectors")
+    det = dets.get(key)
     if det is None:
-        det = _DET_CACHE[key] = _detector(kind, n_features)
+        det = dets[key] = _detector(kind, n_features)
     grey = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2GRAY)
     if scale != 1.0:
         grey = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
@@ -101,17 +114,15 @@ def extract_features(frame: RGBDFrame, kind: str = "orb", n_features: int = 1000
     return FeatureFrame(uv[m], desc[m], np.stack([x, y, z], 1), kind, (time.perf_counter() - t0) * 1e3)
 
 
-_MATCHERS: dict[str, cv2.BFMatcher] = {}
-
-
 def match_features(a: FeatureFrame, b: FeatureFrame, ratio: float = 0.8) -> np.ndarray:
     """M x 2 index pairs (into a, into b): Lowe ratio test, then mutual (cross-check) nearest neighbours."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), np.int64)
     norm = cv2.NORM_HAMMING if a.desc.dtype == np.uint8 else cv2.NORM_L2
-    bf = _MATCHERS.get(str(norm))
+    matchers = _thread_cache("matchers")
+    bf = matchers.get(norm)
     if bf is None:
-        bf = _MATCHERS[str(norm)] = cv2.BFMatcher(norm, crossCheck=False)
+        bf = matchers[norm] = cv2.BFMatcher(norm, crossCheck=False)
     ab = bf.knnMatch(b.desc, a.desc, k=2)  # query = b (current), train = a (previous)
     rows = [(m[0].trainIdx, m[0].queryIdx, m[0].distance) for m in ab
             if len(m) == 2 and m[0].distance < ratio * m[1].distance]
