@@ -161,3 +161,27 @@ def test_background_keyframe_features_match_inline_extraction():
     ha, hb = stores[False].query(q, 2), stores[True].query(q, 2)
     assert [h.keyframe.index for h in ha] == [h.keyframe.index for h in hb] and ha
     stores[True].close()
+
+
+def test_feature_objects_are_per_thread():
+    """The tracking thread and the keyframe worker never share an OpenCV detector or matcher."""
+    import threading
+
+    from profusion_live.tracking import initialisers as ini
+
+    seen = {}
+
+    def grab(name):
+        frame = _rpy(1)[0]
+        ini.extract_features(frame)
+        f = ini.extract_features(frame)
+        ini.match_features(f, f)
+        seen[name] = (dict(ini._thread_cache("detectors")), dict(ini._thread_cache("matchers")))
+
+    grab("main")
+    t = threading.Thread(target=grab, args=("worker",))
+    t.start()
+    t.join()
+    (d0, m0), (d1, m1) = seen["main"], seen["worker"]
+    assert d0.keys() == d1.keys() and m0.keys() == m1.keys() and d0 and m0
+    assert all(d0[k] is not d1[k] for k in d0) and all(m0[k] is not m1[k] for k in m0)

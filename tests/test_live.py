@@ -145,6 +145,56 @@ class FlakyCamera(RGBDSource):
         return make_frame(f.index, f.depth, f.color, f.intrinsics, device_ts_ns=int(f.timestamp * 1e9))
 
 
+class GatedCamera(RGBDSource):
+    """A fake camera at the driver boundary, slow on purpose: it delivers the next frame only once the test has
+    allowed it (:meth:`allow`), else ``read`` times out like a camera without a new frame. The pace is the
+    test's, not the machine's; after the last frame the camera is silent."""
+
+    def __init__(self, frames, fps: float = 30.0) -> None:
+        super().__init__()
+        self.frames = list(frames)
+        self.declared_fps = fps
+        self.delivered = 0
+        self.allowed = 0
+        self.waiting = False
+        self.cv = threading.Condition()
+
+    def allow(self, n: int = 1) -> None:
+        with self.cv:
+            self.allowed += n
+            self.cv.notify_all()
+
+    def wait_delivered(self, n: int, timeout: float = 60.0) -> bool:
+        with self.cv:
+            return self.cv.wait_for(lambda: self.delivered >= min(n, len(self.frames)), timeout)
+
+    def wait_handed_over(self, timeout: float = 60.0) -> bool:
+        """Until every allowed frame was delivered and the reader came back for more (so the frames before it
+        were handed on: the capture thread reads again only after queueing the last frame), or none is left."""
+        with self.cv:
+            return self.cv.wait_for(lambda: self.delivered >= len(self.frames) or
+                                    (self.waiting and self.delivered >= self.allowed), timeout)
+
+    def _open(self) -> SourceMetadata:
+        f = self.frames[0]
+        return SourceMetadata(backend="fake-sdk", model="GatedCam", depth_intrinsics=f.intrinsics,
+                              color_intrinsics=f.intrinsics, fps=self.declared_fps)
+
+    def _read(self, timeout: float):
+        with self.cv:
+            self.waiting = True
+            self.cv.notify_all()
+            ok = self.delivered < len(self.frames) and self.cv.wait_for(lambda: self.allowed > self.delivered, timeout)
+            self.waiting = False
+            if not ok:
+                return None
+            k = self.delivered
+            self.delivered += 1
+            self.cv.notify_all()
+        f = self.frames[k]
+        return make_frame(f.index, f.depth, f.color, f.intrinsics, device_ts_ns=int(f.timestamp * 1e9), pos=k)
+
+
 def test_source_stall_is_survived_with_the_map_kept():
     seq = shared_seq(DESK)
     ds = open_dataset(seq, max_frames=6)
@@ -154,17 +204,17 @@ def test_source_stall_is_survived_with_the_map_kept():
                         options=LiveOptions(mode="live", stall_timeout=0.6, reopen_interval=0.3, read_timeout=0.1),
                         on_result=results.append)
     vols = []
-    pipe.on_result = lambda r: (results.append(r), vols.append((pipe.rec.volume, pipe.rec.volume.frames_integrated)))
-    t_stop = threading.Timer(30.0, pipe.request_stop)  # safety net only
+    last = ds.indices[-1]
+
+    def on_result(r):
+        results.append(r)
+        vols.append((pipe.rec.volume, pipe.rec.volume.frames_integrated))
+        if r.index == last:  # the camera's last frame is tracked: done
+            pipe.request_stop("test done")
+
+    pipe.on_result = on_result
+    t_stop = threading.Timer(120.0, pipe.request_stop)  # safety net only
     t_stop.start()
-
-    def stop_when_done():
-        while cam.i < len(cam.frames) and not pipe._stop.is_set():
-            time.sleep(0.05)
-        time.sleep(1.5)  # let tracking take the last frame
-        pipe.request_stop("test done")
-
-    threading.Thread(target=stop_when_done, daemon=True).start()
     pipe.run()
     t_stop.cancel()
     lv = pipe.report()["live"]
@@ -360,20 +410,134 @@ def test_viewer_client_receives_poses_and_points():
     assert np.all(np.isfinite(xyz)) and 0.3 < np.median(np.linalg.norm(xyz - res[-1].pose[:3, 3], axis=1)) < 5.0
 
 
-def test_live_mode_drops_late_frames_and_stops_at_duration():
+def test_live_mode_newest_frame_wins_when_tracking_is_slower():
+    """Tracking slower than the camera (on purpose: while a frame is "tracked" the camera delivers three newer
+    ones and they are queued): the size-1 capture queue keeps the newest frame, the replaced ones are counted,
+    none is lost."""
     seq = shared_seq(DESK)
-    src = DatasetSource(open_dataset(seq), realtime=True, fps=30, loop=True)
-    pipe = LivePipeline(src, fast_cfg(), layout="tum", progress=False,
-                        options=LiveOptions(mode="live", duration=2.0, frame_budget_ms=0))  # no frame budget
-    t0 = time.monotonic()
+    cam = GatedCamera(open_dataset(seq))
+    tracked = []
+
+    def slow(r):
+        tracked.append(r.index)
+        cam.allow(3)
+        assert cam.wait_handed_over()
+
+    pipe = LivePipeline(cam, fast_cfg(), layout="tum", progress=False, on_result=slow,
+                        options=LiveOptions(mode="live", max_frames=len(cam.frames), frame_budget_ms=0))
+    cam.allow(1)
     pipe.run()
-    assert time.monotonic() - t0 < 15
     lv = pipe.report()["live"]
-    assert lv["stop_reason"].startswith("duration") and lv["frame_budget_ms"] is None
-    # tracking (>= tens of ms per frame here) is slower than 30 FPS: the newest frame wins, the rest are counted
-    assert lv["dropped"]["capture"] > 0 and lv["processed"] >= 1
-    assert lv["processed"] + lv["dropped"]["capture"] <= lv["captured"] <= lv["processed"] + lv["dropped"]["capture"] + 1
-    assert 0 < lv["dropped_share"] < 1
+    idx = [f.index for f in cam.frames]
+    assert lv["stop_reason"] == "end of stream" and lv["frame_budget_ms"] is None
+    assert lv["captured"] == len(cam.frames) == 9 and lv["processed"] == len(tracked) >= 4
+    assert tracked[:3] == [idx[0], idx[3], idx[6]]  # of each three new frames the newest was taken
+    assert lv["dropped"]["capture"] >= 4 and 0 < lv["dropped_share"] < 1
+    # every captured frame was either tracked or counted as replaced: none lost, none counted twice
+    assert lv["processed"] + lv["dropped"]["capture"] == lv["captured"]
+    assert tracked == sorted(tracked) and tracked[-1] == idx[-1]  # the last frame too
+
+
+def test_live_mode_stops_at_duration():
+    seq = shared_seq(DESK)
+    cam = GatedCamera(open_dataset(seq, max_frames=3))
+    cam.allow(3)  # three frames, then a silent camera: only the duration can end this run
+    pipe = LivePipeline(cam, fast_cfg(), layout="tum", progress=False,
+                        options=LiveOptions(mode="live", duration=1.0, stall_timeout=60.0))
+    pipe.run()
+    lv = pipe.report()["live"]
+    assert lv["stop_reason"].startswith("duration 1 s") and lv["wall_s"] >= 1.0
+    assert lv["captured"] == 3 and lv["processed"] + lv["dropped"]["capture"] == 3
+
+
+class ProbeConsumer:
+    """A consumer that records what it was given (on its own thread)."""
+
+    name = "probe"
+    stage = "probe"
+    wants_frames = True
+    wants_snapshots = False
+
+    def __init__(self) -> None:
+        self.frames: list[int] = []
+        self.closed = False
+
+    def start(self) -> None:
+        pass
+
+    def on_frame(self, frame, result) -> None:
+        self.frames.append(result.index)
+
+    def on_snapshot(self, snap) -> None:
+        pass
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_consumer_stage_timed_in_the_one_stats_object():
+    """A consumer's on_frame time lands under its ``stage`` in the stats the report reads (one stats object:
+    the consumer threads start before the pipeline's clock does)."""
+    seq = shared_seq(DESK)
+    probe = ProbeConsumer()
+    pipe = LivePipeline(DatasetSource(open_dataset(seq, max_frames=3)), fast_cfg(), layout="tum", progress=False,
+                        consumers=[probe], options=LiveOptions(mode="replay"))
+    stats = pipe.stats
+    pipe.run()
+    assert pipe.stats is stats
+    lv = pipe.report()["live"]
+    assert probe.closed and probe.frames == [r.index for r in pipe.rec.results]
+    assert lv["stage_ms"]["probe"]["n"] == 3 and "viewer" not in lv["stage_ms"]
+    # the keyframe worker thread is stopped on the normal path too
+    assert not [t for t in threading.enumerate() if t.name.startswith("profusion-keyframes")]
+
+
+def test_recorder_failure_stops_the_recording_not_the_scan(tmp_path, monkeypatch):
+    """A writer that fails (the disk fills up) ends the recording with one clear error in the report; tracking
+    goes on to the end and the scan's outputs are written."""
+    from profusion_live.capture import mcap_io
+    from profusion_live.capture.recorder import Recorder
+
+    seq = shared_seq(DESK)
+    real = mcap_io.McapFrameWriter.write_frame
+    calls = []
+
+    def fill_disk(self, frame):
+        calls.append(frame.index)
+        if len(calls) > 2:
+            raise OSError(28, "No space left on device")
+        return real(self, frame)
+
+    monkeypatch.setattr(mcap_io.McapFrameWriter, "write_frame", fill_disk)
+    src = DatasetSource(open_dataset(seq, max_frames=6))
+    rec = Recorder(tmp_path / "scan.mcap", src.metadata, poses="frames").start()
+    rep = run_live(src, tmp_path / "out", fast_cfg(), options=LiveOptions(mode="replay"), layout="tum",
+                   recorder=rec, progress=False)
+    assert rep["frames"] == 6 and rep["live"]["stop_reason"] == "end of stream" and "error" not in rep["live"]
+    r = rep["recording"]
+    assert "No space left on device" in r["error"] and r["written"] == 2
+    assert r["partial"].endswith("scan.mcap.partial") and Path(r["partial"]).is_file()
+    assert not (tmp_path / "scan.mcap").exists()  # never published as a finished recording
+    saved = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert saved["recording"]["error"] == r["error"]
+    assert len((tmp_path / "out" / "trajectory.txt").read_text().strip().splitlines()) == 6
+
+
+def test_live_report_keeps_the_unreadable_frames(tmp_path):
+    import shutil
+
+    seq = shared_seq(DESK)
+    copy = tmp_path / "desk"
+    shutil.copytree(seq, copy)
+    ds0 = open_dataset(copy, max_frames=5)
+    bad = Path(ds0[2].meta["depth_path"])
+    bad.write_bytes(b"not a png")
+    pipe = LivePipeline(DatasetSource(open_dataset(copy, max_frames=5)), fast_cfg(), layout="tum", progress=False,
+                        options=LiveOptions(mode="replay"))
+    pipe.run()
+    rep = pipe.report()
+    assert rep["frames"] == 4
+    assert [s["index"] for s in rep["skipped_unreadable"]] == [ds0.indices[2]], rep["skipped_unreadable"]
 
 
 def test_live_frame_budget_cuts_refinement_not_frames():
@@ -382,14 +546,24 @@ def test_live_frame_budget_cuts_refinement_not_frames():
     seq = shared_seq("tum_fr1_rpy_first20")
     frames = list(open_dataset(seq, max_frames=16))
     gt = np.stack([f.T_world_cam_gt for f in frames])
-    src = DatasetSource(open_dataset(seq, max_frames=16), realtime=True, fps=10)
-    pipe = LivePipeline(src, load_config(None), layout="tum", progress=False,
-                        options=LiveOptions(mode="live", frame_budget_ms=1.0, snapshot_every=0))
+    cam = GatedCamera(frames, fps=10)  # lockstep: the next frame once the last one is tracked, at any speed
+    done = []
+
+    def next_frame(r):
+        done.append(r)
+        if len(done) == len(frames):
+            pipe.request_stop("all frames tracked")
+        cam.allow()
+
+    pipe = LivePipeline(cam, load_config(None), layout="tum", progress=False, on_result=next_frame,
+                        options=LiveOptions(mode="live", frame_budget_ms=1.0, snapshot_every=0, stall_timeout=60.0))
+    cam.allow()
     pipe.run()
     lv = pipe.report()["live"]
     res = [r for r in pipe.rec.results if r.ro is not None]
     assert lv["frame_budget_ms"] == 1.0 and lv["budget_stops"] >= len(res) // 2 > 0
     assert all(r.ro.iterations >= 4 for r in res if r.ro.budget_stop)  # first sweep + one full level cycle
+    assert lv["processed"] == 16 and lv["dropped"]["capture"] == 0
     assert sum(r.fused for r in pipe.rec.results) >= 12  # refinement was cut, not the frames
     t, P = pipe.rec.trajectory()
     a = ate(t, P, np.array([f.timestamp for f in frames]), gt)

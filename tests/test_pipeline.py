@@ -28,11 +28,20 @@ def test_reconstruct_fr1_rpy_first40(tmp_path, start):
     rep = json.loads((out / "report.json").read_text())
     assert rep["frames"] == 40
     assert rep["tracked"] >= 36
-    # A still camera scores 3.7 cm / 26 deg here (Open3D's dense SLAM 4.2 cm / 2.2 deg): translation ATE
-    # barely tells on this near-pure rotation, the orientation error and the frame-to-frame RPE do.
-    assert rep["ate"]["rot_rmse_deg"] < 2.5, rep["ate"]
-    assert rep["ate"]["rmse_cm"] < 5.0, rep["ate"]
-    assert rep["rpe"]["rot_median_deg"] < 1.0 and rep["rpe"]["trans_max_cm"] < 3.0, rep["rpe"]
+    # Against a still camera, computed here (3.7 cm / 25.5 deg ATE, RPE 0.32 cm / 2.15 deg median; Open3D's
+    # dense SLAM 4.2 cm / 2.2 deg): on this near-pure rotation the translation ATE barely tells (we score
+    # 3.9-4.0 cm), the orientation error and the frame-to-frame rotation do.
+    from profusion_live.datasets import open_dataset
+    from profusion_live.eval.trajectory import ate, rpe
+
+    gt_t, gt_p = open_dataset(seq).groundtruth()
+    t_est, _ = read_tum(out / "trajectory.txt")
+    still = np.repeat(np.eye(4)[None], len(t_est), 0)
+    a0, r0 = ate(t_est, still, gt_t, gt_p), rpe(t_est, still, gt_t, gt_p)
+    assert rep["ate"]["rot_rmse_deg"] < min(2.5, a0.rot_rmse_rotalign_deg / 10), (rep["ate"], a0)
+    assert rep["rpe"]["rot_median_deg"] < min(1.0, r0.rot_median_deg / 4), (rep["rpe"], r0)
+    assert rep["ate"]["rmse_cm"] < a0.rmse_m * 100 + 0.5, (rep["ate"], a0)  # no worse than standing still
+    assert rep["rpe"]["trans_max_cm"] < 3.0, rep["rpe"]
     t, p = read_tum(out / "trajectory.txt")
     assert len(t) == 40 and np.allclose(t[0], 1305031229.528748)
     from profusion_live.util import import_open3d

@@ -78,5 +78,10 @@ def test_gap_and_teleport_lost_then_relocalised_without_corrupting_the_map(n_bla
     a = ate(t, np.array([r.pose for r, _ in fused]), t, np.array([G0 @ f.T_world_cam_gt for _, f in fused]))
     assert a.rmse_m < 0.04, a
     rep = rec.report()
-    assert rep["fused_while_lost"] == 0 and rep["quality_counts"]["LOST"] >= 1
+    # "nothing fused while LOST", checked on the map itself: the volume integrated exactly the frames flagged
+    # fused (all GOOD, checked above), and the report lists every LOST frame as unfused
+    assert rec.volume.frames_integrated == sum(r.fused for r in res)
+    assert {r.index for r in res if r.quality == "LOST"} <= set(rep["unfused_frames"])
+    assert rep["quality_counts"] == {q: quality.count(q) for q in ("GOOD", "POOR", "LOST")}
+    assert rep["quality_counts"]["LOST"] >= 1
     assert rep["tracking_policy"]["relocalisations"] >= 1

@@ -199,10 +199,18 @@ def _synthetic_frames(n: int) -> list[RGBDFrame]:
     return out
 
 
-def test_default_dtype():
-    assert default_dtype("cuda") == torch.float32
-    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
-    assert default_dtype("cpu") == (torch.bfloat16 if native and torch.backends.mkldnn.is_available() else torch.float32)
+def test_default_dtype(monkeypatch):
+    """bf16 only where the CPU has native bf16 matmuls (AVX512-BF16 or AMX) and oneDNN is there; fp32 elsewhere."""
+    assert default_dtype("cuda") == torch.float32 and default_dtype(torch.device("cuda", 0)) == torch.float32
+    cpu, bf16 = torch.cpu, torch.backends.mkldnn
+    for avx512_bf16, amx, onednn, want in [(False, False, True, torch.float32), (True, False, True, torch.bfloat16),
+                                           (False, True, True, torch.bfloat16), (True, True, False, torch.float32)]:
+        monkeypatch.setattr(cpu, "_is_avx512_bf16_supported", lambda v=avx512_bf16: v)
+        monkeypatch.setattr(cpu, "_is_amx_tile_supported", lambda v=amx: v)
+        monkeypatch.setattr(bf16, "is_available", lambda v=onednn: v)
+        assert default_dtype("cpu") == want, (avx512_bf16, amx, onednn)
+    monkeypatch.delattr(cpu, "_is_avx512_bf16_supported")  # an older torch without the probe
+    assert default_dtype("cpu") == torch.float32
 
 
 def test_cached_inference_encodes_each_frame_once_and_matches_forward():
