@@ -24,3 +24,7 @@ class RecordingError(ProfusionError):
 
 class DeviceError(ProfusionError):
     """A camera could not be found, opened or read."""
+
+
+class OutputError(ProfusionError):
+    """An output folder cannot be written, is locked by another run, or is not an output folder."""

@@ -234,7 +234,8 @@ def _cli(args: list[str], out: Path) -> subprocess.Popen:
 
 def _interrupt_when_mapping(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> str:
     t0 = time.monotonic()
-    while not (out / "live_mesh.ply").exists():  # the map exists: frames are being tracked
+    staged = out.with_name(out.name + ".partial")  # the set is written there until it is swapped in
+    while not (staged / "live_mesh.ply").exists():  # the map exists: frames are being tracked
         assert proc.poll() is None, proc.stdout.read()
         assert time.monotonic() - t0 < timeout, "no live mesh snapshot appeared"
         time.sleep(0.1)

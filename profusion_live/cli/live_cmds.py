@@ -63,16 +63,19 @@ def _snapshot_every(a: argparse.Namespace) -> float:
     return min(vals) if vals else 0.0
 
 
-def _run(a: argparse.Namespace, source: Any, out: Path, cfg: Any, mode: str, recorder: Any = None) -> dict[str, Any]:
+def _run(a: argparse.Namespace, source: Any, outs: Any, cfg: Any, mode: str, recorder: Any = None) -> dict[str, Any]:
     from profusion_live.cli.main import _summary
     from profusion_live.pipeline.live import LiveOptions, run_live
 
     layout = _source_layout(getattr(source, "ds", None))
     opts = LiveOptions(mode=mode, duration=a.duration, stall_timeout=a.stall_timeout, max_stall=a.max_stall,
                        snapshot_every=_snapshot_every(a), frame_budget_ms=getattr(a, "frame_budget_ms", None))
-    rep = run_live(source, out, cfg, options=opts, layout=layout, consumers=_consumers(a, out), recorder=recorder,
-                   progress=not a.quiet)
-    print(_summary(rep, out))
+    if getattr(a, "mesh_every", 0):
+        log.info("live mesh snapshots: %s (the outputs move to %s/ when the scan ends)",
+                 outs.dir / "live_mesh.ply", outs.out)
+    rep = run_live(source, outs, cfg, options=opts, layout=layout, consumers=_consumers(a, outs.dir),
+                   recorder=recorder, progress=not a.quiet)
+    print(_summary(rep, outs.out))
     print(_live_summary(rep))
     return rep
 
@@ -102,7 +105,7 @@ def _open(spec: str, **kw: Any) -> Any:
     return src
 
 
-def _recorder(path: str | None, source: Any) -> Any:
+def _recorder(path: str | None, source: Any, force: bool = False) -> Any:
     if not path:
         return None
     try:
@@ -110,22 +113,27 @@ def _recorder(path: str | None, source: Any) -> Any:
     except ImportError as e:
         print(f"profusion: --record skipped: the MCAP recorder is not available ({e})")
         return None
-    return Recorder(path, source.metadata).start()
+    return Recorder(path, source.metadata, force=force).start()
 
 
 def cmd_scan(a: argparse.Namespace) -> int:
     from profusion_live.cli.main import _config_from_args
+    from profusion_live.outputs import OutputSet
 
     _sigterm_as_interrupt()
     cfg = _config_from_args(a)
-    out = Path(a.out)
     spec = a.camera
     kw: dict[str, Any] = {"fps": a.fps}
     if spec.startswith("replay:"):  # a recording standing in for the camera: paced like one
         kw.update(realtime=True, loop=a.loop)
-    source = _open(spec, **kw)
-    recorder = _recorder(a.record, source)
-    _run(a, source, out, cfg, mode="live", recorder=recorder)
+    if a.record:
+        from profusion_live.capture.mcap_io import check_new_recording
+
+        check_new_recording(a.record, force=a.force)
+    with OutputSet(a.out) as outs:  # locked and writable before the camera opens
+        source = _open(spec, **kw)
+        recorder = _recorder(a.record, source, force=getattr(a, "force", False))
+        _run(a, source, outs, cfg, mode="live", recorder=recorder)
     return 0  # Ctrl-C is the normal end of a scan
 
 
@@ -140,9 +148,12 @@ def cmd_live_replay(a: argparse.Namespace) -> int:
     d = cfg.data
     src = DatasetSource(inp, realtime=a.realtime, speed=a.speed, stride=d.stride, drop=d.drop, seed=d.seed,
                         max_frames=d.max_frames, depth_scale=d.depth_scale, intrinsics=d.intrinsics)
-    src.open()
-    rep = _run(a, src, out, cfg, mode="live" if a.realtime else "replay")
-    return 130 if rep.get("interrupted") else 0
+    from profusion_live.outputs import OutputSet
+
+    with OutputSet(out) as outs:
+        src.open()
+        rep = _run(a, src, outs, cfg, mode="live" if a.realtime else "replay")
+    return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
 
 
 def add_live_options(p: argparse.ArgumentParser, viewer_default: bool = False) -> None:
@@ -190,6 +201,7 @@ def register(sub: Any) -> None:
                    help="auto, orbbec[:SERIAL], openni2[:URI], v4l2[:DEVICE] or replay:PATH (a recording as a camera)")
     s.add_argument("--fps", type=float, help="camera frame rate (default: the camera's, 30)")
     s.add_argument("--record", metavar="SESSION.mcap", help="also record every captured frame to this MCAP file")
+    s.add_argument("--force", action="store_true", help="overwrite an existing --record file")
     s.add_argument("--loop", action="store_true", help="with --camera replay:PATH, replay in a loop")
     s.add_argument("--out", required=True, help="output folder")
     _add_live_args(s, viewer_default=True)

@@ -80,7 +80,9 @@ def _summary(rep: dict, out: Path) -> str:
                      f"({rep['ate']['n_matched']} poses matched to ground truth)")
     if "mesh" in rep:
         lines.append(f"mesh: {rep['mesh']['vertices']} vertices, {rep['mesh']['faces']} faces")
-    lines.append(f"outputs in {out}/: trajectory.txt mesh.ply config.yaml report.json")
+    from profusion_live.outputs import written_names
+
+    lines.append(f"outputs in {out}/: {' '.join(written_names(out))}")
     return "\n".join(lines)
 
 
@@ -91,7 +93,7 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
     out = Path(a.out) if a.out else Path("out") / Path(a.input).resolve().name
     rep = reconstruct(a.input, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh)
     print(_summary(rep, out))
-    return 130 if rep.get("interrupted") else 0
+    return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
@@ -136,7 +138,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
                    progress=not a.quiet)
     print(_summary(rep, Path(a.out)))
     print(f"pictures: {a.out}/mesh.png (the reconstruction) and {a.out}/trajectory.png (estimate vs ground truth)")
-    return 0
+    return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -210,6 +212,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _sigterm_as_sigint() -> None:
+    """SIGTERM gets the same treatment as Ctrl-C in every command (KeyboardInterrupt in the main thread)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+        signal.signal(signal.SIGTERM, on_term)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     a = p.parse_args(argv)
@@ -220,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(a, "cmd", None):
         p.print_help()
         return 0
+    _sigterm_as_sigint()
     try:
         return int(a.func(a) or 0)
     except ProfusionError as e:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -24,19 +23,27 @@ MARGIN = 0.2
 
 def run_demo(out: Path, cfg: Config, *, frames: int = 90, width: int = 640, height: int = 480,
              motion: str = "fast", progress: bool = True, scene_seed: int = 0) -> dict:
+    """Render, reconstruct and picture the demo scene into ``out`` (one output set, see outputs.py)."""
+    from profusion_live.outputs import OutputSet
+
+    with OutputSet(out) as outs:
+        report = _demo(outs, cfg, frames=frames, width=width, height=height, motion=motion, progress=progress,
+                       scene_seed=scene_seed)
+    if outs.interrupted:
+        report["interrupted_while_writing"] = True
+    return report
+
+
+def _demo(outs, cfg: Config, *, frames: int, width: int, height: int, motion: str, progress: bool,
+          scene_seed: int) -> dict:
     from tqdm import tqdm
 
     from profusion_live.datasets import open_dataset
-    from profusion_live.eval.plots import plot_trajectory_topdown, render_mesh_png
-    from profusion_live.eval.reconstruction import load_points, reconstruction_metrics, sample_points, visible_points
-    from profusion_live.eval.trajectory import ate
-    from profusion_live.pipeline.reconstruct import Reconstruction, _atomic_write_text, write_outputs
+    from profusion_live.pipeline.reconstruct import Reconstruction
     from profusion_live.synth import generate_sequence
 
-    out = Path(out)
+    out = outs.dir  # the staging folder; committed whole at the end
     seq_dir = out / "sequence"
-    if seq_dir.exists():
-        shutil.rmtree(seq_dir)
     bar = tqdm(total=frames, unit="frame", desc="render", disable=not progress, leave=False)
     info = generate_sequence(seq_dir, scene_seed=scene_seed, room_size=ROOM, motion=motion, n_frames=frames,
                              width=width, height=height, progress=lambda k, n: bar.update(1))
@@ -57,6 +64,21 @@ def run_demo(out: Path, cfg: Config, *, frames: int = 90, width: int = 640, heig
              len(ds), *room, motion, info.get("motion_stats", {}).get("mean_angular_speed_deg_s", float("nan")),
              info.get("motion_stats", {}).get("mean_linear_speed_m_s", float("nan")), *dims, voxel * 100)
     rec.run(ds.iter_frames(prefetch=4), total=len(ds), progress=progress)
+    with outs.finishing():
+        report = _finish(outs, rec, ds, info, cfg, motion, gt_t, gt_p)
+        outs.commit()
+    return report
+
+
+def _finish(outs, rec, ds, info, cfg: Config, motion: str, gt_t, gt_p) -> dict:
+    from profusion_live.datasets import open_dataset
+    from profusion_live.eval.plots import plot_trajectory_topdown, render_mesh_png
+    from profusion_live.eval.reconstruction import load_points, reconstruction_metrics, sample_points, visible_points
+    from profusion_live.eval.trajectory import ate
+    from profusion_live.pipeline.reconstruct import _atomic_write_text, write_outputs
+
+    out = outs.dir
+    seq_dir = out / "sequence"
     report = rec.report(groundtruth=(gt_t, gt_p), skipped=ds.skipped, source=f"synthetic demo ({motion})")
     report["synth"] = {k: v for k, v in info.items() if k in ("motion_stats", "room_size", "motion", "n_frames")}
     paths = write_outputs(rec, out, report)

@@ -38,6 +38,7 @@ import numpy as np
 from profusion_live.config import Config
 from profusion_live.errors import DeviceError, ProfusionError
 from profusion_live.frame import RGBDFrame
+from profusion_live.outputs import OutputSet
 from profusion_live.pipeline.reconstruct import Reconstruction, write_outputs
 from profusion_live.pipeline.stats import PipelineStats
 from profusion_live.tracking.tracker import TrackResult
@@ -590,7 +591,7 @@ class LivePipeline:
         return write_outputs(self.rec, Path(out_dir), report, mesh=mesh)
 
 
-def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOptions | None = None,
+def run_live(source: Any, out_dir: str | Path | OutputSet, cfg: Config, *, options: LiveOptions | None = None,
              layout: str | None = None, consumers: list[Any] | None = None, recorder: Any | None = None,
              groundtruth: Any = None, progress: bool = True, mesh: bool = True,
              extra: dict[str, Any] | None = None,
@@ -598,7 +599,15 @@ def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOpti
     """Run the live pipeline on ``source`` and always write trajectory, mesh, config and report.
 
     Returns the report. Re-raises a stage failure (:class:`PipelineError`) after the outputs are written.
+    ``out_dir``: a folder (locked and staged here, see :class:`OutputSet`) or the caller's open OutputSet
+    (consumers writing into the set, e.g. :class:`SnapshotWriter`, then write into its ``dir``).
     """
+    if not isinstance(out_dir, OutputSet):
+        with OutputSet(out_dir) as outs:
+            return run_live(source, outs, cfg, options=options, layout=layout, consumers=consumers,
+                            recorder=recorder, groundtruth=groundtruth, progress=progress, mesh=mesh, extra=extra,
+                            on_result=on_result)
+    outs = out_dir
     pipe = LivePipeline(source, cfg, options=options, layout=layout, consumers=consumers, recorder=recorder,
                         progress=progress, on_result=on_result)
     err: PipelineError | None = None
@@ -618,19 +627,21 @@ def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOpti
             groundtruth = source.groundtruth()
         except Exception:  # noqa: BLE001
             groundtruth = None
-    rep = pipe.report(groundtruth=groundtruth, source=str(getattr(source, "_arg", "")) or
-                      str(getattr(getattr(source, "metadata", None), "backend", "")))
-    if rec_stats is not None:
-        rep["recording"] = rec_stats.as_dict() if hasattr(rec_stats, "as_dict") else dict(rec_stats)
-    if extra:
-        rep.update(extra)
-    if pipe.rec.results or pipe.rec.volume is not None:
-        pipe.write(out_dir, rep, mesh=mesh)
-    else:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        pipe.write(out, rep, mesh=False)
-        log.warning("no frame was tracked; wrote an empty trajectory and the report to %s", out)
+    with outs.finishing():
+        rep = pipe.report(groundtruth=groundtruth, source=str(getattr(source, "_arg", "")) or
+                          str(getattr(getattr(source, "metadata", None), "backend", "")))
+        if rec_stats is not None:
+            rep["recording"] = rec_stats.as_dict() if hasattr(rec_stats, "as_dict") else dict(rec_stats)
+        if extra:
+            rep.update(extra)
+        if pipe.rec.results or pipe.rec.volume is not None:
+            pipe.write(outs.dir, rep, mesh=mesh)
+        else:
+            pipe.write(outs.dir, rep, mesh=False)
+            log.warning("no frame was tracked; wrote an empty trajectory and the report to %s", outs.out)
+        outs.commit()
+    if outs.interrupted:
+        rep["interrupted_while_writing"] = True
     if err is not None:
         raise err
     return rep

@@ -1,7 +1,7 @@
 """Offline reconstruction: dataset folder -> trajectory, mesh, config and report.
 
-Outputs in ``out_dir`` (each written to a temporary name, then renamed, so an existing output is
-never half-overwritten): ``trajectory.txt`` (TUM, camera-to-world), ``mesh.ply`` (colored, same
+Outputs in ``out_dir``, written as one transaction (:class:`profusion_live.outputs.OutputSet`: staged in
+``OUT.partial``, swapped in whole, the previous set kept until then): ``trajectory.txt`` (TUM, camera-to-world), ``mesh.ply`` (colored, same
 frame as the trajectory), ``config.yaml`` (resolved configuration), ``report.json`` (frames,
 failures, per-stage ms, FPS, ATE when ground truth exists), optionally ``volume.npz``.
 """
@@ -23,6 +23,7 @@ from profusion_live.config import Config, resolve_volume
 from profusion_live.errors import DatasetError
 from profusion_live.frame import RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
+from profusion_live.outputs import OutputSet
 from profusion_live.tracking.tracker import Tracker, TrackResult
 from profusion_live.util import atomic_write
 
@@ -235,7 +236,7 @@ def write_outputs(rec: Reconstruction, out_dir: Path, report: dict[str, Any], *,
     return paths
 
 
-def reconstruct_dataset(ds, out_dir: str | Path, cfg: Config, *, progress: bool = True,
+def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, progress: bool = True,
                         save_volume: bool = False, mesh: bool = True, first_pose: np.ndarray | None = None,
                         extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Reconstruct any frame source with the dataset interface and write the outputs.
@@ -243,9 +244,16 @@ def reconstruct_dataset(ds, out_dir: str | Path, cfg: Config, *, progress: bool 
     ``ds`` needs: ``name``, ``layout``, ``len()``, ``iter_frames(prefetch=)``, ``groundtruth()``
     (None or (timestamps, poses)) and ``skipped`` (list of (index, reason)) — folder datasets
     (:func:`profusion_live.datasets.open_dataset`) and recordings alike.
+    ``out_dir``: a folder (locked and staged here, before any frame is read) or an open
+    :class:`OutputSet` of the caller (committed here).
     """
+    if not isinstance(out_dir, OutputSet):
+        with OutputSet(out_dir) as outs:
+            return reconstruct_dataset(ds, outs, cfg, progress=progress, save_volume=save_volume, mesh=mesh,
+                                       first_pose=first_pose, extra=extra)
     from profusion_live.fusion.volume import volume_memory_bytes
 
+    outs = out_dir
     rec = Reconstruction(cfg, ds.layout, first_pose=first_pose)
     v = rec.vcfg
     log.info("%s: %d frames (%s), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), volume memory %.0f MiB, kernels: %s",
@@ -256,14 +264,18 @@ def reconstruct_dataset(ds, out_dir: str | Path, cfg: Config, *, progress: bool 
         if rec.no_depth_error is not None:
             raise rec.no_depth_error
         raise DatasetError(f"no frame of {ds.name} could be processed ({len(ds.skipped)} unreadable)")
-    gt = ds.groundtruth()
-    report = rec.report(groundtruth=gt, skipped=ds.skipped, source=str(getattr(ds, "path", ds.name)))
-    d = cfg.data
-    report["dataset"] = {"name": ds.name, "layout": ds.layout, "frames_in_selection": len(ds),
-                         "stride": d.stride, "drop": d.drop}
-    if extra:
-        report.update(extra)
-    write_outputs(rec, Path(out_dir), report, mesh=mesh, save_volume=save_volume)
+    with outs.finishing():
+        gt = ds.groundtruth()
+        report = rec.report(groundtruth=gt, skipped=ds.skipped, source=str(getattr(ds, "path", ds.name)))
+        d = cfg.data
+        report["dataset"] = {"name": ds.name, "layout": ds.layout, "frames_in_selection": len(ds),
+                             "stride": d.stride, "drop": d.drop}
+        if extra:
+            report.update(extra)
+        write_outputs(rec, outs.dir, report, mesh=mesh, save_volume=save_volume)
+        outs.commit()
+    if outs.interrupted:
+        report["interrupted_while_writing"] = True
     return report
 
 

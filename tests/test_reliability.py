@@ -1,0 +1,221 @@
+"""Nothing lost, nothing mixed (issue 17): output sets as one transaction, signals, recordings, bad input.
+
+The signal tests run the real CLI in a subprocess and send a real signal at a chosen moment: the
+test hook ``PROFUSION_TEST_PAUSE_WRITE`` makes the writer wait (after processing, before writing
+the set) until the test has sent its signal(s) and created the "go" file.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from profusion_live.errors import OutputError
+from profusion_live.outputs import MARKER, PAUSE_ENV, OutputSet
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = ["--voxel-size", "0.04", "--iterations", "4", "-q"]  # 128^3 voxels, few RO iterations: fast on 2 cores
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory) -> Path:
+    """A tiny synthetic TUM-layout sequence (8 frames, 160x120) with ground truth."""
+    from profusion_live.synth import generate_sequence
+
+    d = tmp_path_factory.mktemp("synth") / "seq"
+    generate_sequence(d, motion="smooth", n_frames=8, width=160, height=120, write_reference_mesh=False)
+    return d
+
+
+def _env(**extra: str) -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", **extra)
+
+
+def cli(*args: str, env: dict[str, str] | None = None, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "profusion_live.cli.main", *args], cwd=str(REPO), env=env or _env(),
+                          capture_output=True, text=True, timeout=timeout, check=False, **kw)
+
+
+def popen(*args: str, env: dict[str, str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "profusion_live.cli.main", *args], cwd=str(REPO), env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def one_error_line(r: subprocess.CompletedProcess | tuple[int, str, str], *needles: str) -> str:
+    rc, out, err = (r.returncode, r.stdout, r.stderr) if isinstance(r, subprocess.CompletedProcess) else r
+    assert rc == 1, (rc, out, err)
+    assert "Traceback" not in out + err, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("profusion: error:")]
+    assert len(lines) == 1, err
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]
+
+
+def snapshot(d: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir()) if p.is_file()}
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 90) -> None:
+    t0 = time.monotonic()
+    while not path.exists():
+        if proc.poll() is not None:
+            raise AssertionError(f"exited early ({proc.returncode}): {proc.stderr.read()}")
+        assert time.monotonic() - t0 < timeout, f"{path} never appeared"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def first_set(seq, tmp_path_factory) -> Path:
+    """A complete output set (with mesh) to copy as 'the previous run' (also fills the particle cache)."""
+    out = tmp_path_factory.mktemp("first") / "out"
+    r = cli("reconstruct", str(seq), "--out", str(out), *SMALL)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def copy_set(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+# ------------------------------------------------------------------ 1. one transaction per output set
+def test_set_is_swapped_whole_and_a_killed_writer_leaves_the_previous_set(seq, first_set, tmp_path):
+    out = copy_set(first_set, tmp_path / "out")
+    before = snapshot(out)
+    go = tmp_path / "go"
+    p = popen("reconstruct", str(seq), "--out", str(out), *SMALL, "--max-frames", "5", env=_env(**{PAUSE_ENV: str(go)}))
+    wait_for(Path(str(go) + ".paused"), p)
+    p.send_signal(signal.SIGKILL)  # dies while writing: nothing of it may show in OUT
+    p.wait(30)
+    assert snapshot(out) == before
+    # the next run cleans the dead run's staging folder and swaps its own set in, whole
+    r = cli("reconstruct", str(seq), "--out", str(out), *SMALL, "--max-frames", "5")
+    assert r.returncode == 0, r.stderr
+    assert len((out / "trajectory.txt").read_text().splitlines()) == 5
+    assert json.loads((out / "report.json").read_text())["frames"] == 5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["go.paused", "out"]  # no .partial, .prev, .lock
+
+
+def test_crash_between_the_renames_is_repaired(tmp_path):
+    out = tmp_path / "out"
+    prev = tmp_path / "out.prev"
+    prev.mkdir()
+    (prev / "report.json").write_text("{}")  # the swap moved OUT away, then the process died
+    with OutputSet(out) as s:
+        assert (out / "report.json").is_file()  # put back before anything else
+        (s.dir / "trajectory.txt").write_text("")
+        s.commit()
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "trajectory.txt"] and not prev.exists()
+
+
+def test_second_run_into_a_locked_folder_fails_at_once_naming_the_holder(seq, tmp_path):
+    out = tmp_path / "out"
+    with OutputSet(out):
+        t0 = time.monotonic()
+        r = cli("reconstruct", str(seq), "--out", str(out), *SMALL)
+        line = one_error_line(r, f"pid {os.getpid()}", str(out))
+        assert "another profusion run" in line
+        assert time.monotonic() - t0 < 60
+    assert not out.exists()  # nothing committed, nothing left
+
+
+def test_no_mesh_into_a_reused_folder_keeps_no_old_mesh(seq, first_set, tmp_path):
+    out = copy_set(first_set, tmp_path / "out")
+    assert (out / "mesh.ply").is_file()
+    r = cli("reconstruct", str(seq), "--out", str(out), *SMALL, "--no-mesh")
+    assert r.returncode == 0, r.stderr
+    assert not (out / "mesh.ply").exists()
+    listed = [ln for ln in r.stdout.splitlines() if ln.startswith("outputs in")][0]
+    assert "mesh.ply" not in listed and "trajectory.txt" in listed and "report.json" in listed
+
+
+@pytest.mark.parametrize("kind", ["file", "proc", "foreign"])
+def test_unwritable_out_fails_before_processing_with_one_line(seq, tmp_path, kind):
+    if kind == "file":
+        out = tmp_path / "taken"
+        out.write_text("mine")
+        needle = "not a folder"
+    elif kind == "proc":
+        out = Path("/proc/self/profusion-out")
+        needle = "cannot"
+    else:  # a folder of other files must never be swapped away (e.g. --out ~)
+        out = tmp_path / "home"
+        out.mkdir()
+        (out / "thesis.tex").write_text("years of work")
+        needle = "not profusion outputs"
+    r = cli("reconstruct", str(seq), "--out", str(out), *SMALL, "--max-frames", "2")
+    one_error_line(r, needle)
+    assert "frames" not in r.stdout  # nothing was processed
+    if kind == "foreign":
+        assert (out / "thesis.tex").read_text() == "years of work"
+
+
+def test_write_failure_mid_set_is_one_line_and_keeps_the_previous_set(seq, first_set, tmp_path):
+    """A full disk mid-write (here: the file-size limit, EFBIG, on the same write path as ENOSPC)."""
+    out = copy_set(first_set, tmp_path / "out")
+    before = snapshot(out)
+
+    def limit() -> None:  # runs in the child: files above 20 kB cannot be written (mesh.ply is larger)
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    r = cli("reconstruct", str(seq), "--out", str(out), *SMALL, preexec_fn=limit)
+    one_error_line(r, "could not write the outputs", "unchanged")
+    assert snapshot(out) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+# ------------------------------------------------------------------ 2. signals
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_first_signal_while_writing_lets_the_set_finish(seq, first_set, tmp_path, sig):
+    out = copy_set(first_set, tmp_path / "out")
+    go = tmp_path / "go"
+    p = popen("reconstruct", str(seq), "--out", str(out), *SMALL, "--max-frames", "6", env=_env(**{PAUSE_ENV: str(go)}))
+    wait_for(Path(str(go) + ".paused"), p)
+    p.send_signal(sig)
+    time.sleep(0.3)
+    go.write_text("")
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, stderr
+    assert "finishing them first" in stderr and "Traceback" not in stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames"] == 6 and (out / "mesh.ply").stat().st_size > 1000
+    assert len((out / "trajectory.txt").read_text().splitlines()) == 6
+
+
+def test_second_signal_while_writing_aborts_and_keeps_the_previous_set(seq, first_set, tmp_path):
+    out = copy_set(first_set, tmp_path / "out")
+    before = snapshot(out)
+    go = tmp_path / "go"
+    p = popen("reconstruct", str(seq), "--out", str(out), *SMALL, "--max-frames", "6", env=_env(**{PAUSE_ENV: str(go)}))
+    wait_for(Path(str(go) + ".paused"), p)
+    p.send_signal(signal.SIGINT)
+    time.sleep(0.3)
+    p.send_signal(signal.SIGTERM)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, stderr
+    assert "Traceback" not in stderr and "previous contents" in stderr
+    assert snapshot(out) == before
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["go.paused", "out"]
+
+
+def test_sigterm_in_a_command_without_outputs_is_an_interrupt(tmp_path):
+    """SIGTERM = SIGINT in every command: here `synth` (no handler of its own) stops with exit 130."""
+    p = popen("synth", str(tmp_path / "s"), "--frames", "2000", "--width", "160", "--height", "120", env=_env())
+    t0 = time.monotonic()
+    while not list(tmp_path.glob("s.tmp-*/depth/*.png")):  # rendering has begun
+        assert p.poll() is None and time.monotonic() - t0 < 90, p.stderr.read() if p.poll() is not None else "slow"
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    _, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
