@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from profusion_live.capture.mcap_io import McapFrameWriter
+from profusion_live.capture.mcap_io import McapFrameWriter, check_new_recording, publish_recording
 from profusion_live.capture.replay import DatasetSource
 
 log = logging.getLogger(__name__)
@@ -21,14 +20,17 @@ def _s_to_ns(t: float) -> int:
 
 def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", jpeg_quality: int = 90,
                     chunk_size: int = 2 * 2**20, compression: str = "zstd", config_yaml: str | None = None,
-                    progress: bool = False, **open_kw: Any) -> dict[str, Any]:
+                    progress: bool = False, force: bool = False, **open_kw: Any) -> dict[str, Any]:
     """Write the (selected) frames of a dataset folder and its ground truth into ``out``.
 
     ``open_kw`` are :func:`profusion_live.datasets.open_dataset` arguments (stride, max_frames, ...).
     The ground-truth poses (all of them, not only those of the kept frames) go to ``/groundtruth``
-    interleaved by time, so a replay reports the same ATE as the folder.
+    interleaved by time, so a replay reports the same ATE as the folder. An existing ``out`` is never
+    replaced unless ``force`` (checked before anything is converted).
     """
     from tqdm import tqdm
+
+    check_new_recording(out, force=force)
 
     src = DatasetSource(path, **open_kw)
     src.open()
@@ -66,7 +68,7 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
         w.close(fsync=False)
         tmp.unlink(missing_ok=True)
         raise
-    os.replace(tmp, out)
+    publish_recording(tmp, out, force=force)
     return {"output": str(out), "frames": n, "groundtruth_poses": gi, "bytes": out.stat().st_size,
             "skipped": list(ds.skipped), "depth_scale": meta.depth_scale, "dataset": ds.name,
             "intrinsics": meta.intrinsics,

@@ -389,11 +389,54 @@ def walk_records(path: str | Path, report: WalkReport | None = None) -> Iterator
                 yield rec
 
 
-def recover(src: str | Path, dst: str | Path | None = None, *, chunk_size: int = 2 * 2**20) -> dict[str, Any]:
+# ------------------------------------------------------------------ recordings are never replaced
+def check_new_recording(path: str | Path, *, force: bool = False, partial: bool = True) -> None:
+    """Refuse (RecordingError, one line) to write a recording over an existing one unless ``force``.
+
+    With ``partial``, an existing ``PATH.partial`` (the crash data of an earlier recording) also refuses.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise RecordingError(f"{path} is a folder; give the recording's file name (e.g. {path / 'session.mcap'})")
+    if force:
+        return
+    if path.exists():
+        raise RecordingError(f"{path} exists and recordings are never replaced; choose another name "
+                             f"or pass --force to overwrite it")
+    part = path.with_name(path.name + ".partial")
+    if partial and part.exists():
+        raise RecordingError(f"{part} exists (an unfinished recording); salvage it with `profusion recover {part}` "
+                             f"or move it away (--force overwrites it)")
+
+
+def publish_recording(tmp: str | Path, dst: str | Path, *, force: bool = False) -> None:
+    """Move a finished ``tmp`` to ``dst``; without ``force`` never over an existing file (then ``tmp`` is kept)."""
+    tmp, dst = Path(tmp), Path(dst)
+    if force:
+        os.replace(tmp, dst)
+        return
+    try:
+        os.link(tmp, dst)  # fails if dst appeared meanwhile: no check-then-replace race
+    except FileExistsError:
+        raise RecordingError(f"{dst} appeared while recording and is not replaced; the recording is kept "
+                             f"as {tmp}") from None
+    except OSError:  # a filesystem without hard links
+        if dst.exists():
+            raise RecordingError(f"{dst} appeared while recording and is not replaced; the recording is kept "
+                                 f"as {tmp}") from None
+        os.rename(tmp, dst)
+        return
+    os.unlink(tmp)
+
+
+def recover(src: str | Path, dst: str | Path | None = None, *, chunk_size: int = 2 * 2**20,
+            force: bool = False) -> dict[str, Any]:
     """Salvage every complete chunk of ``src`` (e.g. a ``.partial`` left by a crash) into a clean file.
 
     ``dst`` defaults to ``src`` without ``.partial`` (or ``<stem>.recovered.mcap``). Returns a summary
-    (messages, frames, bytes lost, corrupt chunks). The output is written to a temporary name first.
+    (messages, frames, bytes lost, corrupt chunks). The output is written to a temporary name first;
+    an existing ``dst`` is never replaced unless ``force``, and when nothing could be salvaged no file is
+    left (``output`` is then None).
     """
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer
@@ -408,6 +451,9 @@ def recover(src: str | Path, dst: str | Path | None = None, *, chunk_size: int =
     dst = Path(dst)
     if dst.resolve() == src.resolve():
         raise RecordingError(f"recover: output {dst} would overwrite the input")
+    if not src.is_file():
+        raise RecordingError(f"recover: {src} is not a file")
+    check_new_recording(dst, force=force, partial=False)
     rep = WalkReport(str(src), src.stat().st_size if src.exists() else 0)
     tmp = dst.with_name(dst.name + ".tmp")
     schemas: dict[int, int] = {}
@@ -457,7 +503,12 @@ def recover(src: str | Path, dst: str | Path | None = None, *, chunk_size: int =
             f.close()
             tmp.unlink(missing_ok=True)
             raise
-    os.replace(tmp, dst)
-    return {"input": str(src), "output": str(dst), "messages": rep.messages, "frames": frames,
+    if frames == 0 and rep.messages == 0:
+        tmp.unlink(missing_ok=True)
+        out: str | None = None
+    else:
+        publish_recording(tmp, dst, force=force)
+        out = str(dst)
+    return {"input": str(src), "output": out, "messages": rep.messages, "frames": frames,
             "chunks": rep.chunks, "bad_chunks": len(rep.bad_chunks), "lost_bytes": rep.lost_bytes,
             "had_footer": rep.complete, "note": rep.describe()}

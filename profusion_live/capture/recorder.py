@@ -5,7 +5,7 @@ blocks; when the queue is full the frame is dropped and counted. The file is wri
 ``<out>.partial``, flushed (chunk closed, data handed to the OS) about once a second, and renamed
 to ``<out>`` on a clean stop (after an fsync). A process killed mid-recording leaves the
 ``.partial``, from which ``profusion recover`` salvages every complete chunk (all but the last
-~second of frames).
+~second of frames). An existing ``<out>`` or ``<out>.partial`` is never replaced unless ``force``.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from profusion_live.capture.mcap_io import McapFrameWriter
+from profusion_live.capture.mcap_io import McapFrameWriter, check_new_recording, publish_recording
 from profusion_live.capture.source import RGBDSource, SourceMetadata
 from profusion_live.errors import RecordingError
 from profusion_live.frame import RGBDFrame
@@ -47,13 +47,14 @@ class Recorder:
     """Writer thread + bounded queue around :class:`McapFrameWriter`."""
 
     def __init__(self, out: str | Path, meta: SourceMetadata, *, queue_size: int = 32, flush_interval: float = 1.0,
-                 **writer_kw: Any) -> None:
+                 force: bool = False, **writer_kw: Any) -> None:
         if queue_size < 1:
             raise RecordingError(f"queue size must be >= 1, got {queue_size}")
         self.out = Path(out)
         self.partial = self.out.with_name(self.out.name + PARTIAL_SUFFIX)
         self.meta = meta
         self.flush_interval = float(flush_interval)
+        self.force = bool(force)
         self._writer_kw = writer_kw
         self._q: queue.Queue[RGBDFrame | None] = queue.Queue(maxsize=queue_size)
         self._thread: threading.Thread | None = None
@@ -68,7 +69,15 @@ class Recorder:
         return self._error
 
     def start(self) -> "Recorder":
-        self.out.parent.mkdir(parents=True, exist_ok=True)
+        check_new_recording(self.out, force=self.force)
+        try:
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            if not self.force:  # claim the .partial name atomically (two recorders, one name: one fails)
+                os.close(os.open(self.partial, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            raise RecordingError(f"{self.partial} exists (another recording is being written)") from None
+        except OSError as e:
+            raise RecordingError(f"cannot write the recording {self.partial}: {e.strerror or e}") from None
         self._writer = McapFrameWriter(self.partial, self.meta, **self._writer_kw)
         self._writer.flush()  # header, schemas, metadata on disk right away
         self._t0 = time.monotonic()
@@ -136,9 +145,7 @@ class Recorder:
         w.add_metadata("recording_stats", {**{k: str(v) for k, v in self.stats.as_dict().items()},
                                            **{k: str(v) for k, v in (extra_stats or {}).items()}})
         w.close(fsync=True)
-        if self.out.exists():
-            log.warning("overwriting %s", self.out)
-        os.replace(self.partial, self.out)
+        publish_recording(self.partial, self.out, force=self.force)
         self.stats.bytes = self.out.stat().st_size
         return self.stats
 

@@ -45,9 +45,11 @@ def _config_yaml(a: argparse.Namespace) -> str:
 
 def cmd_record(a: argparse.Namespace) -> int:
     from profusion_live.capture.backends import open_source
+    from profusion_live.capture.mcap_io import check_new_recording
     from profusion_live.capture.recorder import record
 
     out = Path(a.out)
+    check_new_recording(out, force=a.force)  # before the camera opens
     src = open_source(a.camera, fps=a.fps, loop=a.loop, realtime=not a.fast, openni2_redist=a.openni2_redist,
                       align=a.align, imu=a.imu)
 
@@ -65,7 +67,8 @@ def cmd_record(a: argparse.Namespace) -> int:
               f" @ {m.fps:.0f} fps); writing {out}.partial", flush=True)
         stats = record(src, out, duration=a.duration, max_frames=a.max_frames, progress=progress,
                        queue_size=a.queue, color=a.color, jpeg_quality=a.jpeg_quality,
-                       chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, config_yaml=_config_yaml(a))
+                       chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, config_yaml=_config_yaml(a),
+                       force=a.force)
     finally:
         signal.signal(signal.SIGTERM, old)
     print(f"wrote {out}: {stats.written} frames in {stats.seconds:.1f} s ({stats.dropped} dropped), "
@@ -117,8 +120,8 @@ def cmd_replay(a: argparse.Namespace) -> int:
 def cmd_recover(a: argparse.Namespace) -> int:
     from profusion_live.capture.mcap_io import recover
 
-    r = recover(a.file, a.out)
-    if r["frames"] == 0 and r["messages"] == 0:
+    r = recover(a.file, a.out, force=a.force)
+    if r["output"] is None:
         raise RecordingError(f"{a.file}: nothing could be salvaged ({r['note']})")
     print(f"recovered {r['frames']} frames ({r['messages']} messages, {r['chunks']} chunks) into {r['output']}; "
           f"{r['note']}")
@@ -132,7 +135,7 @@ def cmd_convert(a: argparse.Namespace) -> int:
                                 depth_scale=a.depth_scale, intrinsics=a.intrinsics).items() if v is not None}
     r = convert_dataset(a.dataset, a.out, color=a.color, jpeg_quality=a.jpeg_quality,
                         chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, progress=not a.quiet,
-                        config_yaml=_config_yaml(a), **kw)
+                        config_yaml=_config_yaml(a), force=a.force, **kw)
     print(f"wrote {r['output']}: {r['frames']} frames, {r['groundtruth_poses']} ground-truth poses, "
           f"{r['bytes'] / 2**20:.1f} MiB")
     return 0
@@ -164,6 +167,7 @@ def register(sub: Any) -> None:
     r.add_argument("--openni2-redist", help="folder with libOpenNI2.so (default: $OPENNI2_REDIST)")
     r.add_argument("--queue", type=int, default=32, help="writer queue length; a full queue drops frames")
     r.add_argument("--config", help="YAML config stored in the recording's metadata")
+    r.add_argument("--force", action="store_true", help="overwrite an existing OUT (and OUT.partial)")
     _add_output_format(r)
     r.set_defaults(func=cmd_record)
 
@@ -189,6 +193,7 @@ def register(sub: Any) -> None:
     v = sub.add_parser("recover", help="salvage every complete chunk of a crashed recording into a clean MCAP")
     v.add_argument("file", help="recording without footer, e.g. session.mcap.partial")
     v.add_argument("--out", help="output (default: the name without .partial, or NAME.recovered.mcap)")
+    v.add_argument("--force", action="store_true", help="overwrite an existing output recording")
     v.set_defaults(func=cmd_recover)
 
     c = sub.add_parser("convert", help="convert a dataset folder (with ground truth) to an MCAP recording",
@@ -196,6 +201,7 @@ def register(sub: Any) -> None:
     c.add_argument("dataset", help="dataset folder (layout auto-detected)")
     c.add_argument("--out", required=True, help="output .mcap")
     c.add_argument("-q", "--quiet", action="store_true")
+    c.add_argument("--force", action="store_true", help="overwrite an existing OUT")
     c.add_argument("--config", help=argparse.SUPPRESS)
     _add_data_args(c)
     _add_output_format(c)
