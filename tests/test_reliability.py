@@ -219,3 +219,68 @@ def test_sigterm_in_a_command_without_outputs_is_an_interrupt(tmp_path):
     p.send_signal(signal.SIGTERM)
     _, stderr = p.communicate(timeout=60)
     assert p.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
+
+
+# ------------------------------------------------------------------ 3. recordings are never replaced
+@pytest.fixture(scope="module")
+def mcap(seq, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("rec") / "seq.mcap"
+    r = cli("convert", str(seq), "--out", str(out), "-q", "--chunk-mib", "0.02")  # several chunks
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_convert_into_an_existing_folder_fails_before_converting(seq, tmp_path):
+    r = cli("convert", str(seq), "--out", str(tmp_path), "-q")
+    one_error_line(r, "is a folder")
+    assert list(tmp_path.iterdir()) == []  # no .partial left behind
+
+
+def test_convert_never_replaces_a_recording_unless_forced(seq, mcap, tmp_path):
+    out = tmp_path / "x.mcap"
+    out.write_bytes(b"precious")
+    one_error_line(cli("convert", str(seq), "--out", str(out), "-q"), "never replaced", "--force")
+    assert out.read_bytes() == b"precious"
+    assert cli("convert", str(seq), "--out", str(out), "-q", "--force").returncode == 0
+    assert out.read_bytes()[:8] == mcap.read_bytes()[:8] and sorted(p.name for p in tmp_path.iterdir()) == ["x.mcap"]
+
+
+@pytest.mark.parametrize("existing", ["final", "partial"])
+def test_record_refuses_an_existing_recording_or_crash_data(seq, tmp_path, existing):
+    out = tmp_path / "s.mcap"
+    victim = out if existing == "final" else tmp_path / "s.mcap.partial"
+    victim.write_bytes(b"crash data")
+    r = cli("record", "--camera", f"replay:{seq}", "--fast", "--max-frames", "2", "--out", str(out))
+    one_error_line(r, str(victim))
+    assert victim.read_bytes() == b"crash data" and len(list(tmp_path.iterdir())) == 1
+    r = cli("record", "--camera", f"replay:{seq}", "--fast", "--max-frames", "2", "--out", str(out), "--force")
+    assert r.returncode == 0, r.stderr
+    assert out.stat().st_size > 1000 and not (tmp_path / "s.mcap.partial").exists()
+
+
+def test_scan_record_refuses_an_existing_recording_before_the_camera_opens(seq, tmp_path):
+    rec = tmp_path / "s.mcap"
+    rec.write_bytes(b"old")
+    r = cli("scan", "--camera", f"replay:{seq}", "--record", str(rec), "--no-viewer", "--out", str(tmp_path / "o"))
+    one_error_line(r, "never replaced")
+    assert rec.read_bytes() == b"old" and not (tmp_path / "o").exists()
+
+
+def test_recover_never_replaces_a_complete_recording(mcap, tmp_path):
+    partial = tmp_path / "s.mcap.partial"
+    data = mcap.read_bytes()
+    partial.write_bytes(data[: len(data) * 2 // 3])  # crashed: no footer, last chunk cut
+    final = tmp_path / "s.mcap"
+    final.write_bytes(data)
+    one_error_line(cli("recover", str(partial)), "never replaced")
+    assert final.read_bytes() == data
+    r = cli("recover", str(partial), "--force")
+    assert r.returncode == 0, r.stderr
+    assert 0 < final.stat().st_size < len(data)
+
+
+def test_failed_recover_leaves_no_file(mcap, tmp_path):
+    junk = tmp_path / "junk.mcap.partial"
+    junk.write_bytes(mcap.read_bytes()[:8] + b"\x00" * 5000)  # MCAP magic, then nothing readable
+    one_error_line(cli("recover", str(junk)), "nothing could be salvaged")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.mcap.partial"]
