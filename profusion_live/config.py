@@ -6,9 +6,11 @@ beside every output. Values ``null`` mean "choose from the dataset scale" (see `
 from __future__ import annotations
 
 import dataclasses
+import math
+import types
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
@@ -39,7 +41,7 @@ class VolumeConfig:
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    start: str = "mix"
+    start: Literal["zero", "const_vel", "features", "imu", "mix"] = "mix"
     """Start poses for RO: 'zero' (previous pose, = ROSEFusion), 'const_vel', 'features', 'imu', or 'mix' (all available, best wins)."""
     levels: tuple[tuple[int, int], ...] = ((10240, 32), (3072, 16), (1024, 8))
     """RO schedule of (particles, pixel stride); success advances a level, failure resets to the first."""
@@ -59,9 +61,9 @@ class TrackingConfig:
     """Depth gate: below this share of valid depth pixels a frame is not tracked nor fused."""
     particle_seed: int = 2026
     """Seed of the generated particle sets (20 sets per size, cached on disk)."""
-    features: str = "orb"
+    features: Literal["orb", "sift"] = "orb"
     """Image features for the 'features' start and relocalisation: 'orb' or 'sift'."""
-    feature_policy: str = "on_demand"
+    feature_policy: Literal["on_demand", "always"] = "on_demand"
     """In 'mix': 'on_demand' matches features only when the cheap starts do not give a GOOD frame
     (keeps the frame rate); 'always' adds the feature pose to every frame's candidates."""
     feature_trigger_m: float = 0.03
@@ -106,9 +108,9 @@ class TrackingConfig:
     """Consecutive GOOD frames after a relocalisation before fusion resumes."""
     regressor_weights: str | None = None
     """Path of pose-regressor weights (e.g. profusion_pr.pth); null = weight-free starts only."""
-    regressor_arch: str = "vitl"
+    regressor_arch: Literal["vitl", "vitb", "vits"] = "vitl"
     """Regressor size: 'vitl' (released checkpoint), 'vitb' or 'vits'."""
-    regressor_policy: str = "auto"
+    regressor_policy: Literal["auto", "always"] = "auto"
     """'always' run the regressor each frame, or 'auto': only when cheap candidates disagree or score badly."""
 
 
@@ -152,7 +154,105 @@ class Config:
             if bad:
                 raise ConfigError(f"unknown {sec} option(s): {sorted(bad)}")
             out = replace(out, **{sec: replace(cur, **vals)})
-        return out
+        return validate(out)
+
+
+# Value ranges checked at load, beside the types (which come from the dataclasses' hints).
+_AT_LEAST_1 = {
+    "volume": ("max_weight", "mark_stride"),
+    "tracking": ("iterations", "max_advantage", "feature_count", "feature_min_inliers", "feature_ransac_iters",
+                 "lost_after", "keyframe_every", "keyframe_max", "reloc_candidates", "reloc_confirm"),
+    "data": ("stride", "max_frames"),
+}
+_POSITIVE = {
+    "volume": ("voxel_size", "trunc", "depth_max"),
+    "tracking": ("s0", "feature_scale", "feature_inlier_m"),
+    "data": ("depth_scale",),
+}
+
+
+def _describe(hint: Any) -> str:
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of ({_describe(args[0])})"
+        return f"a list of {len(args)} ({', '.join(_describe(a) for a in args)})"
+    return {type(None): "null", bool: "true/false", int: "an integer", float: "a number", str: "a string"}.get(
+        hint, str(hint))
+
+
+def _check(value: Any, hint: Any, where: str) -> Any:
+    """``value`` converted to the type ``hint`` describes (YAML lists -> tuples, ints -> floats)."""
+    origin, args = get_origin(hint), get_args(hint)
+    bad = ConfigError(f"{where} must be {_describe(hint)}, got {value!r}")
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is not type(None):
+                try:
+                    return _check(value, a, where)
+                except ConfigError:
+                    continue
+        raise bad
+    if origin is Literal:
+        if isinstance(value, str) and value in args:
+            return value
+        raise bad
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise bad
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_check(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise bad
+        return tuple(_check(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise bad
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise bad
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            return float(value)
+        raise bad
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        raise bad
+    return value
+
+
+def _check_section(sec: str, obj: Any) -> Any:
+    hints = get_type_hints(type(obj))
+    vals = {f.name: _check(getattr(obj, f.name), hints[f.name], f"{sec}.{f.name}") for f in fields(obj)}
+    for name in _AT_LEAST_1.get(sec, ()):
+        if vals[name] is not None and vals[name] < 1:
+            raise ConfigError(f"{sec}.{name} must be >= 1, got {vals[name]}")
+    for name in _POSITIVE.get(sec, ()):
+        if vals[name] is not None and not vals[name] > 0:
+            raise ConfigError(f"{sec}.{name} must be > 0, got {vals[name]}")
+    if sec == "data" and not 0 <= vals["drop"] < 1:
+        raise ConfigError(f"data.drop must be in [0, 1), got {vals['drop']}")
+    if sec == "tracking" and (not vals["levels"] or any(k < 1 or s < 1 for k, s in vals["levels"])):
+        raise ConfigError(f"tracking.levels must be a non-empty list of positive [particles, stride] pairs, "
+                          f"got {[list(x) for x in vals['levels']]}")
+    if sec == "volume" and vals["dims"] is not None and min(vals["dims"]) < 1:
+        raise ConfigError(f"volume.dims must be three positive integers, got {list(vals['dims'])}")
+    return replace(obj, **vals)
+
+
+def validate(cfg: Config) -> Config:
+    """``cfg`` with every value checked against its field's type hint (``Literal`` choices included) and
+    range; ConfigError (one line naming ``section.option``) for the first bad value."""
+    return replace(cfg, **{f.name: _check_section(f.name, getattr(cfg, f.name)) for f in fields(cfg)})
 
 
 def _from_dict(cls: type, d: dict[str, Any] | None, where: str) -> Any:
@@ -160,13 +260,14 @@ def _from_dict(cls: type, d: dict[str, Any] | None, where: str) -> Any:
     names = {f.name: f for f in fields(cls)}
     bad = set(d) - set(names)
     if bad:
-        raise ConfigError(f"unknown option(s) in {where}: {sorted(bad)}")
-    kw = {}
-    for k, v in d.items():
-        if isinstance(v, list):
-            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-        kw[k] = v
-    return cls(**kw)
+        import difflib
+
+        k = min(bad)
+        close = difflib.get_close_matches(k, names, n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else " (the options are listed in configs/default.yaml)"
+        raise ConfigError(f"unknown option(s) in {where}: {sorted(bad)}{hint}")
+    hints = get_type_hints(cls)
+    return cls(**{k: _check(v, hints[k], f"{where}.{k}") for k, v in d.items()})
 
 
 def load_config(path: str | Path | None = None) -> Config:
@@ -177,18 +278,29 @@ def load_config(path: str | Path | None = None) -> Config:
         if not p.is_file():
             raise ConfigError(f"config file not found: {p}")
         try:
-            user = yaml.safe_load(p.read_text()) or {}
+            user = yaml.safe_load(p.read_text(errors="replace")) or {}
         except yaml.YAMLError as e:
-            raise ConfigError(f"config file {p} is not valid YAML: {e}") from None
+            raise ConfigError(f"config file {p} is not valid YAML: {' '.join(str(e).split())}") from None
+        except OSError as e:
+            raise ConfigError(f"cannot read config file {p}: {e.strerror or e}") from None
+        if not isinstance(user, dict):
+            raise ConfigError(f"config file {p} must be a mapping of sections ({', '.join(base)}), "
+                              f"got {type(user).__name__}")
         for sec, vals in user.items():
             if sec not in base:
                 raise ConfigError(f"unknown config section '{sec}' in {p} (known: {sorted(base)})")
+            if vals is not None and not isinstance(vals, dict):
+                raise ConfigError(f"{p}: section '{sec}' must be a mapping of options, got {vals!r}")
             base[sec] = {**(base[sec] or {}), **(vals or {})}
-    return Config(
-        volume=_from_dict(VolumeConfig, base.get("volume"), "volume"),
-        tracking=_from_dict(TrackingConfig, base.get("tracking"), "tracking"),
-        data=_from_dict(DataConfig, base.get("data"), "data"),
-    )
+    where = f"{path}: " if path is not None else ""
+    try:
+        return validate(Config(
+            volume=_from_dict(VolumeConfig, base.get("volume"), "volume"),
+            tracking=_from_dict(TrackingConfig, base.get("tracking"), "tracking"),
+            data=_from_dict(DataConfig, base.get("data"), "data"),
+        ))
+    except ConfigError as e:
+        raise ConfigError(f"{where}{e}") from None
 
 
 # Scale presets: (voxel size m, grid dims) chosen from the dataset layout / scene size.

@@ -284,3 +284,50 @@ def test_failed_recover_leaves_no_file(mcap, tmp_path):
     junk.write_bytes(mcap.read_bytes()[:8] + b"\x00" * 5000)  # MCAP magic, then nothing readable
     one_error_line(cli("recover", str(junk)), "nothing could be salvaged")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["junk.mcap.partial"]
+
+
+# ------------------------------------------------------------------ 4. bad input: one clear line each
+@pytest.mark.parametrize(("text", "needle"), [
+    ("tracking: {start: mixx}", "tracking.start must be one of 'zero'"),
+    ('volume: {voxel_size: "two centimetres"}', "volume.voxel_size must be a number"),
+    ("- volume\n- tracking\n", "must be a mapping of sections"),
+    ("volume: 5", "section 'volume' must be a mapping"),
+    ("tracking: {iterationz: 5}", "did you mean 'iterations'"),
+    ("tracking: {iterations: 0}", "tracking.iterations must be >= 1"),
+    ("tracking: {features: surf}", "tracking.features must be one of 'orb', 'sift'"),
+    ("volume: {dims: [64, 64]}", "volume.dims must be a list of 3"),
+    ("tracking: {early_stop: 3}", "tracking.early_stop must be true/false"),
+    ("data: {drop: 1.5}", "data.drop must be in [0, 1)"),
+])
+def test_config_file_mistakes_are_one_line(tmp_path, text, needle):
+    from profusion_live.config import load_config
+    from profusion_live.errors import ConfigError
+
+    p = tmp_path / "c.yaml"
+    p.write_text(text + "\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert needle in str(e.value) and str(p) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_config_types_come_from_the_dataclass_hints(tmp_path):
+    from profusion_live.config import load_config
+
+    p = tmp_path / "c.yaml"
+    p.write_text("volume: {voxel_size: 2, dims: [64, 64, 64]}\ntracking: {levels: [[1024, 8]]}\n")
+    cfg = load_config(p)
+    assert cfg.volume.voxel_size == 2.0 and isinstance(cfg.volume.voxel_size, float)
+    assert cfg.volume.dims == (64, 64, 64) and cfg.tracking.levels == ((1024, 8),)
+
+
+@pytest.mark.parametrize("flag", [["--iterations", "0"], ["--iterations", "-2"], ["--stride", "0"],
+                                  ["--voxel-size", "-0.01"]])
+def test_bad_numbers_on_the_command_line_are_one_line(seq, tmp_path, flag):
+    one_error_line(cli("reconstruct", str(seq), "--out", str(tmp_path / "o"), "-q", *flag), "must be")
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_config_file_on_the_command_line_is_one_line(seq, tmp_path):
+    c = tmp_path / "c.yaml"
+    c.write_text("tracking:\n  start: mixx\n")
+    one_error_line(cli("reconstruct", str(seq), "--out", str(tmp_path / "o"), "--config", str(c)), "tracking.start")
