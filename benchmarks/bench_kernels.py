@@ -37,6 +37,8 @@ def load_frames(n):
     except ImportError:
         cv2 = None
     if cv2 is not None and (DATA / "depth.txt").exists():
+        from profusion_live.util import read_image
+
         def rows(name):
             return [ln.split() for ln in (DATA / name).read_text().splitlines() if ln.strip() and ln[0] != "#"]
         dep, rgb, gt = rows("depth.txt"), rows("rgb.txt"), rows("groundtruth.txt")
@@ -45,8 +47,8 @@ def load_frames(n):
         out = []
         for r in dep[:n]:
             t = float(r[0])
-            d = cv2.imread(str(DATA / r[1]), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
-            c = cv2.imread(str(DATA / rgb[int(np.abs(rgb_t - t).argmin())][1]), cv2.IMREAD_UNCHANGED)[:, :, ::-1]
+            d = read_image(DATA / r[1]).astype(np.float32) / 5000.0
+            c = read_image(DATA / rgb[int(np.abs(rgb_t - t).argmin())][1])[:, :, ::-1]
             g = [float(x) for x in gt[int(np.abs(gt_t - t).argmin())][1:]]
             T = np.eye(4)
             T[:3, :3] = quat_to_rot(*g[3:7])

@@ -311,7 +311,9 @@ def check_size(intr: Intrinsics, size: tuple[int, int] | None, source: str) -> N
         return
     if (int(intr.width), int(intr.height)) != (int(size[0]), int(size[1])):
         s = size[0] / intr.width
-        hint = f"; use intrinsics.scaled({s:g})" if abs(size[1] / intr.height - s) < 1e-9 else ""
+        hint = (f"; pass --intrinsics-scale {s:g} if the images were resized, or --intrinsics FILE with a "
+                f"calibration for {size[0]}x{size[1]}" if abs(size[1] / intr.height - s) < 1e-9 else
+                f"; pass --intrinsics FILE with a calibration for {size[0]}x{size[1]}")
         raise CalibrationError(
             f"intrinsics are for {intr.width}x{intr.height} images but the depth images of {source} are "
             f"{size[0]}x{size[1]}{hint}")

@@ -128,6 +128,8 @@ class DataConfig:
     """Raw depth units per metre; null = the dataset's convention."""
     intrinsics: str | None = None
     """Path of an intrinsics YAML profile (or profile name) overriding the dataset's."""
+    intrinsics_scale: float | None = None
+    """Scale the intrinsics by this factor (images resized, e.g. 0.5: 320x240 images, 640x480 intrinsics)."""
 
 
 @dataclass(frozen=True)
@@ -167,7 +169,7 @@ _AT_LEAST_1 = {
 _POSITIVE = {
     "volume": ("voxel_size", "trunc", "depth_max"),
     "tracking": ("s0", "feature_scale", "feature_inlier_m"),
-    "data": ("depth_scale",),
+    "data": ("depth_scale", "intrinsics_scale"),
 }
 
 

@@ -28,3 +28,7 @@ class DeviceError(ProfusionError):
 
 class OutputError(ProfusionError):
     """An output folder cannot be written, is locked by another run, or is not an output folder."""
+
+
+class TrackingError(ProfusionError):
+    """A run tracked too few of its frames to be a reconstruction (its outputs are still written)."""

@@ -35,6 +35,20 @@ class Intrinsics:
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise CalibrationError(f"image size must be positive, got {self.width}x{self.height}")
 
+    def check_plausible(self, source: str = "intrinsics") -> None:
+        """Raise CalibrationError unless the principal point lies inside the image and both fields of view
+        are 10-170 degrees (catches intrinsics of another image size, or typos such as fx = 1e-6)."""
+        w, h = int(self.width), int(self.height)
+        if not (0.0 <= self.cx <= w and 0.0 <= self.cy <= h):
+            raise CalibrationError(f"{source}: principal point ({self.cx:g}, {self.cy:g}) lies outside the "
+                                   f"{w}x{h} image; are these intrinsics for this image size?")
+        for axis, f, n in (("x", self.fx, w), ("y", self.fy, h)):
+            fov = math.degrees(2.0 * math.atan(n / (2.0 * f)))
+            if not 10.0 <= fov <= 170.0:
+                raise CalibrationError(f"{source}: f{axis} = {f:g} gives a {fov:.3g} degree field of view over "
+                                       f"{n} pixels (plausible: 10-170 degrees); are these intrinsics for this "
+                                       f"image size?")
+
     @property
     def K(self) -> np.ndarray:
         """3x3 camera matrix (float64)."""

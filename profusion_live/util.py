@@ -1,5 +1,5 @@
-"""Small shared helpers with no engine dependencies: atomic file writes, a prefetch thread, and the one
-way the package imports Open3D (with a bundled libusb when the system has none)."""
+"""Small shared helpers with no engine dependencies: atomic file writes, image files read/written by bytes
+(any path), a prefetch thread, and the one way the package imports Open3D (with a bundled libusb when the system has none)."""
 from __future__ import annotations
 
 import logging
@@ -53,6 +53,42 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
         except OSError:
             pass
         raise
+
+
+def read_image(path: str | os.PathLike[str], flags: int | None = None) -> Any:
+    """Decode the image file at ``path`` (``cv2.imdecode`` of the bytes read by Python), or None when it is
+    missing, unreadable or not an image.
+
+    ``cv2.imread`` takes the path as a C string and crashes (or fails) on paths that are not valid
+    UTF-8; reading the bytes in Python works for every path the OS accepts. ``flags`` default:
+    ``cv2.IMREAD_UNCHANGED``.
+    """
+    import cv2
+    import numpy as np
+
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError:
+        return None
+    if not data:
+        return None
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    except cv2.error:
+        return None
+
+
+def write_image(path: str | os.PathLike[str], img: Any, params: list[int] | None = None) -> None:
+    """Encode ``img`` by the file extension of ``path`` (``cv2.imencode``) and write the bytes with Python
+    (any path the OS accepts, see :func:`read_image`); OSError if it cannot be encoded or written."""
+    import cv2
+
+    ok, buf = cv2.imencode(Path(path).suffix or ".png", img, params or [])
+    if not ok:
+        raise OSError(f"could not encode an image for {path}")
+    with open(path, "wb") as f:
+        f.write(buf.tobytes())
 
 
 _LIBUSB_LOADED: str | None = None

@@ -76,7 +76,7 @@ def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 90) -> None:
 def first_set(seq, tmp_path_factory) -> Path:
     """A complete output set (with mesh) to copy as 'the previous run' (also fills the particle cache)."""
     out = tmp_path_factory.mktemp("first") / "out"
-    r = cli("reconstruct", str(seq), "--out", str(out), *SMALL)
+    r = cli("reconstruct", str(seq), "--out", str(out), *SMALL, "--save-volume")
     assert r.returncode == 0, r.stderr
     return out
 
@@ -331,3 +331,114 @@ def test_bad_config_file_on_the_command_line_is_one_line(seq, tmp_path):
     c = tmp_path / "c.yaml"
     c.write_text("tracking:\n  start: mixx\n")
     one_error_line(cli("reconstruct", str(seq), "--out", str(tmp_path / "o"), "--config", str(c)), "tracking.start")
+
+
+def _copy_seq(seq: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(seq, dst)
+    return dst
+
+
+@pytest.mark.parametrize(("calib", "needle"), [
+    ("131.25 131.25 2000 -500", "principal point (2000, -500) lies outside the 160x120 image"),
+    ("1e-6 1e-6 79.5 59.5", "field of view"),
+    ("1e9 1e9 79.5 59.5", "field of view"),
+])
+def test_implausible_intrinsics_are_refused(seq, tmp_path, calib, needle):
+    from profusion_live.datasets import open_dataset
+    from profusion_live.errors import CalibrationError
+
+    d = _copy_seq(seq, tmp_path / "bad")
+    (d / "calibration.txt").write_text(calib + "\n")
+    with pytest.raises(CalibrationError, match="intrinsics of") as e:
+        open_dataset(d)
+    assert needle in str(e.value)
+
+
+def test_a_run_that_tracked_almost_nothing_exits_1_with_its_outputs(seq, tmp_path):
+    import cv2
+    import numpy as np
+
+    d = _copy_seq(seq, tmp_path / "noise")
+    rng = np.random.default_rng(0)
+    for f in sorted((d / "depth").glob("*.png"))[1:]:  # every frame after the first: unrelated noise
+        assert cv2.imwrite(str(f), rng.integers(2500, 20000, (120, 160)).astype(np.uint16))
+    out = tmp_path / "out"
+    r = cli("reconstruct", str(d), "--out", str(out), *SMALL)
+    one_error_line(r, "were tracked", "outputs in")
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["tracked"] < 0.1 * (rep["frames"] - 1) and (out / "trajectory.txt").is_file()
+
+
+def test_non_utf8_dataset_path_is_read(seq, tmp_path):
+    """cv2.imread segfaulted on such paths; images are read as bytes and decoded with cv2.imdecode."""
+    weird = tmp_path / os.fsdecode(b"caf\xe9-\xff")
+    _copy_seq(seq, weird)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "profusion_live.cli.main", "reconstruct", os.fsencode(weird),
+                        "--out", str(out), *SMALL, "--max-frames", "3"], cwd=str(REPO), env=_env(),
+                       capture_output=True, timeout=120, check=False)
+    assert r.returncode == 0, r.stderr.decode(errors="replace")
+    assert len((out / "trajectory.txt").read_text().splitlines()) == 3
+
+
+def test_truncated_volume_is_one_line(first_set, tmp_path):
+    data = (first_set / "volume.npz").read_bytes()
+    vol = tmp_path / "volume.npz"
+    vol.write_bytes(data[: len(data) // 2])
+    one_error_line(cli("mesh", str(vol)), "not a readable profusion volume")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["volume.npz"]
+
+
+def test_duplicated_list_lines_are_dropped_with_a_warning(seq, tmp_path, caplog):
+    from profusion_live.datasets import open_dataset
+
+    d = _copy_seq(seq, tmp_path / "dup")
+    for name in ("rgb.txt", "depth.txt"):
+        lines = (d / name).read_text().splitlines(keepends=True)
+        data = [i for i, ln in enumerate(lines) if ln.strip() and not ln.startswith("#")]
+        lines.insert(data[3] + 1, lines[data[3]])  # the 4th frame listed twice
+        (d / name).write_text("".join(lines))
+    with caplog.at_level("WARNING"):
+        ds = open_dataset(d)
+    assert len(ds) == 8 and len(set(ds.timestamps.tolist())) == 8
+    assert "repeats the timestamp" in caplog.text
+
+
+def test_looped_replay_reports_ground_truth_metrics_of_the_first_lap_only(seq, tmp_path):
+    from profusion_live.capture.replay import DatasetSource
+    from profusion_live.config import load_config
+    from profusion_live.pipeline.live import LiveOptions, run_live
+
+    cfg = load_config().with_overrides(volume={"voxel_size": 0.04}, tracking={"iterations": 4})
+    src = DatasetSource(seq, loop=True)
+    rep = run_live(src, tmp_path / "out", cfg, options=LiveOptions(mode="replay", max_frames=20), layout="tum",
+                   progress=False)
+    assert rep["frames"] == 20
+    assert "first lap" in rep["ate"]["scope"] and rep["ate"]["n_matched"] <= 8
+    assert rep["ate"]["rmse_cm"] < 10
+
+
+def test_viewer_on_every_interface_is_warned_about():
+    from profusion_live.cli.live_cmds import network_exposure_warning
+
+    assert "reachable from the network" in network_exposure_warning("0.0.0.0", 8765)
+    assert "no authentication" in network_exposure_warning("192.168.1.5", 8765)
+    for h in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):
+        assert network_exposure_warning(h, 8765) is None
+
+
+def test_replay_of_a_folder_says_which_command_takes_a_folder(seq, tmp_path):
+    one_error_line(cli("replay", str(seq), "--out", str(tmp_path / "o")), "profusion reconstruct", "is a folder")
+
+
+def test_intrinsics_of_another_size_name_the_cli_options(seq, tmp_path):
+    d = _copy_seq(seq, tmp_path / "nocal")
+    (d / "calibration.txt").unlink()  # then the 640x480 TUM profile is the user's choice
+    r = cli("reconstruct", str(d), "--out", str(tmp_path / "o"), "--intrinsics", "tum_fr1", *SMALL)
+    line = one_error_line(r, "--intrinsics-scale 0.25", "--intrinsics FILE")
+    assert "scaled(" not in line
+    r = cli("reconstruct", str(d), "--out", str(tmp_path / "o"), "--intrinsics", "tum_fr1", "--intrinsics-scale",
+            "0.25", *SMALL, "--max-frames", "3")
+    assert r.returncode == 0, r.stderr

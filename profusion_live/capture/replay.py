@@ -48,7 +48,7 @@ class McapDataset:
 
     def __init__(self, path: str | Path, *, stride: int = 1, drop: float = 0.0, seed: int = 0,
                  max_frames: int | None = None, depth_scale: float | None = None,
-                 intrinsics: str | Intrinsics | None = None) -> None:
+                 intrinsics: str | Intrinsics | None = None, intrinsics_scale: float | None = None) -> None:
         self.path = Path(path)
         nm = self.path.name
         for suf in (".partial", ".mcap"):
@@ -79,6 +79,9 @@ class McapDataset:
             if dev is None or dev.intrinsics is None:
                 raise RecordingError(f"{self.path}: no camera calibration in the recording (pass --intrinsics)")
             self.intrinsics = dev.intrinsics
+        if intrinsics_scale is not None:
+            self.intrinsics = self.intrinsics.scaled(float(intrinsics_scale))
+        self.intrinsics.check_plausible(f"intrinsics of {self.path}")
         hts = self.metadata.get("profusion_dataset", {}).get("has_timestamps")
         if hts is None:
             dev = self.device_metadata
@@ -300,6 +303,8 @@ class DatasetSource(RGBDSource):
         self._it: Iterator[RGBDFrame] | None = None
         self._count = 0
         self._lap = 0
+        self.first_lap_last_index: int | None = None
+        """With ``loop``: index of the last frame of the first lap, once a second lap has begun (else None)."""
         self._lap_offset_ns = 0
         self._lap_index_offset = 0
         self._t0_wall: float | None = None
@@ -359,6 +364,8 @@ class DatasetSource(RGBDSource):
                 self.end_of_stream = True
                 return None
             self._lap += 1
+            if self._lap == 1:
+                self.first_lap_last_index = self._max_index
             self._lap_offset_ns = self._last_ns + self._period_ns
             self._lap_index_offset = self._max_index + 1
             self._it = iter(self.ds.iter_frames(prefetch=4))

@@ -96,13 +96,17 @@ def cmd_replay(a: argparse.Namespace) -> int:
 
         return cmd_live_replay(a)
     from profusion_live.capture.replay import McapDataset
-    from profusion_live.cli.main import _config_from_args, _summary
+    from profusion_live.cli.main import _config_from_args, _summary, check_tracked
     from profusion_live.pipeline.reconstruct import reconstruct_dataset
 
     cfg = _config_from_args(a)
     d = cfg.data
+    if Path(a.recording).is_dir():
+        raise RecordingError(f"{a.recording} is a folder: `profusion replay` takes an MCAP recording; reconstruct "
+                             f"a dataset folder with `profusion reconstruct {a.recording}` (or replay it through "
+                             f"the live pipeline with `profusion live-replay {a.recording}`)")
     ds = McapDataset(a.recording, stride=d.stride, drop=d.drop, seed=d.seed, max_frames=d.max_frames,
-                     depth_scale=d.depth_scale, intrinsics=d.intrinsics)
+                     depth_scale=d.depth_scale, intrinsics=d.intrinsics, intrinsics_scale=d.intrinsics_scale)
     _volume_from_source_layout(a, ds)
     cfg = _config_from_args(a)
     out = Path(a.out) if a.out else Path("out") / ds.name
@@ -114,6 +118,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
     rep = reconstruct_dataset(ds, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh,
                               extra=extra)
     print(_summary(rep, out))
+    check_tracked(rep, out)
     return 130 if rep.get("interrupted") else 0
 
 
@@ -132,7 +137,8 @@ def cmd_convert(a: argparse.Namespace) -> int:
     from profusion_live.capture.convert import convert_dataset
 
     kw = {k: v for k, v in dict(stride=a.stride, drop=a.drop, seed=a.seed, max_frames=a.max_frames,
-                                depth_scale=a.depth_scale, intrinsics=a.intrinsics).items() if v is not None}
+                                depth_scale=a.depth_scale, intrinsics=a.intrinsics,
+                                intrinsics_scale=a.intrinsics_scale).items() if v is not None}
     r = convert_dataset(a.dataset, a.out, color=a.color, jpeg_quality=a.jpeg_quality,
                         chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, progress=not a.quiet,
                         config_yaml=_config_yaml(a), force=a.force, **kw)

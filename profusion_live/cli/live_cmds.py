@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -52,10 +53,31 @@ def _consumers(a: argparse.Namespace, out: Path) -> list[Any]:
     if getattr(a, "viewer", False):
         from profusion_live.pipeline.viewer import FoxgloveViewer
 
+        warning = network_exposure_warning(a.host, a.port)
+        if warning:
+            print(warning, file=sys.stderr, flush=True)
+
         cons.append(FoxgloveViewer(host=a.host, port=a.port))
     if getattr(a, "mesh_every", 0):
         cons.append(SnapshotWriter(out / "live_mesh.ply"))
     return cons
+
+
+def network_exposure_warning(host: str, port: int) -> str | None:
+    """The loud warning for a viewer bound beyond this machine (None for loopback addresses)."""
+    import ipaddress
+
+    h = host.strip("[]")
+    if h == "localhost":
+        return None
+    try:
+        if ipaddress.ip_address(h).is_loopback:
+            return None
+    except ValueError:
+        pass  # a host name: it may resolve to a public interface
+    return (f"WARNING: the live view (ws://{host}:{port}) is reachable from the network, by anyone, with no "
+            f"authentication: it streams the camera images and the 3D map. Use --host 127.0.0.1 to keep it on "
+            f"this machine.")
 
 
 def _snapshot_every(a: argparse.Namespace) -> float:
@@ -64,7 +86,7 @@ def _snapshot_every(a: argparse.Namespace) -> float:
 
 
 def _run(a: argparse.Namespace, source: Any, outs: Any, cfg: Any, mode: str, recorder: Any = None) -> dict[str, Any]:
-    from profusion_live.cli.main import _summary
+    from profusion_live.cli.main import _summary, check_tracked
     from profusion_live.pipeline.live import LiveOptions, run_live
 
     layout = _source_layout(getattr(source, "ds", None))
@@ -77,6 +99,7 @@ def _run(a: argparse.Namespace, source: Any, outs: Any, cfg: Any, mode: str, rec
                    recorder=recorder, progress=not a.quiet)
     print(_summary(rep, outs.out))
     print(_live_summary(rep))
+    check_tracked(rep, outs.out)
     return rep
 
 
@@ -147,7 +170,8 @@ def cmd_live_replay(a: argparse.Namespace) -> int:
     out = Path(a.out) if a.out else Path("out") / Path(inp).resolve().name
     d = cfg.data
     src = DatasetSource(inp, realtime=a.realtime, speed=a.speed, stride=d.stride, drop=d.drop, seed=d.seed,
-                        max_frames=d.max_frames, depth_scale=d.depth_scale, intrinsics=d.intrinsics)
+                        max_frames=d.max_frames, depth_scale=d.depth_scale, intrinsics=d.intrinsics,
+                        intrinsics_scale=d.intrinsics_scale)
     from profusion_live.outputs import OutputSet
 
     with OutputSet(out) as outs:

@@ -37,6 +37,8 @@ def _add_data_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-frames", type=int, help="process at most N frames")
     g.add_argument("--depth-scale", type=float, help="raw depth units per metre (default: the dataset's, e.g. 5000 for TUM)")
     g.add_argument("--intrinsics", help="intrinsics YAML profile (path or name in calib/) overriding the dataset's")
+    g.add_argument("--intrinsics-scale", type=float, metavar="S",
+                   help="scale the intrinsics by S (images resized: e.g. 0.5 for 320x240 images, 640x480 intrinsics)")
 
 
 def _add_engine_args(p: argparse.ArgumentParser) -> None:
@@ -62,7 +64,7 @@ def _config_from_args(a: argparse.Namespace):
     return cfg.with_overrides(
         data=dict(stride=getattr(a, "stride", None), drop=getattr(a, "drop", None), seed=getattr(a, "seed", None),
                   max_frames=getattr(a, "max_frames", None), depth_scale=getattr(a, "depth_scale", None),
-                  intrinsics=getattr(a, "intrinsics", None)),
+                  intrinsics=getattr(a, "intrinsics", None), intrinsics_scale=getattr(a, "intrinsics_scale", None)),
         volume=dict(voxel_size=getattr(a, "voxel_size", None), trunc=getattr(a, "trunc", None),
                     dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None)),
         tracking=dict(start=getattr(a, "start", None), iterations=getattr(a, "iterations", None),
@@ -77,13 +79,31 @@ def _summary(rep: dict, out: Path) -> str:
              f"integrate {rep['stage_ms'].get('integrate', {}).get('median', 0):.1f} ms median; kernels {rep['kernel_backend']})"]
     if "ate" in rep and "rmse_cm" in rep["ate"]:
         lines.append(f"ATE-RMSE {rep['ate']['rmse_cm']:.2f} cm, orientation RMSE {rep['ate']['rot_rmse_deg']:.2f} deg "
-                     f"({rep['ate']['n_matched']} poses matched to ground truth)")
+                     f"({rep['ate']['n_matched']} poses matched to ground truth"
+                     f"{'; ' + rep['ate']['scope'] if 'scope' in rep['ate'] else ''})")
     if "mesh" in rep:
         lines.append(f"mesh: {rep['mesh']['vertices']} vertices, {rep['mesh']['faces']} faces")
     from profusion_live.outputs import written_names
 
     lines.append(f"outputs in {out}/: {' '.join(written_names(out))}")
     return "\n".join(lines)
+
+
+MIN_TRACKED_SHARE = 0.10
+"""A run that tracked fewer than this share of its frames (after the first) exits 1 (outputs still written)."""
+
+
+def check_tracked(rep: dict, out: Path) -> None:
+    """Raise TrackingError when fewer than :data:`MIN_TRACKED_SHARE` of the frames after the first were tracked."""
+    from profusion_live.errors import TrackingError
+
+    n = int(rep.get("frames", 0)) - 1
+    if n < 1 or rep.get("interrupted") or rep.get("tracked", 0) >= MIN_TRACKED_SHARE * n:
+        return
+    raise TrackingError(
+        f"only {rep.get('tracked', 0)} of the {n} frames after the first were tracked "
+        f"(< {MIN_TRACKED_SHARE:.0%}); the outputs in {out}/ are written but are no reconstruction: check the "
+        f"intrinsics (--intrinsics, --intrinsics-scale), the depth scale (--depth-scale) and the frame order")
 
 
 def cmd_reconstruct(a: argparse.Namespace) -> int:
@@ -93,6 +113,7 @@ def cmd_reconstruct(a: argparse.Namespace) -> int:
     out = Path(a.out) if a.out else Path("out") / Path(a.input).resolve().name
     rep = reconstruct(a.input, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh)
     print(_summary(rep, out))
+    check_tracked(rep, out)
     return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
 
 
@@ -138,6 +159,7 @@ def cmd_demo(a: argparse.Namespace) -> int:
                    progress=not a.quiet)
     print(_summary(rep, Path(a.out)))
     print(f"pictures: {a.out}/mesh.png (the reconstruction) and {a.out}/trajectory.png (estimate vs ground truth)")
+    check_tracked(rep, Path(a.out))
     return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
 
 

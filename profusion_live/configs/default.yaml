@@ -52,3 +52,4 @@ data:
   max_frames: null
   depth_scale: null
   intrinsics: null
+  intrinsics_scale: null

@@ -19,6 +19,7 @@ import numpy as np
 from profusion_live.errors import DatasetError
 from profusion_live.frame import Intrinsics, RGBDFrame
 from profusion_live.util import prefetch as prefetch_items
+from profusion_live.util import read_image
 
 logger = logging.getLogger(__name__)
 
@@ -186,10 +187,7 @@ class Dataset:
 
     def _decode(self, rec: FrameRecord) -> tuple[RGBDFrame | None, str | None]:
         """The frame, or (None, reason) when it cannot be read."""
-        try:
-            raw = cv2.imread(str(rec.depth_path), cv2.IMREAD_UNCHANGED)
-        except cv2.error as e:  # pragma: no cover - depends on the OpenCV build
-            return None, f"cannot decode depth {rec.depth_path}: {e}"
+        raw = read_image(rec.depth_path, cv2.IMREAD_UNCHANGED)  # bytes + imdecode: any path, even non-UTF-8
         if raw is None:
             what = "missing" if not rec.depth_path.exists() else "unreadable"
             return None, f"{what} depth image {rec.depth_path}"
@@ -201,10 +199,7 @@ class Dataset:
             return None, f"depth {rec.depth_path} is {w}x{h}, intrinsics are for {intr.width}x{intr.height}"
         color = None
         if rec.color_path is not None:
-            try:
-                bgr = cv2.imread(str(rec.color_path), cv2.IMREAD_COLOR)
-            except cv2.error as e:  # pragma: no cover
-                return None, f"cannot decode colour {rec.color_path}: {e}"
+            bgr = read_image(rec.color_path, cv2.IMREAD_COLOR)
             if bgr is None:
                 what = "missing" if not rec.color_path.exists() else "unreadable"
                 return None, f"{what} colour image {rec.color_path}"

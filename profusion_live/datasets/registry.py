@@ -118,14 +118,16 @@ def _check_args(stride: int, drop: float, seed: int, max_frames: int | None) -> 
 def open_dataset(path: str | os.PathLike[str], *, stride: int = 1, drop: float = 0.0, seed: int = 0,
                  max_frames: int | None = None, depth_scale: float | None = None,
                  intrinsics: Intrinsics | str | os.PathLike[str] | None = None,
-                 layout: str | None = None) -> Dataset:
+                 layout: str | None = None, intrinsics_scale: float | None = None) -> Dataset:
     """Index a dataset folder (no image is decoded here) and select its frames.
 
     ``stride``: keep frames 0, N, 2N...; ``drop``: then drop that share at random (never the first,
     ``numpy.random.default_rng(seed)``); ``max_frames``: then cap the count. ``depth_scale`` (raw
     units per metre) overrides the layout's (5000 TUM/ETH3D, 1000 others; femto: the calibration's).
     ``intrinsics``: an :class:`Intrinsics`, or a profile name/path (see :mod:`profusion_live.calib`),
-    replacing the dataset's own calibration. ``layout`` skips detection.
+    replacing the dataset's own calibration. ``intrinsics_scale``: scale those intrinsics (images
+    resized by that factor, e.g. 0.5 for 320x240 images with 640x480 intrinsics). ``layout`` skips detection.
+    The intrinsics must fit the images (size, principal point inside, 10-170 degree field of view).
     """
     _check_args(stride, drop, seed, max_frames)
     scale_override = check_depth_scale(depth_scale)
@@ -150,7 +152,12 @@ def open_dataset(path: str | os.PathLike[str], *, stride: int = 1, drop: float =
         intr, calib_scale = load_profile(intrinsics, size=size)
     if not isinstance(intr, Intrinsics):  # pragma: no cover - guards reader bugs
         raise CalibrationError(f"no intrinsics for {path}")
+    if intrinsics_scale is not None:
+        if not (isinstance(intrinsics_scale, (int, float)) and intrinsics_scale > 0):
+            raise DatasetArgumentError(f"intrinsics_scale must be a positive number, got {intrinsics_scale!r}")
+        intr = intr.scaled(float(intrinsics_scale))
     check_size(intr, size, str(path))
+    intr.check_plausible(f"intrinsics of {path}")
     if scale_override is not None:
         scale = scale_override
     elif index.depth_scale is not None:

@@ -6,6 +6,7 @@ ground-truth pose within 0.02 s.
 """
 from __future__ import annotations
 
+import logging
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,6 +20,8 @@ from profusion_live.frame import Intrinsics
 from profusion_live.geometry.se3 import quat_to_rot
 
 #: Maximum rgb/depth (and frame/ground-truth) time difference, as in TUM's associate.py.
+log = logging.getLogger(__name__)
+
 MAX_DT = 0.02
 TUM_DEPTH_SCALE = 5000.0
 
@@ -48,9 +51,31 @@ def _stamp(tok: str, path: Path, n: int) -> float:
         raise DatasetError(f"{path}:{n}: {tok!r} is not a timestamp") from None
 
 
+def drop_repeated(rows: list[tuple[int, list[str]]], path: Path, col: int = 0) -> list[tuple[int, list[str]]]:
+    """``rows`` without those whose timestamp (token ``col``) repeats an earlier row's, with one warning.
+
+    A duplicated line would otherwise be fused twice and written twice to the trajectory.
+    """
+    seen: dict[str, int] = {}
+    out = []
+    dropped: list[tuple[int, int]] = []
+    for n, toks in rows:
+        key = toks[col]
+        if key in seen:
+            dropped.append((n, seen[key]))
+            continue
+        seen[key] = n
+        out.append((n, toks))
+    if dropped:
+        n, first = dropped[0]
+        more = f" (and {len(dropped) - 1} more)" if len(dropped) > 1 else ""
+        log.warning("%s: line %d repeats the timestamp of line %d%s; repeated lines dropped", path, n, first, more)
+    return out
+
+
 def read_stamped_files(path: Path) -> tuple[np.ndarray, list[str]]:
-    """``rgb.txt`` / ``depth.txt``: (timestamps, relative file names)."""
-    rows = read_list(path, 2)
+    """``rgb.txt`` / ``depth.txt``: (timestamps, relative file names); repeated timestamps dropped (warned)."""
+    rows = drop_repeated(read_list(path, 2), path)
     return np.array([_stamp(t[0], path, n) for n, t in rows], dtype=np.float64), [t[1] for _, t in rows]
 
 
@@ -193,7 +218,7 @@ def index_tum(path: Path) -> LayoutIndex:
 def index_eth3d(path: Path) -> LayoutIndex:
     """ETH3D SLAM: associated.txt (t_rgb rgb t_depth depth), calibration.txt (fx fy cx cy), groundtruth.txt."""
     f = path / "associated.txt"
-    rows = read_list(f, 4)
+    rows = drop_repeated(read_list(f, 4), f, col=2)
     gt_file = path / "groundtruth.txt"
     gt = read_tum_trajectory(gt_file) if gt_file.is_file() else None
     records = []

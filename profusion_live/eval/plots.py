@@ -208,7 +208,8 @@ def render_mesh_png(path_png: str | os.PathLike[str], vertices: np.ndarray, face
         img = np.clip(np.rint(img_f * 255.0), 0, 255).astype(np.uint8)
 
     tmp = path.with_name(path.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"could not write {tmp}")
+    from profusion_live.util import write_image
+
+    write_image(tmp, img)
     os.replace(tmp, path)
     return path

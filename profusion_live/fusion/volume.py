@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import logging
 import os
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -183,6 +185,8 @@ class TSDFVolume:
             vol.weight.view(vol.n_bricks, 512)[torch.from_numpy(ids)] = torch.from_numpy(z["weight"])
             vol.rgb.view(vol.n_bricks, 512, 3)[torch.from_numpy(ids)] = torch.from_numpy(z["rgb"])
             vol.touched[ids] = True
-        except (KeyError, ValueError, OSError) as e:
-            raise ProfusionError(f"{path} is not a readable profusion volume ({e})") from None
+        except (KeyError, ValueError, OSError, EOFError, IndexError, RuntimeError, zipfile.BadZipFile,
+                zlib.error) as e:  # truncated / corrupt archives raise any of these
+            raise ProfusionError(f"{path} is not a readable profusion volume (truncated or corrupt? "
+                                 f"{type(e).__name__}: {e})") from None
         return vol

@@ -591,6 +591,24 @@ class LivePipeline:
         return write_outputs(self.rec, Path(out_dir), report, mesh=mesh)
 
 
+def _first_lap_ate(rec: Reconstruction, groundtruth: Any, last_index: int) -> dict[str, Any]:
+    """ATE of the first lap of a looped replay (later laps repeat the frames, not the ground-truth motion)."""
+    from profusion_live.eval.trajectory import ate
+
+    res = [r for r in rec.results if r.index <= last_index]
+    if len(res) < 3:
+        return {"error": "looped replay: fewer than 3 frames of the first lap were tracked"}
+    t = np.array([r.timestamp for r in res], dtype=np.float64)
+    p = np.array([r.pose for r in res], dtype=np.float64).reshape(-1, 4, 4)
+    try:
+        a = ate(t, p, *groundtruth)
+    except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
+        return {"error": str(e)}
+    return {"rmse_cm": round(a.rmse_m * 100, 3), "rot_rmse_deg": round(a.rot_rmse_rotalign_deg, 3),
+            "rot_rmse_se3align_deg": round(a.rot_rmse_deg, 3), "n_matched": a.n_matched,
+            "scope": f"first lap of a looped replay ({len(res)} of {len(rec.results)} frames)"}
+
+
 def run_live(source: Any, out_dir: str | Path | OutputSet, cfg: Config, *, options: LiveOptions | None = None,
              layout: str | None = None, consumers: list[Any] | None = None, recorder: Any | None = None,
              groundtruth: Any = None, progress: bool = True, mesh: bool = True,
@@ -627,9 +645,13 @@ def run_live(source: Any, out_dir: str | Path | OutputSet, cfg: Config, *, optio
             groundtruth = source.groundtruth()
         except Exception:  # noqa: BLE001
             groundtruth = None
+    lap_end = getattr(source, "first_lap_last_index", None)  # a looped replay: ground truth fits lap 1 only
     with outs.finishing():
-        rep = pipe.report(groundtruth=groundtruth, source=str(getattr(source, "_arg", "")) or
+        rep = pipe.report(groundtruth=None if lap_end is not None else groundtruth,
+                          source=str(getattr(source, "_arg", "")) or
                           str(getattr(getattr(source, "metadata", None), "backend", "")))
+        if lap_end is not None and groundtruth is not None:
+            rep["ate"] = _first_lap_ate(pipe.rec, groundtruth, lap_end)
         if rec_stats is not None:
             rep["recording"] = rec_stats.as_dict() if hasattr(rec_stats, "as_dict") else dict(rec_stats)
         if extra:

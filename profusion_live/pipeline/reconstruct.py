@@ -286,5 +286,5 @@ def reconstruct(path: str | Path, out_dir: str | Path, cfg: Config, *, progress:
 
     d = cfg.data
     ds = open_dataset(path, stride=d.stride, drop=d.drop, seed=d.seed, max_frames=d.max_frames,
-                      depth_scale=d.depth_scale, intrinsics=d.intrinsics)
+                      depth_scale=d.depth_scale, intrinsics=d.intrinsics, intrinsics_scale=d.intrinsics_scale)
     return reconstruct_dataset(ds, out_dir, cfg, progress=progress, save_volume=save_volume, mesh=mesh)

@@ -136,8 +136,12 @@ def _write_list(path: Path, title: str, rows: list[tuple[str, str]]) -> None:
 
 
 def _imwrite(path: Path, img: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-        raise DatasetError(f"could not write {path}")
+    from profusion_live.util import write_image
+
+    try:
+        write_image(path, img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    except OSError as e:
+        raise DatasetError(f"could not write {path}: {e}") from None
 
 
 def generate_sequence(out_dir: str | os.PathLike, *, scene_seed: int = 0,
