@@ -175,6 +175,32 @@ def test_write_failure_mid_set_is_one_line_and_keeps_the_previous_set(seq, first
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
 
 
+@pytest.fixture
+def tiny_fs(tmp_path):
+    """A 300 kB tmpfs (a real full disk); skipped where mounting is not permitted (not root, no CAP_SYS_ADMIN)."""
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(mnt)], capture_output=True, check=False)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode(errors='replace').strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_full_disk_and_read_only_fs_are_one_line_and_keep_the_previous_set(seq, tiny_fs):
+    out = tiny_fs / "out"
+    assert cli("reconstruct", str(seq), "--out", str(out), *SMALL, "--no-mesh").returncode == 0  # fits
+    before = snapshot(out)
+    one_error_line(cli("reconstruct", str(seq), "--out", str(out), *SMALL), "No space left on device", "unchanged")
+    assert snapshot(out) == before and sorted(p.name for p in tiny_fs.iterdir()) == ["out"]
+    subprocess.run(["mount", "-o", "remount,ro", str(tiny_fs)], check=True)
+    t0 = time.monotonic()
+    one_error_line(cli("reconstruct", str(seq), "--out", str(out), *SMALL), "Read-only file system")
+    assert snapshot(out) == before and time.monotonic() - t0 < 60
+
+
 # ------------------------------------------------------------------ 2. signals
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_first_signal_while_writing_lets_the_set_finish(seq, first_set, tmp_path, sig):
