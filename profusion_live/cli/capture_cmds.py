@@ -97,6 +97,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
         return cmd_live_replay(a)
     from profusion_live.capture.replay import McapDataset
     from profusion_live.cli.main import _config_from_args, _summary, check_tracked
+    from profusion_live.outputs import OutputSet
     from profusion_live.pipeline.reconstruct import reconstruct_dataset
 
     cfg = _config_from_args(a)
@@ -115,8 +116,9 @@ def cmd_replay(a: argparse.Namespace) -> int:
     if not ds.walk.complete or ds.walk.bad_chunks:
         print(f"warning: {a.recording}: {ds.walk.describe()}; replaying {ds.frames_total} complete frames",
               file=sys.stderr)
-    rep = reconstruct_dataset(ds, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh,
-                              extra=extra)
+    with OutputSet(out) as outs:
+        rep = reconstruct_dataset(ds, outs, cfg, progress=not a.quiet, save_volume=a.save_volume,
+                                  mesh=not a.no_mesh, extra=extra)
     print(_summary(rep, out))
     check_tracked(rep, out)
     return 130 if rep.get("interrupted") else 0

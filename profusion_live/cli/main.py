@@ -107,11 +107,14 @@ def check_tracked(rep: dict, out: Path) -> None:
 
 
 def cmd_reconstruct(a: argparse.Namespace) -> int:
-    from profusion_live.pipeline.reconstruct import reconstruct
+    from profusion_live.outputs import OutputSet
 
     cfg = _config_from_args(a)
     out = Path(a.out) if a.out else Path("out") / Path(a.input).resolve().name
-    rep = reconstruct(a.input, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh)
+    with OutputSet(out) as outs:  # locked and writable before the engine is even imported
+        from profusion_live.pipeline.reconstruct import reconstruct
+
+        rep = reconstruct(a.input, outs, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh)
     print(_summary(rep, out))
     check_tracked(rep, out)
     return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0

@@ -279,7 +279,7 @@ def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, pro
     return report
 
 
-def reconstruct(path: str | Path, out_dir: str | Path, cfg: Config, *, progress: bool = True,
+def reconstruct(path: str | Path, out_dir: str | Path | OutputSet, cfg: Config, *, progress: bool = True,
                 save_volume: bool = False, mesh: bool = True) -> dict[str, Any]:
     """Reconstruct a dataset folder; returns the report (also written to ``out_dir/report.json``)."""
     from profusion_live.datasets import open_dataset
