@@ -171,7 +171,7 @@ class OutputSet:
             else:
                 self.dir.unlink()
 
-    def open(self) -> OutputSet:
+    def open(self) -> Self:
         """Lock ``out`` and create the staging folder; OutputError (one line) if either is impossible."""
         if self.out.exists() and not self.out.is_dir():
             raise OutputError(f"--out {self.out} exists and is not a folder")

@@ -542,8 +542,9 @@ class LivePipeline:
 
         prev = None
         if threading.current_thread() is threading.main_thread():
-            try:  # a second Ctrl-C must not cut the output writing short
-                prev = signal.signal(signal.SIGINT, lambda *_: log.warning("still finishing; please wait"))
+            try:  # a second Ctrl-C (or SIGTERM) must not cut the shutdown short
+                prev = {sig: signal.signal(sig, lambda *_: log.warning("still finishing; please wait"))
+                        for sig in (signal.SIGINT, signal.SIGTERM)}
             except ValueError:
                 prev = None
         try:
@@ -570,7 +571,8 @@ class LivePipeline:
             self.stats.finish()
         finally:
             if prev is not None:
-                signal.signal(signal.SIGINT, prev)
+                for sig, h in prev.items():
+                    signal.signal(sig, h)
 
     # -- outputs ------------------------------------------------------------------------------
     def report(self, groundtruth: Any = None, source: str = "") -> dict[str, Any]:
