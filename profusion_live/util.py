@@ -7,6 +7,7 @@ import ctypes
 import ctypes.util
 import os
 import queue
+import sys
 import tempfile
 import threading
 from collections.abc import Iterable, Iterator
@@ -89,6 +90,14 @@ def write_image(path: str | os.PathLike[str], img: Any, params: list[int] | None
         raise OSError(f"could not encode an image for {path}")
     with open(path, "wb") as f:
         f.write(buf.tobytes())
+
+
+def progress_enabled(requested: bool = True) -> bool:
+    """Whether to show a progress bar: asked for, and stderr is a terminal (logs and pipes stay readable)."""
+    try:
+        return bool(requested) and sys.stderr.isatty()
+    except (AttributeError, ValueError):  # closed or replaced stderr
+        return False
 
 
 _LIBUSB_LOADED: str | None = None

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import pytest
 
-from profusion_live.errors import OutputError
 from profusion_live.outputs import MARKER, PAUSE_ENV, OutputSet
 
 REPO = Path(__file__).resolve().parents[1]

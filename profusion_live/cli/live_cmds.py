@@ -136,7 +136,7 @@ def _recorder(path: str | None, source: Any, force: bool = False) -> Any:
     except ImportError as e:
         print(f"profusion: --record skipped: the MCAP recorder is not available ({e})")
         return None
-    return Recorder(path, source.metadata, force=force).start()
+    return Recorder(path, source.metadata, poses="frames", force=force).start()  # the tracked poses place the camera
 
 
 def cmd_scan(a: argparse.Namespace) -> int:

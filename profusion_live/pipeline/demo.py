@@ -41,10 +41,11 @@ def _demo(outs, cfg: Config, *, frames: int, width: int, height: int, motion: st
     from profusion_live.datasets import open_dataset
     from profusion_live.pipeline.reconstruct import Reconstruction
     from profusion_live.synth import generate_sequence
+    from profusion_live.util import progress_enabled
 
     out = outs.dir  # the staging folder; committed whole at the end
     seq_dir = out / "sequence"
-    bar = tqdm(total=frames, unit="frame", desc="render", disable=not progress, leave=False)
+    bar = tqdm(total=frames, unit="frame", desc="render", disable=not progress_enabled(progress), leave=False)
     info = generate_sequence(seq_dir, scene_seed=scene_seed, room_size=ROOM, motion=motion, n_frames=frames,
                              width=width, height=height, progress=lambda k, n: bar.update(1))
     bar.close()
