@@ -234,6 +234,30 @@ def test_second_signal_while_writing_aborts_and_keeps_the_previous_set(seq, firs
     assert sorted(x.name for x in tmp_path.iterdir()) == ["go.paused", "out"]
 
 
+def test_sigterm_while_processing_writes_the_frames_so_far_like_ctrl_c(tmp_path):
+    """SIGTERM = SIGINT: `reconstruct` stops after the current frame and writes a complete set of what it did."""
+    from profusion_live.synth import generate_sequence
+
+    seq = tmp_path / "long"
+    generate_sequence(seq, motion="smooth", n_frames=60, width=160, height=120, write_reference_mesh=False)
+    out = tmp_path / "out"
+    p = popen("reconstruct", str(seq), "--out", str(out), "--voxel-size", "0.04", "--iterations", "20",
+              "--no-early-stop", env=_env())
+    t0 = time.monotonic()
+    for line in p.stderr:  # the line logged right before the first frame is read
+        if "60 frames (tum)" in line:
+            break
+        assert time.monotonic() - t0 < 90
+    time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)
+    _, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, stderr
+    assert "Traceback" not in stderr and "interrupted" in stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["interrupted"] is True and 1 <= rep["frames"] < 60
+    assert len((out / "trajectory.txt").read_text().splitlines()) == rep["frames"]
+
+
 def test_sigterm_in_a_command_without_outputs_is_an_interrupt(tmp_path):
     """SIGTERM = SIGINT in every command: here `synth` (no handler of its own) stops with exit 130."""
     p = popen("synth", str(tmp_path / "s"), "--frames", "2000", "--width", "160", "--height", "120", env=_env())
