@@ -37,6 +37,8 @@ def _add_data_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-frames", type=int, help="process at most N frames")
     g.add_argument("--depth-scale", type=float, help="raw depth units per metre (default: the dataset's, e.g. 5000 for TUM)")
     g.add_argument("--intrinsics", help="intrinsics YAML profile (path or name in calib/) overriding the dataset's")
+    g.add_argument("--intrinsics-scale", type=float, metavar="S",
+                   help="scale the intrinsics by S (images resized: e.g. 0.5 for 320x240 images, 640x480 intrinsics)")
 
 
 def _add_engine_args(p: argparse.ArgumentParser) -> None:
@@ -62,7 +64,7 @@ def _config_from_args(a: argparse.Namespace):
     return cfg.with_overrides(
         data=dict(stride=getattr(a, "stride", None), drop=getattr(a, "drop", None), seed=getattr(a, "seed", None),
                   max_frames=getattr(a, "max_frames", None), depth_scale=getattr(a, "depth_scale", None),
-                  intrinsics=getattr(a, "intrinsics", None)),
+                  intrinsics=getattr(a, "intrinsics", None), intrinsics_scale=getattr(a, "intrinsics_scale", None)),
         volume=dict(voxel_size=getattr(a, "voxel_size", None), trunc=getattr(a, "trunc", None),
                     dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None)),
         tracking=dict(start=getattr(a, "start", None), iterations=getattr(a, "iterations", None),
@@ -77,21 +79,45 @@ def _summary(rep: dict, out: Path) -> str:
              f"integrate {rep['stage_ms'].get('integrate', {}).get('median', 0):.1f} ms median; kernels {rep['kernel_backend']})"]
     if "ate" in rep and "rmse_cm" in rep["ate"]:
         lines.append(f"ATE-RMSE {rep['ate']['rmse_cm']:.2f} cm, orientation RMSE {rep['ate']['rot_rmse_deg']:.2f} deg "
-                     f"({rep['ate']['n_matched']} poses matched to ground truth)")
+                     f"({rep['ate']['n_matched']} poses matched to ground truth"
+                     f"{'; ' + rep['ate']['scope'] if 'scope' in rep['ate'] else ''})")
     if "mesh" in rep:
         lines.append(f"mesh: {rep['mesh']['vertices']} vertices, {rep['mesh']['faces']} faces")
-    lines.append(f"outputs in {out}/: trajectory.txt mesh.ply config.yaml report.json")
+    from profusion_live.outputs import written_names
+
+    lines.append(f"outputs in {out}/: {' '.join(written_names(out))}")
     return "\n".join(lines)
 
 
+MIN_TRACKED_SHARE = 0.10
+"""A run that tracked fewer than this share of its frames (after the first) exits 1 (outputs still written)."""
+
+
+def check_tracked(rep: dict, out: Path) -> None:
+    """Raise TrackingError when fewer than :data:`MIN_TRACKED_SHARE` of the frames after the first were tracked."""
+    from profusion_live.errors import TrackingError
+
+    n = int(rep.get("frames", 0)) - 1
+    if n < 1 or rep.get("interrupted") or rep.get("tracked", 0) >= MIN_TRACKED_SHARE * n:
+        return
+    raise TrackingError(
+        f"only {rep.get('tracked', 0)} of the {n} frames after the first were tracked "
+        f"(< {MIN_TRACKED_SHARE:.0%}); the outputs in {out}/ are written but are no reconstruction: check the "
+        f"intrinsics (--intrinsics, --intrinsics-scale), the depth scale (--depth-scale) and the frame order")
+
+
 def cmd_reconstruct(a: argparse.Namespace) -> int:
-    from profusion_live.pipeline.reconstruct import reconstruct
+    from profusion_live.outputs import OutputSet
 
     cfg = _config_from_args(a)
     out = Path(a.out) if a.out else Path("out") / Path(a.input).resolve().name
-    rep = reconstruct(a.input, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh)
+    with OutputSet(out) as outs:  # locked and writable before the engine is even imported
+        from profusion_live.pipeline.reconstruct import reconstruct
+
+        rep = reconstruct(a.input, outs, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh)
     print(_summary(rep, out))
-    return 130 if rep.get("interrupted") else 0
+    check_tracked(rep, out)
+    return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
@@ -136,7 +162,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
                    progress=not a.quiet)
     print(_summary(rep, Path(a.out)))
     print(f"pictures: {a.out}/mesh.png (the reconstruction) and {a.out}/trajectory.png (estimate vs ground truth)")
-    return 0
+    check_tracked(rep, Path(a.out))
+    return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -212,6 +239,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _sigterm_as_sigint() -> None:
+    """SIGTERM gets the same treatment as Ctrl-C in every command (KeyboardInterrupt in the main thread)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def on_term(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+        signal.signal(signal.SIGTERM, on_term)
+
+
 def _add_verbosity(p: argparse.ArgumentParser, *, top: bool) -> None:
     """``-v/--verbose`` and ``-q/--quiet`` on ``p`` (skipping either where the subcommand defines it itself).
 
@@ -236,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(a, "cmd", None):
         p.print_help(sys.stderr)
         return 2
+    _sigterm_as_sigint()
     try:
         return int(a.func(a) or 0)
     except ProfusionError as e:
