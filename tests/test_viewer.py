@@ -375,11 +375,21 @@ def test_one_time_base_across_channels_and_upright_map(viewers, tmp_path):
     assert static and static[0].child_frame_id == "world"
     q = static[0].rotation  # no IMU: R_map_world turns camera y-down to z-up, -90 deg about x
     assert np.allclose([q.x, q.y, q.z, q.w], [-np.sin(np.pi / 4), 0, 0, np.cos(np.pi / 4)], atol=1e-9)
-    cams = [m for m in tfs if m.child_frame_id == "camera"]
+    cams = [m for m in tfs if m.child_frame_id == "camera_color"]  # the recordings' frame name
     assert [m.parent_frame_id for m in cams] == ["world"] * 2
     assert np.allclose([cams[-1].translation.x, cams[-1].translation.y, cams[-1].translation.z],
                        res[-1].pose[:3, 3])
     assert pipe.rec.trajectory()[0].tolist() == [float(r.index) for r in res]  # outputs keep the dataset's time
+    # one frame tree (issue: Foxglove places everything): every frame_id used is connected to world
+    parent = {m.child_frame_id: m.parent_frame_id for m in tfs}
+    used = set()
+    for topic, _, payload in c.msgs:
+        if topic in (V.TOPIC_POSE, V.TOPIC_POINTS, V.TOPIC_DEPTH):
+            m = decode[topic]()
+            m.ParseFromString(payload)
+            used.add(m.frame_id)
+    assert used == {"world", "camera_color"}
+    assert parent["camera_color"] == "world" and parent["world"] == "map"
 
 
 def test_stamp_prefers_synthetic_clock_then_capture_time():
@@ -419,3 +429,44 @@ def test_replay_without_timestamps_paced_at_declared_fps(monkeypatch, tmp_path):
         assert np.isclose(clock.t - 1000.0, 3 / 30.0), (path, clock.slept)  # 4 frames span 3 periods, not 3 s
         assert [f.meta["stamp_ns"] for f in frames] == [f.index * round(1e9 / 30) for f in frames]
         assert [f.timestamp for f in frames] == [float(f.index) for f in frames]  # ground truth's time base
+
+
+def test_mesh_streams_incrementally_and_grows(viewers):
+    """/scan/mesh: SceneUpdates of per-block triangle meshes; only changed blocks are re-sent; the shown vertex
+    count grows as the scan goes on; the union of the blocks is the whole map's mesh (same faces)."""
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from test_live import fast_cfg
+
+    from conftest import shared_seq
+    from profusion_live.datasets import open_dataset
+    from profusion_live.pipeline.live import MapSnapshot
+    from profusion_live.pipeline.reconstruct import Reconstruction
+
+    v = viewers(mesh_blocks=10_000)
+    c = Client(v.port, topics=(V.TOPIC_MESH,)).start()
+    cfg = fast_cfg().with_overrides(volume={"voxel_size": 0.02, "dims": (128, 128, 128)})
+    rec = Reconstruction(cfg, "tum")
+    try:
+        assert v.wait_subscribed((V.TOPIC_MESH,))
+        for f in open_dataset(shared_seq("tum_fr1_desk_first9"), max_frames=5):
+            res = rec.step(f)
+            v.on_snapshot(MapSnapshot.of(rec.volume, res.index, res.pose))  # what the pipeline's consumer does
+        n_msgs = v.sent["mesh_messages"]
+        assert n_msgs >= 3 and v.sent["mesh_blocks"] > 0
+        assert c.wait_for(lambda m: len(m) >= n_msgs, timeout=120), (len(c.msgs), n_msgs)
+    finally:
+        c.close()
+    shown: dict[str, tuple[int, int]] = {}
+    totals, resent = [], []
+    for _, _, p in c.msgs:
+        upd = SceneUpdate.FromString(p)
+        resent.append(len(upd.entities))
+        for e in upd.entities:
+            tri = e.triangles[0] if e.triangles else None
+            shown[e.id] = (len(tri.points), len(tri.indices) // 3) if tri is not None else (0, 0)
+        totals.append(sum(n for n, _ in shown.values()))
+    assert totals[-1] > totals[0] > 0  # the mesh grows with the scan
+    assert min(resent[1:]) < len(shown)  # later updates re-send only the changed blocks, not the whole map
+    full = rec.volume.extract_mesh()
+    faces = sum(f for _, f in shown.values())
+    assert abs(faces - len(full.faces)) <= 0.01 * len(full.faces), (faces, len(full.faces))

@@ -15,7 +15,15 @@ connect). Topics (protobuf Foxglove schemas):
                                                     only the open strip is re-sent each frame (a new
                                                     subscriber gets all strips once)
 ``/scan/points``                PointCloud          surface voxels of the map, from each map snapshot
+``/scan/mesh``                  SceneUpdate         the reconstruction as triangle meshes, one entity per
+                                                    block of 4^3 bricks; only blocks that changed are
+                                                    re-meshed and re-sent (at most ``mesh_blocks`` per
+                                                    snapshot, the rest with the next), see
+                                                    :mod:`profusion_live.pipeline.mesh_stream`
 ==============================  ==================  =========================================================
+
+Frames: ``world`` -> ``camera_color`` (the tracked pose), the names of recordings
+(:mod:`profusion_live.capture.mcap_io`), so a recording and the live view share one frame tree.
 
 **Cost per frame is constant**: a frame's pose is converted once (quaternion, ``Pose``, ``Point3``) and
 cached; the trajectory is sent incrementally, so nothing a frame sends grows with the scan. Messages
@@ -66,11 +74,13 @@ TOPIC_TF = "/tf"
 TOPIC_POSE = "/scan/pose"
 TOPIC_TRAJ = "/scan/trajectory"
 TOPIC_POINTS = "/scan/points"
+TOPIC_MESH = "/scan/mesh"
+MESH_MSG_VERTICES = 12_000  # vertices per /scan/mesh message (about 0.5 MB)
 MAP = "map"
 WORLD = "world"
-CAMERA = "camera"
+CAMERA = "camera_color"  # the recordings' name (capture.mcap_io.FRAME_COLOR): one frame tree everywhere
 SUBPROTOCOL = "foxglove.sdk.v1"
-ALL_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_CALIB, TOPIC_TF, TOPIC_POSE, TOPIC_TRAJ, TOPIC_POINTS)
+ALL_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_CALIB, TOPIC_TF, TOPIC_POSE, TOPIC_TRAJ, TOPIC_POINTS, TOPIC_MESH)
 
 #: Browser origins accepted by default: the Foxglove web app (old and new address).
 FOXGLOVE_ORIGINS = ("https://app.foxglove.dev", "https://studio.foxglove.dev")
@@ -464,7 +474,7 @@ class FoxgloveViewer:
     def __init__(self, host: str = "127.0.0.1", port: int = 8765, *, image_hz: float = 10.0,
                  max_points: int = 150_000, jpeg_quality: int = 80, allow_origins: Sequence[str] = (),
                  max_clients: int = DEFAULT_MAX_CLIENTS, backlog: int = DEFAULT_BACKLOG, traj_chunk: int = 64,
-                 static_tf_every: float = 1.0, stall_timeout: float = 30.0) -> None:
+                 static_tf_every: float = 1.0, stall_timeout: float = 30.0, mesh_blocks: int = 32) -> None:
         if traj_chunk < 2:
             raise ViewerError(f"traj_chunk must be >= 2, got {traj_chunk}")
         if backlog < 1:
@@ -491,7 +501,11 @@ class FoxgloveViewer:
         self._R_map_world: np.ndarray | None = None
         self._last_stamp = 0
         self._gate_info: dict[str, Any] | None = None
-        self.sent = {"pose": 0, "images": 0, "points": 0, "trajectory_strips": 0, "trajectory_resends": 0}
+        from profusion_live.pipeline.mesh_stream import MeshStreamer
+
+        self.mesh = MeshStreamer(max_blocks=mesh_blocks)
+        self.sent = {"pose": 0, "images": 0, "points": 0, "trajectory_strips": 0, "trajectory_resends": 0,
+                     "mesh_blocks": 0, "mesh_messages": 0}
 
     # -- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
@@ -539,6 +553,7 @@ class FoxgloveViewer:
         self.ch_pose = ch.PoseInFrameChannel(TOPIC_POSE, context=c)
         self.ch_traj = ch.SceneUpdateChannel(TOPIC_TRAJ, context=c)
         self.ch_points = ch.PointCloudChannel(TOPIC_POINTS, context=c)
+        self.ch_mesh = ch.SceneUpdateChannel(TOPIC_MESH, context=c)
         log.info("live viewer: Foxglove WebSocket on ws://%s:%d (Foxglove app: Open connection; subprotocol %s; "
                  "at most %d clients)", self.host, self.port, SUBPROTOCOL, self.max_clients)
 
@@ -695,6 +710,8 @@ class FoxgloveViewer:
                               log_time=stamp)
 
     def on_snapshot(self, snap: Any) -> None:
+        if self.ch_mesh.has_sinks():
+            self._mesh(snap)
         if not self.ch_points.has_sinks():
             return
         from foxglove.messages import PackedElementField, PackedElementFieldNumericType, PointCloud
@@ -714,3 +731,34 @@ class FoxgloveViewer:
         self.ch_points.log(PointCloud(timestamp=self._ts(stamp), frame_id=WORLD, pose=self._pose(np.eye(4)),
                                       point_stride=16, fields=fields, data=buf.tobytes()), log_time=stamp)
         self.sent["points"] += 1
+
+    def _mesh(self, snap: Any) -> None:
+        """Changed blocks of the map as triangle meshes (``/scan/mesh``), one SceneEntity per block."""
+        from foxglove.messages import Color, Point3, SceneEntity, SceneUpdate, TriangleListPrimitive
+
+        stamp = getattr(snap, "stamp_ns", None)
+        stamp = int(stamp) if stamp is not None else self._last_stamp
+        ents: list[Any] = []
+        size = 0
+
+        def flush() -> None:
+            nonlocal ents, size
+            if ents:
+                self.ch_mesh.log(SceneUpdate(entities=ents), log_time=stamp)
+                self.sent["mesh_blocks"] += len(ents)
+                self.sent["mesh_messages"] += 1
+                log.debug("mesh message %d: %d entities", self.sent["mesh_messages"], len(ents))
+            ents, size = [], 0
+
+        for (i, j, k), m in self.mesh.update(snap):
+            tris = []
+            if not m.is_empty:
+                pts = [Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in m.vertices.tolist()]
+                cols = [Color(r=r / 255.0, g=g / 255.0, b=b / 255.0, a=1.0) for r, g, b in m.colors.tolist()]
+                tris = [TriangleListPrimitive(pose=self._pose(np.eye(4)), points=pts, colors=cols,
+                                              indices=m.faces.reshape(-1).tolist())]
+            ents.append(SceneEntity(timestamp=self._ts(stamp), frame_id=WORLD, id=f"mesh-{i}-{j}-{k}", triangles=tris))
+            size += len(m.vertices)
+            if size >= MESH_MSG_VERTICES:  # bounded messages: ~0.5 MB each, never one huge update
+                flush()
+        flush()
