@@ -1,5 +1,5 @@
 # FastCaMo-Synth renderings (ideal pinhole); depth in mm.
-camera_name: fastcamo_synth
+camera_name: "fastcamo_synth"
 image_width: 640
 image_height: 480
 camera_matrix:
@@ -11,4 +11,12 @@ distortion_coefficients:
   rows: 1
   cols: 5
   data: [0.0, 0.0, 0.0, 0.0, 0.0]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [320.0, 0.0, 319.5, 0.0, 0.0, 320.0, 239.5, 0.0, 0.0, 0.0, 1.0, 0.0]
 depth_scale: 1000.0

@@ -1,5 +1,5 @@
 # TUM RGB-D Freiburg 1 (Kinect): calibrated colour camera, depth registered to colour. Source: https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats
-camera_name: tum_fr1
+camera_name: "tum_fr1"
 image_width: 640
 image_height: 480
 camera_matrix:
@@ -11,4 +11,12 @@ distortion_coefficients:
   rows: 1
   cols: 5
   data: [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [517.3, 0.0, 318.6, 0.0, 0.0, 516.5, 255.3, 0.0, 0.0, 0.0, 1.0, 0.0]
 depth_scale: 5000.0

@@ -26,8 +26,10 @@ import os
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from dataclasses import dataclass, field, replace
 from typing import Any
 
+import numpy as np
 import yaml
 
 from profusion_live.errors import CalibrationError
@@ -36,7 +38,8 @@ from profusion_live.frame import Intrinsics
 __all__ = [
     "calib_dirs", "list_profiles", "profile_path", "load_profile", "parse_profile", "save_profile",
     "read_calibration_txt", "read_matrix_txt", "find_folder_calibration", "check_size",
-    "CALIB_DIR_ENV",
+    "CALIB_DIR_ENV", "CameraInfo", "write_camera_info", "read_camera_info", "parse_camera_info",
+    "distortion_model_for",
 ]
 
 #: Environment variable naming an extra folder of profiles, searched first.
@@ -52,11 +55,11 @@ class _NoIntrinsicsError(CalibrationError):
 def calib_dirs() -> list[Path]:
     """Folders searched for named profiles, in order: ``$PROFUSION_CALIB_DIR``, the repo's ``calib/``.
 
-    The repository folder is found as ``Path(__file__).parent.parent / "calib"``, which holds for
+    The repository folder is found as ``profusion_live/../calib``, which holds for
     the editable install this project uses; ``profusion_live/calib/`` is searched last in case
     the profiles are ever shipped as package data.
     """
-    here = Path(__file__).resolve().parent
+    here = Path(__file__).resolve().parent.parent  # profusion_live/
     cands: list[Path] = []
     env = os.environ.get(CALIB_DIR_ENV)
     if env:
@@ -220,22 +223,11 @@ def load_profile(name_or_path: str | os.PathLike[str], *,
 
 def save_profile(path: str | os.PathLike[str], intr: Intrinsics, *, camera_name: str,
                  depth_scale: float | None = None, note: str | None = None) -> Path:
-    """Write ``intr`` as a camera_info-style YAML profile; returns the path."""
-    path = Path(path)
-    d: dict[str, Any] = {"camera_name": camera_name}
-    if note:
-        d["note"] = note
-    d["image_width"] = int(intr.width)
-    d["image_height"] = int(intr.height)
-    d["camera_matrix"] = {"rows": 3, "cols": 3, "data": [float(intr.fx), 0.0, float(intr.cx),
-                                                         0.0, float(intr.fy), float(intr.cy), 0.0, 0.0, 1.0]}
-    dist = [float(x) for x in intr.dist] or [0.0] * 5
-    d["distortion_model"] = "plumb_bob"
-    d["distortion_coefficients"] = {"rows": 1, "cols": len(dist), "data": dist}
-    if depth_scale is not None:
-        d["depth_scale"] = float(depth_scale)
-    path.write_text(yaml.safe_dump(d, sort_keys=False, default_flow_style=None), encoding="utf-8")
-    return path
+    """Write ``intr`` as a complete ROS ``camera_info`` YAML profile; returns the path.
+
+    See :func:`write_camera_info` for the format (this is its short form for a registered camera).
+    """
+    return write_camera_info(path, CameraInfo(intr, camera_name=camera_name, depth_scale=depth_scale), note=note)
 
 
 def _floats(path: Path) -> list[float]:
@@ -315,3 +307,150 @@ def check_size(intr: Intrinsics, size: tuple[int, int] | None, source: str) -> N
         raise CalibrationError(
             f"intrinsics are for {intr.width}x{intr.height} images but the depth images of {source} are "
             f"{size[0]}x{size[1]}{hint}")
+
+
+# -- complete ROS camera_info profiles ----------------------------------------------------------------
+
+def distortion_model_for(dist: Sequence[float]) -> str:
+    """ROS ``distortion_model`` for OpenCV coefficients: ``plumb_bob`` (<= 5) or ``rational_polynomial`` (8)."""
+    return "plumb_bob" if len(dist) <= 5 else "rational_polynomial"
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """Everything a profile holds: the camera whose images the engine sees, and optionally its depth sensor.
+
+    ``intrinsics`` is the colour camera (= the depth image's grid when ``registered``). For a camera whose
+    depth is not registered to colour, ``depth_intrinsics`` and ``T_color_depth`` (4x4, colour-from-depth,
+    metres) describe the depth sensor. ``depth_correction`` = (scale, offset): true depth in metres =
+    scale * measured + offset (from ``profusion calib depth``). ``extra`` carries plain scalar notes
+    (e.g. the reprojection RMS) written as additional keys.
+    """
+
+    intrinsics: Intrinsics
+    camera_name: str = "camera"
+    depth_scale: float | None = None
+    depth_intrinsics: Intrinsics | None = None
+    T_color_depth: np.ndarray | None = None
+    depth_correction: tuple[float, float] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def registered(self) -> bool:
+        """Depth already lies on the colour grid (no depth sensor model given)."""
+        return self.depth_intrinsics is None
+
+    def with_(self, **kw: Any) -> "CameraInfo":
+        return replace(self, **kw)
+
+
+def _fmt(x: float) -> str:
+    r = repr(float(x))
+    return r if ("e" in r or "." in r or "n" in r) else r + ".0"
+
+
+def _mat_lines(key: str, rows: int, cols: int, data: Sequence[float]) -> list[str]:
+    return [f"{key}:", f"  rows: {rows}", f"  cols: {cols}", "  data: [" + ", ".join(_fmt(v) for v in data) + "]"]
+
+
+def _yaml_str(s: str) -> str:
+    return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _camera_lines(prefix: str, intr: Intrinsics) -> list[str]:
+    dist = [float(x) for x in intr.dist] or [0.0] * 5
+    if len(dist) not in (4, 5, 8, 12, 14):
+        dist = (dist + [0.0] * 8)[: 5 if len(dist) < 5 else 8]
+    fx, fy, cx, cy = (float(v) for v in intr.as_tuple())
+    out = [f"{prefix}image_width: {int(intr.width)}", f"{prefix}image_height: {int(intr.height)}"]
+    out += _mat_lines(f"{prefix}camera_matrix", 3, 3, [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0])
+    out.append(f"{prefix}distortion_model: {distortion_model_for(dist)}")
+    out += _mat_lines(f"{prefix}distortion_coefficients", 1, len(dist), dist)
+    return out
+
+
+def write_camera_info(path: str | os.PathLike[str], info: CameraInfo, *, note: str | None = None) -> Path:
+    """Write a complete ROS ``camera_info`` YAML (also readable by OpenCV's ``cv2.FileStorage``).
+
+    Keys: ``image_width``, ``image_height``, ``camera_name`` (always quoted), ``camera_matrix``,
+    ``distortion_model``, ``distortion_coefficients``, ``rectification_matrix`` (identity: a monocular
+    camera), ``projection_matrix`` ([K | 0]), then ``depth_scale`` where known and, for an unregistered
+    depth sensor, ``depth_image_width`` ... ``depth_distortion_coefficients`` and ``T_color_depth`` (4x4);
+    ``depth_correction_scale`` / ``depth_correction_offset`` where calibrated. ``note`` becomes comment lines.
+    Written atomically (temporary file + rename).
+    """
+    path = Path(path)
+    intr = info.intrinsics
+    lines: list[str] = []
+    for ln in (note or "").splitlines():
+        lines.append("# " + ln)
+    lines.append(f"camera_name: {_yaml_str(info.camera_name)}")
+    lines += _camera_lines("", intr)
+    lines += _mat_lines("rectification_matrix", 3, 3, [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+    fx, fy, cx, cy = (float(v) for v in intr.as_tuple())
+    lines += _mat_lines("projection_matrix", 3, 4, [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+    if info.depth_scale is not None:
+        lines.append(f"depth_scale: {_fmt(info.depth_scale)}")
+    if info.depth_intrinsics is not None:
+        lines += _camera_lines("depth_", info.depth_intrinsics)
+    if info.T_color_depth is not None:
+        T = np.asarray(info.T_color_depth, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise CalibrationError(f"T_color_depth must be a finite 4x4 matrix, got {T.shape}")
+        lines += _mat_lines("T_color_depth", 4, 4, T.reshape(-1).tolist())
+    if info.depth_correction is not None:
+        a, b = info.depth_correction
+        lines += [f"depth_correction_scale: {_fmt(a)}", f"depth_correction_offset: {_fmt(b)}"]
+    for k, v in info.extra.items():
+        if v is None:
+            continue
+        if isinstance(v, bool):
+            lines.append(f"{k}: {'true' if v else 'false'}")
+        elif isinstance(v, (int, float)):
+            lines.append(f"{k}: {_fmt(v) if isinstance(v, float) else int(v)}")
+        else:
+            lines.append(f"{k}: {_yaml_str(str(v))}")
+    from profusion_live.util import atomic_write
+
+    atomic_write(path, "\n".join(lines) + "\n")
+    return path
+
+
+def parse_camera_info(data: Mapping[str, Any], source: str = "<profile>", *,
+                      size: tuple[int, int] | None = None) -> CameraInfo:
+    """A :class:`CameraInfo` from a parsed profile mapping (any format :func:`parse_profile` reads)."""
+    intr, scale = parse_profile(data, source, size=size)
+    d_intr = None
+    if data.get("depth_camera_matrix") is not None:
+        sub = {k[len("depth_"):]: v for k, v in data.items() if isinstance(k, str) and k.startswith("depth_")
+               and k not in ("depth_scale",)}
+        d_intr, _ = parse_profile(sub, f"{source} (depth camera)", size=(intr.width, intr.height))
+    T = None
+    if data.get("T_color_depth") is not None:
+        v = _matrix_data(data["T_color_depth"])
+        if len(v) != 16:
+            raise CalibrationError(f"{source}: T_color_depth must have 16 entries, got {len(v)}")
+        T = np.asarray([_num(x, "T_color_depth", source) for x in v], dtype=np.float64).reshape(4, 4)
+        if not np.isfinite(T).all() or abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-3:
+            raise CalibrationError(f"{source}: T_color_depth must be a finite rigid transform")
+    corr = None
+    if data.get("depth_correction_scale") is not None:
+        a = _num(data["depth_correction_scale"], "depth_correction_scale", source)
+        b = _num(data.get("depth_correction_offset", 0.0), "depth_correction_offset", source)
+        if not (math.isfinite(a) and math.isfinite(b) and a > 0):
+            raise CalibrationError(f"{source}: depth correction must be finite with a positive scale")
+        corr = (a, b)
+    name = data.get("camera_name")
+    known = {"camera_name", "image_width", "image_height", "camera_matrix", "distortion_model",
+             "distortion_coefficients", "rectification_matrix", "projection_matrix", "depth_scale", "T_color_depth",
+             "depth_correction_scale", "depth_correction_offset"}
+    extra = {k: v for k, v in data.items() if isinstance(k, str) and k not in known and not k.startswith("depth_")
+             and isinstance(v, (int, float, str, bool))}
+    return CameraInfo(intr, camera_name="camera" if name is None else str(name), depth_scale=scale,
+                      depth_intrinsics=d_intr, T_color_depth=T, depth_correction=corr, extra=extra)
+
+
+def read_camera_info(name_or_path: str | os.PathLike[str], *, size: tuple[int, int] | None = None) -> CameraInfo:
+    """Read a profile (name in ``calib/`` or path) as a :class:`CameraInfo`."""
+    path = profile_path(name_or_path)
+    return parse_camera_info(_read_yaml(path), str(path), size=size)
