@@ -85,3 +85,122 @@ def test_profile_with_broken_extrinsics_is_a_calibration_error(tmp_path):
                                        "0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]"))
     with pytest.raises(CalibrationError, match="rigid"):
         read_camera_info(p)
+
+
+# -- board -------------------------------------------------------------------------------------------
+
+def test_board_command_writes_true_size_pdf_png_and_yaml(tmp_path):
+    from profusion_live.calib.board import DEFAULT_BOARD, load_board
+    from profusion_live.calib.detect import detect_board
+    from profusion_live.cli.main import main
+
+    assert main(["calib", "board", "--out", str(tmp_path), "--dpi", "150"]) == 0
+    spec = load_board(tmp_path / "board.yaml")
+    assert spec == DEFAULT_BOARD and spec.dictionary == "DICT_5X5_100"
+    page = cv2.imread(str(tmp_path / "board.png"), cv2.IMREAD_GRAYSCALE)
+    assert page.shape == (round(297 / 25.4 * 150), round(210 / 25.4 * 150))
+    pdf = (tmp_path / "board.pdf").read_bytes()
+    import re
+    box = [float(x) for x in re.search(rb"MediaBox \[\s*([\d.\s]+)\]", pdf).group(1).split()]
+    assert box[2] == pytest.approx(210 / 25.4 * 72, abs=0.5) and box[3] == pytest.approx(297 / 25.4 * 72, abs=0.5)
+    d = detect_board(page, spec)  # every inner corner found on the page itself, a square = 25 mm
+    assert d is not None and len(d) == 6 * 9
+    px_per_mm = 150 / 25.4
+    steps = np.linalg.norm(np.diff(d.image_points[:6], axis=0), axis=1)
+    np.testing.assert_allclose(steps / px_per_mm, 25.0, atol=0.3)
+
+
+def test_board_that_does_not_fit_the_paper_is_refused(tmp_path):
+    from profusion_live.cli.main import main
+
+    assert main(["calib", "board", "--out", str(tmp_path), "--square-mm", "40"]) == 1
+
+
+# -- intrinsics on synthetic views --------------------------------------------------------------------
+
+TRUE_K = Intrinsics(520.0, 515.0, 322.0, 236.0, 640, 480, (-0.15, 0.08, 0.001, -0.0005, 0.0))
+
+
+@pytest.fixture(scope="module")
+def board_views(tmp_path_factory):
+    """18 distinct views of the default board by a camera with known K and distortion, plus 2 near-duplicates
+    (same pose, other noise) and one motion-blurred copy, written as PNGs."""
+    from profusion_live.calib.board import DEFAULT_BOARD
+    from profusion_live.calib.synthetic import board_poses, render_board_view
+
+    d = tmp_path_factory.mktemp("views")
+    poses = board_poses(DEFAULT_BOARD, TRUE_K, 18, seed=3, distance=(0.3, 0.55))
+    for i, T in enumerate(poses):
+        cv2.imwrite(str(d / f"v{i:02d}.png"), render_board_view(DEFAULT_BOARD, TRUE_K, T, seed=i))
+    for j in (0, 1):
+        cv2.imwrite(str(d / f"v{j:02d}_again.png"), render_board_view(DEFAULT_BOARD, TRUE_K, poses[j], seed=100 + j))
+    img = cv2.imread(str(d / "v02.png"), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(d / "v02_blur.png"), cv2.blur(img, (4, 1)))
+    return d, poses
+
+
+def test_intrinsics_recovered_from_synthetic_views(board_views, tmp_path):
+    from profusion_live.calib import read_camera_info
+    from profusion_live.cli.main import main
+
+    folder, _ = board_views
+    assert main(["calib", "intrinsics", str(folder), "--out", str(tmp_path / "cal")]) == 0
+    info = read_camera_info(tmp_path / "cal" / "camera_info.yaml")
+    k = info.intrinsics
+    for got, want in zip(k.as_tuple(), TRUE_K.as_tuple()):
+        assert abs(got - want) / want < 0.005, (k, TRUE_K)
+    assert abs(k.dist[0] - TRUE_K.dist[0]) < 0.01 and (k.width, k.height) == (640, 480)
+    import json
+    rep = json.loads((tmp_path / "cal" / "report.json").read_text())
+    assert rep["rms_px"] < 0.3 and info.extra["reprojection_rms_px"] < 0.3
+    assert rep["views_used"] == 18 and len(rep["per_view_rms_px"]) == 18
+    for j in (0, 1):  # of a view and its twin, one is kept
+        why = [rep["not_used"].get(n, "") for n in (f"v{j:02d}.png", f"v{j:02d}_again.png")]
+        assert sorted("near-duplicate" in w for w in why) == [False, True], why
+    assert "blurred" in rep["not_used"]["v02_blur.png"]
+    heat = cv2.imread(str(tmp_path / "cal" / "coverage.png"))
+    prev = cv2.imread(str(tmp_path / "cal" / "undistortion.png"))
+    assert heat.shape == (480, 640, 3) and prev.shape == (480, 1280, 3)
+
+
+def test_checkerboard_option(tmp_path):
+    from profusion_live.calib.board import BoardSpec
+    from profusion_live.calib.intrinsics import calibrate_from_images
+    from profusion_live.calib.synthetic import board_poses, render_board_view
+
+    spec = BoardSpec(kind="checkerboard", squares_x=8, squares_y=6, square_mm=30.0)
+    poses = board_poses(spec, TRUE_K, 12, seed=5, distance=(0.35, 0.6), max_tilt_deg=35)
+    imgs = [(f"c{i}", render_board_view(spec, TRUE_K, T, seed=i)) for i, T in enumerate(poses)]
+    res, _ = calibrate_from_images(imgs, spec)
+    assert len(res.views) >= 10 and res.rms < 0.3
+    for got, want in zip(res.intrinsics.as_tuple(), TRUE_K.as_tuple()):
+        assert abs(got - want) / want < 0.01
+
+
+def test_intrinsics_errors_are_clear(board_views, tmp_path):
+    from profusion_live.cli.main import main
+
+    folder, _ = board_views
+    blank = tmp_path / "blank"
+    blank.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(blank / f"b{i}.png"), np.full((480, 640), 128, np.uint8))
+    with pytest.raises(CalibrationError, match="board not found in any of the 3 images"):
+        _run_intrinsics(blank)
+    few = tmp_path / "few"
+    few.mkdir()
+    for name in ("v00.png", "v01.png", "v03.png"):
+        (few / name).write_bytes((folder / name).read_bytes())
+    with pytest.raises(CalibrationError, match="too few detections: the board was found in 3 of 3 images"):
+        _run_intrinsics(few)
+    cv2.imwrite(str(few / "v99.png"), np.zeros((240, 320), np.uint8))
+    with pytest.raises(CalibrationError, match="inconsistent image sizes"):
+        _run_intrinsics(few)
+    assert main(["calib", "intrinsics", str(blank), "--out", str(tmp_path / "o")]) == 1
+
+
+def _run_intrinsics(folder: Path):
+    from profusion_live.calib.board import DEFAULT_BOARD
+    from profusion_live.calib.intrinsics import calibrate_from_images, iter_images
+
+    return calibrate_from_images(iter_images(folder), DEFAULT_BOARD)
