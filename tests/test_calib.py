@@ -204,3 +204,55 @@ def _run_intrinsics(folder: Path):
     from profusion_live.calib.intrinsics import calibrate_from_images, iter_images
 
     return calibrate_from_images(iter_images(folder), DEFAULT_BOARD)
+
+
+# -- distortion applied on input -----------------------------------------------------------------------
+
+def test_undistorted_input_matches_the_pinhole_render():
+    import dataclasses
+
+    from profusion_live.calib.board import DEFAULT_BOARD
+    from profusion_live.calib.synthetic import look_at_board, render_board_depth, render_board_view
+    from profusion_live.calib.undistort import get_undistorter, undistort_frame
+    from profusion_live.frame import RGBDFrame
+
+    pin = dataclasses.replace(TRUE_K, dist=())
+    T = look_at_board(DEFAULT_BOARD, 0.45, 20.0, -15.0, 10.0)
+    distorted = render_board_view(DEFAULT_BOARD, TRUE_K, T, noise=0.0)
+    ideal = render_board_view(DEFAULT_BOARD, pin, T, noise=0.0)
+    # depth seen through the same lens: the pinhole depth resampled at the distorted pixels' ideal positions
+    ext = (-0.02, -0.02, 0.195, 0.27)
+    depth_ideal = render_board_depth(pin, T, ext)
+    u = get_undistorter(TRUE_K)
+    inv_x, inv_y = _distort_maps(TRUE_K)
+    depth_distorted = cv2.remap(depth_ideal, inv_x, inv_y, cv2.INTER_NEAREST)
+    rgb = np.repeat(distorted[..., None], 3, axis=2)
+    f = undistort_frame(RGBDFrame(0, 0.0, depth_distorted, rgb, TRUE_K))
+    assert f.intrinsics == pin and f.meta["undistorted"] and get_undistorter(TRUE_K) is u  # tables cached
+    # compare on the board (the background texture is drawn in image space, not on a surface)
+    inner = cv2.erode((depth_ideal > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    diff = np.abs(f.color[..., 0].astype(np.float32) - ideal.astype(np.float32))[inner]
+    raw = np.abs(distorted.astype(np.float32) - ideal.astype(np.float32))[inner]
+    assert diff.mean() < 0.4 * raw.mean()
+    # the corners of the undistorted image sit where the pinhole camera projects them
+    from profusion_live.calib.detect import detect_board
+
+    for img, limit in ((f.color, 0.1), (distorted, None)):
+        d = detect_board(img, DEFAULT_BOARD)
+        p = d.object_points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        uv = np.stack([pin.fx * p[:, 0] / p[:, 2] + pin.cx, pin.fy * p[:, 1] / p[:, 2] + pin.cy], 1)
+        err = np.linalg.norm(uv - d.image_points, axis=1).mean()
+        assert err < limit if limit else err > 0.3, err
+    both = inner & (depth_ideal > 0) & (f.depth > 0)
+    assert np.percentile(np.abs(f.depth - depth_ideal)[both], 95) < 0.002
+    # a pinhole frame passes through untouched
+    g = RGBDFrame(0, 0.0, depth_ideal, None, pin)
+    assert undistort_frame(g) is g
+
+
+def _distort_maps(intr):
+    """Maps from distorted pixels to their pinhole positions (to make a distorted image by remap)."""
+    from profusion_live.calib.synthetic import _rays
+
+    x, y = _rays(intr, 1)
+    return (x * intr.fx + intr.cx).astype(np.float32), (y * intr.fy + intr.cy).astype(np.float32)

@@ -78,7 +78,12 @@ class Reconstruction:
 
     def step(self, frame: RGBDFrame, deadline: float | None = None) -> TrackResult | None:
         """Process one frame. Before the world is defined, frames without usable depth are skipped.
-        ``deadline``: see :meth:`Tracker.process` (the live pipeline's frame budget; None offline)."""
+        ``deadline``: see :meth:`Tracker.process` (the live pipeline's frame budget; None offline).
+        A frame whose intrinsics carry lens distortion is undistorted first (cached remap tables), so the
+        volume and RO always see pinhole images."""
+        from profusion_live.calib.undistort import undistort_frame
+
+        frame = undistort_frame(frame)
         first_pose = self.first_pose
         if not self._started:
             if _in_range_ratio(frame, self.vcfg.depth_min, self.vcfg.depth_max) < 0.05:
