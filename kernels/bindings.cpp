@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "common/api.h"
+#include "register/register_api.h"
 
 namespace {
 
@@ -293,6 +294,39 @@ bool advise_hugepage(const Tensor& t) {
     return madvise(reinterpret_cast<void*>(a0), a1 - a0, MADV_HUGEPAGE) == 0;
 }
 
+// Software depth -> colour registration (kernels/register/). depth: [Hd,Wd] float32 metres (pinhole);
+// depth_intr / color_intr: [4] fx fy cx cy; T_color_depth: [4,4] float32. Returns [Hc,Wc] float32 metres.
+Tensor register_depth(const Tensor& depth, const Tensor& depth_intr, const Tensor& T_color_depth,
+                      const Tensor& color_intr, int64_t color_width, int64_t color_height, double max_rel_jump,
+                      int64_t max_extent) {
+    check_f32(depth, "depth", {-1, -1}, "HxW");
+    check_f32(depth_intr, "depth_intr", {4}, "[4] (fx, fy, cx, cy)");
+    check_f32(color_intr, "color_intr", {4}, "[4] (fx, fy, cx, cy)");
+    check_f32(T_color_depth, "T_color_depth", {4, 4}, "[4,4]");
+    TORCH_CHECK(color_width > 0 && color_height > 0, "color size must be positive, got ", color_width, "x",
+                color_height);
+    TORCH_CHECK(max_rel_jump > 0, "max_rel_jump must be > 0, got ", max_rel_jump);
+    TORCH_CHECK(max_extent >= 1, "max_extent must be >= 1, got ", max_extent);
+    const Tensor d = depth.contiguous(), di = depth_intr.contiguous(), ci = color_intr.contiguous(),
+                 T = T_color_depth.contiguous();
+    pf::RegisterParams p;
+    p.depth = d.data_ptr<float>();
+    p.hd = (int)d.size(0);
+    p.wd = (int)d.size(1);
+    const float* dv = di.data_ptr<float>();
+    const float* cv = ci.data_ptr<float>();
+    p.dfx = dv[0]; p.dfy = dv[1]; p.dcx = dv[2]; p.dcy = dv[3];
+    p.cfx = cv[0]; p.cfy = cv[1]; p.ccx = cv[2]; p.ccy = cv[3];
+    std::copy(T.data_ptr<float>(), T.data_ptr<float>() + 12, p.T);
+    p.hc = (int)color_height;
+    p.wc = (int)color_width;
+    p.max_rel_jump = (float)max_rel_jump;
+    p.max_extent = (int)max_extent;
+    Tensor out = at::empty({color_height, color_width}, depth.options());
+    pf::register_depth_cpu(p, out.data_ptr<float>());
+    return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(profusion, m) {
@@ -314,6 +348,8 @@ TORCH_LIBRARY(profusion, m) {
           "int max_weight, float depth_max, int mark_stride) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
     m.def("advise_hugepage(Tensor t) -> bool", &advise_hugepage);
+    m.def("register_depth(Tensor depth, Tensor depth_intr, Tensor T_color_depth, Tensor color_intr, "
+          "int color_width, int color_height, float max_rel_jump, int max_extent) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(profusion, CPU, m) {
@@ -322,6 +358,7 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
+    m.impl("register_depth", &register_depth);
 }
 
 // Importing profusion_live._C registers torch.ops.profusion.* (static initialisers above).

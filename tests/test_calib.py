@@ -256,3 +256,91 @@ def _distort_maps(intr):
 
     x, y = _rays(intr, 1)
     return (x * intr.fx + intr.cx).astype(np.float32), (y * intr.fy + intr.cy).astype(np.float32)
+
+
+# -- software depth -> colour registration ----------------------------------------------------------------
+
+def _rect(p0, e1, e2):
+    return np.asarray(p0, float), np.asarray(e1, float), np.asarray(e2, float)
+
+
+#: A room seen by the depth camera (its frame = world, metres): back wall, floor, a slanted panel and a box
+#: face in front of the wall (occlusions in the colour camera's view).
+SCENE = [
+    _rect([-2.0, -1.5, 3.0], [4.0, 0, 0], [0, 3.0, 0]),                      # back wall
+    _rect([-2.0, 0.8, 0.3], [4.0, 0, 0], [0, 0.15, 2.7]),                    # floor, tilted
+    _rect([-0.9, -0.6, 1.4], [0.6, 0, 0.6], [0, 0.9, 0]),                    # slanted panel (45 deg)
+    _rect([0.25, -0.35, 1.1], [0.45, 0, 0], [0, 0.5, 0]),                    # box face
+]
+
+
+def _raycast(intr, T_world_cam):
+    v, u = np.mgrid[0:intr.height, 0:intr.width].astype(float)
+    dirs = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], -1) @ T_world_cam[:3, :3].T
+    o = T_world_cam[:3, 3]
+    best = np.full(u.shape, np.inf)
+    for p0, e1, e2 in SCENE:
+        n = np.cross(e1, e2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = ((p0 - o) @ n) / (dirs @ n)
+        hit = o + dirs * s[..., None]
+        a = (hit - p0) @ e1 / (e1 @ e1)
+        b = (hit - p0) @ e2 / (e2 @ e2)
+        ok = (s > 0) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
+        best = np.where(ok & (s < best), s, best)
+    return np.where(np.isfinite(best), best, 0.0).astype(np.float32)
+
+
+def _pair():
+    depth_intr = Intrinsics(570.0, 570.0, 319.5, 239.5, 640, 480)
+    color_intr = Intrinsics(905.0, 903.0, 641.0, 362.0, 1280, 720)
+    T = np.eye(4)
+    a = np.radians(1.5)
+    T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    T[:3, 3] = [-0.032, 0.002, 0.001]            # colour camera 3.2 cm to the right of the depth camera
+    depth = _raycast(depth_intr, np.eye(4))
+    gt = _raycast(color_intr, np.linalg.inv(T))  # the ground-truth registered depth
+    # colour pixels whose surface point the depth camera sees (the rest cannot be registered)
+    v, u = np.mgrid[0:720, 0:1280].astype(float)
+    P = np.stack([(u - color_intr.cx) / color_intr.fx * gt, (v - color_intr.cy) / color_intr.fy * gt, gt], -1)
+    Pd = (P - T[:3, 3]) @ T[:3, :3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ud = np.rint(depth_intr.fx * Pd[..., 0] / Pd[..., 2] + depth_intr.cx).astype(int)
+        vd = np.rint(depth_intr.fy * Pd[..., 1] / Pd[..., 2] + depth_intr.cy).astype(int)
+    inside = (gt > 0) & (ud >= 0) & (ud < 640) & (vd >= 0) & (vd < 480)
+    seen = np.zeros_like(inside)
+    seen[inside] = np.abs(depth[vd[inside], ud[inside]] - Pd[..., 2][inside]) < 0.01
+    return depth, depth_intr, T, color_intr, gt, seen
+
+
+def test_registration_matches_ground_truth_registered_depth():
+    from profusion_live.ops import has_kernel
+    from profusion_live.ops.register import register_depth
+
+    depth, di, T, ci, gt, seen = _pair()
+    for use_kernel in ([False, True] if has_kernel("register_depth") else [False]):
+        reg = register_depth(depth, di, T, ci, use_kernel=use_kernel)
+        err = np.abs(reg - gt)[seen]
+        assert (err < 0.001).mean() >= 0.98, (use_kernel, (err < 0.001).mean())
+        # occluded (disoccluded) colour pixels are left empty, not bridged by a wrong surface
+        hidden = (gt > 0) & ~seen
+        assert hidden.sum() > 1000 and ((reg[hidden] > 0) & (np.abs(reg[hidden] - gt[hidden]) > 0.05)).mean() < 0.05
+        # naive nearest-pixel forward projection leaves holes when the colour image is larger
+        assert (reg[seen] > 0).mean() > 0.99
+
+
+def test_registration_kernel_matches_reference():
+    from profusion_live.ops import has_kernel
+    from profusion_live.ops.register import register_depth
+
+    if not has_kernel("register_depth"):
+        pytest.skip("C++ kernels not built")
+    depth, di, T, ci, gt, seen = _pair()
+    depth = depth.copy()
+    depth[::7, ::5] = 0.0       # holes and isolated samples exercise the splat path
+    depth[200:203, 300:303] = 0.9
+    a = register_depth(depth, di, T, ci, use_kernel=False)
+    b = register_depth(depth, di, T, ci, use_kernel=True)
+    same = np.isclose(a, b, rtol=1e-5, atol=1e-6)
+    assert same.mean() > 0.999, same.mean()
+    assert ((a > 0) == (b > 0)).mean() > 0.999

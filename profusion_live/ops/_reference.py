@@ -13,7 +13,7 @@ import torch
 
 from profusion_live.geometry import quat_to_rot
 
-__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate"]
+__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate", "register_depth"]
 
 _F32 = torch.float32
 
@@ -219,3 +219,89 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
         old = rgb[ci].to(_F32)
         rgb[ci] = torch.floor((old * cwo + col) / (cwo + 1.0) + 0.5).to(torch.uint8)
     return touched
+
+
+def register_depth(depth: np.ndarray, depth_intr: tuple[float, float, float, float], T_color_depth: np.ndarray,
+                   color_intr: tuple[float, float, float, float], color_size: tuple[int, int],
+                   max_rel_jump: float = 0.05, max_extent: int = 64) -> np.ndarray:
+    """Depth (pinhole, metres) warped into the colour camera: the oracle of ``kernels/register``.
+
+    Samples are projected into the colour camera; the two triangles of every 2x2 quad whose raw depths
+    differ by at most ``max_rel_jump`` (relative) are rasterised (pixel centres inside, inverse depth
+    interpolated) with a z-buffer; samples in no drawn triangle are splatted to their nearest pixel where no
+    triangle landed. Returns [Hc, Wc] float32 metres (0 = no depth).
+    """
+    f32 = np.float32
+    d = np.ascontiguousarray(depth, dtype=f32)
+    hd, wd = d.shape
+    Wc, Hc = int(color_size[0]), int(color_size[1])
+    dfx, dfy, dcx, dcy = (f32(v) for v in depth_intr)
+    cfx, cfy, ccx, ccy = (f32(v) for v in color_intr)
+    T = np.asarray(T_color_depth, dtype=f32)
+    valid = (d > 0) & (d < np.inf)
+    r, c = np.mgrid[0:hd, 0:wd].astype(f32)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        x = (c - dcx) / dfx * d
+        y = (r - dcy) / dfy * d
+        X = ((T[0, 0] * x + T[0, 1] * y) + T[0, 2] * d) + T[0, 3]
+        Y = ((T[1, 0] * x + T[1, 1] * y) + T[1, 2] * d) + T[1, 3]
+        Z = ((T[2, 0] * x + T[2, 1] * y) + T[2, 2] * d) + T[2, 3]
+        ok = valid & (Z > f32(1e-6))
+        pu = np.where(ok, cfx * X / Z + ccx, f32(0)).astype(f32).ravel()
+        pv = np.where(ok, cfy * Y / Z + ccy, f32(0)).astype(f32).ravel()
+        pz = np.where(ok, Z, f32(0)).astype(f32).ravel()
+    draw = np.where(valid, d, f32(0)).ravel()
+    zbuf = np.full(Hc * Wc, np.inf, dtype=f32)
+    used = np.zeros(hd * wd, bool)
+    a = (np.arange(hd - 1)[:, None] * wd + np.arange(wd - 1)[None, :]).ravel()
+    for tri in ((a, a + 1, a + wd), (a + 1, a + wd + 1, a + wd)):
+        i0, i1, i2 = tri
+        z0, z1, z2 = pz[i0], pz[i1], pz[i2]
+        good = (z0 > 0) & (z1 > 0) & (z2 > 0)
+        d0, d1, d2 = draw[i0], draw[i1], draw[i2]
+        dmin = np.minimum(d0, np.minimum(d1, d2))
+        dmax = np.maximum(d0, np.maximum(d1, d2))
+        good &= ~(dmax - dmin > f32(max_rel_jump) * dmin)
+        u0, v0, u1, v1, u2, v2 = pu[i0], pv[i0], pu[i1], pv[i1], pu[i2], pv[i2]
+        area = (u1 - u0) * (v2 - v0) - (u2 - u0) * (v1 - v0)
+        degenerate = good & ~(np.abs(area) > f32(1e-12))
+        umin, umax = np.minimum(u0, np.minimum(u1, u2)), np.maximum(u0, np.maximum(u1, u2))
+        vmin, vmax = np.minimum(v0, np.minimum(v1, v2)), np.maximum(v0, np.maximum(v1, v2))
+        drawn = good & ~degenerate & ~((umax - umin > max_extent) | (vmax - vmin > max_extent))
+        for ids in (i0, i1, i2):
+            used[ids[drawn | degenerate]] = True
+        k = np.nonzero(drawn)[0]
+        if not len(k):
+            continue
+        u0, v0, u1, v1, u2, v2 = u0[k], v0[k], u1[k], v1[k], u2[k], v2[k]
+        inv_area = f32(1) / area[k]
+        iz0, iz1, iz2 = f32(1) / z0[k], f32(1) / z1[k], f32(1) / z2[k]
+        x0 = np.maximum(np.ceil(umin[k]).astype(np.int64), 0)
+        x1 = np.minimum(np.floor(umax[k]).astype(np.int64), Wc - 1)
+        y0 = np.maximum(np.ceil(vmin[k]).astype(np.int64), 0)
+        y1 = np.minimum(np.floor(vmax[k]).astype(np.int64), Hc - 1)
+        span_x = int(max(0, (x1 - x0).max() + 1)) if len(k) else 0
+        span_y = int(max(0, (y1 - y0).max() + 1)) if len(k) else 0
+        for oy in range(span_y):
+            for ox in range(span_x):
+                px, py = x0 + ox, y0 + oy
+                inb = (px <= x1) & (py <= y1)
+                fx, fy = px.astype(f32), py.astype(f32)
+                w0 = ((u1 - fx) * (v2 - fy) - (u2 - fx) * (v1 - fy)) * inv_area
+                w1 = ((u2 - fx) * (v0 - fy) - (u0 - fx) * (v2 - fy)) * inv_area
+                w2 = f32(1) - w0 - w1
+                eps = f32(-1e-5)
+                inside = inb & (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
+                iz = (w0 * iz0 + w1 * iz1) + w2 * iz2
+                inside &= iz > 0
+                if inside.any():
+                    np.minimum.at(zbuf, py[inside] * Wc + px[inside], f32(1) / iz[inside])
+    covered = np.isfinite(zbuf)
+    iso = np.nonzero(~used & (pz > 0))[0]
+    uf, vf = np.floor(pu[iso] + f32(0.5)), np.floor(pv[iso] + f32(0.5))
+    inb = (uf >= 0) & (uf < Wc) & (vf >= 0) & (vf < Hc)
+    iso, uf, vf = iso[inb], uf[inb].astype(np.int64), vf[inb].astype(np.int64)
+    o = vf * Wc + uf
+    keep = ~covered[o]
+    np.minimum.at(zbuf, o[keep], pz[iso[keep]])
+    return np.where(np.isfinite(zbuf), zbuf, f32(0)).reshape(Hc, Wc).astype(f32)
