@@ -344,3 +344,36 @@ def test_registration_kernel_matches_reference():
     same = np.isclose(a, b, rtol=1e-5, atol=1e-6)
     assert same.mean() > 0.999, same.mean()
     assert ((a > 0) == (b > 0)).mean() > 0.999
+
+
+def test_capture_source_registers_unaligned_stream_with_a_profile(tmp_path, monkeypatch):
+    """A camera opened with a profile that has T_color_depth streams raw (align none) and is registered by us."""
+    import sys
+
+    from test_capture import _fake_pyorbbecsdk  # the fake SDK at the binding boundary
+
+    from profusion_live.capture.backends import open_source
+    from profusion_live.ops.register import register_depth
+
+    monkeypatch.setenv("PROFUSION_CACHE_DIR", str(tmp_path / "cache"))
+    ob = _fake_pyorbbecsdk(tmp_path / "site")
+    monkeypatch.setitem(sys.modules, "pyorbbecsdk", ob)
+    color = Intrinsics(373.9, 373.6, 317.4, 186.3, 640, 360, (0.05, -0.02, 0.0, 0.0, 0.0))
+    depth_i = Intrinsics(252.6, 252.5, 160.2, 144.1, 320, 288)
+    T = np.eye(4)
+    T[:3, 3] = [-0.032, 0.0, 0.002]
+    prof = write_camera_info(tmp_path / "cam.yaml", CameraInfo(color, camera_name="bolt", depth_intrinsics=depth_i,
+                                                               T_color_depth=T))
+    with open_source("orbbec", calibration=str(prof)) as src:
+        m = src.metadata
+        f = next(x for x in (src.read(0.1) for _ in range(4)) if x is not None)
+    with open_source("orbbec", align="none") as raw_src:
+        raw = next(x for x in (raw_src.read(0.1) for _ in range(4)) if x is not None)
+    assert ob._log["align"] == []  # no SDK alignment: raw streams
+    assert m.registered and m.extra["registration"] == "software" and m.intrinsics == Intrinsics(
+        373.9, 373.6, 317.4, 186.3, 640, 360)
+    assert f.depth.shape == (360, 640) and f.color.shape == (360, 640, 3) and f.intrinsics.dist == ()
+    assert "color_raw" not in f.meta and raw.meta["color_raw"].shape == (360, 640, 3)
+    want = register_depth(raw.depth, depth_i, T, m.intrinsics)
+    np.testing.assert_allclose(f.depth, want)
+    assert (f.depth > 0).mean() > 0.2

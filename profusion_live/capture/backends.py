@@ -17,8 +17,23 @@ BACKENDS = ("auto", "orbbec", "openni2", "v4l2", "replay")
 
 def open_source(spec: str, *, fps: float | None = None, loop: bool = False, realtime: bool = True,
                 openni2_redist: str | None = None, align: str = "sw", imu: bool = False,
-                size: tuple[int, int] | None = None, **replay_kw: Any) -> RGBDSource:
-    """A (not yet started) source for ``spec``; DeviceError with advice when nothing fits."""
+                size: tuple[int, int] | None = None, calibration: Any = None, **replay_kw: Any) -> RGBDSource:
+    """A (not yet started) source for ``spec``; DeviceError with advice when nothing fits.
+
+    ``calibration``: a profile (name, path or :class:`profusion_live.calib.CameraInfo`) used instead of the
+    device's calibration; with the depth sensor and ``T_color_depth`` in it, an unregistered stream is
+    registered to colour in software (:meth:`RGBDSource.use_calibration`)."""
+    if calibration is not None:
+        from profusion_live.calib import CameraInfo, read_camera_info
+
+        info = calibration if isinstance(calibration, CameraInfo) else read_camera_info(calibration)
+        if info.depth_intrinsics is not None and info.T_color_depth is not None and spec.split(":")[0] == "orbbec":
+            align = "none"  # raw streams, registered by us with the profile's extrinsics
+        src = open_source(spec, fps=fps, loop=loop, realtime=realtime, openni2_redist=openni2_redist, align=align,
+                          imu=imu, size=size, **replay_kw)
+        if info.depth_intrinsics is not None and info.T_color_depth is not None and hasattr(src, "want_register"):
+            src.want_register = False  # OpenNI2: raw streams, registered by us
+        return src.use_calibration(info)
     kind, _, arg = spec.partition(":")
     kind = kind.strip().lower()
     if kind == "replay":

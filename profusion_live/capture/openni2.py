@@ -244,6 +244,7 @@ class OpenNI2Source(RGBDSource):
         depth = raw.astype(np.float32) / np.float32(self._depth_units)
         depth[raw == 0] = 0.0
         color = None
+        extra: dict[str, Any] = {}
         cf = got.get(1)
         if cf is not None:
             cw, ch = int(cf.width), int(cf.height)
@@ -251,11 +252,13 @@ class OpenNI2Source(RGBDSource):
             cstride = int(getattr(cf, "stride", 3 * cw) or 3 * cw)
             c = buf[: ch * cstride].reshape(ch, cstride)[:, : 3 * cw].reshape(ch, cw, 3).copy()
             color = c if (ch, cw) == (dh, dw) else None
+            if not self._registered:  # for software registration (capture/registration.py)
+                extra["color_raw"] = c
         intr = self._intr
         if (intr.width, intr.height) != (dw, dh):
             intr = intr.scaled(dw / intr.width)
         return make_frame(int(df.frameIndex), depth, color, intr, device_ts_ns=int(df.timestamp) * 1000,
-                          host_ts_ns=host, color_ts_ns=None if cf is None else int(cf.timestamp) * 1000)
+                          host_ts_ns=host, color_ts_ns=None if cf is None else int(cf.timestamp) * 1000, **extra)
 
     def _stop(self) -> None:
         for s in (self._cs, self._ds):

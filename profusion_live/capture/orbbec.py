@@ -284,9 +284,12 @@ class OrbbecSource(RGBDSource):
         if intr is None or (intr.width, intr.height) != (w, h):
             raise DeviceError(f"depth frame is {w}x{h} but the stream intrinsics are for "
                               f"{None if intr is None else (intr.width, intr.height)}")
+        color_raw = color if not self._registered else None  # for software registration (capture/registration.py)
         if color is not None and color.shape[:2] != (h, w):
             color = None  # not registered: colour stays out of the RGB-D frame
         meta: dict[str, Any] = {"system_ts_us": int(_call(df, "get_system_timestamp_us", 0) or 0)}
+        if color_raw is not None:
+            meta["color_raw"] = color_raw
         if self.metadata.has_imu:
             with self._imu_lock:
                 meta["imu"], self._imu = self._imu, []

@@ -124,6 +124,8 @@ class RGBDSource(ABC):
         self._opened = False
         self._started = False
         self._metadata: SourceMetadata | None = None
+        self._calibration: Any = None  # a profusion_live.calib.CameraInfo given by use_calibration()
+        self._registrar: Any = None
 
     # -- public protocol ----------------------------------------------------------------------
     @property
@@ -137,7 +139,44 @@ class RGBDSource(ABC):
         if not self._opened:
             self._metadata = self._open()
             self._opened = True
+            if self._calibration is not None:
+                self._apply_calibration()
         return self
+
+    def use_calibration(self, info: Any) -> "RGBDSource":
+        """Use a profile (:class:`profusion_live.calib.CameraInfo`) instead of the device's own calibration.
+
+        When the profile has the depth sensor and ``T_color_depth`` and the stream is not registered, depth
+        is registered to colour in software (:mod:`profusion_live.capture.registration`); otherwise the
+        profile's intrinsics replace the frames' (distortion is removed later, by the pipeline)."""
+        self._calibration = info
+        if self._opened:
+            self._apply_calibration()
+        return self
+
+    def _apply_calibration(self) -> None:
+        import dataclasses
+
+        info, md = self._calibration, self._metadata
+        assert md is not None
+        if not md.registered and info.T_color_depth is not None and info.depth_intrinsics is not None:
+            from profusion_live.capture.registration import Registrar
+
+            self._registrar = Registrar(info.depth_intrinsics, info.intrinsics, info.T_color_depth)
+            self._metadata = dataclasses.replace(
+                md, depth_intrinsics=self._registrar.pinhole, color_intrinsics=info.intrinsics,
+                T_color_depth=np.eye(4), registered=True,
+                extra={**md.extra, "registration": "software", "T_color_depth_profile": info.T_color_depth.tolist()})
+        else:
+            self._registrar = None
+            d = info.depth_intrinsics if (not md.registered and info.depth_intrinsics is not None) else info.intrinsics
+            self._intr_override = d
+            self._metadata = dataclasses.replace(md, depth_intrinsics=d,
+                                                 color_intrinsics=info.intrinsics if md.registered else
+                                                 md.color_intrinsics)
+        if info.depth_scale is not None:
+            self._metadata = dataclasses.replace(self._metadata, extra={**self._metadata.extra,
+                                                                          "profile_depth_scale": info.depth_scale})
 
     def start(self) -> "RGBDSource":
         self.open()
@@ -152,7 +191,18 @@ class RGBDSource(ABC):
             return None
         if not self._started:
             self.start()
-        return self._read(timeout)
+        f = self._read(timeout)
+        if f is None:
+            return None
+        if self._registrar is not None:
+            return self._registrar(f)
+        intr = getattr(self, "_intr_override", None)
+        if intr is not None:
+            if (intr.width, intr.height) == (f.depth.shape[1], f.depth.shape[0]):
+                import dataclasses
+
+                f = dataclasses.replace(f, intrinsics=intr)
+        return f
 
     def stop(self) -> None:
         if self._started or self._opened:

@@ -49,7 +49,7 @@ def cmd_record(a: argparse.Namespace) -> int:
 
     out = Path(a.out)
     src = open_source(a.camera, fps=a.fps, loop=a.loop, realtime=not a.fast, openni2_redist=a.openni2_redist,
-                      align=a.align, imu=a.imu)
+                      align=a.align, imu=a.imu, calibration=getattr(a, "calibration", None))
 
     def progress(s: Any) -> None:
         print(f"recording: {s.captured} frames captured, {s.written} written, {s.dropped} dropped", flush=True)
@@ -161,6 +161,8 @@ def register(sub: Any) -> None:
     r.add_argument("--fast", action="store_true", help="replay: as fast as possible instead of real time")
     r.add_argument("--align", default="sw", choices=["sw", "hw", "none"], help="orbbec: depth-to-colour alignment")
     r.add_argument("--imu", action="store_true", help="orbbec: also record accelerometer and gyro")
+    r.add_argument("--calibration", metavar="PROFILE", help="camera profile used instead of the device's; with "
+                   "T_color_depth in it, depth is registered to colour in software before recording")
     r.add_argument("--openni2-redist", help="folder with libOpenNI2.so (default: $OPENNI2_REDIST)")
     r.add_argument("--queue", type=int, default=32, help="writer queue length; a full queue drops frames")
     r.add_argument("--config", help="YAML config stored in the recording's metadata")

@@ -121,6 +121,8 @@ def cmd_scan(a: argparse.Namespace) -> int:
     out = Path(a.out)
     spec = a.camera
     kw: dict[str, Any] = {"fps": a.fps}
+    if getattr(a, "calibration", None):
+        kw["calibration"] = a.calibration
     if spec.startswith("replay:"):  # a recording standing in for the camera: paced like one
         kw.update(realtime=True, loop=a.loop)
     source = _open(spec, **kw)
@@ -191,6 +193,8 @@ def register(sub: Any) -> None:
     s.add_argument("--fps", type=float, help="camera frame rate (default: the camera's, 30)")
     s.add_argument("--record", metavar="SESSION.mcap", help="also record every captured frame to this MCAP file")
     s.add_argument("--loop", action="store_true", help="with --camera replay:PATH, replay in a loop")
+    s.add_argument("--calibration", metavar="PROFILE", help="camera profile (from `profusion calib ...`) used instead "
+                   "of the device's; with T_color_depth in it, depth is registered to colour in software")
     s.add_argument("--out", required=True, help="output folder")
     _add_live_args(s, viewer_default=True)
     _add_engine_args(s)
