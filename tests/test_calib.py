@@ -377,3 +377,37 @@ def test_capture_source_registers_unaligned_stream_with_a_profile(tmp_path, monk
     want = register_depth(raw.depth, depth_i, T, m.intrinsics)
     np.testing.assert_allclose(f.depth, want)
     assert (f.depth > 0).mean() > 0.2
+
+
+# -- depth-to-colour extrinsics -------------------------------------------------------------------------
+
+def test_stereo_extrinsics_recovered_from_synthetic_pairs(tmp_path):
+    from profusion_live.calib import read_camera_info
+    from profusion_live.calib.board import DEFAULT_BOARD
+    from profusion_live.calib.extrinsics import rotation_angle_deg
+    from profusion_live.calib.synthetic import board_poses, render_board_view
+    from profusion_live.cli.main import main
+
+    ir_k = Intrinsics(575.0, 574.0, 318.0, 243.0, 640, 480, (-0.05, 0.02, 0.0, 0.0, 0.0))
+    T = np.eye(4)
+    a, b = np.radians(0.8), np.radians(-0.5)
+    T[:3, :3] = (np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+                 @ np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]]))
+    T[:3, 3] = [-0.0252, 0.0011, 0.0023]
+    (tmp_path / "ir").mkdir()
+    (tmp_path / "color").mkdir()
+    poses = board_poses(DEFAULT_BOARD, TRUE_K, 14, seed=11, distance=(0.35, 0.6), max_tilt_deg=35)
+    for i, Tc in enumerate(poses):
+        cv2.imwrite(str(tmp_path / "color" / f"{i:02d}.png"), render_board_view(DEFAULT_BOARD, TRUE_K, Tc, seed=i))
+        Ti = np.linalg.inv(T) @ Tc
+        cv2.imwrite(str(tmp_path / "ir" / f"{i:02d}.png"),
+                    render_board_view(DEFAULT_BOARD, ir_k, Ti, seed=50 + i, background=40, brightness=0.7))
+    out = tmp_path / "cam.yaml"
+    assert main(["calib", "extrinsics", "--ir", str(tmp_path / "ir"), "--color", str(tmp_path / "color"),
+                 "--out", str(out), "--camera-name", "rig"]) == 0
+    info = read_camera_info(out)
+    est = info.T_color_depth
+    assert np.linalg.norm(est[:3, 3] - T[:3, 3]) < 0.002
+    assert rotation_angle_deg(est[:3, :3].T @ T[:3, :3]) < 0.2
+    assert info.camera_name == "rig" and not info.registered
+    assert abs(info.depth_intrinsics.fx - 575.0) / 575.0 < 0.005 and abs(info.intrinsics.fx - 520.0) / 520 < 0.005

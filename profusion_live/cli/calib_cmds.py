@@ -126,8 +126,11 @@ def cmd_extrinsics(a: argparse.Namespace) -> int:
                                             ir_intrinsics=None if depth_info is None else depth_info.intrinsics,
                                             color_intrinsics=None if color_info is None else color_info.intrinsics)
     print(res.summary())
-    base = color_info or read_camera_info(a.out) if Path(a.out).is_file() and not color_info else color_info
     from profusion_live.calib.profiles import CameraInfo
+
+    base = color_info
+    if base is None and Path(a.out).is_file():  # keep what the existing profile holds (depth scale, name)
+        base = read_camera_info(a.out)
 
     info = (base or CameraInfo(res.color_intrinsics, camera_name=a.camera_name or "camera")).with_(
         intrinsics=res.color_intrinsics, depth_intrinsics=res.ir_intrinsics, T_color_depth=res.T_color_depth)
