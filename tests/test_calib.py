@@ -411,3 +411,40 @@ def test_stereo_extrinsics_recovered_from_synthetic_pairs(tmp_path):
     assert rotation_angle_deg(est[:3, :3].T @ T[:3, :3]) < 0.2
     assert info.camera_name == "rig" and not info.registered
     assert abs(info.depth_intrinsics.fx - 575.0) / 575.0 < 0.005 and abs(info.intrinsics.fx - 520.0) / 520 < 0.005
+
+
+# -- depth scale / offset ------------------------------------------------------------------------------
+
+def test_depth_scale_and_offset_recovered_against_the_board_plane(tmp_path):
+    from profusion_live.calib.board import DEFAULT_BOARD
+    from profusion_live.calib.depth import calibrate_depth
+    from profusion_live.calib.synthetic import look_at_board, render_board_depth, render_board_view
+    from profusion_live.cli.main import main
+
+    scale, offset = 1.015, -0.008   # true = scale * measured + offset
+    rng = np.random.default_rng(0)
+    frames = []
+    ext = (-0.025, -0.025, 0.2, 0.275)  # the page around the squares
+    for i, (d, tx, ty) in enumerate([(0.35, 10, -5), (0.45, -15, 10), (0.55, 5, 20), (0.65, -10, -10), (0.75, 0, 15)]):
+        T = look_at_board(DEFAULT_BOARD, d, tx, ty, 5.0 * i)
+        color = np.repeat(render_board_view(DEFAULT_BOARD, TRUE_K, T, seed=i)[..., None], 3, axis=2)
+        z = render_board_depth(TRUE_K, T, ext).astype(np.float64)
+        meas = np.where(z > 0, (z - offset) / scale + rng.normal(0, 0.0015, z.shape), 0.0).astype(np.float32)
+        frames.append((f"f{i}", color, meas))
+    res = calibrate_depth(frames, DEFAULT_BOARD, TRUE_K)
+    assert res.n_views == 5
+    assert abs(res.scale - scale) < 0.003 and abs(res.offset - offset) < 0.002
+    assert res.residual_after_mm < 2.0 < res.residual_before_mm
+    # the CLI stores the correction in the profile, and the profile round-trips
+    from profusion_live.calib import CameraInfo, read_camera_info
+
+    seq = tmp_path / "seq"
+    (seq / "color").mkdir(parents=True)
+    (seq / "depth").mkdir()
+    for i, (_, c, dm) in enumerate(frames):
+        cv2.imwrite(str(seq / "color" / f"{i:06d}.png"), c)
+        cv2.imwrite(str(seq / "depth" / f"{i:06d}.png"), np.round(dm * 1000).astype(np.uint16))
+    prof = write_camera_info(tmp_path / "cam.yaml", CameraInfo(TRUE_K, camera_name="cam", depth_scale=1000.0))
+    assert main(["calib", "depth", str(seq), "--intrinsics", str(prof), "--out", str(prof)]) == 0
+    a, b = read_camera_info(prof).depth_correction
+    assert abs(a - scale) < 0.005 and abs(b - offset) < 0.003

@@ -121,10 +121,9 @@ def render_board_view(spec: BoardSpec, intr: Intrinsics, T_cam_board: np.ndarray
 
 def render_board_depth(intr: Intrinsics, T_cam_board: np.ndarray, extent_m: tuple[float, float, float, float]
                        ) -> np.ndarray:
-    """z-depth (float32 metres, pinhole ``intr`` without distortion) of the board plane where it lies within
-    ``extent_m`` = (x0, y0, x1, y1) in the board frame; 0 elsewhere."""
-    pin = Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
-    X, s = _plane_hits(pin, np.asarray(T_cam_board, dtype=np.float64), 1)
+    """z-depth (float32 metres) of the board plane on the pixel grid of ``intr`` (with its distortion, if any)
+    where the plane lies within ``extent_m`` = (x0, y0, x1, y1) in the board frame; 0 elsewhere."""
+    X, s = _plane_hits(intr, np.asarray(T_cam_board, dtype=np.float64), 1)
     x0, y0, x1, y1 = extent_m
     ok = (s > 0) & (X[..., 0] >= x0) & (X[..., 0] <= x1) & (X[..., 1] >= y0) & (X[..., 1] <= y1)
     return np.where(ok, s, 0.0).astype(np.float32)

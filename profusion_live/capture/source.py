@@ -194,6 +194,13 @@ class RGBDSource(ABC):
         f = self._read(timeout)
         if f is None:
             return None
+        corr = None if self._calibration is None else self._calibration.depth_correction
+        if corr is not None:  # from `profusion calib depth`: true = scale * measured + offset
+            import dataclasses
+
+            d = f.depth
+            f = dataclasses.replace(f, depth=np.where(d > 0, d * np.float32(corr[0]) + np.float32(corr[1]),
+                                                      np.float32(0)).astype(np.float32))
         if self._registrar is not None:
             return self._registrar(f)
         intr = getattr(self, "_intr_override", None)
