@@ -448,3 +448,71 @@ def test_depth_scale_and_offset_recovered_against_the_board_plane(tmp_path):
     assert main(["calib", "depth", str(seq), "--intrinsics", str(prof), "--out", str(prof)]) == 0
     a, b = read_camera_info(prof).depth_correction
     assert abs(a - scale) < 0.005 and abs(b - offset) < 0.003
+
+
+# -- formats and factory calibration -------------------------------------------------------------------
+
+def test_formats_round_trip_both_directions(tmp_path):
+    import json
+
+    from profusion_live.calib import formats
+    from profusion_live.cli.main import main
+
+    pin = Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480)
+    info = CameraInfo(TRUE_K, camera_name="cam")
+    for name in ("cameras.txt", "transforms.json"):
+        p = formats.write_any(tmp_path / name, info)
+        back = formats.read_any(p).intrinsics
+        np.testing.assert_allclose(back.as_tuple(), TRUE_K.as_tuple(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(back.dist[:4], TRUE_K.dist[:4], atol=1e-12)
+    # COLMAP / nerfstudio put the image origin at the pixel corner
+    assert (tmp_path / "cameras.txt").read_text().splitlines()[-1].split()[:8] == [
+        "1", "OPENCV", "640", "480", "520.0", "515.0", "322.5", "236.5"]
+    ns = json.loads((tmp_path / "transforms.json").read_text())
+    assert ns["camera_model"] == "OPENCV" and ns["cx"] == 322.5 and ns["k1"] == -0.15
+    # an existing transforms.json keeps its frames
+    (tmp_path / "transforms.json").write_text(json.dumps({"fl_x": 1.0, "frames": [{"file_path": "a.png"}]}))
+    formats.write_any(tmp_path / "transforms.json", CameraInfo(pin))
+    ns = json.loads((tmp_path / "transforms.json").read_text())
+    assert ns["frames"] == [{"file_path": "a.png"}] and ns["fl_x"] == 517.3
+    # Open3D: K column-major, read by Open3D itself; distortion is not dropped silently
+    with pytest.raises(CalibrationError, match="distortion"):
+        formats.write_any(tmp_path / "o3d.json", info)
+    p = formats.write_any(tmp_path / "o3d.json", CameraInfo(pin))
+    from profusion_live.util import import_open3d
+
+    o3d = import_open3d()
+    oi = o3d.io.read_pinhole_camera_intrinsic(str(p))
+    assert (oi.width, oi.height) == (640, 480)
+    np.testing.assert_allclose(oi.intrinsic_matrix, pin.K)
+    o3d.io.write_pinhole_camera_intrinsic(str(tmp_path / "from_o3d.json"), oi)
+    assert formats.read_any(tmp_path / "from_o3d.json").intrinsics == pin
+    # the CLI converts in both directions
+    assert main(["calib", "export", str(p), "--out", str(tmp_path / "prof.yaml")]) == 0
+    assert read_camera_info(tmp_path / "prof.yaml").intrinsics == pin
+    assert main(["calib", "export", "tum_fr1", "--out", str(tmp_path / "c2" / "cameras.txt")]) == 0
+    fr1 = formats.read_any(tmp_path / "c2" / "cameras.txt").intrinsics
+    np.testing.assert_allclose(fr1.as_tuple(), (517.3, 516.5, 318.6, 255.3))
+    assert fr1.dist == pytest.approx((0.2624, -0.9531, -0.0054, 0.0026, 1.1633, 0, 0, 0))  # FULL_OPENCV keeps k3
+    assert main(["calib", "export", "tum_fr1", "--out", str(tmp_path / "x.json")]) == 1  # distortion: refused
+    assert main(["calib", "export", "tum_fr1", "--out", str(tmp_path / "x.json"), "--drop-distortion"]) == 0
+
+
+def test_factory_calibration_export_from_the_sdk(tmp_path, monkeypatch):
+    import sys
+
+    from test_capture import _fake_pyorbbecsdk
+
+    from profusion_live.cli.main import main
+
+    monkeypatch.setenv("PROFUSION_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setitem(sys.modules, "pyorbbecsdk", _fake_pyorbbecsdk(tmp_path / "site"))
+    out = tmp_path / "bolt.yaml"
+    assert main(["calib", "export", "--camera", "orbbec", "--out", str(out)]) == 0
+    info = read_camera_info(out)
+    assert info.camera_name == "Femto Bolt CL8F0000" and not info.registered
+    assert (info.intrinsics.fx, info.intrinsics.width) == (373.9, 640)
+    assert info.intrinsics.dist == (0.1, -0.05, 0.001, -0.002, 0.01, 0.0, 0.0, 0.0)
+    assert (info.depth_intrinsics.fx, info.depth_intrinsics.width) == (252.6, 320)
+    assert info.T_color_depth[0, 3] == pytest.approx(-0.032) and info.depth_scale == 1000.0
+    _check_opencv_reads(out, info)

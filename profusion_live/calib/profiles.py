@@ -56,7 +56,7 @@ def calib_dirs() -> list[Path]:
     """Folders searched for named profiles, in order: ``$PROFUSION_CALIB_DIR``, the repo's ``calib/``.
 
     The repository folder is found as ``profusion_live/../calib``, which holds for
-    the editable install this project uses; ``profusion_live/calib/`` is searched last in case
+    the editable install this project uses; ``profusion_live/calib/data/`` is searched last in case
     the profiles are ever shipped as package data.
     """
     here = Path(__file__).resolve().parent.parent  # profusion_live/
@@ -64,7 +64,7 @@ def calib_dirs() -> list[Path]:
     env = os.environ.get(CALIB_DIR_ENV)
     if env:
         cands.append(Path(env).expanduser())
-    cands += [here.parent / "calib", here / "calib"]
+    cands += [here.parent / "calib", here / "calib" / "data"]
     out: list[Path] = []
     for c in cands:
         if c.is_dir() and c not in out:

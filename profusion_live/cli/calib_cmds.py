@@ -168,7 +168,7 @@ def cmd_export(a: argparse.Namespace) -> int:
         raise CalibrationError("give a profile / intrinsics file to convert, or --camera SPEC for factory values")
     if a.camera_name:
         info = info.with_(camera_name=a.camera_name)
-    out = formats.write_any(a.out, info, fmt=a.format)
+    out = formats.write_any(a.out, info, fmt=a.format, allow_drop_distortion=a.drop_distortion)
     k = info.intrinsics
     print(f"{info.camera_name}: fx {k.fx:.3f} fy {k.fy:.3f} cx {k.cx:.3f} cy {k.cy:.3f} ({k.width}x{k.height})"
           f"{'' if info.registered else ', with depth sensor and T_color_depth'} -> {out}")
@@ -234,6 +234,8 @@ def register(sub: Any) -> None:
     x.add_argument("--format", choices=["profile", "open3d", "colmap", "nerfstudio"])
     x.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size where the input has none")
     x.add_argument("--camera-name")
+    x.add_argument("--drop-distortion", action="store_true",
+                   help="Open3D: write the pinhole K of a camera with distortion (for undistorted images)")
     x.add_argument("--align", default="none", choices=["none", "sw", "hw"],
                    help="--camera: none = raw depth + colour streams with their extrinsics (default)")
     x.add_argument("--openni2-redist")
