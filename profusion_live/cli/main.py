@@ -195,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--height", type=int, default=480)
     d.add_argument("--motion", default="fast", choices=["smooth", "fast", "shake", "fast_rotation"])
     d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--intrinsics", help="camera profile used instead of the renderer's exact intrinsics")
     _add_engine_args(d)
     d.set_defaults(func=cmd_demo)
 

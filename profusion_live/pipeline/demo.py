@@ -41,7 +41,7 @@ def run_demo(out: Path, cfg: Config, *, frames: int = 90, width: int = 640, heig
     info = generate_sequence(seq_dir, scene_seed=scene_seed, room_size=ROOM, motion=motion, n_frames=frames,
                              width=width, height=height, progress=lambda k, n: bar.update(1))
     bar.close()
-    ds = open_dataset(seq_dir)
+    ds = open_dataset(seq_dir, intrinsics=cfg.data.intrinsics)  # a profile (`--intrinsics`) replaces the exact one
     gt_t, gt_p = ds.groundtruth()
     room = np.asarray(info.get("room_size", ROOM), dtype=np.float64)
     voxel = cfg.volume.voxel_size or 0.02
