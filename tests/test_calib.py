@@ -335,7 +335,7 @@ def test_registration_kernel_matches_reference():
 
     if not has_kernel("register_depth"):
         pytest.skip("C++ kernels not built")
-    depth, di, T, ci, gt, seen = _pair()
+    depth, di, T, ci, _gt, _seen = _pair()
     depth = depth.copy()
     depth[::7, ::5] = 0.0       # holes and isolated samples exercise the splat path
     depth[200:203, 300:303] = 0.9
@@ -516,3 +516,39 @@ def test_factory_calibration_export_from_the_sdk(tmp_path, monkeypatch):
     assert (info.depth_intrinsics.fx, info.depth_intrinsics.width) == (252.6, 320)
     assert info.T_color_depth[0, 3] == pytest.approx(-0.032) and info.depth_scale == 1000.0
     _check_opencv_reads(out, info)
+
+
+# -- a calibrated profile reconstructs as well as the exact intrinsics -------------------------------------
+
+@pytest.mark.slow
+def test_profile_from_calib_intrinsics_reconstructs_the_demo_like_the_exact_intrinsics(tmp_path):
+    """Board views rendered by the demo's camera -> `calib intrinsics` -> `profusion demo --intrinsics`.
+
+    RO's early stop makes the ATE of 15 fast frames jump by +-0.15 cm under any 0.1 % change of K (the exact
+    intrinsics themselves land at one end of that spread), so both runs use the full 30 iterations, where
+    the ATE moves by < 0.02 cm under such changes."""
+    import json
+
+    from profusion_live.calib.board import DEFAULT_BOARD
+    from profusion_live.calib.synthetic import board_poses, render_board_view
+    from profusion_live.cli.main import main
+    from profusion_live.synth import default_intrinsics
+
+    K = default_intrinsics(320, 240)
+    views = tmp_path / "views"
+    views.mkdir()
+    for i, T in enumerate(board_poses(DEFAULT_BOARD, K, 16, seed=7, distance=(0.2, 0.35), max_tilt_deg=35)):
+        cv2.imwrite(str(views / f"v{i:02d}.png"), render_board_view(DEFAULT_BOARD, K, T, seed=i))
+    assert main(["calib", "intrinsics", str(views), "--out", str(tmp_path / "cal")]) == 0
+    prof = tmp_path / "cal" / "camera_info.yaml"
+    cal = read_camera_info(prof).intrinsics
+    assert cal != K and cal.dist  # a real estimate, distortion included (undistorted on input)
+    ate = {}
+    for name, extra in (("exact", []), ("calibrated", ["--intrinsics", str(prof)])):
+        out = tmp_path / name
+        assert main(["demo", "--out", str(out), "--frames", "15", "--width", "320", "--height", "240", "-q",
+                     "--no-early-stop", "--iterations", "30", *extra]) == 0
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["tracked"] >= 14
+        ate[name] = rep["ate"]["rmse_cm"]
+    assert abs(ate["calibrated"] - ate["exact"]) < 0.1, ate

@@ -19,7 +19,7 @@ HERE = Path(__file__).resolve().parent
 
 def main() -> None:
     page = page_image(DEFAULT_BOARD, paper="A4", dpi=150)
-    small = cv2.resize(page, (300, int(round(300 * page.shape[0] / page.shape[1]))), interpolation=cv2.INTER_AREA)
+    small = cv2.resize(page, (300, round(300 * page.shape[0] / page.shape[1])), interpolation=cv2.INTER_AREA)
     cv2.imwrite(str(HERE / "board.png"), small, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     K = Intrinsics(520.0, 515.0, 322.0, 236.0, 640, 480, (-0.15, 0.08, 0.001, -0.0005, 0.0))
     poses = board_poses(DEFAULT_BOARD, K, 20, seed=1, distance=(0.3, 0.55))

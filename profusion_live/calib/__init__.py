@@ -16,15 +16,27 @@ detection and calibration) are imported from their modules on use:
 """
 from __future__ import annotations
 
-from profusion_live.calib.profiles import (CALIB_DIR_ENV, CameraInfo, calib_dirs, check_size,
-                                           distortion_model_for, find_folder_calibration, list_profiles,
-                                           load_profile, parse_camera_info, parse_profile, profile_path,
-                                           read_calibration_txt, read_camera_info, read_matrix_txt, save_profile,
-                                           write_camera_info)
+from profusion_live.calib.profiles import (
+    CALIB_DIR_ENV,
+    CameraInfo,
+    calib_dirs,
+    check_size,
+    distortion_model_for,
+    find_folder_calibration,
+    list_profiles,
+    load_profile,
+    parse_camera_info,
+    parse_profile,
+    profile_path,
+    read_calibration_txt,
+    read_camera_info,
+    read_matrix_txt,
+    save_profile,
+    write_camera_info,
+)
 
 __all__ = [
-    "calib_dirs", "list_profiles", "profile_path", "load_profile", "parse_profile", "save_profile",
-    "read_calibration_txt", "read_matrix_txt", "find_folder_calibration", "check_size",
-    "CALIB_DIR_ENV", "CameraInfo", "write_camera_info", "read_camera_info", "parse_camera_info",
-    "distortion_model_for",
+    "CALIB_DIR_ENV", "CameraInfo", "calib_dirs", "check_size", "distortion_model_for", "find_folder_calibration",
+    "list_profiles", "load_profile", "parse_camera_info", "parse_profile", "profile_path", "read_calibration_txt",
+    "read_camera_info", "read_matrix_txt", "save_profile", "write_camera_info",
 ]

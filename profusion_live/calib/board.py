@@ -20,8 +20,17 @@ from profusion_live.errors import CalibrationError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BoardSpec", "PAPERS", "DEFAULT_BOARD", "load_board", "save_board", "board_image", "page_image",
-           "write_board", "make_cv_board"]
+__all__ = [
+    "DEFAULT_BOARD",
+    "PAPERS",
+    "BoardSpec",
+    "board_image",
+    "load_board",
+    "make_cv_board",
+    "page_image",
+    "save_board",
+    "write_board",
+]
 
 #: Paper sizes (width, height) in mm, portrait.
 PAPERS = {"A4": (210.0, 297.0), "A3": (297.0, 420.0), "letter": (215.9, 279.4)}
@@ -153,7 +162,7 @@ def board_image(spec: BoardSpec, px_per_mm: float, *, margin_mm: float = 0.0) ->
     import cv2
 
     w_mm, h_mm = spec.size_mm
-    w, h = int(round(w_mm * px_per_mm)), int(round(h_mm * px_per_mm))
+    w, h = round(w_mm * px_per_mm), round(h_mm * px_per_mm)
     if spec.kind == "charuco":
         img = make_cv_board(spec).generateImage((w, h), marginSize=0, borderBits=1)
     else:
@@ -164,7 +173,7 @@ def board_image(spec: BoardSpec, px_per_mm: float, *, margin_mm: float = 0.0) ->
             for c in range(spec.squares_x):
                 if (r + c) % 2 == 0:
                     img[ys[r]:ys[r + 1], xs[c]:xs[c + 1]] = 0
-    m = int(round(margin_mm * px_per_mm))
+    m = round(margin_mm * px_per_mm)
     if m > 0:
         img = cv2.copyMakeBorder(img, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
     return img
@@ -184,25 +193,25 @@ def page_image(spec: BoardSpec, *, paper: str = "A4", dpi: float = 300.0) -> np.
         raise CalibrationError(f"{spec.describe()} ({bw_mm:g} x {bh_mm:g} mm) does not fit on {paper} with margins; "
                                "use fewer or smaller squares, or --paper A3")
     ppm = dpi / 25.4
-    W, H = int(round(pw_mm * ppm)), int(round(ph_mm * ppm))
+    W, H = round(pw_mm * ppm), round(ph_mm * ppm)
     page = np.full((H, W), 255, np.uint8)
     b = board_image(spec, ppm)
     y0, x0 = (H - b.shape[0]) // 2, (W - b.shape[1]) // 2
     page[y0:y0 + b.shape[0], x0:x0 + b.shape[1]] = b
     text = f"{spec.describe()} - board {bw_mm:g} x {bh_mm:g} mm - print at 100% and check one square = {spec.square_mm:g} mm"
     scale = max(0.3, 0.6 * dpi / 300.0)
-    thick = max(1, int(round(dpi / 300.0)))
+    thick = max(1, round(dpi / 300.0))
     (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
     if tw > W - 20:
         scale *= (W - 20) / tw
         (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
-    ty = min(H - th, y0 + b.shape[0] + int(round(6 * ppm)))
+    ty = min(H - th, y0 + b.shape[0] + round(6 * ppm))
     cv2.putText(page, text, ((W - tw) // 2, ty), cv2.FONT_HERSHEY_SIMPLEX, scale, 0, thick, cv2.LINE_AA)
     # a 50 mm scale bar to check the print
-    bar = int(round(50 * ppm))
-    yb = max(th + 4, y0 - int(round(8 * ppm)))
-    cv2.rectangle(page, (x0, yb), (x0 + bar, yb + max(2, int(round(ppm)))), 0, -1)
-    cv2.putText(page, "50 mm", (x0 + bar + int(2 * ppm), yb + int(round(ppm))), cv2.FONT_HERSHEY_SIMPLEX,
+    bar = round(50 * ppm)
+    yb = max(th + 4, y0 - round(8 * ppm))
+    cv2.rectangle(page, (x0, yb), (x0 + bar, yb + max(2, round(ppm))), 0, -1)
+    cv2.putText(page, "50 mm", (x0 + bar + int(2 * ppm), yb + round(ppm)), cv2.FONT_HERSHEY_SIMPLEX,
                 scale, 0, thick, cv2.LINE_AA)
     return page
 

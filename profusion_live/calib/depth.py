@@ -46,9 +46,9 @@ class DepthCalibration:
         return self.residual_after_mm
 
     def summary(self) -> str:
-        lines = [f"depth vs board plane over {self.n_views} views ({self.n_points} pixels): scale {self.scale:.5f} "
-                 f"(error {(self.scale - 1) * 100:+.2f} %), offset {self.offset * 1000:+.2f} mm; RMS "
-                 f"{self.residual_before_mm:.2f} mm before, {self.residual_after_mm:.2f} mm after correction"]
+        lines = [(f"depth vs board plane over {self.n_views} views ({self.n_points} pixels): scale {self.scale:.5f} "
+                  f"(error {(self.scale - 1) * 100:+.2f} %), offset {self.offset * 1000:+.2f} mm; RMS "
+                  f"{self.residual_before_mm:.2f} mm before, {self.residual_after_mm:.2f} mm after correction")]
         for n, z, e in self.per_view:
             lines.append(f"  {n}: board at {z:.3f} m, depth off by {e:+.2f} mm")
         return "\n".join(lines)

@@ -10,7 +10,7 @@ import numpy as np
 
 from profusion_live.calib.board import BoardSpec, make_cv_board
 
-__all__ = ["Detection", "detect_board", "to_gray", "sharpness"]
+__all__ = ["Detection", "detect_board", "sharpness", "to_gray"]
 
 #: Fewest corners a view must show to be used (OpenCV needs >= 4 non-collinear; more keeps views stable).
 MIN_CORNERS = 8
@@ -29,7 +29,7 @@ class Detection:
     sharpness: float = 0.0
 
     def __len__(self) -> int:
-        return int(len(self.ids))
+        return len(self.ids)
 
 
 def to_gray(img: np.ndarray) -> np.ndarray:

@@ -25,8 +25,18 @@ from profusion_live.frame import Intrinsics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["read_any", "write_any", "read_open3d", "write_open3d", "read_colmap", "write_colmap", "read_nerfstudio",
-           "write_nerfstudio", "factory_calibration", "FORMATS"]
+__all__ = [
+    "FORMATS",
+    "factory_calibration",
+    "read_any",
+    "read_colmap",
+    "read_nerfstudio",
+    "read_open3d",
+    "write_any",
+    "write_colmap",
+    "write_nerfstudio",
+    "write_open3d",
+]
 
 FORMATS = ("profile", "open3d", "colmap", "nerfstudio")
 
@@ -118,7 +128,7 @@ def read_colmap(path: str | os.PathLike[str], camera_id: int | None = None) -> I
         except ValueError:
             raise CalibrationError(f"{p}: camera {t[0]} has non-numeric parameters") from None
         if model == "SIMPLE_PINHOLE" and len(v) >= 3:
-            fx = fy = v[0]; cx, cy, dist = v[1], v[2], []  # noqa: E702
+            fx = fy = v[0]; cx, cy, dist = v[1], v[2], []
         elif model == "PINHOLE" and len(v) >= 4:
             fx, fy, cx, cy, dist = v[0], v[1], v[2], v[3], []
         elif model in ("SIMPLE_RADIAL", "RADIAL") and len(v) >= 4:

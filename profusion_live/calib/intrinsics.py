@@ -33,8 +33,17 @@ from profusion_live.frame import Intrinsics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CalibrationResult", "iter_images", "collect_detections", "select_views", "calibrate_intrinsics",
-           "calibrate_from_images", "coverage_heatmap", "undistortion_preview", "write_outputs"]
+__all__ = [
+    "CalibrationResult",
+    "calibrate_from_images",
+    "calibrate_intrinsics",
+    "collect_detections",
+    "coverage_heatmap",
+    "iter_images",
+    "select_views",
+    "undistortion_preview",
+    "write_outputs",
+]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 MIN_VIEWS = 5
@@ -133,7 +142,7 @@ def collect_detections(images: Iterable[tuple[str, np.ndarray]], board: BoardSpe
                                    f"{w}x{h}; calibrate one resolution at a time")
         d = detect_board(img, board, name, min_corners=min_corners)
         if d is None:
-            rejected[name] = "board not found (or fewer than %d corners)" % min_corners
+            rejected[name] = f"board not found (or fewer than {min_corners} corners)"
         else:
             dets.append(d)
     return dets, rejected, n, size, first
@@ -329,7 +338,7 @@ def coverage_heatmap(res: CalibrationResult, path: str | os.PathLike[str], *, ba
         heat = cv2.addWeighted(heat, 0.75, g, 0.25, 0)
     for d in res.views:
         for x, y in d.image_points:
-            cv2.circle(heat, (int(round(x)), int(round(y))), 1, (255, 255, 255), -1)
+            cv2.circle(heat, (round(x), round(y)), 1, (255, 255, 255), -1)
     cells = np.zeros((6, 8), bool)
     for d in res.views:
         gx = np.clip((d.image_points[:, 0] / w * 8).astype(int), 0, 7)

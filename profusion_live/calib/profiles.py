@@ -25,8 +25,8 @@ import math
 import os
 import re
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,10 +36,22 @@ from profusion_live.errors import CalibrationError
 from profusion_live.frame import Intrinsics
 
 __all__ = [
-    "calib_dirs", "list_profiles", "profile_path", "load_profile", "parse_profile", "save_profile",
-    "read_calibration_txt", "read_matrix_txt", "find_folder_calibration", "check_size",
-    "CALIB_DIR_ENV", "CameraInfo", "write_camera_info", "read_camera_info", "parse_camera_info",
+    "CALIB_DIR_ENV",
+    "CameraInfo",
+    "calib_dirs",
+    "check_size",
     "distortion_model_for",
+    "find_folder_calibration",
+    "list_profiles",
+    "load_profile",
+    "parse_camera_info",
+    "parse_profile",
+    "profile_path",
+    "read_calibration_txt",
+    "read_camera_info",
+    "read_matrix_txt",
+    "save_profile",
+    "write_camera_info",
 ]
 
 #: Environment variable naming an extra folder of profiles, searched first.
@@ -287,7 +299,7 @@ def find_folder_calibration(folder: str | os.PathLike[str], *, size: tuple[int, 
     """
     folder = Path(folder)
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in _YAML_SUFFIXES and p.is_file())
-    files.sort(key=lambda p: 0 if re.search(r"calib|camera|intrinsic", p.name, re.I) else 1)
+    files.sort(key=lambda p: 0 if re.search(r"calib|camera|intrinsic", p.name, re.IGNORECASE) else 1)
     for p in files:
         try:
             intr, scale = parse_profile(_read_yaml(p), str(p), size=size)
@@ -340,7 +352,7 @@ class CameraInfo:
         """Depth already lies on the colour grid (no depth sensor model given)."""
         return self.depth_intrinsics is None
 
-    def with_(self, **kw: Any) -> "CameraInfo":
+    def with_(self, **kw: Any) -> CameraInfo:
         return replace(self, **kw)
 
 

@@ -18,8 +18,14 @@ import numpy as np
 from profusion_live.calib.board import BoardSpec, board_image
 from profusion_live.frame import Intrinsics
 
-__all__ = ["undistort_normalized", "render_board_view", "render_board_depth", "board_poses", "look_at_board",
-           "BoardTexture"]
+__all__ = [
+    "BoardTexture",
+    "board_poses",
+    "look_at_board",
+    "render_board_depth",
+    "render_board_view",
+    "undistort_normalized",
+]
 
 
 def undistort_normalized(xd: np.ndarray, yd: np.ndarray, dist: tuple[float, ...], iters: int = 40
@@ -46,7 +52,7 @@ class BoardTexture:
     origin_px: float
 
     @staticmethod
-    def of(spec: BoardSpec, px_per_mm: float = 8.0, margin_squares: float = 1.0) -> "BoardTexture":
+    def of(spec: BoardSpec, px_per_mm: float = 8.0, margin_squares: float = 1.0) -> BoardTexture:
         margin = margin_squares * spec.square_mm
         img = board_image(spec, px_per_mm, margin_mm=margin)
         return BoardTexture(img, px_per_mm, round(margin * px_per_mm))

@@ -17,7 +17,7 @@ from profusion_live.frame import Intrinsics, RGBDFrame
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Undistorter", "get_undistorter", "undistort_frame", "has_distortion"]
+__all__ = ["Undistorter", "get_undistorter", "has_distortion", "undistort_frame"]
 
 
 def has_distortion(intr: Intrinsics | None) -> bool:

@@ -204,11 +204,10 @@ class RGBDSource(ABC):
         if self._registrar is not None:
             return self._registrar(f)
         intr = getattr(self, "_intr_override", None)
-        if intr is not None:
-            if (intr.width, intr.height) == (f.depth.shape[1], f.depth.shape[0]):
-                import dataclasses
+        if intr is not None and (intr.width, intr.height) == (f.depth.shape[1], f.depth.shape[0]):
+            import dataclasses
 
-                f = dataclasses.replace(f, intrinsics=intr)
+            f = dataclasses.replace(f, intrinsics=intr)
         return f
 
     def stop(self) -> None:
