@@ -329,12 +329,12 @@ def test_registration_matches_ground_truth_registered_depth():
         assert (reg[seen] > 0).mean() > 0.99
 
 
+@pytest.mark.usefixtures("kernels")
 def test_registration_kernel_matches_reference():
     from profusion_live.ops import has_kernel
     from profusion_live.ops.register import register_depth
 
-    if not has_kernel("register_depth"):
-        pytest.skip("C++ kernels not built")
+    assert has_kernel("register_depth"), "profusion_live._C is stale: rebuild it (setup.py build_ext --inplace)"
     depth, di, T, ci, _gt, _seen = _pair()
     depth = depth.copy()
     depth[::7, ::5] = 0.0       # holes and isolated samples exercise the splat path

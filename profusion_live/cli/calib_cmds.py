@@ -180,7 +180,13 @@ def register(sub: Any) -> None:
     p = sub.add_parser("calib", help="calibrate a camera: board, intrinsics, extrinsics, depth, export",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     cs = p.add_subparsers(dest="calib_cmd", metavar="{board,intrinsics,extrinsics,depth,export}")
-    p.set_defaults(func=lambda a: (p.print_help(), 0)[1])
+    def no_subcommand(a: argparse.Namespace) -> int:
+        import sys
+
+        p.print_help(sys.stderr)
+        return 2
+
+    p.set_defaults(func=no_subcommand)
 
     b = cs.add_parser("board", help="write a printable ChArUco board (PNG + true-size PDF) and its YAML description")
     b.add_argument("--out", default="board", help="output folder (default ./board)")
@@ -241,3 +247,8 @@ def register(sub: Any) -> None:
                    help="--camera: none = raw depth + colour streams with their extrinsics (default)")
     x.add_argument("--openni2-redist")
     x.set_defaults(func=cmd_export)
+
+    from profusion_live.cli.main import _add_verbosity
+
+    for sp in cs.choices.values():  # -v / -q after `calib <subcommand>` too
+        _add_verbosity(sp, top=False)
