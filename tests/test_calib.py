@@ -552,3 +552,21 @@ def test_profile_from_calib_intrinsics_reconstructs_the_demo_like_the_exact_intr
         assert rep["tracked"] >= 14
         ate[name] = rep["ate"]["rmse_cm"]
     assert abs(ate["calibrated"] - ate["exact"]) < 0.1, ate
+
+
+def test_intrinsics_from_a_dataset_folder_and_a_replayed_camera(board_views, tmp_path):
+    from profusion_live.cli.main import main
+
+    folder, _ = board_views
+    seq = tmp_path / "seq"  # a FastCaMo-layout folder (color/, depth/) of the board views
+    (seq / "color").mkdir(parents=True)
+    (seq / "depth").mkdir()
+    for i, f in enumerate(sorted(folder.glob("v??.png"))[:10]):
+        img = cv2.imread(str(f))
+        cv2.imwrite(str(seq / "color" / f"{i:06d}.png"), img)
+        cv2.imwrite(str(seq / "depth" / f"{i:06d}.png"), np.full(img.shape[:2], 1000, np.uint16))
+    for args in ([str(seq)], ["--camera", f"replay:{seq}", "--views", "8"]):
+        out = tmp_path / ("live" if "--camera" in args else "folder")
+        assert main(["calib", "intrinsics", *args, "--out", str(out), "--camera-name", "cam"]) == 0
+        k = read_camera_info(out / "camera_info.yaml").intrinsics
+        assert abs(k.fx - TRUE_K.fx) / TRUE_K.fx < 0.01 and (k.width, k.height) == (640, 480)
