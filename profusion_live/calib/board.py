@@ -152,7 +152,8 @@ def load_board(path: str | os.PathLike[str]) -> BoardSpec:
     if unknown:
         raise CalibrationError(f"board description {p}: unknown keys {sorted(unknown)} (known: {sorted(known)})")
     try:
-        return BoardSpec(**{k: (int(v) if k in ("squares_x", "squares_y") else v) for k, v in data.items()})
+        kw: dict[str, Any] = {k: (int(v) if k in ("squares_x", "squares_y") else v) for k, v in data.items()}
+        return BoardSpec(**kw)
     except (TypeError, ValueError) as e:
         raise CalibrationError(f"board description {p}: {e}") from e
 

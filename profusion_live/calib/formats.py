@@ -127,6 +127,7 @@ def read_colmap(path: str | os.PathLike[str], camera_id: int | None = None) -> I
             v = [float(x) for x in t[4:]]
         except ValueError:
             raise CalibrationError(f"{p}: camera {t[0]} has non-numeric parameters") from None
+        dist: list[float]
         if model == "SIMPLE_PINHOLE" and len(v) >= 3:
             fx = fy = v[0]; cx, cy, dist = v[1], v[2], []
         elif model == "PINHOLE" and len(v) >= 4:

@@ -330,9 +330,9 @@ def coverage_heatmap(res: CalibrationResult, path: str | os.PathLike[str], *, ba
         p = np.round(d.image_points).astype(int)
         ok = (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
         np.add.at(acc, (p[ok, 1], p[ok, 0]), 1.0)
-    acc = cv2.GaussianBlur(acc, (0, 0), max(w, h) / 40.0)
-    acc = acc / max(float(acc.max()), 1e-9)
-    heat = cv2.applyColorMap((acc * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
+    blur = cv2.GaussianBlur(acc, (0, 0), max(w, h) / 40.0)
+    level = blur / max(float(blur.max()), 1e-9)
+    heat = cv2.applyColorMap((level * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
     if background is not None:
         g = cv2.cvtColor(to_gray(background), cv2.COLOR_GRAY2BGR)
         heat = cv2.addWeighted(heat, 0.75, g, 0.25, 0)

@@ -116,8 +116,8 @@ def render_board_view(spec: BoardSpec, intr: Intrinsics, T_cam_board: np.ndarray
                    borderValue=-1.0)
     rng = np.random.default_rng(seed)
     bg = background + 25 * rng.standard_normal((max(2, intr.height // 16), max(2, intr.width // 16)))
-    bg = cv2.resize(bg.astype(np.float32), (hi.shape[1], hi.shape[0]), interpolation=cv2.INTER_CUBIC)
-    hi = np.where(hi < 0, bg, 20.0 + hi * (brightness * 215.0 / 255.0))
+    bg_hi = cv2.resize(bg.astype(np.float32), (hi.shape[1], hi.shape[0]), interpolation=cv2.INTER_CUBIC)
+    hi = np.where(hi < 0, bg_hi, 20.0 + hi * (brightness * 215.0 / 255.0))
     W, H = int(intr.width), int(intr.height)
     img = cv2.resize(hi, (W, H), interpolation=cv2.INTER_AREA) if ss > 1 else hi
     if noise > 0:
@@ -161,7 +161,7 @@ def board_poses(spec: BoardSpec, intr: Intrinsics, n: int, *, seed: int = 0, dis
                 max_tilt_deg: float = 40.0) -> list[np.ndarray]:
     """``n`` varied board poses that keep the board mostly inside the image (seeded)."""
     rng = np.random.default_rng(seed)
-    out = []
+    out: list[np.ndarray] = []
     w_m, h_m = (v / 1000.0 for v in spec.size_mm)
     while len(out) < n:
         d = rng.uniform(*distance)
