@@ -45,6 +45,7 @@ from profusion_live.capture.source import RGBDSource
 from profusion_live.config import Config
 from profusion_live.errors import DeviceError, ProfusionError
 from profusion_live.frame import RGBDFrame
+from profusion_live.outputs import OutputSet
 from profusion_live.pipeline.reconstruct import Reconstruction, write_outputs
 from profusion_live.pipeline.stats import PipelineStats
 from profusion_live.pipeline.viewer import frame_stamp_ns
@@ -585,8 +586,9 @@ class LivePipeline:
 
         prev = None
         if threading.current_thread() is threading.main_thread():
-            try:  # a second Ctrl-C must not cut the output writing short
-                prev = signal.signal(signal.SIGINT, lambda *_: log.warning("still finishing; please wait"))
+            try:  # a second Ctrl-C (or SIGTERM) must not cut the shutdown short
+                prev = {sig: signal.signal(sig, lambda *_: log.warning("still finishing; please wait"))
+                        for sig in (signal.SIGINT, signal.SIGTERM)}
             except ValueError:
                 prev = None
         deadline = time.monotonic() + self.opt.join_timeout  # one deadline for all the threads together
@@ -621,7 +623,8 @@ class LivePipeline:
             self.stats.finish()
         finally:
             if prev is not None:
-                signal.signal(signal.SIGINT, prev)
+                for sig, h in prev.items():
+                    signal.signal(sig, h)
 
     # -- outputs ------------------------------------------------------------------------------
     def report(self, groundtruth: Any = None, source: str = "") -> dict[str, Any]:
@@ -644,15 +647,41 @@ class LivePipeline:
         return write_outputs(self.rec, Path(out_dir), report, mesh=mesh)
 
 
-def run_live(source: RGBDSource, out_dir: str | Path, cfg: Config, *, options: LiveOptions | None = None,
-             layout: str | None = None, consumers: list[Any] | None = None, recorder: Any | None = None,
+def _first_lap_ate(rec: Reconstruction, groundtruth: Any, last_index: int) -> dict[str, Any]:
+    """ATE of the first lap of a looped replay (later laps repeat the frames, not the ground-truth motion)."""
+    from profusion_live.eval.trajectory import ate
+
+    res = [r for r in rec.results if r.index <= last_index]
+    if len(res) < 3:
+        return {"error": "looped replay: fewer than 3 frames of the first lap were tracked"}
+    t = np.array([r.timestamp for r in res], dtype=np.float64)
+    p = np.array([r.pose for r in res], dtype=np.float64).reshape(-1, 4, 4)
+    try:
+        a = ate(t, p, *groundtruth)
+    except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
+        return {"error": str(e)}
+    return {"rmse_cm": round(a.rmse_m * 100, 3), "rot_rmse_deg": round(a.rot_rmse_rotalign_deg, 3),
+            "rot_rmse_se3align_deg": round(a.rot_rmse_deg, 3), "n_matched": a.n_matched,
+            "scope": f"first lap of a looped replay ({len(res)} of {len(rec.results)} frames)"}
+
+
+def run_live(source: RGBDSource, out_dir: str | Path | OutputSet, cfg: Config, *, options: LiveOptions | None = None,
+             layout: str | None = None, consumers: list[Any] | None = None, recorder: Recorder | None = None,
              groundtruth: Any = None, progress: bool = True, mesh: bool = True,
              extra: dict[str, Any] | None = None,
              on_result: Callable[[TrackResult], None] | None = None) -> dict[str, Any]:
     """Run the live pipeline on ``source`` and always write trajectory, mesh, config and report.
 
     Returns the report. Re-raises a stage failure (:class:`PipelineError`) after the outputs are written.
+    ``out_dir``: a folder (locked and staged here, see :class:`OutputSet`) or the caller's open OutputSet
+    (consumers writing into the set, e.g. :class:`SnapshotWriter`, then write into its ``dir``).
     """
+    if not isinstance(out_dir, OutputSet):
+        with OutputSet(out_dir) as outs:
+            return run_live(source, outs, cfg, options=options, layout=layout, consumers=consumers,
+                            recorder=recorder, groundtruth=groundtruth, progress=progress, mesh=mesh, extra=extra,
+                            on_result=on_result)
+    outs = out_dir
     pipe = LivePipeline(source, cfg, options=options, layout=layout, consumers=consumers, recorder=recorder,
                         progress=progress, on_result=on_result)
     err: PipelineError | None = None
@@ -666,16 +695,21 @@ def run_live(source: RGBDSource, out_dir: str | Path, cfg: Config, *, options: L
         except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
             log.warning("reading the source's ground truth failed: %s", e)
             groundtruth = None
-    rep = pipe.report(groundtruth=groundtruth, source=source.describe())
-    if extra:
-        rep.update(extra)
-    if pipe.rec.results or pipe.rec.volume is not None:
-        pipe.write(out_dir, rep, mesh=mesh)
-    else:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        pipe.write(out, rep, mesh=False)
-        log.warning("no frame was tracked; wrote an empty trajectory and the report to %s", out)
+    lap_end = source.first_lap_last_index  # a looped replay: ground truth fits lap 1 only
+    with outs.finishing():
+        rep = pipe.report(groundtruth=None if lap_end is not None else groundtruth, source=source.describe())
+        if lap_end is not None and groundtruth is not None:
+            rep["ate"] = _first_lap_ate(pipe.rec, groundtruth, lap_end)
+        if extra:
+            rep.update(extra)
+        if pipe.rec.results or pipe.rec.volume is not None:
+            pipe.write(outs.dir, rep, mesh=mesh)
+        else:
+            pipe.write(outs.dir, rep, mesh=False)
+            log.warning("no frame was tracked; wrote an empty trajectory and the report to %s", outs.out)
+        outs.commit()
+    if outs.interrupted:
+        rep["interrupted_while_writing"] = True
     if err is not None:
         raise err
     return rep
