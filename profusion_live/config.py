@@ -1,11 +1,15 @@
-"""Configuration: frozen dataclasses, defaults in ``configs/default.yaml``, CLI overrides.
+"""Configuration: frozen dataclasses — the one source of defaults —, a user YAML on top, CLI overrides.
 
-Every field has a docstring-style comment; ``Config.to_dict()`` is what lands in ``config.yaml``
-beside every output. Values ``null`` mean "choose from the dataset scale" (see ``resolve``).
+Every field has a docstring (the documentation, checked by a test); ``Config.to_dict()`` is what lands in
+``config.yaml`` beside every output; :func:`default_yaml` writes the defaults as a commented YAML file
+(``python -m profusion_live.config``). Values ``null`` mean "choose from the dataset scale" (see
+``resolve_volume``).
 """
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
 import math
 import types
 from dataclasses import dataclass, field, fields, replace
@@ -15,9 +19,6 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 import yaml
 
 from profusion_live.errors import ConfigError
-
-DEFAULT_YAML = Path(__file__).parent / "configs" / "default.yaml"
-
 
 @dataclass(frozen=True)
 class VolumeConfig:
@@ -266,15 +267,45 @@ def _from_dict(cls: type, d: dict[str, Any] | None, where: str) -> Any:
 
         k = min(bad)
         close = difflib.get_close_matches(k, names, n=1)
-        hint = f"; did you mean '{close[0]}'?" if close else " (the options are listed in configs/default.yaml)"
+        hint = f"; did you mean '{close[0]}'?" if close else " (`python -m profusion_live.config` lists the options)"
         raise ConfigError(f"unknown option(s) in {where}: {sorted(bad)}{hint}")
     hints = get_type_hints(cls)
     return cls(**{k: _check(v, hints[k], f"{where}.{k}") for k, v in d.items()})
 
 
+SECTIONS: dict[str, type] = {"volume": VolumeConfig, "tracking": TrackingConfig, "data": DataConfig}
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of the dataclass ``cls`` (read from its source), by field name."""
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    out: dict[str, str] = {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr) \
+                and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str):
+            out[a.target.id] = inspect.cleandoc(b.value.value)
+    return out
+
+
+def default_yaml() -> str:
+    """The defaults (from the dataclasses) as a YAML file, each option under its documentation."""
+    d = Config().to_dict()
+    lines = ["# profusion_live defaults (generated from profusion_live/config.py). null = chosen from the",
+             "# dataset scale at run time; the resolved values are written to config.yaml beside every output.",
+             "# Use a file with some of these sections/options as --config FILE; CLI flags override both."]
+    for sec, cls in SECTIONS.items():
+        docs = field_docs(cls)
+        lines.append(f"{sec}:")
+        for name, value in d[sec].items():
+            lines += [f"  # {ln}".rstrip() for ln in docs.get(name, "").splitlines()]
+            lines.append(f"  {name}: {yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}")
+    return "\n".join(lines) + "\n"
+
+
 def load_config(path: str | Path | None = None) -> Config:
-    """Defaults from the packaged YAML, then the user's YAML file (if given) on top."""
-    base = yaml.safe_load(DEFAULT_YAML.read_text()) or {}
+    """The dataclasses' defaults, then the user's YAML file (if given) on top."""
+    base: dict[str, dict[str, Any]] = {sec: {} for sec in SECTIONS}
     if path is not None:
         p = Path(path)
         if not p.is_file():
@@ -293,7 +324,7 @@ def load_config(path: str | Path | None = None) -> Config:
                 raise ConfigError(f"unknown config section '{sec}' in {p} (known: {sorted(base)})")
             if vals is not None and not isinstance(vals, dict):
                 raise ConfigError(f"{p}: section '{sec}' must be a mapping of options, got {vals!r}")
-            base[sec] = {**(base[sec] or {}), **(vals or {})}
+            base[sec] = {**base[sec], **(vals or {})}
     where = f"{path}: " if path is not None else ""
     try:
         return validate(Config(
@@ -335,3 +366,7 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
     if vc.depth_max <= vc.depth_min:
         raise ConfigError(f"depth_max ({vc.depth_max}) must exceed depth_min ({vc.depth_min})")
     return replace(vc, voxel_size=float(voxel), dims=dims, trunc=float(trunc))
+
+
+if __name__ == "__main__":  # python -m profusion_live.config: print the documented defaults
+    print(default_yaml(), end="")
