@@ -1,6 +1,6 @@
 // The RO iteration loop after the first ("mix") sweep (METHOD.md section 3): level schedule, rotating pixel
 // offsets, search-size rule with beta smoothing, early stop on a converged level cycle, failure resets.
-// It mirrors RandomizedOptimizer.optimize's Python loop in profusion_live/tracking/ro.py step for step (that
+// It mirrors RandomizedOptimizer._loop in profusion_live/tracking/ro.py step for step (that
 // loop is the fallback and the test oracle); each iteration is one ro_iterate_cpu call on points sampled by
 // ro_sample_points_cpu. Running the loop here keeps ~12 Python round trips per frame (and the GIL) out of it.
 #include <algorithm>

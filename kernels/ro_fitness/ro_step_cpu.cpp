@@ -1,6 +1,6 @@
 // One RO iteration on the CPU (METHOD.md section 3): the fitness kernel, then the advantage set and the
-// weighted mean delta in double precision, exactly as RandomizedOptimizer._step in
-// profusion_live/tracking/ro.py (the Python step is the test oracle; results agree to ~1e-15, the
+// weighted mean delta in double precision, exactly as ro_step in
+// profusion_live/ops/_reference.py (the Python step is the test oracle; results agree to ~1e-15, the
 // difference being numpy's pairwise summation). Fusing both saves ~20 small numpy calls per iteration.
 #include <algorithm>
 #include <cmath>
