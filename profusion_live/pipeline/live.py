@@ -577,8 +577,8 @@ class LivePipeline:
             self.rec.interrupted = self.interrupted
             self._status(final=True)
         if self.error is not None:
-            stage, e = self.error
-            raise PipelineError(f"the {stage} stage failed: {type(e).__name__}: {e}") from e
+            stage, exc = self.error
+            raise PipelineError(f"the {stage} stage failed: {type(exc).__name__}: {exc}") from exc
         return self
 
     def _shutdown(self) -> None:
