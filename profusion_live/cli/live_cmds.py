@@ -43,6 +43,8 @@ def _live_summary(rep: dict[str, Any]) -> str:
     if "recording" in rep:
         r = rep["recording"]
         line += f"\nrecording: {r.get('path')} ({r.get('written')} frames, {r.get('dropped')} dropped)"
+        if r.get("error"):
+            line += f"\nrecording FAILED and stopped (the scan went on): {r['error']}; partial file: {r.get('partial')}"
     return line
 
 
