@@ -576,3 +576,28 @@ def test_live_frame_budget_cuts_refinement_not_frames():
     rp = LivePipeline(DatasetSource(open_dataset(seq, max_frames=2)), load_config(None), layout="tum",
                       progress=False, options=LiveOptions(mode="replay", frame_budget_ms=5.0))
     assert rp._frame_budget() is None
+
+
+def test_shutdown_waits_for_a_hung_consumer_only_until_the_deadline(caplog):
+    """A consumer that never returns cannot hold the shutdown past ``join_timeout``; the outputs stay."""
+    seq = shared_seq(DESK)
+    release = threading.Event()
+
+    class Hung(ProbeConsumer):
+        name = "hung"
+        stage = None
+
+        def on_frame(self, frame, result) -> None:
+            release.wait(120)
+
+    pipe = LivePipeline(DatasetSource(open_dataset(seq, max_frames=2)), fast_cfg(), layout="tum", progress=False,
+                        consumers=[Hung()], options=LiveOptions(mode="replay", join_timeout=1.0))
+    th = threading.Thread(target=pipe.run, daemon=True)
+    try:
+        th.start()
+        th.join(90)
+        assert not th.is_alive(), "the shutdown did not give up on the hung consumer"
+    finally:
+        release.set()
+    assert len(pipe.rec.results) == 2
+    assert any("profusion-hung did not stop" in r.getMessage() for r in caplog.records)
