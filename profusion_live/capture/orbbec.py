@@ -8,10 +8,9 @@ IMU (accel + gyro) is read by a second pipeline in its own thread when ``imu=Tru
 """
 from __future__ import annotations
 
+import contextlib
 import logging
-import re
 import threading
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,47 +21,25 @@ from profusion_live.frame import Intrinsics, RGBDFrame
 
 log = logging.getLogger(__name__)
 
-INSTALL_HINT = ("install the Orbbec SDK v2 binding: `pip install --no-deps pyorbbecsdk2` "
-                "(its declared dependencies clash with ours; it runs fine without them)")
+# The SDK boundary (quiet import, SDK log folder, one Context per process, error mapping) lives in
+# orbbec_sdk; these names stay importable from here.
+from profusion_live.capture.orbbec_sdk import (  # noqa: E402
+    INSTALL_HINT, describe_profiles, import_sdk, nonet_config, sdk_call, shared_context,
+)
 
-
-def import_sdk() -> Any:
-    try:
-        import pyorbbecsdk as ob  # type: ignore[import-not-found]
-    except ImportError as e:
-        raise DeviceError(f"Orbbec SDK not available ({e}); {INSTALL_HINT}") from None
-    return ob
-
-
-def _nonet_config(ob: Any) -> str | None:
-    """A copy of the SDK's bundled OrbbecSDKConfig*.xml with network enumeration off (None if not found)."""
-    from profusion_live.capture.devices import cache_dir
-
-    base = Path(getattr(ob, "__file__", "") or ".").resolve().parent
-    for d in (base, base / "config", base / "shared", base / "pyorbbecsdk" / "config"):
-        for src in sorted(d.glob("OrbbecSDKConfig*.xml")) if d.is_dir() else []:
-            try:
-                text = src.read_text(errors="replace")
-            except OSError:
-                continue
-            text = re.sub(r"<EnumerateNetDevice>\s*true\s*</EnumerateNetDevice>",
-                          "<EnumerateNetDevice>false</EnumerateNetDevice>", text, flags=re.IGNORECASE)
-            out = cache_dir() / "orbbec_nonet.xml"
-            out.write_text(text)
-            return str(out)
-    return None
+__all__ = ["OrbbecSource", "list_orbbec", "import_sdk", "INSTALL_HINT", "make_context", "nonet_config"]
 
 
 def make_context(ob: Any, net: bool = False) -> Any:
-    if not net:
-        cfg = _nonet_config(ob)
-        if cfg is not None:
-            return ob.Context(cfg)
-        log.debug("Orbbec SDK config not found; network discovery may stay on")
-    return ob.Context()
+    """The process-wide SDK Context (kept: destroying the last one can stall for a minute)."""
+    return shared_context(ob, net)
 
 
-def _intrinsics(p: Any, dist: Any | None) -> Intrinsics | None:
+def _intrinsics(p: Any, dist: Any | None, size: tuple[int, int] | None = None) -> Intrinsics | None:
+    """Intrinsics from an ``OBCameraIntrinsic`` (None when invalid); checked against the stream ``size``.
+
+    Values for another size of the same aspect are scaled to ``size``; another aspect gives None.
+    """
     try:
         fx, fy, cx, cy = float(p.fx), float(p.fy), float(p.cx), float(p.cy)
         w, h = int(p.width), int(p.height)
@@ -70,6 +47,14 @@ def _intrinsics(p: Any, dist: Any | None) -> Intrinsics | None:
         return None
     if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0 and w > 0 and h > 0):
         return None
+    if not (0 < cx < w and 0 < cy < h):
+        return None
+    scale = 1.0
+    if size is not None and (w, h) != tuple(size):
+        scale = size[0] / w
+        if abs(h * scale - size[1]) > 0.5:
+            log.debug("intrinsics for %dx%d do not fit a %dx%d stream", w, h, size[0], size[1])
+            return None
     d: tuple[float, ...] = ()
     if dist is not None:
         try:  # Orbbec k1..k6, p1, p2 -> OpenCV rational order k1 k2 p1 p2 k3 k4 k5 k6
@@ -78,7 +63,8 @@ def _intrinsics(p: Any, dist: Any | None) -> Intrinsics | None:
                 d = ()
         except (AttributeError, TypeError, ValueError):
             d = ()
-    return Intrinsics(fx, fy, cx, cy, w, h, d)
+    intr = Intrinsics(fx, fy, cx, cy, w, h, d)
+    return intr if scale == 1.0 else intr.scaled(scale)
 
 
 def _extrinsic(e: Any) -> np.ndarray | None:
@@ -117,7 +103,8 @@ class OrbbecSource(RGBDSource):
         self._imu_thread: threading.Thread | None = None
 
     def _profile(self, pipe: Any, sensor: Any, size: tuple[int, int] | None, formats: list[Any]) -> Any:
-        pl = pipe.get_stream_profile_list(sensor)
+        with sdk_call("reading the stream profiles"):
+            pl = pipe.get_stream_profile_list(sensor)
         if size is None:
             for fmt in formats:
                 try:
@@ -126,7 +113,8 @@ class OrbbecSource(RGBDSource):
                         return p
                 except Exception:  # noqa: BLE001
                     continue
-            return pl.get_default_video_stream_profile()
+            with sdk_call("choosing a default stream profile", offered=lambda: describe_profiles(pl)):
+                return pl.get_default_video_stream_profile()
         for fmt in formats:
             try:
                 p = pl.get_video_stream_profile(size[0], size[1], fmt, self.fps_req)
@@ -134,56 +122,91 @@ class OrbbecSource(RGBDSource):
                     return p
             except Exception:  # noqa: BLE001
                 continue
-        raise DeviceError(f"the camera has no {size[0]}x{size[1]}@{self.fps_req} profile in {formats}")
+        offers = describe_profiles(pl)
+        raise DeviceError(f"the camera has no {size[0]}x{size[1]}@{self.fps_req} "
+                          f"{'/'.join(getattr(f, 'name', str(f)) for f in formats)} profile; it offers "
+                          + (", ".join(offers[:12]) or "none") + " (pick one with --size / --fps)")
+
+    def _hw_depth_profile(self, pipe: Any, cp: Any) -> tuple[Any | None, str]:
+        """The vendor flow for hardware D2C: a depth profile from the device's pairs for ``cp``.
+
+        Returns (profile, "") or (None, why there is none).
+        """
+        ob = self._ob
+        try:
+            pl = pipe.get_d2c_depth_profile_list(cp, ob.OBAlignMode.HW_MODE)
+            n = int(pl.get_count()) if pl is not None else 0
+        except Exception as e:  # noqa: BLE001 - OBError on devices without hardware D2C
+            return None, f"the SDK gave no hardware depth-to-colour profiles ({' '.join(str(e).split())})"
+        cvp = cp.as_video_stream_profile()
+        if n == 0:
+            return None, (f"the camera offers no hardware depth-to-colour pair for colour "
+                          f"{cvp.get_width()}x{cvp.get_height()}@{cvp.get_fps()}")
+        cands = []
+        for i in range(n):
+            try:
+                cands.append(pl.get_stream_profile_by_index(i).as_video_stream_profile())
+            except Exception:  # noqa: BLE001
+                continue
+        y16 = [p for p in cands if p.get_format() == ob.OBFormat.Y16] or cands
+
+        def rank(p: Any) -> tuple[bool, bool]:
+            size_ok = self.depth_size is None or (p.get_width(), p.get_height()) == tuple(self.depth_size)
+            return (not size_ok, p.get_fps() != cvp.get_fps())
+
+        if not y16:
+            return None, "the hardware depth-to-colour profile list was empty"
+        return sorted(y16, key=rank)[0], ""
 
     def _open(self) -> SourceMetadata:
         ob = self._ob = self._ob or import_sdk()
-        ctx = self._ctx = make_context(ob, self.net)
-        dl = ctx.query_devices()
-        n = int(dl.get_count())
+        ctx = self._ctx = shared_context(ob, self.net)
+        with sdk_call("listing cameras"):
+            dl = ctx.query_devices()
+            n = int(dl.get_count())
         if n == 0:
             raise DeviceError("no Orbbec camera found (run `profusion devices` for USB and permission checks)")
-        dev = None
+        idx = 0
         if self.serial:
-            for i in range(n):
-                d = dl.get_device_by_index(i)
-                if str(d.get_device_info().get_serial_number()) == self.serial:
-                    dev = d
-                    break
-            if dev is None:
-                raise DeviceError(f"no Orbbec camera with serial {self.serial} ({n} other attached)")
-        else:
-            dev = dl.get_device_by_index(0)
+            with sdk_call("reading serial numbers"):
+                serials = [str(dl.get_device_serial_number_by_index(i)) for i in range(n)]
+            if self.serial not in serials:
+                raise DeviceError(f"no Orbbec camera with serial {self.serial} (attached: {', '.join(serials)})")
+            idx = serials.index(self.serial)
+        with sdk_call("opening the camera"):
+            dev = dl.get_device_by_index(idx)  # opens this one device only
+            info = dev.get_device_info()
+            pipe = self._pipe = ob.Pipeline(dev)
         self._dev = dev
-        info = dev.get_device_info()
-        pipe = self._pipe = ob.Pipeline(dev)
-        dp = self._profile(pipe, ob.OBSensorType.DEPTH_SENSOR, self.depth_size, [ob.OBFormat.Y16])
         cp = self._profile(pipe, ob.OBSensorType.COLOR_SENSOR, self.color_size,
                            [ob.OBFormat.RGB, ob.OBFormat.MJPG])
+        align, why = self.align, ""
+        dp = None
+        if align == "hw":
+            dp, why = self._hw_depth_profile(pipe, cp)
+            if dp is None:
+                log.warning("--align hw: %s; aligning depth to colour in software instead", why)
+                align = "sw"
+        if dp is None:
+            dp = self._profile(pipe, ob.OBSensorType.DEPTH_SENSOR, self.depth_size, [ob.OBFormat.Y16])
+        self.align_used = align
         dvp, cvp = dp.as_video_stream_profile(), cp.as_video_stream_profile()
-        d_intr = _intrinsics(dvp.get_intrinsic(), _call(dvp, "get_distortion", None))
-        c_intr = _intrinsics(cvp.get_intrinsic(), _call(cvp, "get_distortion", None))
-        if c_intr is None:  # seen with HW D2C on some firmware: fall back to the device's camera params
-            try:
-                cam = pipe.get_camera_param()
-                c_intr = _intrinsics(cam.rgb_intrinsic, getattr(cam, "rgb_distortion", None))
-            except Exception:  # noqa: BLE001
-                c_intr = None
+        self._sizes = {"depth": (int(dvp.get_width()), int(dvp.get_height())),
+                       "color": (int(cvp.get_width()), int(cvp.get_height()))}
+        d_intr = _intrinsics(dvp.get_intrinsic(), _call(dvp, "get_distortion", None), self._sizes["depth"])
+        c_intr = _intrinsics(cvp.get_intrinsic(), _call(cvp, "get_distortion", None), self._sizes["color"])
         T = _extrinsic(dp.get_extrinsic_to(cp)) if hasattr(dp, "get_extrinsic_to") else None
         cfg = self._cfg = ob.Config()
-        cfg.enable_stream(dp)
-        cfg.enable_stream(cp)
-        cfg.set_frame_aggregate_output_mode(ob.OBFrameAggregateOutputMode.FULL_FRAME_REQUIRE)
-        self._align_filter = None
-        if self.align == "hw":
-            cfg.set_align_mode(ob.OBAlignMode.HW_MODE)
-        elif self.align == "sw":
-            self._align_filter = ob.AlignFilter(align_to_stream=ob.OBStreamType.COLOR_STREAM)
-        registered = self.align != "none"
-        if registered and c_intr is None:
-            raise DeviceError("the camera reports no valid colour intrinsics; try --align none")
-        if not registered and d_intr is None:
-            raise DeviceError("the camera reports no valid depth intrinsics")
+        with sdk_call("configuring the streams"):
+            cfg.enable_stream(dp)
+            cfg.enable_stream(cp)
+            cfg.set_frame_aggregate_output_mode(ob.OBFrameAggregateOutputMode.FULL_FRAME_REQUIRE)
+            self._align_filter = None
+            if align == "hw":
+                cfg.set_align_mode(ob.OBAlignMode.HW_MODE)
+            elif align == "sw":
+                self._align_filter = ob.AlignFilter(align_to_stream=ob.OBStreamType.COLOR_STREAM)
+        registered = align != "none"
         has_imu = False
         try:
             sl = dev.get_sensor_list()
@@ -192,15 +215,52 @@ class OrbbecSource(RGBDSource):
         except Exception:  # noqa: BLE001
             pass
         self._registered = registered
-        self._frame_intr = c_intr if registered else d_intr
+        self._frame_intr = c_intr if registered else d_intr  # None: from get_camera_param() after start
         return SourceMetadata(
             backend="orbbec", model=str(info.get_name()), serial=str(info.get_serial_number()),
             firmware=str(_call(info, "get_firmware_version")), depth_intrinsics=self._frame_intr,
             color_intrinsics=c_intr, T_color_depth=np.eye(4) if registered else T, registered=registered,
             depth_scale=1000.0, fps=float(self.fps_req), has_imu=has_imu and self.want_imu,
-            extra={"pid": f"{int(_call(info, 'get_pid', 0) or 0):04x}", "align": self.align,
+            extra={"pid": f"{int(_call(info, 'get_pid', 0) or 0):04x}", "align": align,
+                   "align_requested": self.align, **({"align_fallback": why} if why else {}),
                    "depth_profile_intrinsics": None if d_intr is None else d_intr.__dict__,
                    "T_color_depth_raw": None if T is None else T.tolist()})
+
+    def _params_after_start(self) -> None:
+        """Intrinsics for the active stream configuration, read after ``start()`` as the vendor samples do.
+
+        ``get_camera_param()`` fills whatever the profiles did not give (zero intrinsics were seen with
+        hardware D2C); its values must fit the stream size. No valid intrinsics at all stops here.
+        """
+        import dataclasses
+
+        m = self._metadata
+        assert m is not None
+        try:
+            cam = self._pipe.get_camera_param()
+        except Exception as e:  # noqa: BLE001
+            cam = None
+            log.debug("get_camera_param() after start failed: %s", e)
+        c_intr = m.color_intrinsics
+        d_prof = m.extra.get("depth_profile_intrinsics")
+        d_intr = Intrinsics(**{**d_prof, "dist": tuple(d_prof.get("dist") or ())}) if d_prof else None
+        if cam is not None:
+            if c_intr is None:
+                c_intr = _intrinsics(cam.rgb_intrinsic, getattr(cam, "rgb_distortion", None), self._sizes["color"])
+            if d_intr is None:
+                d_intr = _intrinsics(cam.depth_intrinsic, getattr(cam, "depth_distortion", None),
+                                     self._sizes["depth"])
+        frame_intr = c_intr if self._registered else d_intr
+        if frame_intr is None:
+            with contextlib.suppress(Exception):
+                self._pipe.stop()
+            which, (w, h) = ("colour", self._sizes["color"]) if self._registered else ("depth", self._sizes["depth"])
+            raise DeviceError(f"the camera reports no valid {which} intrinsics for {w}x{h} (neither the stream "
+                              "profile nor get_camera_param() after start)"
+                              + ("; try --align none" if self._registered else ""))
+        self._frame_intr = frame_intr
+        if frame_intr != m.depth_intrinsics or c_intr != m.color_intrinsics:
+            self._metadata = dataclasses.replace(m, depth_intrinsics=frame_intr, color_intrinsics=c_intr)
 
     def _start(self) -> None:
         ob = self._ob
@@ -208,7 +268,9 @@ class OrbbecSource(RGBDSource):
             self._pipe.enable_frame_sync()
         except Exception as e:  # noqa: BLE001
             log.debug("frame sync not available: %s", e)
-        self._pipe.start(self._cfg)
+        with sdk_call("starting the streams"):
+            self._pipe.start(self._cfg)
+        self._params_after_start()
         if self.metadata.has_imu:
             self._imu_pipe = ob.Pipeline(self._dev)
             icfg = ob.Config()
@@ -262,7 +324,8 @@ class OrbbecSource(RGBDSource):
         return None
 
     def _read(self, timeout: float) -> RGBDFrame | None:
-        fs = self._pipe.wait_for_frames(max(1, int(timeout * 1000)))
+        with sdk_call("waiting for frames"):
+            fs = self._pipe.wait_for_frames(max(1, int(timeout * 1000)))
         if fs is None:
             return None
         host = now_ns()
@@ -311,20 +374,14 @@ class OrbbecSource(RGBDSource):
 
 
 def list_orbbec(sdk: Any | None = None) -> list[dict[str, str]]:
-    """Devices the Orbbec SDK sees (empty when the SDK is missing or sees none)."""
-    try:
-        ob = sdk or import_sdk()
-        ctx = make_context(ob, net=False)
+    """Devices the Orbbec SDK sees (empty when it sees none), read without opening any of them."""
+    ob = sdk or import_sdk()
+    ctx = shared_context(ob, net=False)
+    out = []
+    with sdk_call("listing cameras"):
         dl = ctx.query_devices()
-        out = []
         for i in range(int(dl.get_count())):
-            info = dl.get_device_by_index(i).get_device_info()
-            out.append({"backend": "orbbec", "model": str(info.get_name()), "serial": str(info.get_serial_number()),
-                        "firmware": str(_call(info, "get_firmware_version")),
-                        "uri": f"orbbec:{info.get_serial_number()}"})
-        return out
-    except DeviceError:
-        raise
-    except Exception as e:  # noqa: BLE001
-        raise DeviceError(f"Orbbec SDK enumeration failed: {e}") from None
-
+            serial = str(dl.get_device_serial_number_by_index(i))
+            out.append({"backend": "orbbec", "model": str(dl.get_device_name_by_index(i)), "serial": serial,
+                        "pid": f"{int(dl.get_device_pid_by_index(i)):04x}", "uri": f"orbbec:{serial}"})
+    return out
