@@ -15,19 +15,22 @@ from typing import Any
 
 import numpy as np
 
+# The SDK boundary (quiet import, SDK log folder, one Context per process, error mapping):
+from profusion_live.capture.orbbec_sdk import (
+    INSTALL_HINT,
+    describe_profiles,
+    import_sdk,
+    nonet_config,
+    sdk_call,
+    shared_context,
+)
 from profusion_live.capture.source import RGBDSource, SourceMetadata, make_frame, now_ns
 from profusion_live.errors import DeviceError
 from profusion_live.frame import Intrinsics, RGBDFrame
 
 log = logging.getLogger(__name__)
 
-# The SDK boundary (quiet import, SDK log folder, one Context per process, error mapping) lives in
-# orbbec_sdk; these names stay importable from here.
-from profusion_live.capture.orbbec_sdk import (  # noqa: E402
-    INSTALL_HINT, describe_profiles, import_sdk, nonet_config, sdk_call, shared_context,
-)
-
-__all__ = ["OrbbecSource", "list_orbbec", "import_sdk", "INSTALL_HINT", "make_context", "nonet_config"]
+__all__ = ["INSTALL_HINT", "OrbbecSource", "import_sdk", "list_orbbec", "make_context", "nonet_config"]
 
 
 def make_context(ob: Any, net: bool = False) -> Any:
@@ -156,7 +159,7 @@ class OrbbecSource(RGBDSource):
 
         if not y16:
             return None, "the hardware depth-to-colour profile list was empty"
-        return sorted(y16, key=rank)[0], ""
+        return min(y16, key=rank), ""
 
     def _open(self) -> SourceMetadata:
         ob = self._ob = self._ob or import_sdk()
