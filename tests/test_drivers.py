@@ -385,3 +385,61 @@ def test_real_binding_without_device(tmp_path):
     assert d["dist"] == [1, 2, 7, 8, 3, 4, 5, 6] and d["zero_param"]
     assert d["cwd"] == []  # no ./Log in the working folder
     assert (cache / "orbbec-sdk-log" / "OrbbecSDK.log.txt").is_file()
+
+
+# ------------------------------------------------------------------------------------------- USB
+def _recording_usb_core(devs=()):
+    calls: list[dict] = []
+
+    def find(find_all=False, idVendor=None, **kw):
+        calls.append({"idVendor": idVendor, **kw})
+        return iter(devs)
+
+    import types
+
+    return types.SimpleNamespace(find=find, calls=calls)
+
+
+def test_pyusb_gets_the_bundled_libusb_backend_when_the_system_has_none(monkeypatch):
+    import ctypes.util
+    import types
+
+    from profusion_live.capture import devices
+
+    backend = object()
+    monkeypatch.setitem(sys.modules, "libusb_package",
+                        types.SimpleNamespace(get_libusb1_backend=lambda: backend))
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
+    core = _recording_usb_core()
+    assert devices.scan_usb(core) == ([], [])
+    assert core.calls == [{"idVendor": 0x2BC5, "backend": backend}]
+    # a system libusb: pyusb finds it itself, no backend is forced
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: "libusb-1.0.so.0" if name == "usb-1.0" else None)
+    core = _recording_usb_core()
+    devices.scan_usb(core)
+    assert core.calls == [{"idVendor": 0x2BC5}]
+    # neither: pyusb's NoBackendError becomes a note with the fix, not a crash
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: None)
+    monkeypatch.setitem(sys.modules, "libusb_package", None)
+
+    class NoBackendError(Exception):
+        pass
+
+    def find(**kw):
+        raise NoBackendError("No backend available")
+
+    cams, notes = devices.scan_usb(types.SimpleNamespace(find=find))
+    assert cams == [] and "NoBackendError" in notes[0] and "libusb" in notes[0]
+
+
+def test_pyusb_real_enumeration_works_on_this_machine():
+    """The real pyusb + (system or bundled) libusb enumerate without NoBackendError (no camera needed)."""
+    pytest.importorskip("usb.core", reason="pyusb is not installed")
+    import ctypes.util
+
+    if ctypes.util.find_library("usb-1.0") is None:
+        pytest.importorskip("libusb_package", reason="no system libusb and no libusb-package")
+    from profusion_live.capture.devices import scan_usb
+
+    cams, notes = scan_usb()
+    assert not any("enumeration failed" in n for n in notes), notes
