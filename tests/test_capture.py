@@ -137,16 +137,17 @@ def test_orbbec_missing_sdk_says_how_to_install(monkeypatch):
 
 
 # ----------------------------------------------------------------------------------- OpenNI2
-def _fake_openni2(*, orbbec_params: bool = True):
+def _fake_openni2(*, orbbec_params: bool = True, registration: bool = True, params_size: int | None = None):
     """A stand-in for ``openni.openni2`` (same function and attribute names) with one Astra device."""
     import ctypes
 
     n2 = types.SimpleNamespace()
-    state = {"init": False, "registration": None, "started": [], "mirroring": []}
+    state = {"init": False, "registration": None, "started": [], "mirroring": [], "calls": [], "sizes": []}
     n2._state = state
     n2.PIXEL_FORMAT_DEPTH_1_MM, n2.PIXEL_FORMAT_DEPTH_100_UM, n2.PIXEL_FORMAT_RGB888 = 100, 101, 200
     n2.IMAGE_REGISTRATION_DEPTH_TO_COLOR = 1
     n2.is_initialized = lambda: state["init"]
+    n2.unload = lambda: (state.update(init=False), state["calls"].append("unload"))
     n2.initialize = lambda d=None: state.update(init=True, dir=d)
     n2.get_version = lambda: types.SimpleNamespace(major=2, minor=3, maintenance=0, build=63)
 
@@ -194,7 +195,10 @@ def _fake_openni2(*, orbbec_params: bool = True):
             state["started"].append(self.kind)
 
         def stop(self):
-            pass
+            state["calls"].append(f"stop {self.kind}")
+
+        def close(self):
+            state["calls"].append(f"destroy {self.kind}")
 
         def read_frame(self):
             self.n += 1
@@ -230,7 +234,7 @@ def _fake_openni2(*, orbbec_params: bool = True):
             return Stream("color")
 
         def is_image_registration_mode_supported(self, mode):
-            return True
+            return registration
 
         def set_image_registration_mode(self, mode):
             state["registration"] = mode
@@ -239,17 +243,22 @@ def _fake_openni2(*, orbbec_params: bool = True):
             state["sync"] = v
 
         def get_property(self, pid, rettype):
+            state["sizes"].append(ctypes.sizeof(rettype))
             if not orbbec_params or pid != 14:
                 raise RuntimeError("ONI_STATUS_NOT_SUPPORTED")
+            if params_size is not None and ctypes.sizeof(rettype) != params_size:
+                raise RuntimeError("ONI_STATUS_BAD_PARAMETER")  # the driver checks the buffer size
             p = rettype()
             p.l_intr_p[:] = [577.0, 577.0, 319.0, 239.0]
             p.r_intr_p[:] = [517.0, 517.0, 318.0, 243.0]
             p.r2l_r[:] = [1, 0, 0, 0, 1, 0, 0, 0, 1]
             p.r2l_t[:] = [-25.0, 0, 0]
+            p.l_k[:] = [0.1, 0.2, 0.3, 0.4, 0.5]  # Orbbec order k1 k2 k3 p1 p2
             return p
 
         def close(self):
             state["closed"] = True
+            state["calls"].append("close device")
 
     n2.Device = Device
 
@@ -280,6 +289,9 @@ def test_openni2_backend_against_fake_binding(tmp_path):
     assert f.color is not None and f.color[5, 5, 1] == 77
     assert f.meta["device_ts_ns"] == 33_000_000 and f.index == 1
     assert list_openni2(binding=n2)[0]["uri"] == "2bc5/0401@1/5"
+    # shut down in order: streams stopped, then destroyed, device closed, library unloaded
+    assert st["calls"] == ["stop color", "stop depth", "destroy color", "destroy depth", "close device", "unload"]
+    assert st["sizes"][0] == 120  # OBCameraParams as in the OpenNI SDK header (30 floats)
     # without Orbbec's property: intrinsics from the field of view
     src2 = OpenNI2Source(binding=_fake_openni2(orbbec_params=False), register=False, redist=str(redist))
     src2.open()
@@ -300,7 +312,7 @@ def test_openni2_dummy_device_real_binding(tmp_path):
     pytest.importorskip("openni", reason="the openni binding is not installed (pip install openni)")
     if _openni2_lib_dir() is None:
         pytest.skip("libOpenNI2 is not installed (Debian: apt install libopenni2-0); the Dummy device needs it")
-    # In a child process: OpenNI2's atexit shutdown can crash the interpreter after streams were used.
+    # In a child process that exits normally: the ordered shutdown must not crash it (it did: exit 139).
     code = textwrap.dedent(f"""
         import json, os, sys
         os.environ["PROFUSION_CACHE_DIR"] = {str(tmp_path)!r}
@@ -314,8 +326,6 @@ def test_openni2_dummy_device_real_binding(tmp_path):
         print(json.dumps(dict(model=m.model, w=int(f.depth.shape[1]), h=int(f.depth.shape[0]),
             dtype=str(f.depth.dtype), ts=[x.meta["device_ts_ns"] for x in fs], idx=[x.index for x in fs],
             color=None if f.color is None else list(f.color.shape), fx=m.intrinsics.fx, cwd_kept=os.getcwd() == cwd)))
-        sys.stdout.flush()
-        os._exit(0)
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -324,7 +334,159 @@ def test_openni2_dummy_device_real_binding(tmp_path):
     d = json.loads(r.stdout.strip().splitlines()[-1])
     assert (d["w"], d["h"], d["dtype"]) == (320, 240, "float32")
     assert d["idx"] == sorted(d["idx"]) and len(set(d["ts"])) == 3 and all(t > 0 for t in d["ts"])
-    assert d["color"] == [240, 320, 3] and d["fx"] > 0 and d["cwd_kept"]
+    # the Dummy device neither registers colour nor has a calibration linking it to depth: depth only
+    assert d["color"] is None and d["fx"] > 0 and d["cwd_kept"]
+
+
+def _fake_redist(tmp_path: Path) -> str:
+    redist = tmp_path / "OpenNI2-redist"  # the fake binding stands in for the library: an empty redist folder
+    redist.mkdir(exist_ok=True)
+    (redist / "libOpenNI2.so").write_bytes(b"")
+    return str(redist)
+
+
+def test_openni2_unregistered_colour_is_registered_in_software_or_dropped(tmp_path):
+    from profusion_live.capture.openni2 import OpenNI2Source
+
+    # no device registration, but Orbbec's camera parameters link the cameras: depth moves to the colour grid
+    n2 = _fake_openni2(registration=False)
+    with OpenNI2Source(binding=n2, redist=_fake_redist(tmp_path)) as src:
+        f = src.read(0.5)
+    m = src.metadata
+    assert m.registered and m.extra["registration"] == "software" and m.has_color
+    assert (m.intrinsics.fx, m.intrinsics.cy) == (517.0, 243.0)  # the colour camera's pinhole
+    assert np.allclose(m.extra["T_color_depth_raw"][0][3], 0.025)  # r2l (colour -> depth) inverted, mm -> m
+    assert f.color is not None and f.color.shape == (480, 640, 3)
+    assert f.depth.shape == (480, 640) and (f.depth > 0).mean() > 0.5
+    assert np.allclose(f.depth[f.depth > 0], 1.234, atol=1e-3)  # a flat wall stays at its distance
+    # no registration and no calibration: colour stays out of the frames
+    n2 = _fake_openni2(registration=False, orbbec_params=False)
+    with OpenNI2Source(binding=n2, redist=_fake_redist(tmp_path)) as src:
+        f = src.read(0.5)
+    assert f.color is None and not src.metadata.registered and not src.metadata.has_color
+    assert src.metadata.extra["registration"] == "none"
+
+
+def test_openni2_camera_params_struct_size_and_distortion_order(tmp_path):
+    import ctypes
+
+    from profusion_live.capture.openni2 import OBCameraParams, OBCameraParamsMirror, OpenNI2Source
+
+    assert ctypes.sizeof(OBCameraParams) == 120 and ctypes.sizeof(OBCameraParamsMirror) == 124
+    n2 = _fake_openni2(params_size=124)  # a driver that only knows the 124-byte layout
+    src = OpenNI2Source(binding=n2, redist=_fake_redist(tmp_path), color=False)
+    src.open()
+    assert n2._state["sizes"][:2] == [120, 124]
+    assert src.metadata.intrinsics.fx == 577.0  # depth side (no colour stream)
+    assert src.metadata.intrinsics.dist == pytest.approx((0.1, 0.2, 0.4, 0.5, 0.3))  # k1 k2 p1 p2 k3
+    src.stop()
+
+
+def test_openni2_orbbec_abi_shim_reads_the_1028_byte_device_info(monkeypatch, tmp_path):
+    import ctypes
+    import types as _types
+
+    import profusion_live.capture.openni2 as on2
+
+    assert ctypes.sizeof(on2.OrbbecOniDeviceInfo) == 1028 and on2.OrbbecOniDeviceInfo.usbVendorId.offset == 1024
+
+    def orbbec_bytes(uri: bytes, serial: bytes, pid: int) -> bytes:
+        b = bytearray(1028)
+        for off, v in ((0, uri), (256, b"Orbbec"), (512, b"Astra"), (768, serial)):
+            b[off:off + len(v)] = v
+        b[1024:1028] = (0x2BC5).to_bytes(2, "little") + pid.to_bytes(2, "little")
+        return bytes(b)
+
+    devices = [orbbec_bytes(b"2bc5/0401@1/5", b"AD1234567", 0x0401), orbbec_bytes(b"2bc5/0402@1/6", b"AE7", 0x0402)]
+    arr = (ctypes.c_char * (1028 * 2)).from_buffer_copy(b"".join(devices))
+
+    class Fn:
+        def __init__(self, f):
+            self.f, self.restype = f, None
+
+        def __call__(self, *a):
+            return self.f(*a)
+
+    def get_info(handle, pinfo):  # Orbbec's library writes 1028 bytes
+        ctypes.memmove(ctypes.addressof(pinfo._obj), devices[0], 1028)
+        return 0
+
+    def get_list(ppdevs, pcount):
+        ctypes.memmove(ctypes.addressof(ppdevs._obj), ctypes.byref(ctypes.c_void_p(ctypes.addressof(arr))), 8)
+        pcount._obj.value = 2
+        return 0
+
+    fns = {"oniDeviceGetInfo": Fn(get_info), "oniGetDeviceList": Fn(get_list), "oniReleaseDeviceList": Fn(lambda p: 0)}
+
+    class BaseDevice:  # the binding's Device: reads the info on open
+        def __init__(self, uri):
+            self._handle, self._devinfo, self.uri = 1, None, uri
+            self.get_device_info()
+
+        @classmethod
+        def open_file(cls, uri):
+            return cls(uri)
+
+    drivers = tmp_path / "redist" / "OpenNI2" / "Drivers"
+    drivers.mkdir(parents=True)
+    (drivers / "liborbbec.so").write_bytes(b"")
+    binding = _types.SimpleNamespace(Device=BaseDevice, c_api=_types.SimpleNamespace(_the_dll=fns),
+                                     loaded_dll_directory=str(tmp_path / "redist"),
+                                     get_version=lambda: _types.SimpleNamespace(major=2, minor=3))
+    Dev = on2.device_class(binding)
+    assert Dev is not BaseDevice
+    info = Dev.open_file(b"x").get_device_info()
+    assert (info.usbVendorId, info.usbProductId, info.serialNumber) == (0x2BC5, 0x0401, b"AD1234567")
+    assert Dev.enumerate_uris() == [b"2bc5/0401@1/5", b"2bc5/0402@1/6"]
+    # read with the upstream 772-byte layout, the same bytes give a wrong vid/pid (from the serial number)
+    class UpstreamInfo(ctypes.Structure):  # the openni binding's OniDeviceInfo (772 bytes)
+        _fields_ = [("uri", ctypes.c_char * 256), ("vendor", ctypes.c_char * 256), ("name", ctypes.c_char * 256),
+                    ("usbVendorId", ctypes.c_uint16), ("usbProductId", ctypes.c_uint16)]
+
+    up = UpstreamInfo.from_buffer_copy(devices[0][:772])
+    assert ctypes.sizeof(UpstreamInfo) == 772 and up.usbVendorId != 0x2BC5  # "AD" of the serial number
+    # Debian's upstream build keeps the binding's own class
+    binding.loaded_dll_directory, binding.get_version = "/usr/lib", lambda: _types.SimpleNamespace(major=2, minor=2)
+    binding._profusion_orbbec_device = None
+    assert on2.device_class(binding) is BaseDevice
+    monkeypatch.setenv("PROFUSION_OPENNI2_ABI", "orbbec")
+    assert on2.device_class(binding) is not BaseDevice
+
+
+def test_openni2_replaces_the_bindings_atexit_shutdown(monkeypatch, tmp_path):
+    import atexit
+
+    import profusion_live.capture.openni2 as on2
+
+    reg, unreg = [], []
+    monkeypatch.setattr(atexit, "register", lambda f, *a: reg.append((f, a)))
+    monkeypatch.setattr(atexit, "unregister", lambda f: unreg.append(f))
+    monkeypatch.setattr(on2, "_atexit_for", set())
+    n2 = _fake_openni2()
+    src = on2.OpenNI2Source(binding=n2, redist=_fake_redist(tmp_path))
+    src.start()
+    assert unreg == [n2.unload] and reg == [(on2._shutdown_at_exit, (n2,))]
+    on2._shutdown_at_exit(n2)  # what runs at exit: the open source is stopped first, then the library unloaded
+    assert n2._state["calls"][-2:] == ["close device", "unload"] and not src._started
+
+
+def test_openni2_dummy_recording_exits_0_three_times(tmp_path):
+    pytest.importorskip("openni", reason="the openni binding is not installed (pip install openni)")
+    if _openni2_lib_dir() is None:
+        pytest.skip("libOpenNI2 is not installed (Debian: apt install libopenni2-0); the Dummy device needs it")
+    import os
+
+    from profusion_live.capture.replay import McapDataset
+
+    env = {**os.environ, "PROFUSION_CACHE_DIR": str(tmp_path / "cache"),
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+    for i in range(3):
+        out = tmp_path / f"dummy{i}.mcap"
+        r = subprocess.run([sys.executable, "-m", "profusion_live.cli.main", "record", "--camera", "openni2:Dummy",
+                            "--out", str(out), "--max-frames", "4"], capture_output=True, text=True, timeout=120,
+                           env=env)
+        assert r.returncode == 0, (i, r.returncode, r.stderr[-2000:])
+        assert len(McapDataset(out)) == 4
 
 
 def test_openni2_missing_library_is_clear(monkeypatch):

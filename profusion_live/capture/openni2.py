@@ -10,11 +10,15 @@ where the device has it, else from the stream's field of view.
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
+import gc
 import logging
 import math
 import os
+import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -31,11 +35,108 @@ LIB_DIRS = ("/usr/lib/x86_64-linux-gnu", "/usr/lib/aarch64-linux-gnu", "/usr/loc
 
 
 class OBCameraParams(ctypes.Structure):
-    """Orbbec's OpenNI extension: depth (l) and colour (r) pinholes, colour-from-depth extrinsics."""
+    """Orbbec's OpenNI extension (property 14), as in the OpenNI SDK's ``OniCTypes.h``: 30 floats, 120 bytes.
+
+    ``l`` = depth (IR) camera, ``r`` = colour camera; ``r2l_r``/``r2l_t`` map colour-camera points into
+    the depth camera (mm). Older headers add ``int is_mirror`` (124 bytes): :data:`OB_CAMERA_PARAMS_LAYOUTS`.
+    """
 
     _fields_ = [("l_intr_p", ctypes.c_float * 4), ("r_intr_p", ctypes.c_float * 4), ("r2l_r", ctypes.c_float * 9),
-                ("r2l_t", ctypes.c_float * 3), ("l_k", ctypes.c_float * 5), ("r_k", ctypes.c_float * 5),
-                ("is_mirror", ctypes.c_int)]
+                ("r2l_t", ctypes.c_float * 3), ("l_k", ctypes.c_float * 5), ("r_k", ctypes.c_float * 5)]
+
+
+class OBCameraParamsMirror(ctypes.Structure):
+    """The 124-byte variant (``... r_k[5]; int is_mirror;``) of older Orbbec headers and drivers."""
+
+    _fields_ = [*OBCameraParams._fields_, ("is_mirror", ctypes.c_int)]
+
+
+#: Sizes tried in order: the driver checks the buffer size, so one of them is the one it knows.
+OB_CAMERA_PARAMS_LAYOUTS = (OBCameraParams, OBCameraParamsMirror)
+#: Distortion order of ``l_k``/``r_k``. Orbbec's headers disagree (``[k1,k2,k3,p1,p2]`` in the ROS
+#: driver's and the extension header, ``[k1,k2,p1,p2,k3]`` in an OpenNI SDK comment); we follow the ROS
+#: driver, which is what Orbbec's own camera_info publishing uses. Not checked against a device.
+OB_DIST_ORDER = ("k1", "k2", "k3", "p1", "p2")
+
+ONI_MAX_STR = 256
+
+
+class OrbbecOniDeviceInfo(ctypes.Structure):
+    """``OniDeviceInfo`` of Orbbec's OpenNI2 build (2.3.x): a ``serialNumber`` field, 1028 bytes.
+
+    Upstream OpenNI2 (and the ``openni`` binding) declare 772 bytes without it, so with Orbbec's library
+    the binding's buffer overruns and its vid/pid are read from inside the serial number.
+    """
+
+    _fields_ = [("uri", ctypes.c_char * ONI_MAX_STR), ("vendor", ctypes.c_char * ONI_MAX_STR),
+                ("name", ctypes.c_char * ONI_MAX_STR), ("serialNumber", ctypes.c_char * ONI_MAX_STR),
+                ("usbVendorId", ctypes.c_uint16), ("usbProductId", ctypes.c_uint16)]
+
+
+def orbbec_abi(libdir: str | Path | None, version: tuple[int, ...] | None = None) -> bool:
+    """Whether the OpenNI2 library in ``libdir`` is Orbbec's build (its ``OniDeviceInfo`` is 1028 bytes).
+
+    ``PROFUSION_OPENNI2_ABI=orbbec|upstream`` overrides; else Orbbec's driver beside the library
+    (``OpenNI2/Drivers/liborbbec*``) or a 2.3+ library version (upstream OpenNI2 ended at 2.2) says so.
+    """
+    env = os.environ.get("PROFUSION_OPENNI2_ABI", "").strip().lower()
+    if env in ("orbbec", "upstream"):
+        return env == "orbbec"
+    if libdir is not None:
+        drivers = Path(libdir) / "OpenNI2" / "Drivers"
+        if drivers.is_dir() and any(drivers.glob("liborbbec*")):
+            return True
+    return version is not None and tuple(version[:2]) >= (2, 3)
+
+
+def _orbbec_device_class(binding: Any) -> Any:
+    """A subclass of the binding's ``Device`` that reads ``OniDeviceInfo`` with Orbbec's layout."""
+    cached = getattr(binding, "_profusion_orbbec_device", None)
+    if cached is not None:
+        return cached
+    c_api = binding.c_api
+
+    class OrbbecDevice(binding.Device):  # type: ignore[misc,name-defined]
+        def get_device_info(self) -> Any:
+            if self._devinfo is None:
+                info = OrbbecOniDeviceInfo()
+                fn = c_api._the_dll["oniDeviceGetInfo"]  # a fresh function object: no argtypes of the binding's
+                fn.restype = ctypes.c_int
+                rc = fn(self._handle, ctypes.byref(info))
+                if rc != 0:
+                    raise DeviceError(f"OpenNI2: oniDeviceGetInfo failed (status {rc})")
+                self._devinfo = info
+                self.uri = info.uri
+            return self._devinfo
+
+        @classmethod
+        def enumerate_uris(cls) -> list[bytes]:
+            pdevs = ctypes.POINTER(OrbbecOniDeviceInfo)()
+            count = ctypes.c_int()
+            get, release = c_api._the_dll["oniGetDeviceList"], c_api._the_dll["oniReleaseDeviceList"]
+            rc = get(ctypes.byref(pdevs), ctypes.byref(count))
+            if rc != 0:
+                raise DeviceError(f"OpenNI2: oniGetDeviceList failed (status {rc})")
+            uris = [pdevs[i].uri for i in range(count.value)]
+            release(pdevs)
+            return uris
+
+    binding._profusion_orbbec_device = OrbbecDevice
+    return OrbbecDevice
+
+
+def device_class(binding: Any) -> Any:
+    """The ``Device`` class to use with the loaded library (the ABI shim for Orbbec's build)."""
+    libdir = getattr(binding, "loaded_dll_directory", None)
+    try:
+        v = binding.get_version()
+        version = (int(v.major), int(v.minor))
+    except Exception:  # noqa: BLE001
+        version = None
+    if orbbec_abi(libdir, version) and hasattr(binding, "c_api"):
+        log.debug("OpenNI2: Orbbec's build in %s (version %s): using its OniDeviceInfo layout", libdir, version)
+        return _orbbec_device_class(binding)
+    return binding.Device
 
 
 def lib_dirs(redist: str | None = None) -> list[str]:
@@ -103,8 +204,61 @@ def _shim_dir(libdir: Path) -> Path | None:
     return shim
 
 
+_live: "weakref.WeakSet[OpenNI2Source]" = weakref.WeakSet()
+_live_lock = threading.Lock()
+_atexit_for: set[int] = set()
+
+
+def _take_over_shutdown(binding: Any) -> None:
+    """Replace the binding's atexit ``unload`` by an ordered one (stop sources first, then unload).
+
+    The binding's own handler shuts OpenNI2 down while streams may still run, and OpenNI2's Dummy
+    driver keeps a colour thread running shortly after ``stop()``: the process then dies with SIGSEGV
+    (exit 139) after the work is done.
+    """
+    if id(binding) in _atexit_for:
+        return
+    _atexit_for.add(id(binding))
+    unload = getattr(binding, "unload", None)
+    if unload is not None:
+        atexit.unregister(unload)
+    atexit.register(_shutdown_at_exit, binding)
+
+
+def _shutdown_at_exit(binding: Any) -> None:
+    for src in list(_live):
+        try:
+            src.stop()
+        except Exception as e:  # noqa: BLE001 - exiting anyway
+            log.debug("OpenNI2: stopping a source at exit: %s", e)
+    _unload(binding)
+
+
+def _unload(binding: Any) -> None:
+    """``oniShutdown`` once no source uses the library (frames released first)."""
+    with _live_lock:
+        if len(_live):
+            return
+        gc.collect()  # frames and streams the binding still tracks are released before the shutdown
+        try:
+            if binding.is_initialized() and hasattr(binding, "unload"):
+                binding.unload()
+        except Exception as e:  # noqa: BLE001
+            log.debug("OpenNI2: unload: %s", e)
+
+
 class OpenNI2Source(RGBDSource):
-    """An OpenNI2 device: depth (mm) registered to colour where the device supports it."""
+    """An OpenNI2 device: depth (mm) registered to colour where the device supports it.
+
+    Colour is kept only when it is registered to depth: by the device, or in software when the
+    device's calibration (Orbbec's camera parameters) gives both pinholes and ``T_color_depth``.
+    Otherwise frames carry depth only (the same rule as the Orbbec backend).
+    """
+
+    #: Seconds to wait between stopping the streams and destroying them (at least two frame periods):
+    #: OpenNI2's Dummy driver's colour thread runs on briefly after stop() and crashes the process if
+    #: the stream is destroyed under it.
+    stop_grace_s: float = 0.07
 
     def __init__(self, uri: str | None = None, *, redist: str | None = None, size: tuple[int, int] = (640, 480),
                  fps: int = 30, color: bool = True, register: bool = True, binding: Any | None = None) -> None:
@@ -116,15 +270,19 @@ class OpenNI2Source(RGBDSource):
 
     def _open(self) -> SourceMetadata:
         n2 = self._n2 = import_openni2(self.redist, self._binding)
+        _take_over_shutdown(n2)
+        Device = device_class(n2)  # noqa: N806 - the binding's class (or the Orbbec ABI shim)
         try:
             if self.uri:
-                dev = n2.Device.open_file(self.uri.encode() if isinstance(self.uri, str) else self.uri)
+                dev = Device.open_file(self.uri.encode() if isinstance(self.uri, str) else self.uri)
             else:
-                dev = n2.Device.open_any()
+                dev = Device.open_any()
         except Exception as e:  # noqa: BLE001
             what = f"device {self.uri}" if self.uri else "any device"
             raise DeviceError(f"OpenNI2: cannot open {what}: {e}") from None
         self._dev = dev
+        with _live_lock:
+            _live.add(self)
         ds = dev.create_depth_stream()
         if ds is None:
             raise DeviceError("OpenNI2 device has no depth sensor")
@@ -168,18 +326,34 @@ class OpenNI2Source(RGBDSource):
         vm = ds.get_video_mode()
         dw, dh = int(vm.resolutionX), int(vm.resolutionY)
         self._depth_units = 10000.0 if vm.pixelFormat == n2.PIXEL_FORMAT_DEPTH_100_UM else 1000.0
-        intr, T = self._intrinsics(dev, ds, dw, dh, registered)
+        intr, T, c_intr = self._intrinsics(dev, ds, dw, dh, registered)
         info = dev.get_device_info()
         dec = lambda v: v.decode(errors="replace") if isinstance(v, bytes) else str(v)  # noqa: E731
+        # colour rule: registered by the device, or registered here in software from a known calibration
+        self._sw_reg = None
+        if cs is not None and not registered:
+            if T is not None and c_intr is not None:
+                self._sw_reg = (intr, c_intr, T)
+                log.info("OpenNI2: the device does not register depth to colour; registering in software "
+                         "from its camera parameters")
+            else:
+                log.warning("OpenNI2: colour is not registered to depth and no calibration links them; "
+                            "recording depth only")
         self._registered = registered
-        self._intr = intr
+        frame_intr = c_intr if self._sw_reg is not None else intr
+        self._intr = frame_intr
+        reg = registered or self._sw_reg is not None
+        serial = dec(getattr(info, "serialNumber", b"") or b"") or dec(info.uri)
         return SourceMetadata(
-            backend="openni2", model=f"{dec(info.vendor)} {dec(info.name)}".strip(), serial=dec(info.uri),
-            firmware="", depth_intrinsics=intr, color_intrinsics=intr if registered else None,
-            T_color_depth=np.eye(4) if registered else T, registered=registered, depth_scale=self._depth_units,
-            fps=float(vm.fps), has_color=cs is not None, has_imu=False,
+            backend="openni2", model=f"{dec(info.vendor)} {dec(info.name)}".strip(), serial=serial,
+            firmware="", depth_intrinsics=frame_intr, color_intrinsics=frame_intr if reg else c_intr,
+            T_color_depth=np.eye(4) if reg else T, registered=reg, depth_scale=self._depth_units,
+            fps=float(vm.fps), has_color=cs is not None and reg, has_imu=False,
             extra={"usb_vid": f"{int(info.usbVendorId):04x}", "usb_pid": f"{int(info.usbProductId):04x}",
-                   "openni_version": str(self._version())})
+                   "uri": dec(info.uri), "openni_version": str(self._version()),
+                   "registration": "device" if registered else ("software" if reg else "none"),
+                   "abi": "orbbec" if isinstance(info, OrbbecOniDeviceInfo) else "upstream",
+                   "T_color_depth_raw": None if T is None else np.asarray(T).tolist()})
 
     def _version(self) -> str:
         try:
@@ -188,22 +362,43 @@ class OpenNI2Source(RGBDSource):
         except Exception:  # noqa: BLE001
             return ""
 
-    def _intrinsics(self, dev: Any, ds: Any, w: int, h: int, registered: bool) -> tuple[Intrinsics, np.ndarray | None]:
-        T = None
-        try:
-            p = dev.get_property(OBEXTENSION_ID_CAM_PARAMS, OBCameraParams)
-            vals = list(p.r_intr_p if registered else p.l_intr_p)
-            if all(math.isfinite(v) for v in vals) and vals[0] > 0 and vals[1] > 0:
-                s = w / 640.0  # the values are for 640x480
-                dist = tuple(float(x) for x in (p.r_k if registered else p.l_k))
-                k1, k2, k3, p1, p2 = dist  # Orbbec order -> OpenCV k1 k2 p1 p2 k3
-                d = (k1, k2, p1, p2, k3) if any(dist) and all(math.isfinite(x) for x in dist) else ()
-                T = np.eye(4)
-                T[:3, :3] = np.asarray(list(p.r2l_r), dtype=np.float64).reshape(3, 3)
-                T[:3, 3] = np.asarray(list(p.r2l_t), dtype=np.float64) / 1000.0
-                return Intrinsics(vals[0] * s, vals[1] * s, vals[2] * s, vals[3] * s, w, h, d), T
-        except Exception as e:  # noqa: BLE001 - only Orbbec's driver has this property
-            log.debug("OpenNI2: no Orbbec camera params (%s); using the field of view", e)
+    def _camera_params(self, dev: Any) -> Any | None:
+        """Orbbec's property 14 with whichever struct size the driver accepts (None elsewhere)."""
+        for layout in OB_CAMERA_PARAMS_LAYOUTS:
+            try:
+                p = dev.get_property(OBEXTENSION_ID_CAM_PARAMS, layout)
+            except Exception as e:  # noqa: BLE001 - only Orbbec's driver has this property
+                log.debug("OpenNI2: camera params as %d bytes: %s", ctypes.sizeof(layout), e)
+                continue
+            if list(p.l_intr_p)[0] > 0 or list(p.r_intr_p)[0] > 0:
+                return p
+        return None
+
+    def _intrinsics(self, dev: Any, ds: Any, w: int, h: int,
+                    registered: bool) -> tuple[Intrinsics, np.ndarray | None, Intrinsics | None]:
+        """(depth-image intrinsics, T_color_depth or None, colour intrinsics or None) at ``w`` x ``h``."""
+        p = self._camera_params(dev)
+        if p is not None:
+            s = w / 640.0  # the values are for 640x480
+
+            def pinhole(vals: list[float], k: Any) -> Intrinsics | None:
+                if not (all(math.isfinite(v) for v in vals) and vals[0] > 0 and vals[1] > 0):
+                    return None
+                dist = dict(zip(OB_DIST_ORDER, (float(x) for x in k)))
+                d = tuple(dist[n] for n in ("k1", "k2", "p1", "p2", "k3"))  # -> OpenCV order
+                d = d if any(d) and all(math.isfinite(x) for x in d) else ()
+                return Intrinsics(vals[0] * s, vals[1] * s, vals[2] * s, vals[3] * s, w, h, d)
+
+            d_intr, c_intr = pinhole(list(p.l_intr_p), p.l_k), pinhole(list(p.r_intr_p), p.r_k)
+            T = None
+            R, t = np.asarray(list(p.r2l_r), np.float64).reshape(3, 3), np.asarray(list(p.r2l_t), np.float64)
+            if np.isfinite(R).all() and np.isfinite(t).all() and abs(np.linalg.det(R) - 1.0) < 1e-3:
+                T_depth_color = np.eye(4)
+                T_depth_color[:3, :3], T_depth_color[:3, 3] = R, t / 1000.0  # r2l: colour -> depth, mm
+                T = np.linalg.inv(T_depth_color)
+            frame = c_intr if registered else d_intr
+            if frame is not None:
+                return frame, T, c_intr
         try:
             hfov, vfov = float(ds.get_horizontal_fov()), float(ds.get_vertical_fov())
         except Exception:  # noqa: BLE001 - not implemented by e.g. the Dummy device
@@ -213,7 +408,7 @@ class OpenNI2Source(RGBDSource):
             fx = fy = 570.0 * w / 640.0
         else:
             fx, fy = (w / 2) / math.tan(hfov / 2), (h / 2) / math.tan(vfov / 2)
-        return Intrinsics(fx, fy, (w - 1) / 2, (h - 1) / 2, w, h), T
+        return Intrinsics(fx, fy, (w - 1) / 2, (h - 1) / 2, w, h), None, None
 
     def _start(self) -> None:
         self._ds.start()
@@ -250,7 +445,18 @@ class OpenNI2Source(RGBDSource):
             buf = np.ctypeslib.as_array(cf.get_buffer_as_uint8())
             cstride = int(getattr(cf, "stride", 3 * cw) or 3 * cw)
             c = buf[: ch * cstride].reshape(ch, cstride)[:, : 3 * cw].reshape(ch, cw, 3).copy()
-            color = c if (ch, cw) == (dh, dw) else None
+            if self._registered:
+                color = c if (ch, cw) == (dh, dw) else None
+            elif self._sw_reg is not None:
+                from profusion_live.capture.register import register_depth_to_color
+
+                k_d, k_c, T = self._sw_reg
+                if (k_c.width, k_c.height) != (cw, ch):
+                    k_c = k_c.scaled(cw / k_c.width)
+                depth, color = register_depth_to_color(depth, k_d, k_c, T), c
+                dw, dh = cw, ch
+        elif self._sw_reg is not None:
+            return None  # no colour with this depth frame: nothing to register onto
         intr = self._intr
         if (intr.width, intr.height) != (dw, dh):
             intr = intr.scaled(dw / intr.width)
@@ -258,23 +464,39 @@ class OpenNI2Source(RGBDSource):
                           host_ts_ns=host, color_ts_ns=None if cf is None else int(cf.timestamp) * 1000)
 
     def _stop(self) -> None:
-        for s in (self._cs, self._ds):
-            if s is not None:
+        """Stop the streams, let the driver threads finish, destroy the streams, close, unload."""
+        streams = [s for s in (self._cs, self._ds) if s is not None]
+        for s in streams:
+            try:
+                s.stop()
+            except Exception as e:  # noqa: BLE001
+                log.debug("OpenNI2: stream stop: %s", e)
+        if streams and self._started:
+            time.sleep(max(self.stop_grace_s, 2.0 / max(1, self.fps_req)))
+        for s in streams:
+            close = getattr(s, "close", None)
+            if close is not None:
                 try:
-                    s.stop()
-                except Exception:  # noqa: BLE001
-                    pass
+                    close()  # oniStreamDestroy
+                except Exception as e:  # noqa: BLE001
+                    log.debug("OpenNI2: stream destroy: %s", e)
         if self._dev is not None:
             try:
                 self._dev.close()
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as e:  # noqa: BLE001
+                log.debug("OpenNI2: device close: %s", e)
         self._dev = self._ds = self._cs = None
+        with _live_lock:
+            _live.discard(self)
+        n2 = getattr(self, "_n2", None)
+        if n2 is not None:
+            _unload(n2)
 
 
 def list_openni2(redist: str | None = None, binding: Any | None = None) -> list[dict[str, str]]:
     n2 = import_openni2(redist, binding)
-    uris = n2.Device.enumerate_uris()
+    _take_over_shutdown(n2)
+    uris = device_class(n2).enumerate_uris()
     return [{"backend": "openni2", "model": "OpenNI2 device", "serial": "",
              "uri": u.decode() if isinstance(u, bytes) else str(u)}
             for u in uris]
