@@ -535,3 +535,77 @@ def test_v4l2_colour_only_against_fake_capture():
     assert f.color[0, 0].tolist() == [0, 0, 255] and f.meta["device_ts_ns"] == 33_000_000
     with pytest.raises(DeviceError, match="cannot open"):
         V4L2Source("/dev/video9", cv2_module=fake_cv2).open()
+
+
+def _negotiating_capture(modes: dict[str, list[tuple[int, int, int]]]):
+    """A fake cv2 whose VideoCapture behaves like a V4L2 camera offering ``modes`` (fourcc -> [(w, h, fps)])."""
+    from profusion_live.capture.v4l2 import fourcc_code, fourcc_text
+
+    log: list = []
+
+    class Cap:
+        def __init__(self, dev, api):
+            self.fmt = next(iter(modes), "")
+            self.w, self.h, self.fps = (modes[self.fmt][0] if modes else (640, 480, 30))
+
+        def isOpened(self):
+            return True
+
+        def set(self, k, v):
+            log.append((k, v))
+            if k == cv2.CAP_PROP_FOURCC and fourcc_text(v) in modes:  # the driver keeps its format otherwise
+                self.fmt = fourcc_text(v)
+                self.w, self.h, self.fps = modes[self.fmt][0]
+            elif k in (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT, cv2.CAP_PROP_FPS) and self.fmt in modes:
+                want = {cv2.CAP_PROP_FRAME_WIDTH: 0, cv2.CAP_PROP_FRAME_HEIGHT: 1, cv2.CAP_PROP_FPS: 2}[k]
+                cur = [self.w, self.h, self.fps]
+                cur[want] = int(v)
+                # the nearest mode the camera has (V4L2 drivers adjust, they do not fail)
+                best = min(modes[self.fmt], key=lambda m: sum(abs(a - b) for a, b in zip(m, cur)))
+                self.w, self.h, self.fps = best
+
+        def get(self, k):
+            return {cv2.CAP_PROP_FOURCC: float(fourcc_code(self.fmt)) if self.fmt else 0.0,
+                    cv2.CAP_PROP_FRAME_WIDTH: self.w, cv2.CAP_PROP_FRAME_HEIGHT: self.h,
+                    cv2.CAP_PROP_FPS: self.fps}.get(k, 0)
+
+        def read(self):
+            return True, np.zeros((self.h, self.w, 3), np.uint8)
+
+        def release(self):
+            log.append("release")
+
+    fake_cv2 = types.SimpleNamespace(**{k: getattr(cv2, k) for k in dir(cv2) if k.startswith(("CAP_", "COLOR_"))})
+    fake_cv2.VideoCapture, fake_cv2.cvtColor = Cap, cv2.cvtColor
+    fake_cv2._log = log
+    return fake_cv2
+
+
+def test_v4l2_negotiates_format_size_and_rate(caplog):
+    import logging
+
+    from profusion_live.capture.v4l2 import V4L2Source, fourcc_code
+
+    # MJPG at 1280x720@30 is there: asked for and read back, FOURCC set before the size
+    cv = _negotiating_capture({"YUYV": [(640, 480, 30)], "MJPG": [(640, 480, 30), (1280, 720, 30)]})
+    with V4L2Source(0, size=(1280, 720), fps=30, cv2_module=cv) as src:
+        f = src.read(0.1)
+    assert src.metadata.extra["fourcc"] == "MJPG" and f.color.shape == (720, 1280, 3)
+    keys = [k for k, _ in (e for e in cv._log if isinstance(e, tuple))]
+    assert keys[:4] == [cv2.CAP_PROP_FOURCC, cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT, cv2.CAP_PROP_FPS]
+    assert cv._log[0] == (cv2.CAP_PROP_FOURCC, fourcc_code("MJPG"))
+    # a YUYV-only camera that cannot do 1280x720 nor 60 fps: YUYV taken, the refusals said clearly
+    cv = _negotiating_capture({"YUYV": [(640, 480, 30)]})
+    with caplog.at_level(logging.WARNING, logger="profusion_live.capture.v4l2"):
+        src = V4L2Source("/dev/video0", size=(1280, 720), fps=60, cv2_module=cv)
+        src.open()
+    assert src.metadata.extra["fourcc"] == "YUYV" and src.metadata.fps == 30
+    assert src.metadata.intrinsics.width == 640
+    assert "refused MJPG; using YUYV" in caplog.text and "refused 1280x720 in YUYV; it delivers 640x480" in caplog.text
+    assert "refused 60 fps" in caplog.text
+    src.stop()
+    # a camera that takes neither format: a clear error naming what it did, and the capture released
+    cv = _negotiating_capture({"GREY": [(640, 480, 30)]})
+    with pytest.raises(DeviceError, match=r"takes neither MJPG nor YUYV \(MJPG -> GREY; YUYV -> GREY\).*v4l2-ctl"):
+        V4L2Source("/dev/video0", cv2_module=cv).open()
+    assert cv._log[-1] == "release"

@@ -18,17 +18,38 @@ from profusion_live.frame import Intrinsics, RGBDFrame
 log = logging.getLogger(__name__)
 
 
+FORMATS = ("MJPG", "YUYV")
+
+
 def list_video_devices() -> list[str]:
     return sorted(glob.glob("/dev/video*"))
 
 
+def fourcc_code(s: str) -> int:
+    """``"MJPG"`` -> the V4L2 / OpenCV fourcc integer."""
+    return sum(ord(c) << (8 * i) for i, c in enumerate(s[:4].ljust(4)))
+
+
+def fourcc_text(code: float) -> str:
+    v = int(code)
+    return "".join(chr((v >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00 ")
+
+
 class V4L2Source(RGBDSource):
-    """A V4L2 colour camera (``device`` = index or /dev/videoN)."""
+    """A V4L2 colour camera (``device`` = index or /dev/videoN).
+
+    The pixel format is negotiated: ``fourcc`` first (MJPG by default: full size at full rate over
+    USB 2), then the other of MJPG / YUYV; size and rate are requested and read back, and a camera
+    that delivers something else is reported (a warning; an error when it takes neither format).
+    """
 
     def __init__(self, device: int | str = 0, *, size: tuple[int, int] | None = (640, 480), fps: int = 30,
-                 intrinsics: Intrinsics | None = None, cv2_module: Any | None = None) -> None:
+                 fourcc: str = "MJPG", intrinsics: Intrinsics | None = None, cv2_module: Any | None = None) -> None:
         super().__init__()
+        if fourcc not in FORMATS:
+            raise DeviceError(f"V4L2: pixel format must be one of {', '.join(FORMATS)}, got {fourcc!r}")
         self.device, self.size, self.fps_req, self._intr_arg = device, size, int(fps), intrinsics
+        self.fourcc = fourcc
         self._cv2 = cv2_module
         self._cap = None
         self._seq = 0
@@ -45,12 +66,13 @@ class V4L2Source(RGBDSource):
         if not cap.isOpened():
             raise DeviceError(f"V4L2: cannot open {dev} (no such device, or no permission: add yourself to the "
                               "'video' group)")
-        if self.size:
-            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size[0])
-            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size[1])
-        cap.set(cv2.CAP_PROP_FPS, self.fps_req)
+        fmt = self._negotiate(cap, dev)
         w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         fps = float(cap.get(cv2.CAP_PROP_FPS) or self.fps_req)
+        if self.size and (w, h) != tuple(self.size):
+            log.warning("V4L2: %s refused %dx%d in %s; it delivers %dx%d", dev, self.size[0], self.size[1], fmt, w, h)
+        if abs(fps - self.fps_req) > 0.5:
+            log.warning("V4L2: %s refused %d fps at %dx%d %s; it delivers %.3g fps", dev, self.fps_req, w, h, fmt, fps)
         self._cap = cap
         intr = self._intr_arg
         if intr is None:
@@ -61,7 +83,29 @@ class V4L2Source(RGBDSource):
             intr = intr.scaled(w / intr.width)
         self._intr = intr
         return SourceMetadata(backend="v4l2", model=f"V4L2 {dev}", serial=str(dev), depth_intrinsics=intr,
-                              color_intrinsics=intr, registered=True, fps=fps, has_depth=False)
+                              color_intrinsics=intr, registered=True, fps=fps, has_depth=False,
+                              extra={"fourcc": fmt, "requested": {"fourcc": self.fourcc, "fps": self.fps_req,
+                                                                  "size": list(self.size) if self.size else None}})
+
+    def _negotiate(self, cap: Any, dev: Any) -> str:
+        """Set the pixel format (then size and rate, in that order, as V4L2 wants); the format it took."""
+        cv2 = self._cv2
+        tried = []
+        for fmt in (self.fourcc, *(f for f in FORMATS if f != self.fourcc)):
+            cap.set(cv2.CAP_PROP_FOURCC, fourcc_code(fmt))
+            if self.size:
+                cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.size[0])
+                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.size[1])
+            cap.set(cv2.CAP_PROP_FPS, self.fps_req)
+            got = fourcc_text(cap.get(cv2.CAP_PROP_FOURCC))
+            if got == fmt:
+                if fmt != self.fourcc:
+                    log.warning("V4L2: %s refused %s; using %s", dev, self.fourcc, fmt)
+                return fmt
+            tried.append(f"{fmt} -> {got or 'nothing'}")
+        cap.release()
+        raise DeviceError(f"V4L2: {dev} takes neither MJPG nor YUYV ({'; '.join(tried)}); "
+                          f"check its formats with `v4l2-ctl -d {dev} --list-formats-ext`")
 
     def _read(self, timeout: float) -> RGBDFrame | None:
         cv2 = self._cv2
