@@ -164,7 +164,7 @@ def test_orbbec_serial_selection_opens_one_device_and_listing_opens_none(tmp_pat
     with src:
         f = src.read(0.1)
     assert ob._log["opened"] == [1]
-    assert src.metadata.serial == "CL8F0001" and not src.metadata.registered
+    assert src.metadata.serial == "CL8F0001" and not src.metadata.registered and not src.metadata.has_color
     assert f.depth.shape == (288, 320) and f.color is None  # unregistered colour stays out of the RGB-D frame
     assert src.metadata.intrinsics.fx == 252.6
     with pytest.raises(DeviceError, match="serial NOPE.*CL8F0000, CL8F0001, CL8F0002"):

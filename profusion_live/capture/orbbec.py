@@ -223,7 +223,7 @@ class OrbbecSource(RGBDSource):
             backend="orbbec", model=str(info.get_name()), serial=str(info.get_serial_number()),
             firmware=str(_call(info, "get_firmware_version")), depth_intrinsics=self._frame_intr,
             color_intrinsics=c_intr, T_color_depth=np.eye(4) if registered else T, registered=registered,
-            depth_scale=1000.0, fps=float(self.fps_req), has_imu=has_imu and self.want_imu,
+            depth_scale=1000.0, fps=float(self.fps_req), has_color=registered, has_imu=has_imu and self.want_imu,
             extra={"pid": f"{int(_call(info, 'get_pid', 0) or 0):04x}", "align": align,
                    "align_requested": self.align, **({"align_fallback": why} if why else {}),
                    "depth_profile_intrinsics": None if d_intr is None else d_intr.__dict__,
@@ -350,8 +350,8 @@ class OrbbecSource(RGBDSource):
         if intr is None or (intr.width, intr.height) != (w, h):
             raise DeviceError(f"depth frame is {w}x{h} but the stream intrinsics are for "
                               f"{None if intr is None else (intr.width, intr.height)}")
-        if color is not None and color.shape[:2] != (h, w):
-            color = None  # not registered: colour stays out of the RGB-D frame
+        if color is not None and (not self._registered or color.shape[:2] != (h, w)):
+            color = None  # not registered to depth: colour stays out of the RGB-D frame (same rule as OpenNI2)
         meta: dict[str, Any] = {"system_ts_us": int(_call(df, "get_system_timestamp_us", 0) or 0)}
         if self.metadata.has_imu:
             with self._imu_lock:
