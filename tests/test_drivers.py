@@ -173,15 +173,19 @@ def test_orbbec_serial_selection_opens_one_device_and_listing_opens_none(tmp_pat
         OrbbecSource(sdk=fake_pyorbbecsdk(tmp_path / "b", n_devices=0)).open()
 
 
-def test_one_sdk_context_per_process(tmp_path, monkeypatch, capsys):
+def test_one_sdk_context_per_process(tmp_path, monkeypatch, capsys, caplog):
     ob = fake_pyorbbecsdk(tmp_path / "site")
     monkeypatch.setitem(sys.modules, "pyorbbecsdk", ob)
     from profusion_live.capture.orbbec import OrbbecSource, list_orbbec
     from profusion_live.cli.main import main
 
-    for _ in range(3):
-        assert main(["devices"]) == 0
+    with caplog.at_level(logging.DEBUG, logger="profusion_live.capture.orbbec_sdk"):
+        for _ in range(3):
+            assert main(["devices"]) == 0
     assert "Femto Bolt" in capsys.readouterr().out
+    # what -v shows: where the SDK's log went
+    log_file = Path(os.environ["PROFUSION_CACHE_DIR"]) / "orbbec-sdk-log" / "OrbbecSDK.log.txt"
+    assert f"Orbbec SDK log: {log_file}" in caplog.text
     list_orbbec()
     with OrbbecSource(sdk=ob) as src:
         src.read(0.1)

@@ -98,7 +98,7 @@ def _orbbec_device_class(binding: Any) -> Any:
 
     class OrbbecDevice(binding.Device):  # type: ignore[misc,name-defined]
         def get_device_info(self) -> Any:
-            if self._devinfo is None:
+            if self._devinfo is None:  # type: ignore[has-type]
                 info = OrbbecOniDeviceInfo()
                 fn = c_api._the_dll["oniDeviceGetInfo"]  # a fresh function object: no argtypes of the binding's
                 fn.restype = ctypes.c_int
@@ -340,7 +340,7 @@ class OpenNI2Source(RGBDSource):
                 log.warning("OpenNI2: colour is not registered to depth and no calibration links them; "
                             "recording depth only")
         self._registered = registered
-        frame_intr = c_intr if self._sw_reg is not None else intr
+        frame_intr: Intrinsics = c_intr if (self._sw_reg is not None and c_intr is not None) else intr
         self._intr = frame_intr
         reg = registered or self._sw_reg is not None
         serial = dec(getattr(info, "serialNumber", b"") or b"") or dec(info.uri)

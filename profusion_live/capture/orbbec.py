@@ -99,7 +99,7 @@ class OrbbecSource(RGBDSource):
             raise DeviceError(f"align must be sw, hw or none, got {align!r}")
         self.serial, self.depth_size, self.color_size, self.fps_req = serial, depth_size, color_size, int(fps)
         self.align, self.want_imu, self.net = align, imu, net
-        self._ob = sdk
+        self._ob: Any = sdk
         self._imu: list[dict[str, Any]] = []
         self._imu_lock = threading.Lock()
         self._imu_stop = threading.Event()
