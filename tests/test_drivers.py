@@ -48,7 +48,12 @@ def _pythonpath() -> str:
 
 
 def _imu_kind(s) -> str:
-    return s["kind"] if isinstance(s, dict) else str(getattr(s, "kind", ""))
+    """'accel' / 'gyro' of an IMU sample (a dict with 'kind', or an ImuSample with gyro/accel fields)."""
+    if isinstance(s, dict):
+        return s["kind"]
+    if getattr(s, "kind", None):
+        return str(s.kind)
+    return "gyro" if getattr(s, "gyro", None) is not None else "accel" if getattr(s, "accel", None) is not None else ""
 
 
 # ------------------------------------------------------------------------------ manifest and fake
