@@ -288,7 +288,7 @@ def test_openni2_backend_against_fake_binding(tmp_path):
     assert f.depth.shape == (480, 640) and f.depth[0, 0] == 0.0 and f.depth[0, 20] == pytest.approx(1.234)
     assert f.color is not None and f.color[5, 5, 1] == 77
     assert f.meta["device_ts_ns"] == 33_000_000 and f.index == 1
-    assert list_openni2(binding=n2)[0]["uri"] == "2bc5/0401@1/5"
+    assert list_openni2(str(redist), binding=n2)[0]["uri"] == "2bc5/0401@1/5"  # re-initialises after the unload
     # shut down in order: streams stopped, then destroyed, device closed, library unloaded
     assert st["calls"] == ["stop color", "stop depth", "destroy color", "destroy depth", "close device", "unload"]
     assert st["sizes"][0] == 120  # OBCameraParams as in the OpenNI SDK header (30 floats)
