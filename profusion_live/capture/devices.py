@@ -6,7 +6,6 @@ line of advice.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,10 @@ DRIVERS_DIR = Path(__file__).resolve().parents[2] / "drivers"
 
 
 def cache_dir() -> Path:
-    d = Path(os.environ.get("PROFUSION_CACHE_DIR") or Path.home() / ".cache" / "profusion_live")
+    """:func:`profusion_live.util.cache_dir`, created (SDK logs, config copies, the OpenNI2 shim)."""
+    from profusion_live.util import cache_dir as _cache_dir
+
+    d = _cache_dir()
     d.mkdir(parents=True, exist_ok=True)
     return d
 
