@@ -350,7 +350,7 @@ def test_capture_source_registers_unaligned_stream_with_a_profile(tmp_path, monk
     """A camera opened with a profile that has T_color_depth streams raw (align none) and is registered by us."""
     import sys
 
-    from test_capture import _fake_pyorbbecsdk  # the fake SDK at the binding boundary
+    from fake_orbbec import fake_pyorbbecsdk as _fake_pyorbbecsdk  # the fake SDK at the binding boundary
 
     from profusion_live.capture.backends import open_source
     from profusion_live.ops.register import register_depth
@@ -501,7 +501,7 @@ def test_formats_round_trip_both_directions(tmp_path):
 def test_factory_calibration_export_from_the_sdk(tmp_path, monkeypatch):
     import sys
 
-    from test_capture import _fake_pyorbbecsdk
+    from fake_orbbec import fake_pyorbbecsdk as _fake_pyorbbecsdk
 
     from profusion_live.cli.main import main
 
