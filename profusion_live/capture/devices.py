@@ -7,8 +7,9 @@ line of advice.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
+
+from profusion_live.capture.udev import DRIVERS_DIR, RULE_NAME, udev_hint  # noqa: F401 - part of this module's API
 
 ORBBEC_VID = 0x2BC5
 #: Orbbec USB product ids -> model names (from the SDK's udev rules and product pages).
@@ -21,19 +22,9 @@ ORBBEC_MODELS: dict[int, str] = {
 }
 #: Which backend to use per model family.
 LEGACY_OPENNI = {0x0401, 0x0402, 0x0403, 0x0404}
-RULE_NAME = "99-profusion-orbbec.rules"
-DRIVERS_DIR = Path(__file__).resolve().parents[2] / "drivers"
-
 
 def model_name(pid: int) -> str:
     return ORBBEC_MODELS.get(int(pid), f"unknown Orbbec model (pid {int(pid):04x})")
-
-
-def udev_hint() -> str:
-    rule = DRIVERS_DIR / RULE_NAME
-    where = str(rule) if rule.is_file() else f"drivers/{RULE_NAME} in the profusion_live checkout"
-    return (f"install the udev rule: sudo cp {where} /etc/udev/rules.d/ && sudo udevadm control --reload-rules "
-            "&& sudo udevadm trigger, then replug the camera (see drivers/README.md)")
 
 
 @dataclass
