@@ -12,6 +12,8 @@
 #define PF_HD
 #define PF_INLINE inline __attribute__((always_inline))
 #endif
+// The name the kernel bodies (*_impl.h) use: __host__ __device__ under nvcc, empty on the CPU.
+#define PF_HOST_DEVICE PF_HD
 
 namespace pf {
 

@@ -178,36 +178,8 @@ void mark_row_avx512(const IntegrateParams& p, int v, int st, uint8_t* mk) {
 
 std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
     IntegrateParams p;
-    p.depth = a.depth;
-    p.height = a.height;
-    p.width = a.width;
-    p.color = a.color;
-    p.fx = a.intr[0];
-    p.fy = a.intr[1];
-    p.cx = a.intr[2];
-    p.cy = a.intr[3];
-    for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 4; ++c) p.cw[r * 4 + c] = a.cam_world[r * 4 + c];
-    // Rigid inverse in double: R^T, -R^T t.
-    for (int r = 0; r < 3; ++r) {
-        double t = 0.0;
-        for (int c = 0; c < 3; ++c) {
-            p.wc[r * 4 + c] = a.cam_world[c * 4 + r];
-            t -= (double)a.cam_world[c * 4 + r] * (double)a.cam_world[c * 4 + 3];
-        }
-        p.wc[r * 4 + 3] = (float)t;
-    }
-    for (int i = 0; i < 3; ++i) {
-        p.origin[i] = a.geom[i];
-        p.dim[i] = a.dim[i];
-        p.nb[i] = a.dim[i] / 8;
-    }
-    p.vs = a.geom[3];
-    p.trunc = a.trunc;
-    p.max_weight = a.max_weight;
-    p.depth_max = a.depth_max;
-    p.mark_stride = a.mark_stride;
-    p.n_samples = (int)std::ceil(2.0 * (double)a.trunc / (4.0 * (double)p.vs)) + 1;
+    integrate_make_params(a.depth, a.height, a.width, a.color, a.intr, a.cam_world, a.dim, a.geom, a.trunc,
+                          a.max_weight, a.depth_max, a.mark_stride, &p);
 
     const int64_t nbricks = (int64_t)p.nb[0] * p.nb[1] * p.nb[2];
     std::vector<uint8_t> marks((size_t)nbricks, 0);

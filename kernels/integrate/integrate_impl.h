@@ -24,6 +24,44 @@ struct IntegrateParams {
     int n_samples;  // ceil(2*trunc/(4*vs)) + 1
 };
 
+// Fills p from the op's arguments (T_cam_world rows cam_world[16], intr fx fy cx cy, geom origin xyz + voxel
+// size). The rigid inverse T_world_cam is computed in double. Runs on the host (CPU) or in one device thread
+// (CUDA: the small arguments stay on the GPU).
+PF_HD inline void integrate_make_params(const float* depth, int height, int width, const uint8_t* color,
+                                        const float* intr, const float* cam_world, const int* dim, const float* geom,
+                                        float trunc, int max_weight, float depth_max, int mark_stride,
+                                        IntegrateParams* p) {
+    p->depth = depth;
+    p->height = height;
+    p->width = width;
+    p->color = color;
+    p->fx = intr[0];
+    p->fy = intr[1];
+    p->cx = intr[2];
+    p->cy = intr[3];
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 4; ++c) p->cw[r * 4 + c] = cam_world[r * 4 + c];
+    for (int r = 0; r < 3; ++r) {  // R^T, -R^T t
+        double t = 0.0;
+        for (int c = 0; c < 3; ++c) {
+            p->wc[r * 4 + c] = cam_world[c * 4 + r];
+            t -= (double)cam_world[c * 4 + r] * (double)cam_world[c * 4 + 3];
+        }
+        p->wc[r * 4 + 3] = (float)t;
+    }
+    for (int i = 0; i < 3; ++i) {
+        p->origin[i] = geom[i];
+        p->dim[i] = dim[i];
+        p->nb[i] = dim[i] / 8;
+    }
+    p->vs = geom[3];
+    p->trunc = trunc;
+    p->max_weight = max_weight;
+    p->depth_max = depth_max;
+    p->mark_stride = mark_stride;
+    p->n_samples = (int)ceil(2.0 * (double)trunc / (4.0 * (double)p->vs)) + 1;
+}
+
 PF_HD PF_INLINE bool depth_valid(float d, float dmax) { return d > 0.f && d <= dmax; }  // NaN -> false
 
 // Marks the bricks crossed by the truncation band of pixel (u, v). mark(brick) is a callable.

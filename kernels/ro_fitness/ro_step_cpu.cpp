@@ -8,6 +8,7 @@
 
 #include "common/api.h"
 #include "common/common.h"
+#include "ro_fitness/ro_step_impl.h"
 
 namespace pf {
 
@@ -27,7 +28,7 @@ RoStep ro_iterate_cpu(const RoFitnessArgs& a0, const double* scale, const double
     counts.resize((size_t)K);
     fit.resize((size_t)K);
     ro_fitness_cpu(a, simd, sums.data(), counts.data());
-    for (int64_t k = 0; k < K; ++k) fit[k] = counts[k] > 0 ? (double)sums[k] / (double)counts[k] : 1.0;
+    for (int64_t k = 0; k < K; ++k) fit[k] = ro_fit_value(sums[k], counts[k]);
 
     RoStep r{};
     std::copy(pose, pose + 16, r.pose);
@@ -46,48 +47,20 @@ RoStep ro_iterate_cpu(const RoFitnessArgs& a0, const double* scale, const double
     for (int64_t k = 1; k < K && n < max_advantage; ++k) {
         if (!(fit[k] < f0) || !((double)counts[k] > half_c0)) continue;
         const double w = f0 - fit[k];
-        const float* P = a.particles + 6 * k;
-        double q[3], n2 = 0.0;
+        double pdt[3], pq[3], pqw;
+        ro_particle_delta(a.particles + 6 * k, scale, pdt, pq, &pqw);
         for (int j = 0; j < 3; ++j) {
-            q[j] = (double)P[3 + j] * scale[3 + j];
-            n2 += q[j] * q[j];
+            dt[j] += w * pdt[j];
+            qv[j] += w * pq[j];
         }
-        if (n2 > 1.0) {
-            const double inv = std::sqrt(n2);
-            for (double& v : q) v /= inv;
-            n2 = 1.0;
-        }
-        for (int j = 0; j < 3; ++j) {
-            dt[j] += w * ((double)P[j] * scale[j]);
-            qv[j] += w * q[j];
-        }
-        qw += w * std::sqrt(std::max(0.0, 1.0 - n2));
+        qw += w * pqw;
         wsum += w;
         wfit += w * fit[k];
         ++n;
     }
     r.n_better = n;
     if (n == 0) return r;
-    double q[4] = {qv[0] / wsum, qv[1] / wsum, qv[2] / wsum, qw / wsum};
-    const double qn = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    for (double& v : q) v /= qn;
-    const double dtm[3] = {dt[0] / wsum, dt[1] / wsum, dt[2] / wsum};
-    double dR[9];
-    quat_to_rot_d(q[0], q[1], q[2], q[3], dR);
-    for (int i = 0; i < 3; ++i) {
-        for (int j = 0; j < 3; ++j)
-            r.pose[i * 4 + j] = dR[i * 3 + 0] * pose[0 * 4 + j] + dR[i * 3 + 1] * pose[1 * 4 + j] +
-                                dR[i * 3 + 2] * pose[2 * 4 + j];
-        r.pose[i * 4 + 3] = pose[i * 4 + 3] + dtm[i];
-    }
-    r.pose[12] = r.pose[13] = r.pose[14] = 0.0;
-    r.pose[15] = 1.0;
-    r.ok = true;
-    r.fit = wfit / wsum;
-    for (int j = 0; j < 3; ++j) {
-        r.delta[j] = std::fabs(dtm[j]);
-        r.delta[3 + j] = std::fabs(q[j]);
-    }
+    ro_apply_update(pose, wsum, dt, qv, qw, wfit, &r);
     return r;
 }
 
