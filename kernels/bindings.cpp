@@ -280,6 +280,20 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
 
 int64_t cpu_simd_level() { return pf::cpu_simd_max(); }
 
+#ifdef PF_WITH_CUDA
+bool cuda_built() { return true; }  // the CUDA implementations are registered by kernels/bindings_cuda.cpp
+#else
+bool cuda_built() { return false; }
+
+// A build without CUDA (CppExtension) registers this for every op under the CUDA key, so that a CUDA tensor
+// gets one clear line instead of the dispatcher's list of backends.
+void no_cuda(const c10::OperatorHandle& op, torch::jit::Stack*) {
+    TORCH_CHECK(false, op.schema().name(), ": profusion_live._C was built without CUDA; rebuild it where torch has "
+                "CUDA and nvcc is installed (PROFUSION_CUDA=1 pip install --no-build-isolation -e .) or run on the "
+                "CPU (--device cpu)");
+}
+#endif
+
 // madvise(MADV_HUGEPAGE) on the page-aligned interior of a CPU tensor's storage. Call it on a freshly
 // allocated (torch.empty) volume before filling it: the gathers of ro_fitness then miss the TLB far less
 // (measured 1.1-1.6x). Returns false where the kernel refuses (THP disabled) or the tensor is too small.
@@ -314,6 +328,7 @@ TORCH_LIBRARY(profusion, m) {
           "int max_weight, float depth_max, int mark_stride) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
     m.def("advise_hugepage(Tensor t) -> bool", &advise_hugepage);
+    m.def("cuda_built() -> bool", &cuda_built);
 }
 
 TORCH_LIBRARY_IMPL(profusion, CPU, m) {
@@ -323,6 +338,13 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
 }
+
+#ifndef PF_WITH_CUDA
+TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
+    for (const char* op : {"ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "integrate"})
+        m.impl(op, torch::CppFunction::makeFromBoxedFunction<&no_cuda>());
+}
+#endif
 
 // Importing profusion_live._C registers torch.ops.profusion.* (static initialisers above).
 static struct PyModuleDef pf_module = {PyModuleDef_HEAD_INIT, "_C",

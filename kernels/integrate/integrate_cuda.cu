@@ -1,15 +1,46 @@
-// Block-sparse TSDF integration on CUDA: the same kernel bodies as the CPU build (integrate_impl.h),
-// raw pointers only, no torch headers. Pass 1 marks the bricks crossed by each pixel's truncation
-// band (byte map), pass 2 updates every voxel of the marked bricks (one thread block per brick,
-// 512 threads = its voxels). The caller compacts the byte map into the touched-brick list if needed.
-// Not built by setup.py on CPU-only torch; compile-checked by tests/test_cuda_sources.py.
+// Block-sparse TSDF integration on CUDA: the same kernel bodies as the CPU build (integrate_impl.h), raw
+// device pointers only, no torch headers. (1) one thread builds the parameters from the device-resident small
+// arguments (integrate_make_params, as the CPU does on the host); (2) marking: one thread per sampled pixel
+// walks its truncation band and sets the byte of every brick it crosses; (3) compaction in ascending order
+// (per-chunk counts, one-block scan, per-chunk block scans: deterministic, same list as the CPU); (4) update:
+// one block per touched brick, 512 threads = its voxels.
 #include <cuda_runtime.h>
 
+#include "common/api_cuda.h"
 #include "integrate/integrate_impl.h"
 
 namespace pf {
+namespace {
 
-__global__ void integrate_mark_kernel(IntegrateParams p, uint8_t* marked) {
+constexpr int kScanThreads = 1024;
+constexpr int kChunk = 4 * kScanThreads;  // bricks per compaction block
+
+struct Scratch {
+    IntegrateParams* params;
+    uint8_t* marked;    // n_bricks
+    int64_t* offsets;   // n_chunks
+};
+
+int64_t n_bricks_of(const int* dim) { return (int64_t)(dim[0] / 8) * (dim[1] / 8) * (dim[2] / 8); }
+size_t align256(size_t x) { return (x + 255) & ~(size_t)255; }
+
+Scratch scratch_layout(void* mem, const int* dim) {
+    const int64_t nb = n_bricks_of(dim);
+    char* base = static_cast<char*>(mem);
+    Scratch s;
+    s.params = reinterpret_cast<IntegrateParams*>(base);
+    s.marked = reinterpret_cast<uint8_t*>(base + align256(sizeof(IntegrateParams)));
+    s.offsets = reinterpret_cast<int64_t*>(base + align256(sizeof(IntegrateParams)) + align256((size_t)nb));
+    return s;
+}
+
+__global__ void params_kernel(IntegrateArgs a, IntegrateParams* p) {
+    integrate_make_params(a.depth, a.height, a.width, a.color, a.intr, a.cam_world, a.dim, a.geom, a.trunc,
+                          a.max_weight, a.depth_max, a.mark_stride, p);
+}
+
+__global__ void mark_kernel(const IntegrateParams* pp, uint8_t* marked) {
+    const IntegrateParams p = *pp;
     const int s = p.mark_stride;
     const int nu = (p.width + s - 1) / s, nv = (p.height + s - 1) / s;
     const int64_t t = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
@@ -18,10 +49,74 @@ __global__ void integrate_mark_kernel(IntegrateParams p, uint8_t* marked) {
     integrate_mark_pixel(p, u, v, [&](int64_t b) { marked[b] = 1; });
 }
 
-__global__ void integrate_update_kernel(IntegrateParams p, const uint8_t* marked, uint16_t* tsdf, uint8_t* weight,
-                                        uint8_t* rgb) {
-    const int64_t b = blockIdx.x;
-    if (!marked[b]) return;
+__device__ int block_exclusive_scan64(int v, int* s, int* total) {
+    const int t = threadIdx.x;
+    s[t] = v;
+    __syncthreads();
+    for (int off = 1; off < (int)blockDim.x; off <<= 1) {
+        const int add = t >= off ? s[t - off] : 0;
+        __syncthreads();
+        s[t] += add;
+        __syncthreads();
+    }
+    const int incl = s[t];
+    *total = s[blockDim.x - 1];
+    __syncthreads();
+    return incl - v;
+}
+
+// Marked bricks per chunk of kChunk bricks (4 contiguous per thread).
+__global__ void count_kernel(const uint8_t* marked, int64_t n_bricks, int64_t* counts) {
+    __shared__ int s[kScanThreads];
+    const int64_t b0 = (int64_t)blockIdx.x * kChunk + 4 * threadIdx.x;
+    int c = 0;
+    for (int q = 0; q < 4; ++q) c += (b0 + q < n_bricks && marked[b0 + q]) ? 1 : 0;
+    int total;
+    block_exclusive_scan64(c, s, &total);
+    if (threadIdx.x == 0) counts[blockIdx.x] = total;
+}
+
+// In place: chunk counts -> exclusive offsets; the total goes to *n_total. One block, chunks split in ranges.
+__global__ void offsets_kernel(int64_t* counts, int64_t n_chunks, int64_t* n_total) {
+    __shared__ long long s[kScanThreads];
+    const int64_t per = (n_chunks + blockDim.x - 1) / blockDim.x;
+    const int64_t c0 = (int64_t)threadIdx.x * per, c1 = c0 + per < n_chunks ? c0 + per : n_chunks;
+    long long mine = 0;
+    for (int64_t c = c0; c < c1; ++c) mine += counts[c];
+    const int t = threadIdx.x;
+    s[t] = mine;
+    __syncthreads();
+    for (int off = 1; off < (int)blockDim.x; off <<= 1) {
+        const long long add = t >= off ? s[t - off] : 0;
+        __syncthreads();
+        s[t] += add;
+        __syncthreads();
+    }
+    long long run = s[t] - mine;
+    if (t == (int)blockDim.x - 1) *n_total = s[t];
+    for (int64_t c = c0; c < c1; ++c) {
+        const long long n = counts[c];
+        counts[c] = run;
+        run += n;
+    }
+}
+
+__global__ void compact_kernel(const uint8_t* marked, int64_t n_bricks, const int64_t* offsets, int64_t* touched) {
+    __shared__ int s[kScanThreads];
+    const int64_t b0 = (int64_t)blockIdx.x * kChunk + 4 * threadIdx.x;
+    int c = 0;
+    for (int q = 0; q < 4; ++q) c += (b0 + q < n_bricks && marked[b0 + q]) ? 1 : 0;
+    int total;
+    int64_t o = offsets[blockIdx.x] + block_exclusive_scan64(c, s, &total);
+    for (int q = 0; q < 4; ++q)
+        if (b0 + q < n_bricks && marked[b0 + q]) touched[o++] = b0 + q;
+}
+
+__global__ void update_kernel(const IntegrateParams* pp, const int64_t* touched, const int64_t* n_touched,
+                              uint16_t* tsdf, uint8_t* weight, uint8_t* rgb) {
+    if ((int64_t)blockIdx.x >= *n_touched) return;
+    const IntegrateParams& p = *pp;
+    const int64_t b = touched[blockIdx.x];
     const int l = threadIdx.x;  // 0..511
     const int nby = p.nb[1], nbz = p.nb[2];
     const int bx = (int)(b / ((int64_t)nby * nbz)), by = (int)((b / nbz) % nby), bz = (int)(b % nbz);
@@ -29,15 +124,28 @@ __global__ void integrate_update_kernel(IntegrateParams p, const uint8_t* marked
     integrate_voxel(p, i, j, k, b * 512 + l, tsdf, weight, rgb);
 }
 
-// All pointers in p and the arrays are device pointers; marked has nb[0]*nb[1]*nb[2] bytes.
-cudaError_t integrate_cuda(const IntegrateParams& p, uint8_t* marked, uint16_t* tsdf, uint8_t* weight, uint8_t* rgb,
+}  // namespace
+
+size_t integrate_scratch_bytes(const int* dim) {
+    const int64_t nb = n_bricks_of(dim);
+    const int64_t n_chunks = (nb + kChunk - 1) / kChunk;
+    return align256(sizeof(IntegrateParams)) + align256((size_t)nb) + align256(sizeof(int64_t) * (size_t)n_chunks);
+}
+
+cudaError_t integrate_cuda(const IntegrateArgs& a, void* scratch, int64_t* touched, int64_t* n_touched,
                            cudaStream_t stream) {
-    const int64_t n_bricks = (int64_t)p.nb[0] * p.nb[1] * p.nb[2];
-    cudaMemsetAsync(marked, 0, (size_t)n_bricks, stream);
-    const int s = p.mark_stride;
-    const int64_t n_pix = (int64_t)((p.width + s - 1) / s) * ((p.height + s - 1) / s);
-    integrate_mark_kernel<<<(unsigned)((n_pix + 255) / 256), 256, 0, stream>>>(p, marked);
-    integrate_update_kernel<<<(unsigned)n_bricks, 512, 0, stream>>>(p, marked, tsdf, weight, rgb);
+    const Scratch s = scratch_layout(scratch, a.dim);
+    const int64_t nb = n_bricks_of(a.dim);
+    const int64_t n_chunks = (nb + kChunk - 1) / kChunk;
+    const int st = a.mark_stride;
+    const int64_t n_pix = (int64_t)((a.width + st - 1) / st) * ((a.height + st - 1) / st);
+    cudaMemsetAsync(s.marked, 0, (size_t)nb, stream);
+    params_kernel<<<1, 1, 0, stream>>>(a, s.params);
+    if (n_pix > 0) mark_kernel<<<(unsigned)((n_pix + 255) / 256), 256, 0, stream>>>(s.params, s.marked);
+    count_kernel<<<(unsigned)n_chunks, kScanThreads, 0, stream>>>(s.marked, nb, s.offsets);
+    offsets_kernel<<<1, kScanThreads, 0, stream>>>(s.offsets, n_chunks, n_touched);
+    compact_kernel<<<(unsigned)n_chunks, kScanThreads, 0, stream>>>(s.marked, nb, s.offsets, touched);
+    update_kernel<<<(unsigned)nb, 512, 0, stream>>>(s.params, touched, n_touched, a.tsdf, a.weight, a.rgb);
     return cudaGetLastError();
 }
 

@@ -1,66 +1,72 @@
-// RO fitness on CUDA: the same kernel body as the CPU build (ro_fitness_impl.h), raw pointers only,
-// no torch headers (compiles with nvcc in ~1.5 s; the torch binding would live in a .cpp).
-// Launch layout: blockIdx.y = particle, blockIdx.x * blockDim.x + threadIdx.x = point; each block
-// reduces its partial sum/count in shared memory and adds it with one atomic per block.
-// Not built by setup.py on CPU-only torch; compile-checked by tests/test_cuda_sources.py.
+// RO fitness, point sampling and one RO iteration on CUDA: the kernel bodies of ro_fitness_impl.h,
+// ro_sample_impl.h and ro_step_impl.h (via ro_cuda.cuh), raw device pointers only, no torch headers
+// (compiles with nvcc in seconds; the torch binding is kernels/bindings_cuda.cpp).
 #include <cuda_runtime.h>
 
-#include "common/api.h"
-#include "ro_fitness/ro_fitness_impl.h"
+#include "common/api_cuda.h"
+#include "ro_fitness/ro_cuda.cuh"
 
 namespace pf {
+namespace {
 
-constexpr int kMapFloatsCuda = 24;
-constexpr int kThreads = 256;
-
-__global__ void ro_maps_kernel(RoFitnessArgs a, float* maps) {
-    const int64_t k = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
-    if (k >= a.n_particles) return;
-    ro_particle_maps(a.particles + 6 * k, a.scale, a.pose, a.ref_cam_world, a.ref_intr, a.geom,
-                     maps + kMapFloatsCuda * k);
+__global__ void ro_fitness_kernel(RoFitnessArgs a, float* sum, int32_t* count) {
+    const int64_t k = blockIdx.x;
+    fitness_block(ro_ref_of(a), a.particles + 6 * k, a.scale, a.pose, a.points, a.n_points, sum + k, count + k);
 }
 
-__global__ void ro_fitness_kernel(RoFitnessArgs a, const float* maps, float* sum, int32_t* count) {
-    __shared__ float s_sum[kThreads];
-    __shared__ int s_cnt[kThreads];
-    const int64_t k = blockIdx.y;
-    const int64_t i = (int64_t)blockIdx.x * blockDim.x + threadIdx.x;
-    float v = 0.f;
-    int n = 0;
-    if (i < a.n_points) {
-        const float* M = maps + kMapFloatsCuda * k;
-        float val;
-        if (ro_point_lookup(M, a.points[3 * i], a.points[3 * i + 1], a.points[3 * i + 2], a.tsdf, a.dim[0], a.dim[1],
-                            a.dim[2], a.dim[1] / 8, a.dim[2] / 8, (float)a.ref_width, (float)a.ref_height, &val)) {
-            v = val;
-            n = 1;
-        }
-    }
-    s_sum[threadIdx.x] = v;
-    s_cnt[threadIdx.x] = n;
-    __syncthreads();
-    for (int off = kThreads / 2; off > 0; off >>= 1) {
-        if (threadIdx.x < off) {
-            s_sum[threadIdx.x] += s_sum[threadIdx.x + off];
-            s_cnt[threadIdx.x] += s_cnt[threadIdx.x + off];
-        }
-        __syncthreads();
-    }
-    if (threadIdx.x == 0) {
-        atomicAdd(sum + k, s_sum[0]);
-        atomicAdd(count + k, s_cnt[0]);
-    }
+__global__ void ro_sample_kernel(const float* depth, int height, int width, int stride, int v0, float fx, float fy,
+                                 float cx, float cy, float depth_min, float depth_max, float* out, int32_t* n_out) {
+    const int n = sample_block(depth, height, width, stride, v0, fx, fy, cx, cy, depth_min, depth_max, out);
+    if (threadIdx.x == 0) *n_out = n;
 }
 
-// All pointers are device pointers; maps is scratch of n_particles * 24 floats; sum/count are zeroed here.
-cudaError_t ro_fitness_cuda(const RoFitnessArgs& a, float* maps, float* sum, int32_t* count, cudaStream_t stream) {
+// The kernel scores candidates with float32 copies of scale and pose (as ro_iterate_cpu).
+__global__ void to_float_kernel(const double* scale, const double* pose, float* f) {
+    const int i = threadIdx.x;
+    if (i < 6) f[i] = (float)scale[i];
+    if (i < 16) f[6 + i] = (float)pose[i];
+}
+
+__global__ void ro_update_kernel(const float* sums, const int32_t* counts, int64_t K, const float* particles,
+                                 const double* scale, const double* pose, int max_advantage, double* out) {
+    __shared__ RoStep st;
+    step_block(sums, counts, K, particles, scale, pose, max_advantage, &st);
+    if (threadIdx.x == 0) write_step(st, out);
+}
+
+}  // namespace
+
+cudaError_t ro_fitness_cuda(const RoFitnessArgs& a, float* sum, int32_t* count, cudaStream_t stream) {
     if (a.n_particles == 0) return cudaSuccess;
-    cudaMemsetAsync(sum, 0, sizeof(float) * a.n_particles, stream);
-    cudaMemsetAsync(count, 0, sizeof(int32_t) * a.n_particles, stream);
-    ro_maps_kernel<<<(unsigned)((a.n_particles + kThreads - 1) / kThreads), kThreads, 0, stream>>>(a, maps);
-    if (a.n_points == 0) return cudaGetLastError();
-    const dim3 grid((unsigned)((a.n_points + kThreads - 1) / kThreads), (unsigned)a.n_particles);
-    ro_fitness_kernel<<<grid, kThreads, 0, stream>>>(a, maps, sum, count);
+    ro_fitness_kernel<<<(unsigned)a.n_particles, kFitThreads, 0, stream>>>(a, sum, count);
+    return cudaGetLastError();
+}
+
+int64_t ro_sample_capacity(int height, int width, int stride, int v0) {
+    if (stride < 1 || v0 < 1) return 0;
+    return (int64_t)ro_grid_count(width, stride, v0) * ro_grid_count(height, stride, v0);
+}
+
+cudaError_t ro_sample_points_cuda(const float* depth, int height, int width, int stride, int v0, float fx, float fy,
+                                  float cx, float cy, float depth_min, float depth_max, float* out, int32_t* n_out,
+                                  cudaStream_t stream) {
+    ro_sample_kernel<<<1, kBlockThreads, 0, stream>>>(depth, height, width, stride, v0, fx, fy, cx, cy, depth_min,
+                                                      depth_max, out, n_out);
+    return cudaGetLastError();
+}
+
+cudaError_t ro_iterate_cuda(const RoFitnessArgs& a0, const double* scale, const double* pose, int max_advantage,
+                            float* scratch_f, int32_t* scratch_i, double* out, cudaStream_t stream) {
+    const int64_t K = a0.n_particles;
+    float* sums = scratch_f;
+    float* sp = scratch_f + K;  // scale (6) then pose (16), float32
+    to_float_kernel<<<1, 32, 0, stream>>>(scale, pose, sp);
+    RoFitnessArgs a = a0;
+    a.scale = sp;
+    a.pose = sp + 6;
+    if (K > 0) ro_fitness_kernel<<<(unsigned)K, kFitThreads, 0, stream>>>(a, sums, scratch_i);
+    ro_update_kernel<<<1, kBlockThreads, 0, stream>>>(sums, scratch_i, K, a.particles, scale, pose, max_advantage,
+                                                      out);
     return cudaGetLastError();
 }
 

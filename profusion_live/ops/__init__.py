@@ -36,7 +36,8 @@ def _jit_load() -> None:
     from torch.utils import cpp_extension
 
     root = Path(__file__).resolve().parents[2] / "kernels"
-    sources = sorted(glob.glob(str(root / "**" / "*.cpp"), recursive=True))
+    sources = [s for s in sorted(glob.glob(str(root / "**" / "*.cpp"), recursive=True))
+               if not s.endswith("_cuda.cpp")]  # the JIT build is CPU-only (the CUDA build is setup.py's)
     if not sources:
         raise ImportError(f"no kernel sources under {root}")
     build_dir = Path.home() / ".cache" / "profusion_live" / "ext"
