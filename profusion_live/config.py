@@ -6,6 +6,7 @@ beside every output. Values ``null`` mean "choose from the dataset scale" (see `
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,9 @@ class VolumeConfig:
     """Cap of the per-voxel fusion weight."""
     mark_stride: int = 2
     """Pixel stride used to find the bricks a frame touches."""
+    device: str = "auto"
+    """Where the volume, the frames and the RO loop live: 'auto' (the GPU when torch sees one and the kernels
+    were built with CUDA, else the CPU), 'cpu' or 'cuda' / 'cuda:N'. Mesh extraction always runs on the CPU."""
 
 
 @dataclass(frozen=True)
@@ -218,6 +222,8 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
     trunc = vc.trunc if vc.trunc is not None else max(0.03, 4 * voxel)
     if trunc <= 0:
         raise ConfigError(f"trunc must be > 0, got {trunc}")
+    if not (vc.device in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", str(vc.device))):
+        raise ConfigError(f"volume.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {vc.device!r}")
     if vc.depth_max <= vc.depth_min:
         raise ConfigError(f"depth_max ({vc.depth_max}) must exceed depth_min ({vc.depth_min})")
     return replace(vc, voxel_size=float(voxel), dims=dims, trunc=float(trunc))

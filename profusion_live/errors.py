@@ -24,3 +24,7 @@ class RecordingError(ProfusionError):
 
 class DeviceError(ProfusionError):
     """A camera could not be found, opened or read."""
+
+
+class BackendError(ProfusionError):
+    """The compute backend cannot run what was asked (e.g. --device cuda without a GPU or a CUDA build)."""

@@ -45,6 +45,8 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--trunc", type=float, help="truncation distance in metres (default 4 voxels, >= 3 cm)")
     g.add_argument("--dims", type=int, nargs=3, metavar=("X", "Y", "Z"), help="grid size in voxels")
     g.add_argument("--depth-max", type=float, help="ignore depth beyond this many metres (default 8)")
+    g.add_argument("--device", help="where the volume and the RO loop run: auto (GPU if usable, default), cpu, "
+                                    "cuda or cuda:N")
     g = p.add_argument_group("tracking")
     g.add_argument("--start", choices=["zero", "const_vel", "features", "imu", "mix"],
                    help="RO start pose: zero motion (= ROSEFusion), constant velocity, ORB features + RANSAC, IMU gyro, "
@@ -64,7 +66,8 @@ def _config_from_args(a: argparse.Namespace):
                   max_frames=getattr(a, "max_frames", None), depth_scale=getattr(a, "depth_scale", None),
                   intrinsics=getattr(a, "intrinsics", None)),
         volume=dict(voxel_size=getattr(a, "voxel_size", None), trunc=getattr(a, "trunc", None),
-                    dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None)),
+                    dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None),
+                    device=getattr(a, "device", None)),
         tracking=dict(start=getattr(a, "start", None), iterations=getattr(a, "iterations", None),
                       early_stop=False if getattr(a, "no_early_stop", False) else None),
     )

@@ -18,6 +18,7 @@ from profusion_live import ops
 from profusion_live.errors import ConfigError, ProfusionError
 from profusion_live.frame import Intrinsics
 from profusion_live.geometry import inv_se3
+from profusion_live.ops.device import Uploader
 
 log = logging.getLogger(__name__)
 
@@ -43,16 +44,24 @@ def available_memory_bytes() -> int:
         return 1 << 62
 
 
+def _gpu_free_bytes(device: torch.device) -> int:
+    free, _total = torch.cuda.mem_get_info(device)
+    return int(free)
+
+
 class TSDFVolume:
     """A dense bricked TSDF grid placed in the world by ``origin`` (corner of voxel 0,0,0)."""
 
     def __init__(self, dims: tuple[int, int, int], voxel_size: float, origin: np.ndarray, trunc: float,
-                 max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2) -> None:
+                 max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2,
+                 device: str | torch.device = "cpu") -> None:
         dims = tuple(int(d) for d in dims)
         if len(dims) != 3 or any(d <= 0 or d % 8 for d in dims):
             raise ConfigError(f"volume dims must be positive multiples of 8, got {dims}")
+        self.device = torch.device(device)
+        """Where the volume lives; RO and fusion run there (``ops`` dispatch on the tensors' device)."""
         need = volume_memory_bytes(dims)
-        avail = available_memory_bytes()
+        avail = available_memory_bytes() if self.device.type == "cpu" else _gpu_free_bytes(self.device)
         if need > 0.8 * avail:
             raise ConfigError(
                 f"the configured volume {dims[0]}x{dims[1]}x{dims[2]} voxels needs {need / 2**30:.2f} GiB "
@@ -69,12 +78,15 @@ class TSDFVolume:
         self.brick_dims = (dims[0] // 8, dims[1] // 8, dims[2] // 8)
         self.n_bricks = int(np.prod(self.brick_dims))
         nvox = self.n_bricks * 512
-        self.tsdf = torch.empty(nvox + 16, dtype=torch.float16)
+        dev = self.device
+        self.tsdf = torch.empty(nvox + 16, dtype=torch.float16, device=dev)
         ops.advise_hugepage(self.tsdf)  # RO lookups are random within bricks: huge pages cut TLB misses
         self.tsdf.fill_(1.0)
-        self.weight = torch.zeros(nvox, dtype=torch.uint8)
-        self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8)
-        self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32)
+        self.weight = torch.zeros(nvox, dtype=torch.uint8, device=dev)
+        self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8, device=dev)
+        self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32, device=dev)
+        self.upload = Uploader(dev)
+        """Pinned host-to-device copies of the frames (plain ``torch.from_numpy`` on the CPU)."""
         self.touched = np.zeros(self.n_bricks, dtype=bool)
         self.frames_integrated = 0
 
@@ -100,14 +112,14 @@ class TSDFVolume:
     def integrate(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
                   T_world_cam: np.ndarray) -> int:
         """Fuse one frame (depth in metres) at pose ``T_world_cam``; returns the number of bricks updated."""
-        d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
-        c = (torch.from_numpy(np.ascontiguousarray(color, dtype=np.uint8)) if color is not None
-             else torch.empty(0, dtype=torch.uint8))
-        intr_t = torch.tensor(intr.as_tuple(), dtype=torch.float32)
-        cw = torch.from_numpy(inv_se3(T_world_cam).astype(np.float32))
+        up = self.upload
+        d = up("depth", np.asarray(depth, dtype=np.float32))
+        c = up("color", np.asarray(color, dtype=np.uint8)) if color is not None else torch.empty(0, dtype=torch.uint8)
+        intr_t = torch.tensor(intr.as_tuple(), dtype=torch.float32, device=self.device)
+        cw = up("cam_world", inv_se3(T_world_cam).astype(np.float32))
         touched = ops.integrate(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
                                 self.trunc, self.max_weight, self.depth_max, self.mark_stride)
-        idx = touched.numpy()
+        idx = touched.cpu().numpy()
         self.touched[idx] = True
         self.frames_integrated += 1
         return int(idx.size)
@@ -136,6 +148,7 @@ class TSDFVolume:
         w = self.weight.view(nbx, nby, nbz, 8, 8, 8)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
         c = self.rgb.view(nbx, nby, nbz, 8, 8, 8, 3)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
         sx, sy, sz = (hi - lo) * 8
+        t, w, c = t.cpu(), w.cpu(), c.cpu()  # mesh extraction runs on the CPU: copy the touched bricks' box
         t = t.permute(0, 3, 1, 4, 2, 5).reshape(sx, sy, sz).float().numpy()
         w = w.permute(0, 3, 1, 4, 2, 5).reshape(sx, sy, sz).numpy()
         c = c.permute(0, 3, 1, 4, 2, 5, 6).reshape(sx, sy, sz, 3).numpy()
@@ -157,9 +170,10 @@ class TSDFVolume:
         path = Path(path)
         ids = np.flatnonzero(self.touched)
         nvox = self.n_bricks * 512
-        t = self.tsdf[:nvox].view(self.n_bricks, 512).numpy()[ids]
-        w = self.weight.view(self.n_bricks, 512).numpy()[ids]
-        c = self.rgb.view(self.n_bricks, 512, 3).numpy()[ids]
+        sel = torch.from_numpy(ids).to(self.device)
+        t = self.tsdf[:nvox].view(self.n_bricks, 512)[sel].cpu().numpy()
+        w = self.weight.view(self.n_bricks, 512)[sel].cpu().numpy()
+        c = self.rgb.view(self.n_bricks, 512, 3)[sel].cpu().numpy()
         tmp = path.with_name(path.name + ".tmp")
         with open(tmp, "wb") as f:
             np.savez_compressed(f, format="profusion-tsdf-v1", dims=np.array(self.dims), voxel_size=self.voxel_size,
@@ -168,7 +182,7 @@ class TSDFVolume:
         os.replace(tmp, path)
 
     @classmethod
-    def load(cls, path: str | Path) -> "TSDFVolume":
+    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> "TSDFVolume":
         path = Path(path)
         if not path.is_file():
             raise ProfusionError(f"volume file not found: {path}")
@@ -177,11 +191,12 @@ class TSDFVolume:
             if str(z["format"]) != "profusion-tsdf-v1":
                 raise ValueError("not a profusion volume")
             vol = cls(tuple(int(x) for x in z["dims"]), float(z["voxel_size"]), z["origin"], float(z["trunc"]),
-                      int(z["max_weight"]), float(z["depth_max"]))
+                      int(z["max_weight"]), float(z["depth_max"]), device=device)
             ids = z["bricks"]
-            vol.tsdf[: vol.n_bricks * 512].view(vol.n_bricks, 512)[torch.from_numpy(ids)] = torch.from_numpy(z["tsdf"])
-            vol.weight.view(vol.n_bricks, 512)[torch.from_numpy(ids)] = torch.from_numpy(z["weight"])
-            vol.rgb.view(vol.n_bricks, 512, 3)[torch.from_numpy(ids)] = torch.from_numpy(z["rgb"])
+            sel, dev = torch.from_numpy(ids).to(vol.device), vol.device
+            vol.tsdf[: vol.n_bricks * 512].view(vol.n_bricks, 512)[sel] = torch.from_numpy(z["tsdf"]).to(dev)
+            vol.weight.view(vol.n_bricks, 512)[sel] = torch.from_numpy(z["weight"]).to(dev)
+            vol.rgb.view(vol.n_bricks, 512, 3)[sel] = torch.from_numpy(z["rgb"]).to(dev)
             vol.touched[ids] = True
         except (KeyError, ValueError, OSError) as e:
             raise ProfusionError(f"{path} is not a readable profusion volume ({e})") from None

@@ -23,7 +23,7 @@ import torch
 
 from profusion_live.ops import _reference
 
-__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
+__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES", "cuda_built"]
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,20 @@ _HAVE_EXT, _WHY = _select_backend()
 _SIMD_MAX = int(torch.ops.profusion.cpu_simd_level()) if _HAVE_EXT else -1
 
 
+def cuda_built() -> bool:
+    """Whether ``profusion_live._C`` was built with its CUDA kernels (setup.py's CUDAExtension)."""
+    return _HAVE_EXT and has_kernel("cuda_built") and bool(torch.ops.profusion.cuda_built())
+
+
+def _check_device(t: torch.Tensor, op: str) -> None:
+    """One clear error when a CUDA tensor reaches kernels that cannot run it."""
+    if t.device.type != "cpu" and not cuda_built():
+        from profusion_live.errors import BackendError
+        why = "the C++ kernels are unavailable" if not _HAVE_EXT else "profusion_live._C was built without CUDA"
+        raise BackendError(f"ops.{op}: got a tensor on {t.device} but {why}; rebuild with PROFUSION_CUDA=1 "
+                           f"pip install --no-build-isolation -e . where torch has CUDA, or use --device cpu")
+
+
 def backend() -> str:
     """"C++ avx512" / "C++ avx2" / "C++ scalar" (best level used by simd=-1) or "torch reference"."""
     return f"C++ {SIMD_NAMES[_SIMD_MAX]}" if _HAVE_EXT else "torch reference"
@@ -101,6 +115,7 @@ def ro_sample_points(depth: torch.Tensor, stride: int, v0: int, fx: float, fy: f
     """Camera-frame points [N,3] float32 (raster order) of the pixels (v0 + i*stride, v0 + j*stride) whose depth
     and 4-neighbour depths lie in (depth_min, depth_max]. C++ only: callers fall back to numpy
     (:meth:`profusion_live.tracking.ro.FramePoints.sample_numpy`, the oracle) where :func:`has_kernel` is False."""
+    _check_device(depth, "ro_sample_points")
     return torch.ops.profusion.ro_sample_points(depth, int(stride), int(v0), float(fx), float(fy), float(cx),
                                                 float(cy), float(depth_min), float(depth_max))
 
@@ -118,14 +133,21 @@ def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets:
     ``budget_min_iterations`` iterations. Returns (pose, fit, successes after the first sweep, iterations in
     all, point lookups after the first sweep, stopped by the budget)."""
     dims = _dims3(dims)
+    _check_device(depth, "ro_loop")
+    dev = depth.device
     o = torch.ops.profusion.ro_loop(
         depth, float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), float(depth_min), float(depth_max),
-        list(sets), [int(x) for x in strides], torch.from_numpy(np.ascontiguousarray(pose, dtype=np.float64)),
-        torch.from_numpy(np.ascontiguousarray(delta, dtype=np.float64)), float(fit), bool(ok), ref_cam_world,
-        ref_intr, int(ref_size[0]), int(ref_size[1]), tsdf, dims[0], dims[1], dims[2], geom, float(s0),
-        int(iterations), bool(early_stop), float(early_trans), float(early_rot_deg), int(max_advantage),
-        int(simd), float(budget_s), int(budget_min_iterations)).numpy()
+        list(sets), [int(x) for x in strides], _f64(pose, dev), _f64(delta, dev), float(fit), bool(ok),
+        ref_cam_world, ref_intr, int(ref_size[0]), int(ref_size[1]), tsdf, dims[0], dims[1], dims[2], geom,
+        float(s0), int(iterations), bool(early_stop), float(early_trans), float(early_rot_deg), int(max_advantage),
+        int(simd), float(budget_s), int(budget_min_iterations)).cpu().numpy()
     return o[:16].reshape(4, 4).copy(), float(o[16]), int(o[17]), int(o[18]), int(o[19]), bool(o[20])
+
+
+def _f64(a: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A float64 numpy array as a tensor on ``device`` (shares memory on the CPU)."""
+    t = torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))
+    return t if device.type == "cpu" else t.to(device, non_blocking=True)
 
 
 def _dims3(dims) -> tuple[int, int, int]:
@@ -158,6 +180,7 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
     """
     dims = _dims3(dims)
     W, H = int(ref_size[0]), int(ref_size[1])
+    _check_device(points, "ro_fitness")
     if _HAVE_EXT:
         return torch.ops.profusion.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, W, H, tsdf,
                                               dims[0], dims[1], dims[2], geom, int(simd))
@@ -179,12 +202,12 @@ def ro_iterate(points: torch.Tensor, particles: torch.Tensor, scale: np.ndarray,
     """
     dims = _dims3(dims)
     W, H = int(ref_size[0]), int(ref_size[1])
-    s64 = torch.from_numpy(np.ascontiguousarray(scale, dtype=np.float64))
-    p64 = torch.from_numpy(np.ascontiguousarray(pose, dtype=np.float64))
+    _check_device(points, "ro_iterate")
+    s64, p64 = _f64(scale, points.device), _f64(pose, points.device)
     if _HAVE_EXT:
         o = torch.ops.profusion.ro_iterate(points, particles, s64, p64,
                                            ref_cam_world, ref_intr, W, H, tsdf, dims[0], dims[1], dims[2], geom,
-                                           int(max_advantage), int(simd)).numpy()
+                                           int(max_advantage), int(simd)).cpu().numpy()
         return (o[:16].reshape(4, 4).copy(), float(o[16]), bool(o[17]), o[18:24].copy(), float(o[24]), int(o[25]),
                 int(o[26]))
     sums, counts = ro_fitness(points, particles, s64.float(), p64.float(), ref_cam_world, ref_intr, (W, H), tsdf,
@@ -207,6 +230,7 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     dims = _dims3(dims)
     if color is None:
         color = _EMPTY_U8
+    _check_device(depth, "integrate")
     if _HAVE_EXT:
         return torch.ops.profusion.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims[0], dims[1],
                                              dims[2], geom, float(trunc), int(max_weight), float(depth_max),

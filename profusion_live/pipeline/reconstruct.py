@@ -23,6 +23,7 @@ from profusion_live.config import Config, resolve_volume
 from profusion_live.errors import DatasetError
 from profusion_live.frame import RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
+from profusion_live.ops.device import resolve_device
 from profusion_live.tracking.tracker import Tracker, TrackResult
 from profusion_live.util import atomic_write
 
@@ -72,7 +73,7 @@ class Reconstruction:
         pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
-            depth_max=v.depth_max, mark_stride=v.mark_stride)
+            depth_max=v.depth_max, mark_stride=v.mark_stride, device=resolve_device(v.device))
         self.tracker = Tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
 
@@ -176,7 +177,8 @@ class Reconstruction:
             "ro_lookups_per_s": round(lookups / ro_s) if ro_s > 0 else 0,
             "ro_lookups_per_frame": round(lookups / max(1, sum(r.ro is not None for r in res))),
             "ro_iterations_mean": round(float(np.mean([r.ro.iterations for r in res if r.ro is not None] or [0])), 2),
-            "kernel_backend": ops.backend(),
+            "kernel_backend": ops.backend() if self.volume.device.type == "cpu" else f"CUDA ({self.volume.device})",
+            "device": str(self.volume.device),
             "interrupted": self.interrupted,
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform()},
         }

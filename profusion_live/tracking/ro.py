@@ -30,14 +30,19 @@ class FramePoints:
     sampled sub-grids are ever back-projected, and each (stride, offset) grid once per frame.
     """
 
-    def __init__(self, depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, depth_max: float = 8.0) -> None:
+    def __init__(self, depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, depth_max: float = 8.0,
+                 device: str | torch.device = "cpu", upload=None) -> None:
         d = np.asarray(depth, dtype=np.float32)
         self.depth = d
         self.intr = intr
         self.depth_min, self.depth_max = depth_min, depth_max
+        self.device = torch.device(device)
+        """Where the points are sampled and RO runs (the volume's device)."""
+        self._upload = upload  # ops.device.Uploader of the volume (pinned copies), or None
         self._usable: np.ndarray | None = None
         self._dt: torch.Tensor | None = None
         self._cache: dict[tuple[int, int], np.ndarray] = {}
+        self._tcache: dict[tuple[int, int], torch.Tensor] = {}
         self.ro_cache: dict = {}
         """Per-frame memo of RO runs (see RandomizedOptimizer.optimize)."""
 
@@ -64,16 +69,13 @@ class FramePoints:
         pixels at strides 32 / 16 / 8) and scaled with the image width, so that other resolutions
         sample about the same number of points (identical at 640x480).
         """
-        w_img = self.depth.shape[1]
-        if w_img != 640:
-            s_eff = max(1, int(round(stride * w_img / 640.0)))
-            offset, stride = (offset % stride) * s_eff // stride, s_eff
-        o = offset % stride
-        key = (stride, o)
+        stride, v0, key = self._grid(stride, offset)
         pts = self._cache.get(key)
         if pts is not None:
             return pts
-        v0 = max(o, 1) if o >= 1 else o + stride  # first row/column (row 0 has no upper neighbour)
+        if self.device.type != "cpu":
+            pts = self._cache[key] = self.sample_tensor(stride, offset).cpu().numpy()
+            return pts
         if ops.has_kernel("ro_sample_points"):
             it = self.intr
             pts = ops.ro_sample_points(self.depth_tensor, stride, v0, it.fx, it.fy, it.cx, it.cy, self.depth_min,
@@ -82,6 +84,29 @@ class FramePoints:
             pts = self.sample_numpy(stride, v0)
         self._cache[key] = pts
         return pts
+
+    def _grid(self, stride: int, offset: int) -> tuple[int, int, tuple[int, int]]:
+        """(stride, first row/column v0, cache key) of a sub-grid given for 640-pixel-wide images."""
+        w_img = self.depth.shape[1]
+        if w_img != 640:
+            s_eff = max(1, int(round(stride * w_img / 640.0)))
+            offset, stride = (offset % stride) * s_eff // stride, s_eff
+        o = offset % stride
+        v0 = max(o, 1) if o >= 1 else o + stride  # first row/column (row 0 has no upper neighbour)
+        return stride, v0, (stride, o)
+
+    def sample_tensor(self, stride: int, offset: int) -> torch.Tensor:
+        """:meth:`sample` as a float32 tensor on :attr:`device` (on a GPU sampled there, the points never
+        leave it; on the CPU it shares memory with :meth:`sample`'s array)."""
+        if self.device.type == "cpu":
+            return torch.from_numpy(self.sample(stride, offset))
+        s_eff, v0, key = self._grid(stride, offset)
+        t = self._tcache.get(key)
+        if t is None:
+            it = self.intr
+            t = self._tcache[key] = ops.ro_sample_points(self.depth_tensor, s_eff, v0, it.fx, it.fy, it.cx, it.cy,
+                                                         self.depth_min, self.depth_max)
+        return t
 
     def sample_numpy(self, stride: int, v0: int) -> np.ndarray:
         """The numpy implementation of :meth:`sample` for sub-grid origin ``v0`` (fallback and test oracle)."""
@@ -98,15 +123,23 @@ class FramePoints:
 
     @property
     def depth_tensor(self) -> torch.Tensor:
-        """The depth as a float32 torch tensor sharing memory with :attr:`depth` (for the C++ kernels)."""
+        """The depth as a float32 torch tensor for the kernels: on the CPU sharing memory with :attr:`depth`, on a
+        GPU uploaded once (through the volume's pinned staging buffer when given)."""
         if self._dt is None:
-            self._dt = torch.from_numpy(np.ascontiguousarray(self.depth))
+            d = np.ascontiguousarray(self.depth)
+            if self.device.type == "cpu":
+                self._dt = torch.from_numpy(d)
+            elif self._upload is not None:
+                self._dt = self._upload("frame_depth", d)
+            else:
+                self._dt = torch.from_numpy(d).to(self.device)
         return self._dt
 
 
-def prepare_points(depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, depth_max: float = 8.0) -> FramePoints:
-    """Wrap a depth image (metres) for RO sampling."""
-    return FramePoints(depth, intr, depth_min, depth_max)
+def prepare_points(depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, depth_max: float = 8.0,
+                   device: str | torch.device = "cpu", upload=None) -> FramePoints:
+    """Wrap a depth image (metres) for RO sampling on ``device`` (the volume's)."""
+    return FramePoints(depth, intr, depth_min, depth_max, device, upload)
 
 
 @dataclass
@@ -144,7 +177,8 @@ class RandomizedOptimizer:
         if not self.levels:
             raise ValueError("tracking.levels must not be empty")
         self.sets_np = {k: particle_sets(k, cfg.particle_seed) for k, _ in self.levels}
-        self.sets_t = {k: torch.from_numpy(v) for k, v in self.sets_np.items()}
+        dev = getattr(volume, "device", torch.device("cpu"))
+        self.sets_t = {k: torch.from_numpy(v).to(dev) for k, v in self.sets_np.items()}
         if any(st < 1 for _, st in self.levels):
             raise ValueError(f"tracking.levels strides must be >= 1, got {self.levels}")
         self.use_kernel_loop = True
@@ -167,13 +201,14 @@ class RandomizedOptimizer:
         if not starts:
             raise ValueError("at least one start pose is needed")
         cfg = self.cfg
-        ref_cw = torch.from_numpy(inv_se3(ref_pose).astype(np.float32))
-        ref_i = torch.tensor(ref_intr.as_tuple(), dtype=torch.float32)
+        dev = self.vol.geom.device
+        ref_cw = torch.from_numpy(inv_se3(ref_pose).astype(np.float32)).to(dev)
+        ref_i = torch.tensor(ref_intr.as_tuple(), dtype=torch.float32).to(dev)
         ref_size = (ref_intr.width, ref_intr.height)
         s = np.full(6, cfg.s0)
         lookups = 0
         k, stride = self.levels[0]
-        pts = torch.from_numpy(fp.sample(stride, 5))  # the first sweep's offset (then +5 per iteration)
+        pts = fp.sample_tensor(stride, 5)  # the first sweep's offset (then +5 per iteration)
         n0 = int(pts.shape[0])
         if n0 == 0:
             return ROResult(starts[0], 1.0, 1.0, False, 0, 0, 0, [1.0] * len(starts), 0, 0, 0)
@@ -256,7 +291,7 @@ class RandomizedOptimizer:
                 break
             offset = (offset + 5) % self.levels[level][1] if self.levels[level][1] > 0 else 0
             k, stride = self.levels[level]
-            pts = torch.from_numpy(fp.sample(stride, offset))
+            pts = fp.sample_tensor(stride, offset)
             if pts.shape[0] == 0:
                 ok, delta = False, np.zeros(6)
                 it += 1

@@ -107,7 +107,8 @@ class Tracker:
             except ImportError as e:
                 from profusion_live.errors import ConfigError
                 raise ConfigError(f"tracking.regressor_weights is set but the pose regressor is unavailable: {e}") from None
-            self.regressor = load_regressor(tcfg.regressor_weights, tcfg.regressor_arch)
+            # On the volume's device: with a GPU the network runs there on every frame pair it is asked for.
+            self.regressor = load_regressor(tcfg.regressor_weights, tcfg.regressor_arch, device=volume.device)
         self.poses: list[np.ndarray] = []
         self.pose_ok: list[bool] = []
         self.last_fused_pose: np.ndarray | None = None
@@ -183,6 +184,8 @@ class Tracker:
         """(overlap, inlier, in_volume): share of the frame's in-volume points that land in observed voxels
         at ``pose``, share of those within half the truncation of the surface, and share of the frame's
         points inside the volume (points outside can be neither judged nor fused)."""
+        if self.vol.device.type != "cpu":
+            return self._probe_torch(fp, pose, stride)
         pts = fp.sample(stride, 5).astype(np.float64)
         if len(pts) == 0:
             return 0.0, 0.0, 0.0
@@ -204,6 +207,33 @@ class Tracker:
             return 0.0, 0.0, in_vol
         ts = np.abs(vol.tsdf.numpy()[idx[w]].astype(np.float32))
         return n_obs / len(gi), float((ts < 0.5).mean()), in_vol
+
+    def _probe_torch(self, fp: FramePoints, pose: np.ndarray, stride: int) -> tuple[float, float, float]:
+        """:meth:`probe` on the volume's device (GPU): the points and the volume stay there, three numbers return."""
+        import torch
+        vol = self.vol
+        pts = fp.sample_tensor(stride, 5).double()
+        n = int(pts.shape[0])
+        if n == 0:
+            return 0.0, 0.0, 0.0
+        P = torch.from_numpy(np.ascontiguousarray(pose, dtype=np.float64)).to(pts.device)
+        org = torch.from_numpy(vol.origin).to(pts.device)
+        g = ((pts @ P[:3, :3].T + P[:3, 3]) - org) / vol.voxel_size
+        dims = torch.tensor(vol.dims, dtype=torch.float64, device=pts.device)
+        gi = g[((g >= 0) & (g < dims)).all(1)].long()
+        n_in = int(gi.shape[0])
+        in_vol = n_in / n
+        if n_in < 0.1 * n:
+            return 0.0, 0.0, in_vol
+        i, j, k = gi[:, 0], gi[:, 1], gi[:, 2]
+        nby, nbz = vol.dims[1] // 8, vol.dims[2] // 8
+        idx = (((i >> 3) * nby + (j >> 3)) * nbz + (k >> 3)) * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
+        w = vol.weight[idx] > 0
+        ts = vol.tsdf[idx[w]].float().abs()
+        n_obs, n_in_band = (int(v) for v in torch.stack([w.sum(), (ts < 0.5).sum()]).tolist())
+        if n_obs == 0:
+            return 0.0, 0.0, in_vol
+        return n_obs / n_in, n_in_band / n_obs, in_vol
 
     def assess(self, res: ROResult, fp: FramePoints, feat_pose: np.ndarray | None = None) -> tuple[str, dict]:
         """GOOD / POOR for one RO result (LOST is decided by the run of non-GOOD frames)."""
@@ -286,7 +316,8 @@ class Tracker:
             return TrackResult(frame.index, frame.timestamp, pose, "gated", False, 1.0, 1.0, "", vr, {},
                                quality="LOST" if self.lost else "POOR")
         t0 = time.perf_counter()
-        fp = prepare_points(frame.depth, frame.intrinsics, self.vcfg.depth_min, self.vcfg.depth_max)
+        fp = prepare_points(frame.depth, frame.intrinsics, self.vcfg.depth_min, self.vcfg.depth_max,
+                            self.vol.device, self.vol.upload)
         feats = _LazyFeatures(self._features, frame)
         t1 = time.perf_counter()
         ms = {"prepare": (t1 - t0) * 1e3}
