@@ -51,8 +51,8 @@ def _default_arch_list(torch) -> str:
         if torch.cuda.is_available():
             major, minor = torch.cuda.get_device_capability(0)
             return f"{major}.{minor}+PTX"
-    except Exception:  # pragma: no cover - driver problems at build time
-        pass
+    except (RuntimeError, AssertionError) as e:  # pragma: no cover - driver problems at build time
+        print(f"profusion-live: no GPU arch from torch.cuda ({e}); using the default arch list")
     return "8.0;9.0+PTX"
 
 

@@ -71,6 +71,8 @@ def _select_backend() -> tuple[bool, str]:
 
 
 _HAVE_EXT, _WHY = _select_backend()
+if _HAVE_EXT and hasattr(torch.library, "register_fake"):
+    from profusion_live.ops import _fake  # noqa: F401  (shapes for opcheck / FakeTensor / torch.compile)
 _SIMD_MAX = int(torch.ops.profusion.cpu_simd_level()) if _HAVE_EXT else -1
 
 

@@ -12,7 +12,7 @@ import torch
 
 from profusion_live.errors import BackendError
 
-__all__ = ["DEVICES", "resolve_device", "cuda_usable", "Uploader"]
+__all__ = ["DEVICES", "Uploader", "cuda_usable", "resolve_device"]
 
 log = logging.getLogger(__name__)
 
@@ -27,8 +27,8 @@ def cuda_usable() -> tuple[bool, str]:
         why = "this torch has no CUDA" if not torch.version.cuda else "no CUDA GPU is visible"
         return False, why
     if not ops.cuda_built():
-        return False, "profusion_live._C was built without CUDA (rebuild: PROFUSION_CUDA=1 pip install " \
-                      "--no-build-isolation -e .)"
+        return False, ("profusion_live._C was built without CUDA (rebuild: PROFUSION_CUDA=1 pip install "
+                       "--no-build-isolation -e .)")
     return True, ""
 
 

@@ -128,9 +128,16 @@ class MapSnapshot:
         t0 = time.perf_counter()
         ids = np.flatnonzero(volume.touched)
         n = volume.n_bricks
-        tsdf = volume.tsdf[: n * 512].view(n, 512).numpy()[ids]  # fancy indexing copies
-        weight = volume.weight.view(n, 512).numpy()[ids]
-        rgb = volume.rgb.view(n, 512, 3).numpy()[ids]
+        if getattr(volume, "device", None) is not None and volume.device.type != "cpu":  # GPU volume: copy bricks
+            import torch
+            sel = torch.from_numpy(ids).to(volume.device)
+            tsdf = volume.tsdf[: n * 512].view(n, 512)[sel].cpu().numpy()
+            weight = volume.weight.view(n, 512)[sel].cpu().numpy()
+            rgb = volume.rgb.view(n, 512, 3)[sel].cpu().numpy()
+        else:
+            tsdf = volume.tsdf[: n * 512].view(n, 512).numpy()[ids]  # fancy indexing copies
+            weight = volume.weight.view(n, 512).numpy()[ids]
+            rgb = volume.rgb.view(n, 512, 3).numpy()[ids]
         ms = (time.perf_counter() - t0) * 1e3
         return MapSnapshot(frame_index, np.array(pose, copy=True), ids, tsdf, weight, rgb, tuple(volume.brick_dims),
                            np.array(volume.origin, copy=True), float(volume.voxel_size), ms)

@@ -1,0 +1,41 @@
+"""Fake (meta) implementations of the ``torch.ops.profusion`` ops: output shapes, dtypes and devices without
+running a kernel, for ``torch.library.opcheck``, FakeTensor tracing and ``torch.compile``. Imported by
+:mod:`profusion_live.ops` once the C++ ops are registered."""
+from __future__ import annotations
+
+import torch
+
+_lib = "profusion::"
+
+
+@torch.library.register_fake(_lib + "ro_fitness")
+def _ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
+                dim_z, geom, simd):
+    K = particles.shape[0]
+    return points.new_empty((K,)), points.new_empty((K,), dtype=torch.int32)
+
+
+@torch.library.register_fake(_lib + "ro_iterate")
+def _ro_iterate(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
+                dim_z, geom, max_advantage, simd):
+    return scale.new_empty((27,))
+
+
+@torch.library.register_fake(_lib + "ro_sample_points")
+def _ro_sample_points(depth, stride, v0, fx, fy, cx, cy, depth_min, depth_max):
+    n = torch.library.get_ctx().new_dynamic_size()  # how many pixels are usable is data-dependent
+    return depth.new_empty((n, 3))
+
+
+@torch.library.register_fake(_lib + "ro_loop")
+def _ro_loop(depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok, ref_cam_world,
+             ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0, iterations, early_stop,
+             early_trans, early_rot_deg, max_advantage, simd, budget_s, budget_min_iterations):
+    return pose.new_empty((21,))
+
+
+@torch.library.register_fake(_lib + "integrate")
+def _integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc, max_weight,
+               depth_max, mark_stride):
+    n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
+    return depth.new_empty((n,), dtype=torch.int64)
