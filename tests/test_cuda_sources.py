@@ -85,7 +85,7 @@ def test_every_op_has_a_cuda_registration_and_a_no_cuda_stub():
 def test_cuda_sources_compile_with_nvcc(cu, tmp_path):
     nvcc = _need_nvcc()
     r = subprocess.run([nvcc, *NVCC_FLAGS, f"-I{KERNELS}", "-c", str(cu), "-o", str(tmp_path / "k.o"), *ARCHS],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr[-3000:]
 
 
@@ -116,13 +116,13 @@ def test_cuda_objects_link_and_define_every_launcher(tmp_path):
     for cu in CU_FILES:
         o = tmp_path / (cu.stem + ".o")
         r = subprocess.run([nvcc, *NVCC_FLAGS, f"-I{KERNELS}", "-c", str(cu), "-o", str(o),
-                            "-gencode", "arch=compute_90,code=sm_90"], capture_output=True, text=True, timeout=300)
+                            "-gencode", "arch=compute_90,code=sm_90"], capture_output=True, text=True, timeout=300, check=False)
         assert r.returncode == 0, r.stderr[-3000:]
         objs.append(str(o))
     main = tmp_path / "main.cpp"
     main.write_text(LAUNCHER_MAIN)
     r = subprocess.run([nvcc, "-std=c++17", f"-I{KERNELS}", str(main), *objs, "-o", str(tmp_path / "launchers")],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr[-3000:]
 
 
@@ -144,5 +144,5 @@ def test_cuda_bindings_pass_a_syntax_check(src):
     # C10_CUDA_NO_CMAKE_CONFIGURE_FILE: CPU wheels of torch lack c10/cuda/impl/cuda_cmake_macros.h.
     r = subprocess.run([cxx, "-std=c++20", "-fsyntax-only", "-DPF_WITH_CUDA", "-DC10_CUDA_NO_CMAKE_CONFIGURE_FILE",
                         *_torch_includes(), "-isystem", str(home / "include"), f"-I{KERNELS}",
-                        str(KERNELS / src)], capture_output=True, text=True, timeout=300)
+                        str(KERNELS / src)], capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr[-3000:]
