@@ -110,8 +110,9 @@ def bench_ops(dev: torch.device, frames, reps: int) -> list[dict]:
     for k, st in LEVELS + [(10240, 8)]:
         pts = ops.ro_sample_points(depth, st, 5, it.fx, it.fy, it.cx, it.cy, 0.1, 8.0)
         n = int(pts.shape[0])
-        ms = time_op(lambda: ops.ro_fitness(pts, sets[k][0], scale, pose32, ref_cw, intr, (it.width, it.height),
-                                            vol.tsdf, vol.dims, vol.geom), dev, reps)
+        ms = time_op(lambda pts=pts, k=k: ops.ro_fitness(pts, sets[k][0], scale, pose32, ref_cw, intr,
+                                                         (it.width, it.height), vol.tsdf, vol.dims, vol.geom),
+                     dev, reps)
         row("ro_fitness", f"K={k} N={n}", ms, k * n)
     pts = ops.ro_sample_points(depth, 32, 5, it.fx, it.fy, it.cx, it.cy, 0.1, 8.0)
     n = int(pts.shape[0])

@@ -113,7 +113,8 @@ class TrackingConfig:
     regressor_arch: str = "vitl"
     """Regressor size: 'vitl' (released checkpoint), 'vitb' or 'vits'."""
     regressor_policy: str = "auto"
-    """'always' run the regressor each frame, or 'auto': only when cheap candidates disagree or score badly."""
+    """'always' run the regressor each frame, or 'auto': each frame on a GPU (--device cuda, as in the paper), on
+    the CPU only when cheap candidates disagree or score badly."""
 
 
 @dataclass(frozen=True)

@@ -108,7 +108,11 @@ class Tracker:
                 from profusion_live.errors import ConfigError
                 raise ConfigError(f"tracking.regressor_weights is set but the pose regressor is unavailable: {e}") from None
             # On the volume's device: with a GPU the network runs there on every frame pair it is asked for.
-            self.regressor = load_regressor(tcfg.regressor_weights, tcfg.regressor_arch, device=volume.device)
+            self.regressor = load_regressor(tcfg.regressor_weights, tcfg.regressor_arch,
+                                            device=getattr(volume, "device", None))
+        # 'auto' on a GPU: the network scores every frame pair, as in the paper.
+        on_gpu = getattr(getattr(volume, "device", None), "type", "cpu") != "cpu"
+        self._regressor_every_frame = tcfg.regressor_policy == "always" or (tcfg.regressor_policy == "auto" and on_gpu)
         self.poses: list[np.ndarray] = []
         self.pose_ok: list[bool] = []
         self.last_fused_pose: np.ndarray | None = None
@@ -329,7 +333,7 @@ class Tracker:
         self._feat = self._match(feats) if eager else None
         cands = self.candidates(frame)
         reg_used = False
-        if self.regressor is not None and (c.regressor_policy == "always" or self._cheap_disagree(cands)):
+        if self.regressor is not None and (self._regressor_every_frame or self._cheap_disagree(cands)):
             rc = self._regressor_candidate(frame)
             if rc is not None:
                 cands.append(rc)
