@@ -39,7 +39,7 @@ __global__ void params_kernel(IntegrateArgs a, IntegrateParams* p) {
                           a.max_weight, a.depth_max, a.mark_stride, p);
 }
 
-__global__ void mark_kernel(const IntegrateParams* pp, uint8_t* marked) {
+__global__ void __launch_bounds__(256) mark_kernel(const IntegrateParams* pp, uint8_t* marked) {
     const IntegrateParams p = *pp;
     const int s = p.mark_stride;
     const int nu = (p.width + s - 1) / s, nv = (p.height + s - 1) / s;
@@ -49,7 +49,7 @@ __global__ void mark_kernel(const IntegrateParams* pp, uint8_t* marked) {
     integrate_mark_pixel(p, u, v, [&](int64_t b) { marked[b] = 1; });
 }
 
-__device__ int block_exclusive_scan64(int v, int* s, int* total) {
+__device__ int block_exclusive_scan(int v, int* s, int* total) {
     const int t = threadIdx.x;
     s[t] = v;
     __syncthreads();
@@ -66,18 +66,18 @@ __device__ int block_exclusive_scan64(int v, int* s, int* total) {
 }
 
 // Marked bricks per chunk of kChunk bricks (4 contiguous per thread).
-__global__ void count_kernel(const uint8_t* marked, int64_t n_bricks, int64_t* counts) {
+__global__ void __launch_bounds__(kScanThreads) count_kernel(const uint8_t* marked, int64_t n_bricks, int64_t* counts) {
     __shared__ int s[kScanThreads];
     const int64_t b0 = (int64_t)blockIdx.x * kChunk + 4 * threadIdx.x;
     int c = 0;
     for (int q = 0; q < 4; ++q) c += (b0 + q < n_bricks && marked[b0 + q]) ? 1 : 0;
     int total;
-    block_exclusive_scan64(c, s, &total);
+    block_exclusive_scan(c, s, &total);
     if (threadIdx.x == 0) counts[blockIdx.x] = total;
 }
 
 // In place: chunk counts -> exclusive offsets; the total goes to *n_total. One block, chunks split in ranges.
-__global__ void offsets_kernel(int64_t* counts, int64_t n_chunks, int64_t* n_total) {
+__global__ void __launch_bounds__(kScanThreads) offsets_kernel(int64_t* counts, int64_t n_chunks, int64_t* n_total) {
     __shared__ long long s[kScanThreads];
     const int64_t per = (n_chunks + blockDim.x - 1) / blockDim.x;
     const int64_t c0 = (int64_t)threadIdx.x * per, c1 = c0 + per < n_chunks ? c0 + per : n_chunks;
@@ -101,18 +101,18 @@ __global__ void offsets_kernel(int64_t* counts, int64_t n_chunks, int64_t* n_tot
     }
 }
 
-__global__ void compact_kernel(const uint8_t* marked, int64_t n_bricks, const int64_t* offsets, int64_t* touched) {
+__global__ void __launch_bounds__(kScanThreads) compact_kernel(const uint8_t* marked, int64_t n_bricks, const int64_t* offsets, int64_t* touched) {
     __shared__ int s[kScanThreads];
     const int64_t b0 = (int64_t)blockIdx.x * kChunk + 4 * threadIdx.x;
     int c = 0;
     for (int q = 0; q < 4; ++q) c += (b0 + q < n_bricks && marked[b0 + q]) ? 1 : 0;
     int total;
-    int64_t o = offsets[blockIdx.x] + block_exclusive_scan64(c, s, &total);
+    int64_t o = offsets[blockIdx.x] + block_exclusive_scan(c, s, &total);
     for (int q = 0; q < 4; ++q)
         if (b0 + q < n_bricks && marked[b0 + q]) touched[o++] = b0 + q;
 }
 
-__global__ void update_kernel(const IntegrateParams* pp, const int64_t* touched, const int64_t* n_touched,
+__global__ void __launch_bounds__(512) update_kernel(const IntegrateParams* pp, const int64_t* touched, const int64_t* n_touched,
                               uint16_t* tsdf, uint8_t* weight, uint8_t* rgb) {
     if ((int64_t)blockIdx.x >= *n_touched) return;
     const IntegrateParams& p = *pp;

@@ -3,8 +3,8 @@
 // translation unit keeps its own copy and no relocatable device code is needed).
 //
 // Layout: fitness = one block per particle (thread 0 computes the particle's maps into shared memory, the
-// block walks all points, fixed-order tree reduction: deterministic); sampling and the update step = one block
-// of 1024 threads each (block-wide scans keep raster / set order, as on the CPU).
+// block walks all points, fixed-order tree reduction: deterministic); sampling = one block of 1024 threads, the update
+// step = one block of 256 threads (block-wide scans keep raster / set order, as on the CPU).
 #pragma once
 #include <cuda_runtime.h>
 
@@ -19,7 +19,8 @@ namespace pf {
 namespace {
 
 constexpr int kFitThreads = 256;
-constexpr int kBlockThreads = 1024;  // sampling and update blocks
+constexpr int kBlockThreads = 1024;  // sampling blocks (and the size of the shared scan buffers)
+constexpr int kStepThreads = 256;    // update blocks: <= 255 registers per thread without spills
 
 struct RoRef {
     const float* ref_cw;    // [16] T_cam_world of the reference camera

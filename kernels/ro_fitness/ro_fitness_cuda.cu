@@ -9,12 +9,12 @@
 namespace pf {
 namespace {
 
-__global__ void ro_fitness_kernel(RoFitnessArgs a, float* sum, int32_t* count) {
+__global__ void __launch_bounds__(kFitThreads) ro_fitness_kernel(RoFitnessArgs a, float* sum, int32_t* count) {
     const int64_t k = blockIdx.x;
     fitness_block(ro_ref_of(a), a.particles + 6 * k, a.scale, a.pose, a.points, a.n_points, sum + k, count + k);
 }
 
-__global__ void ro_sample_kernel(const float* depth, int height, int width, int stride, int v0, float fx, float fy,
+__global__ void __launch_bounds__(kBlockThreads) ro_sample_kernel(const float* depth, int height, int width, int stride, int v0, float fx, float fy,
                                  float cx, float cy, float depth_min, float depth_max, float* out, int32_t* n_out) {
     const int n = sample_block(depth, height, width, stride, v0, fx, fy, cx, cy, depth_min, depth_max, out);
     if (threadIdx.x == 0) *n_out = n;
@@ -27,7 +27,7 @@ __global__ void to_float_kernel(const double* scale, const double* pose, float* 
     if (i < 16) f[6 + i] = (float)pose[i];
 }
 
-__global__ void ro_update_kernel(const float* sums, const int32_t* counts, int64_t K, const float* particles,
+__global__ void __launch_bounds__(kStepThreads) ro_update_kernel(const float* sums, const int32_t* counts, int64_t K, const float* particles,
                                  const double* scale, const double* pose, int max_advantage, double* out) {
     __shared__ RoStep st;
     step_block(sums, counts, K, particles, scale, pose, max_advantage, &st);
@@ -65,7 +65,7 @@ cudaError_t ro_iterate_cuda(const RoFitnessArgs& a0, const double* scale, const 
     a.scale = sp;
     a.pose = sp + 6;
     if (K > 0) ro_fitness_kernel<<<(unsigned)K, kFitThreads, 0, stream>>>(a, sums, scratch_i);
-    ro_update_kernel<<<1, kBlockThreads, 0, stream>>>(sums, scratch_i, K, a.particles, scale, pose, max_advantage,
+    ro_update_kernel<<<1, kStepThreads, 0, stream>>>(sums, scratch_i, K, a.particles, scale, pose, max_advantage,
                                                       out);
     return cudaGetLastError();
 }

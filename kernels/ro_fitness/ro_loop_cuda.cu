@@ -109,7 +109,7 @@ __global__ void loop_schedule_kernel(LoopDev d) {
     for (int i = 0; i < 16; ++i) C->pose_f[i] = (float)C->S.pose[i];
 }
 
-__global__ void loop_sample_kernel(LoopDev d) {
+__global__ void __launch_bounds__(kBlockThreads) loop_sample_kernel(LoopDev d) {
     LoopCtl* C = d.ctl;
     if (C->done) return;
     const LoopConfig& c = d.c;
@@ -126,7 +126,7 @@ __device__ __forceinline__ const float* loop_particles(const LoopDev& d, const L
     return base + (int64_t)C->set_idx * C->k * 6;
 }
 
-__global__ void loop_fitness_kernel(LoopDev d) {
+__global__ void __launch_bounds__(kFitThreads) loop_fitness_kernel(LoopDev d) {
     const LoopCtl* C = d.ctl;
     if (C->done || (int)blockIdx.x >= C->k || C->n_points == 0) return;  // uniform per block
     const int64_t k = blockIdx.x;
@@ -134,7 +134,7 @@ __global__ void loop_fitness_kernel(LoopDev d) {
                   d.sums + k, d.counts + k);
 }
 
-__global__ void loop_update_kernel(LoopDev d) {
+__global__ void __launch_bounds__(kStepThreads) loop_update_kernel(LoopDev d) {
     LoopCtl* C = d.ctl;
     if (C->done) return;
     const int n = C->n_points, k = C->k;
@@ -158,7 +158,7 @@ void enqueue_iterations(const LoopDev& d, cudaStream_t s) {
         loop_schedule_kernel<<<1, 1, 0, s>>>(d);
         loop_sample_kernel<<<1, kBlockThreads, 0, s>>>(d);
         loop_fitness_kernel<<<(unsigned)d.c.k_max, kFitThreads, 0, s>>>(d);
-        loop_update_kernel<<<1, kBlockThreads, 0, s>>>(d);
+        loop_update_kernel<<<1, kStepThreads, 0, s>>>(d);
     }
 }
 
