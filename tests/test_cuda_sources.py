@@ -146,3 +146,16 @@ def test_cuda_bindings_pass_a_syntax_check(src):
                         *_torch_includes(), "-isystem", str(home / "include"), f"-I{KERNELS}",
                         str(KERNELS / src)], capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr[-3000:]
+
+
+def test_every_kernel_fits_its_launch():
+    """A kernel launched with more than 32 threads per block declares __launch_bounds__, so that ptxas keeps its
+    registers within what the block size allows (an unbounded 1024-thread kernel fails to launch at run time)."""
+    for cu in [*CU_FILES, *KERNELS.glob("**/*.cuh")]:
+        text = cu.read_text()
+        for m in re.finditer(r"__global__\s+void\s+(__launch_bounds__\([^)]*\)\s+)?(\w+)\s*\(", text):
+            bounded, name = m.group(1) is not None, m.group(2)
+            if bounded:
+                continue
+            for blk in re.findall(name + r"<<<[^,]+,\s*([^,>]+)", "\n".join(p.read_text() for p in CU_FILES)):
+                assert blk.strip() in ("1", "32"), f"{name} is launched with {blk} threads but has no __launch_bounds__"
