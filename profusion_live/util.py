@@ -2,9 +2,9 @@
 way the package imports Open3D (with a bundled libusb when the system has none)."""
 from __future__ import annotations
 
-import logging
 import ctypes
 import ctypes.util
+import logging
 import os
 import queue
 import sys
@@ -56,6 +56,15 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
         raise
 
 
+def cache_dir() -> Path:
+    """The package's cache folder: ``$PROFUSION_CACHE_DIR`` when set and non-empty, else ``~/.cache/profusion_live``.
+
+    The one definition (particle sets, the JIT-built kernels, SDK logs and shims). Not created here.
+    """
+    env = os.environ.get("PROFUSION_CACHE_DIR", "").strip()
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "profusion_live"
+
+
 def progress_enabled(requested: bool = True) -> bool:
     """Whether to show a progress bar: asked for, and stderr is a terminal (logs and pipes stay readable)."""
     try:
@@ -99,7 +108,7 @@ def import_open3d() -> Any:
     Raises ``ImportError`` with a one-line reason when Open3D cannot be imported.
     """
     libusb_path()
-    import open3d  # noqa: PLC0415 - lazy on purpose: heavy, and only some commands need it
+    import open3d
 
     return open3d
 
