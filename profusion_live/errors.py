@@ -28,3 +28,11 @@ class DeviceError(ProfusionError):
 
 class BackendError(ProfusionError):
     """The compute backend cannot run what was asked (e.g. --device cuda without a GPU or a CUDA build)."""
+
+
+class OutputError(ProfusionError):
+    """An output folder cannot be written, is locked by another run, or is not an output folder."""
+
+
+class TrackingError(ProfusionError):
+    """A run tracked too few of its frames to be a reconstruction (its outputs are still written)."""

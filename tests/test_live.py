@@ -234,7 +234,8 @@ def _cli(args: list[str], out: Path) -> subprocess.Popen:
 
 def _interrupt_when_mapping(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> str:
     t0 = time.monotonic()
-    while not (out / "live_mesh.ply").exists():  # the map exists: frames are being tracked
+    staged = out.with_name(out.name + ".partial")  # the set is written there until it is swapped in
+    while not (staged / "live_mesh.ply").exists():  # the map exists: frames are being tracked
         assert proc.poll() is None, proc.stdout.read()
         assert time.monotonic() - t0 < timeout, "no live mesh snapshot appeared"
         time.sleep(0.1)
@@ -320,7 +321,8 @@ def test_viewer_client_receives_poses_and_points():
             await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                 {"id": 1, "channelId": chans["/scan/pose"]["id"]},
                 {"id": 2, "channelId": chans["/scan/points"]["id"]}]}))
-            await asyncio.sleep(0.3)  # let the server register the subscription before frames flow
+            loop = asyncio.get_running_loop()  # frames flow once the server has registered the subscriptions
+            assert await loop.run_in_executor(None, viewer.wait_subscribed, ["/scan/pose", "/scan/points"])
             th = threading.Thread(target=pipe.run, daemon=True)
             th.start()
             deadline = time.monotonic() + 40

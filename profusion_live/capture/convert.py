@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from profusion_live.capture.mcap_io import McapFrameWriter
+from profusion_live.capture.mcap_io import McapFrameWriter, check_new_recording, publish_recording
 from profusion_live.capture.replay import DatasetSource
 
 log = logging.getLogger(__name__)
@@ -21,7 +20,8 @@ def _s_to_ns(t: float) -> int:
 
 def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", jpeg_quality: int = 90,
                     chunk_size: int = 2 * 2**20, compression: str = "zstd", config_yaml: str | None = None,
-                    progress: bool = False, depth_format: str = "mm", **open_kw: Any) -> dict[str, Any]:
+                    progress: bool = False, depth_format: str = "mm", force: bool = False,
+                    **open_kw: Any) -> dict[str, Any]:
     """Write the (selected) frames of a dataset folder and its ground truth into ``out``.
 
     ``open_kw`` are :func:`profusion_live.datasets.open_dataset` arguments (stride, max_frames, ...).
@@ -29,11 +29,14 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
     kept frames) go to ``/groundtruth`` (``world`` -> ``camera_color_gt``) interleaved by time, so a replay
     reports the same ATE as the folder; each frame's own ground-truth pose also places ``camera_color`` in
     ``world`` on ``/tf``. ``depth_format="mm"`` (default, REP 118 16UC1) quantises depth to 1 mm (TUM's
-    units are 0.2 mm); ``"float"`` (32FC1 metres) keeps it exactly.
+    units are 0.2 mm); ``"float"`` (32FC1 metres) keeps it exactly. An existing ``out`` is never
+    replaced unless ``force`` (checked before anything is converted).
     """
     from tqdm import tqdm
 
     from profusion_live.util import progress_enabled
+
+    check_new_recording(out, force=force)
 
     src = DatasetSource(path, **open_kw)
     src.open()
@@ -78,7 +81,7 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
         w.close(fsync=False)
         tmp.unlink(missing_ok=True)
         raise
-    os.replace(tmp, out)
+    publish_recording(tmp, out, force=force)
     return {"output": str(out), "frames": n, "groundtruth_poses": gi, "bytes": out.stat().st_size,
             "skipped": list(ds.skipped), "depth_scale": w.depth_scale, "depth_format": depth_format,
             "dataset": ds.name,

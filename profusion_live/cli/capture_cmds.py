@@ -48,9 +48,11 @@ def _config_yaml(a: argparse.Namespace) -> str:
 
 def cmd_record(a: argparse.Namespace) -> int:
     from profusion_live.capture.backends import open_source
+    from profusion_live.capture.mcap_io import check_new_recording
     from profusion_live.capture.recorder import record
 
     out = Path(a.out)
+    check_new_recording(out, force=a.force)  # before the camera opens
     src = open_source(a.camera, fps=a.fps, loop=a.loop, realtime=not a.fast, openni2_redist=a.openni2_redist,
                       align=a.align, imu=a.imu)
 
@@ -69,7 +71,7 @@ def cmd_record(a: argparse.Namespace) -> int:
         stats = record(src, out, duration=a.duration, max_frames=a.max_frames, progress=progress,
                        queue_size=a.queue, color=a.color, jpeg_quality=a.jpeg_quality,
                        chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, config_yaml=_config_yaml(a),
-                       depth_format=a.depth_format)
+                       depth_format=a.depth_format, force=a.force)
     finally:
         signal.signal(signal.SIGTERM, old)
     print(f"wrote {out}: {stats.written} frames in {stats.seconds:.1f} s ({stats.dropped} dropped), "
@@ -98,7 +100,8 @@ def cmd_replay(a: argparse.Namespace) -> int:
         return cmd_live_replay(a)
     from profusion_live.capture.replay import McapDataset
     from profusion_live.capture.rosbag import RosbagDataset, is_rosbag
-    from profusion_live.cli.main import _config_from_args, _summary
+    from profusion_live.cli.main import _config_from_args, _summary, check_tracked
+    from profusion_live.outputs import OutputSet
     from profusion_live.pipeline.reconstruct import reconstruct_dataset
 
     cfg = _config_from_args(a)
@@ -111,11 +114,17 @@ def cmd_replay(a: argparse.Namespace) -> int:
         out = Path(a.out) if a.out else Path("out") / rb.name
         extra = {"recording": {"path": str(a.recording), "format": "rosbag2", "frames_in_file": rb.frames_total,
                                "topics": {"depth": rb.depth_topic, "color": rb.color_topic, "info": rb.info_topic}}}
-        rep = reconstruct_dataset(rb, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh,
-                                  extra=extra)
+        with OutputSet(out) as outs:
+            rep = reconstruct_dataset(rb, outs, cfg, progress=not a.quiet, save_volume=a.save_volume,
+                                      mesh=not a.no_mesh, extra=extra)
         print(_summary(rep, out))
-        return 130 if rep.get("interrupted") else 0
-    ds = McapDataset(a.recording, **sel)
+        check_tracked(rep, out)
+        return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
+    if Path(a.recording).is_dir():
+        raise RecordingError(f"{a.recording} is a folder: `profusion replay` takes a recording (MCAP or ROS 2 bag); "
+                             f"reconstruct a dataset folder with `profusion reconstruct {a.recording}` (or replay it "
+                             f"through the live pipeline with `profusion live-replay {a.recording}`)")
+    ds = McapDataset(a.recording, **sel, intrinsics_scale=d.intrinsics_scale)
     _volume_from_source_layout(a, ds)
     cfg = _config_from_args(a)
     out = Path(a.out) if a.out else Path("out") / ds.name
@@ -124,17 +133,19 @@ def cmd_replay(a: argparse.Namespace) -> int:
     if not ds.walk.complete or ds.walk.bad_chunks:
         print(f"warning: {a.recording}: {ds.walk.describe()}; replaying {ds.frames_total} complete frames",
               file=sys.stderr)
-    rep = reconstruct_dataset(ds, out, cfg, progress=not a.quiet, save_volume=a.save_volume, mesh=not a.no_mesh,
-                              extra=extra)
+    with OutputSet(out) as outs:
+        rep = reconstruct_dataset(ds, outs, cfg, progress=not a.quiet, save_volume=a.save_volume,
+                                  mesh=not a.no_mesh, extra=extra)
     print(_summary(rep, out))
-    return 130 if rep.get("interrupted") else 0
+    check_tracked(rep, out)
+    return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
 
 
 def cmd_recover(a: argparse.Namespace) -> int:
     from profusion_live.capture.mcap_io import recover
 
-    r = recover(a.file, a.out)
-    if r["frames"] == 0 and r["messages"] == 0:
+    r = recover(a.file, a.out, force=a.force)
+    if r["output"] is None:
         raise RecordingError(f"{a.file}: nothing could be salvaged ({r['note']})")
     print(f"recovered {r['frames']} frames ({r['messages']} messages, {r['chunks']} chunks) into {r['output']}; "
           f"{r['note']}")
@@ -145,7 +156,8 @@ def cmd_convert(a: argparse.Namespace) -> int:
     from profusion_live.capture.convert import convert_dataset
 
     kw = {k: v for k, v in dict(stride=a.stride, drop=a.drop, seed=a.seed, max_frames=a.max_frames,
-                                depth_scale=a.depth_scale, intrinsics=a.intrinsics).items() if v is not None}
+                                depth_scale=a.depth_scale, intrinsics=a.intrinsics,
+                                intrinsics_scale=a.intrinsics_scale).items() if v is not None}
     if getattr(a, "to", "mcap") == "ros2":
         from profusion_live.capture.rosbag import convert_to_ros2
 
@@ -155,7 +167,7 @@ def cmd_convert(a: argparse.Namespace) -> int:
         return 0
     r = convert_dataset(a.dataset, a.out, color=a.color, jpeg_quality=a.jpeg_quality,
                         chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, progress=not a.quiet,
-                        config_yaml=_config_yaml(a), depth_format=a.depth_format, **kw)
+                        config_yaml=_config_yaml(a), depth_format=a.depth_format, force=a.force, **kw)
     print(f"wrote {r['output']}: {r['frames']} frames, {r['groundtruth_poses']} ground-truth poses, "
           f"{r['bytes'] / 2**20:.1f} MiB")
     return 0
@@ -187,6 +199,7 @@ def register(sub: Any) -> None:
     r.add_argument("--openni2-redist", help="folder with libOpenNI2.so (default: $OPENNI2_REDIST)")
     r.add_argument("--queue", type=int, default=32, help="writer queue length; a full queue drops frames")
     r.add_argument("--config", help="YAML config stored in the recording's metadata")
+    r.add_argument("--force", action="store_true", help="overwrite an existing OUT (and OUT.partial)")
     _add_output_format(r)
     r.set_defaults(func=cmd_record)
 
@@ -215,6 +228,7 @@ def register(sub: Any) -> None:
     v = sub.add_parser("recover", help="salvage every complete chunk of a crashed recording into a clean MCAP")
     v.add_argument("file", help="recording without footer, e.g. session.mcap.partial")
     v.add_argument("--out", help="output (default: the name without .partial, or NAME.recovered.mcap)")
+    v.add_argument("--force", action="store_true", help="overwrite an existing output recording")
     v.set_defaults(func=cmd_recover)
 
     c = sub.add_parser("convert", help="convert a dataset folder (with ground truth) to an MCAP recording or rosbag2",
@@ -228,6 +242,7 @@ def register(sub: Any) -> None:
                    help="mcap: Foxglove-protobuf recording; ros2: rosbag2 (MCAP storage, CDR) with sensor_msgs "
                         "images, camera_info, tf and ground truth as tf (needs `pip install rosbags`)")
     c.add_argument("-q", "--quiet", action="store_true")
+    c.add_argument("--force", action="store_true", help="overwrite an existing OUT")
     c.add_argument("--config", help=argparse.SUPPRESS)
     _add_data_args(c)
     _add_output_format(c)

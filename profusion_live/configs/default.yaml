@@ -53,3 +53,4 @@ data:
   max_frames: null
   depth_scale: null
   intrinsics: null
+  intrinsics_scale: null
