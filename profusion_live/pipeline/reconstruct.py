@@ -7,6 +7,7 @@ failures, per-stage ms, FPS, ATE when ground truth exists), optionally ``volume.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -70,11 +71,12 @@ class Reconstruction:
         # Allocate the volume and load the particle sets up front: a grid that does not fit fails
         # before any frame is read, and setup time is kept out of the per-frame figures.
         t0 = time.perf_counter()
-        v = self.vcfg
+        dev = resolve_device(self.vcfg.device)
+        self.vcfg = v = dataclasses.replace(self.vcfg, device=str(dev))  # config.yaml records the device used
         pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
-            depth_max=v.depth_max, mark_stride=v.mark_stride, device=resolve_device(v.device))
+            depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev)
         self.tracker = Tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
 
