@@ -66,6 +66,7 @@ assert ops.cuda_built() or os.environ["PROFUSION_CUDA"] == "0", "the installed _
 EOF
 
 step "device tests"
+[ "$PROFUSION_CUDA" = 0 ] || export PROFUSION_REQUIRE_CUDA=1  # the CUDA tests fail instead of skipping
 timeout 240 "$PY" -m pytest -q -p no:cacheprovider -rs "$REPO/tests/test_ops_device.py" "$REPO/tests/test_cuda_sources.py" \
     "$REPO/tests/test_ops.py" || rc=1
 

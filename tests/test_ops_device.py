@@ -3,6 +3,8 @@ CPU results (tests marked ``device``, skipped with the reason where CUDA cannot 
 build without CUDA, and the --device resolution."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -147,6 +149,13 @@ def test_frame_points_tensor_shares_the_cpu_samples(cpu_case):
 
 
 # --------------------------------------------------------------------------------------------------- CUDA
+def test_cuda_usable_where_required():
+    """benchmarks/device_check.sh sets PROFUSION_REQUIRE_CUDA=1: there the CUDA tests must run, not skip."""
+    if os.environ.get("PROFUSION_REQUIRE_CUDA") != "1":
+        pytest.skip("PROFUSION_REQUIRE_CUDA is not set")
+    assert CUDA_OK, CUDA_WHY
+
+
 def _cuda(fn):
     for mk in needs_cuda:
         fn = mk(fn)
