@@ -11,10 +11,12 @@
 
 #include <cuda_runtime_api.h>
 
+#include <algorithm>
 #include <cstdint>
 #include <vector>
 
 #include "common/api_cuda.h"
+#include "register/register_cuda_api.h"
 
 namespace {
 
@@ -285,6 +287,53 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     return touched.narrow(0, 0, n_host);
 }
 
+// Depth -> colour registration (kernels/register/): the depth stays on the GPU; the 24 floats of intrinsics and
+// T_color_depth are read on the host (one small copy) to fill the kernel parameters.
+Tensor register_depth(const Tensor& depth, const Tensor& depth_intr, const Tensor& T_color_depth,
+                      const Tensor& color_intr, int64_t color_width, int64_t color_height, double max_rel_jump,
+                      int64_t max_extent) {
+    const at::Device dev = depth.device();
+    const c10::cuda::CUDAGuard guard(dev);
+    check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", dev);
+    TORCH_CHECK(depth_intr.scalar_type() == at::kFloat && depth_intr.numel() == 4 &&
+                    color_intr.scalar_type() == at::kFloat && color_intr.numel() == 4 &&
+                    T_color_depth.scalar_type() == at::kFloat && T_color_depth.numel() == 16,
+                "depth_intr / color_intr must be [4] and T_color_depth [4,4] float32, got ", depth_intr.sizes(), ", ",
+                color_intr.sizes(), ", ", T_color_depth.sizes());
+    TORCH_CHECK(color_width > 0 && color_height > 0, "color size must be positive, got ", color_width, "x",
+                color_height);
+    TORCH_CHECK(max_rel_jump > 0, "max_rel_jump must be > 0, got ", max_rel_jump);
+    TORCH_CHECK(max_extent >= 1, "max_extent must be >= 1, got ", max_extent);
+    const Tensor d = depth.contiguous();
+    const Tensor di = depth_intr.cpu().contiguous(), ci = color_intr.cpu().contiguous(),
+                 T = T_color_depth.cpu().contiguous();
+    pf::RegisterParams p;
+    p.depth = d.data_ptr<float>();
+    p.hd = (int)d.size(0);
+    p.wd = (int)d.size(1);
+    const float* dv = di.data_ptr<float>();
+    const float* cv = ci.data_ptr<float>();
+    p.dfx = dv[0];
+    p.dfy = dv[1];
+    p.dcx = dv[2];
+    p.dcy = dv[3];
+    p.cfx = cv[0];
+    p.cfy = cv[1];
+    p.ccx = cv[2];
+    p.ccy = cv[3];
+    std::copy(T.data_ptr<float>(), T.data_ptr<float>() + 12, p.T);
+    p.hc = (int)color_height;
+    p.wc = (int)color_width;
+    p.max_rel_jump = (float)max_rel_jump;
+    p.max_extent = (int)max_extent;
+    Tensor out = at::empty({color_height, color_width}, depth.options());
+    Tensor scratch = at::empty({(int64_t)pf::register_scratch_bytes(p.hd, p.wd, p.hc, p.wc)},
+                               depth.options().dtype(at::kByte));
+    check_launch(pf::register_depth_cuda(p, scratch.data_ptr(), out.data_ptr<float>(), stream_of(dev)),
+                 "register_depth");
+    return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
@@ -293,4 +342,5 @@ TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
+    m.impl("register_depth", &register_depth);
 }

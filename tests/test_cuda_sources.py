@@ -58,7 +58,7 @@ def _need_nvcc() -> str:
 
 def test_cuda_sources_exist_and_reuse_the_cpu_kernel_bodies():
     names = {p.name for p in CU_FILES}
-    assert {"ro_fitness_cuda.cu", "ro_loop_cuda.cu", "integrate_cuda.cu"} <= names
+    assert {"ro_fitness_cuda.cu", "ro_loop_cuda.cu", "integrate_cuda.cu", "register_cuda.cu"} <= names
     for cu in CU_FILES:
         incs = _includes(cu)
         assert any(p.name.endswith("_impl.h") for p in incs), f"{cu.name} does not use a shared *_impl.h body"
@@ -91,6 +91,7 @@ def test_cuda_sources_compile_with_nvcc(cu, tmp_path):
 
 LAUNCHER_MAIN = r"""
 #include "common/api_cuda.h"
+#include "register/register_cuda_api.h"
 // References every launcher so that the link fails if one is missing or defined twice.
 int main(int argc, char**) {
     if (argc > 1000) {
@@ -103,6 +104,9 @@ int main(int argc, char**) {
         pf::ro_iterate_cuda(a, nullptr, nullptr, 1, nullptr, nullptr, nullptr, nullptr);
         pf::ro_loop_cuda(L, nullptr, nullptr);
         pf::integrate_cuda(g, nullptr, nullptr, nullptr, nullptr);
+        pf::RegisterParams rp{};
+        pf::register_depth_cuda(rp, nullptr, nullptr, nullptr);
+        (void)pf::register_scratch_bytes(1, 1, 1, 1);
         return (int)pf::ro_sample_capacity(1, 1, 1, 1) + (int)pf::integrate_scratch_bytes(dim);
     }
     return 0;

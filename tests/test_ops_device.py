@@ -66,6 +66,10 @@ class Case:
                 self.intr, 640, 480, self.tsdf, *self.dims, self.geom, 0.09, iterations, True, 0.003, 0.3, 200, simd,
                 0.0, 4)
 
+    def register_args(self):
+        T = f32(make_pose([0.01, -0.02, 0.005], [0.025, 0.0, 0.002]))  # a colour camera 2.5 cm beside the depth
+        return (self.depth, self.intr, T.to(self.dev), self.intr, 640, 480, 0.05, 8)
+
     def integrate_args(self):
         cw = f32(np.linalg.inv(self.T)).to(self.dev)
         return (self.depth, self.color, self.intr, cw, self.tsdf.clone(), self.weight.clone(), self.rgb.clone(),
@@ -85,14 +89,14 @@ def cuda_case():
 
 
 # --------------------------------------------------------------------------------------------------- CPU (here)
-OPS = ["ro_sample_points", "ro_fitness", "ro_iterate", "ro_loop", "integrate"]
+OPS = ["ro_sample_points", "ro_fitness", "ro_iterate", "ro_loop", "integrate", "register_depth"]
 
 
 def _args(case: Case, name: str):
     pts = case.points()
     return {"ro_sample_points": (case.depth, 8, 5, *TUM_INTR, 0.1, 5.0), "ro_fitness": case.fitness_args(pts),
             "ro_iterate": case.iterate_args(pts), "ro_loop": case.loop_args(iterations=6),
-            "integrate": case.integrate_args()}[name]
+            "integrate": case.integrate_args(), "register_depth": case.register_args()}[name]
 
 
 @needs_ext
@@ -118,7 +122,8 @@ def _args_stub(name: str):
             "ro_iterate": (z, z, z, z, z, z, 1, 1, z, 8, 8, 8, z, 1, -1),
             "ro_loop": (z, 1.0, 1.0, 1.0, 1.0, 0.1, 8.0, [z], [1], z, z, 0.5, True, z, z, 1, 1, z, 8, 8, 8, z, 0.09,
                         2, True, 0.003, 0.3, 1, -1, 0.0, 4),
-            "integrate": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2)}[name]
+            "integrate": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2),
+            "register_depth": (z, z, z, z, 1, 1, 0.05, 8)}[name]
 
 
 def test_resolve_device():
@@ -240,6 +245,14 @@ def test_cuda_integrate_equals_cpu(cpu_case, cuda_case, monkeypatch):
     assert t_g.device.type == "cuda" and torch.equal(t_c, t_g.cpu())
     for i in (4, 5, 6):  # tsdf, weight, rgb bit for bit
         assert torch.equal(a_c[i], a_g[i].cpu()), i
+
+
+@_cuda
+def test_cuda_register_depth_equals_cpu(cpu_case, cuda_case):
+    a = P.register_depth(*cpu_case.register_args())
+    b = P.register_depth(*cuda_case.register_args())
+    assert b.device.type == "cuda" and (a > 0).float().mean() > 0.5
+    assert torch.equal(a, b.cpu())  # z-buffer minima do not depend on the order
 
 
 @_cuda

@@ -39,3 +39,9 @@ def _integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, d
                depth_max, mark_stride):
     n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
     return depth.new_empty((n,), dtype=torch.int64)
+
+
+@torch.library.register_fake(_lib + "register_depth")
+def _register_depth(depth, depth_intr, T_color_depth, color_intr, color_width, color_height, max_rel_jump,
+                    max_extent):
+    return depth.new_empty((color_height, color_width))
