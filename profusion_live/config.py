@@ -12,6 +12,7 @@ import dataclasses
 import inspect
 import itertools
 import math
+import re
 import types
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -40,6 +41,9 @@ class VolumeConfig:
     """Cap of the per-voxel fusion weight."""
     mark_stride: int = 2
     """Pixel stride used to find the bricks a frame touches."""
+    device: str = "auto"
+    """Where the volume, the frames and the RO loop live: 'auto' (the GPU when torch sees one and the kernels
+    were built with CUDA, else the CPU), 'cpu' or 'cuda' / 'cuda:N'. Mesh extraction always runs on the CPU."""
 
 
 @dataclass(frozen=True)
@@ -114,7 +118,8 @@ class TrackingConfig:
     regressor_arch: Literal["vitl", "vitb", "vits"] = "vitl"
     """Regressor size: 'vitl' (released checkpoint), 'vitb' or 'vits'."""
     regressor_policy: Literal["auto", "always"] = "auto"
-    """'always' run the regressor each frame, or 'auto': only when cheap candidates disagree or score badly."""
+    """'always' run the regressor each frame, or 'auto': each frame on a GPU (--device cuda, as in the paper), on
+    the CPU only when cheap candidates disagree or score badly."""
 
 
 @dataclass(frozen=True)
@@ -365,6 +370,8 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
     trunc = vc.trunc if vc.trunc is not None else max(0.03, 4 * voxel)
     if trunc <= 0:
         raise ConfigError(f"trunc must be > 0, got {trunc}")
+    if not (vc.device in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", str(vc.device))):
+        raise ConfigError(f"volume.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {vc.device!r}")
     if vc.depth_max <= vc.depth_min:
         raise ConfigError(f"depth_max ({vc.depth_max}) must exceed depth_min ({vc.depth_min})")
     return replace(vc, voxel_size=float(voxel), dims=dims, trunc=float(trunc))
