@@ -278,6 +278,34 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     return out;
 }
 
+// Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
+// Returns float64 [29]: H upper triangle (21, row-major), g (6), Huber cost, point count.
+Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
+                         int64_t dim_z, const Tensor& geom, double trunc, double huber, int64_t simd) {
+    check_f32(points, "points", {-1, 3}, "[N,3]");
+    TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.dim() == 2 && pose.size(0) == 4 && pose.size(1) == 4 &&
+                    pose.device().is_cpu(),
+                "pose must be [4,4] float64 on CPU, got ", pose.scalar_type(), " ", pose.sizes());
+    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    TORCH_CHECK(trunc > 0 && huber > 0, "trunc and huber must be > 0, got ", trunc, ", ", huber);
+    check_simd(simd);
+    const Tensor pts = points.contiguous(), po = pose.contiguous(), ge = geom.contiguous();
+    pf::RefineArgs a;
+    a.points = pts.data_ptr<float>();
+    a.n_points = pts.size(0);
+    a.pose = po.data_ptr<double>();
+    a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
+    a.dim[0] = (int)dim_x;
+    a.dim[1] = (int)dim_y;
+    a.dim[2] = (int)dim_z;
+    a.geom = ge.data_ptr<float>();
+    a.trunc = (float)trunc;
+    a.huber = (float)huber;
+    Tensor out = at::empty({29}, pose.options());
+    pf::refine_accumulate_cpu(a, (int)simd, out.data_ptr<double>());
+    return out;
+}
+
 int64_t cpu_simd_level() { return pf::cpu_simd_max(); }
 
 // madvise(MADV_HUGEPAGE) on the page-aligned interior of a CPU tensor's storage. Call it on a freshly
@@ -312,6 +340,8 @@ TORCH_LIBRARY(profusion, m) {
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride) -> Tensor");
+    m.def("refine_accumulate(Tensor points, Tensor pose, Tensor tsdf, int dim_x, int dim_y, int dim_z, Tensor geom, "
+          "float trunc, float huber, int simd) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
     m.def("advise_hugepage(Tensor t) -> bool", &advise_hugepage);
 }
@@ -322,6 +352,7 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
+    m.impl("refine_accumulate", &refine_accumulate);
 }
 
 // Importing profusion_live._C registers torch.ops.profusion.* (static initialisers above).

@@ -110,6 +110,21 @@ class TrackingConfig:
     """Regressor size: 'vitl' (released checkpoint), 'vitb' or 'vits'."""
     regressor_policy: str = "auto"
     """'always' run the regressor each frame, or 'auto': only when cheap candidates disagree or score badly."""
+    refine: bool = True
+    """Dense point-to-TSDF Gauss-Newton refinement of the RO pose (trilinear TSDF, Huber); never in method 'reference'."""
+    refine_levels: tuple[tuple[int, int], ...] = ((16, 2), (8, 2), (4, 2))
+    """Refinement schedule, coarse to fine: (pixel stride at 640 px width, Gauss-Newton iterations)."""
+    refine_huber: float = 0.01
+    """Huber threshold of the refinement residuals (metres)."""
+    refine_max_trans: float = 0.03
+    """Rejection: keep RO's pose when the refinement moves it more than this (metres) ..."""
+    refine_max_rot_deg: float = 3.0
+    """... or more than this (degrees), or when the robust cost at the finest stride rises."""
+    refine_min_points: int = 200
+    """Rejection: keep RO's pose when fewer usable points (all 8 corners observed) remain at the finest stride."""
+    refine_degenerate: float = 1e-3
+    """Degeneracy: eigen-directions of the Gauss-Newton matrix (rotation scaled by the mean depth) weaker than this
+    share of the strongest are not refined (RO's estimate kept there, e.g. along a single wall)."""
 
 
 @dataclass(frozen=True)

@@ -102,4 +102,19 @@ struct IntegrateArgs {
 // Updates tsdf/weight/rgb in place; returns the touched bricks (ascending).
 std::vector<int64_t> integrate_cpu(const IntegrateArgs& a);
 
+struct RefineArgs {
+    const float* points;  // [N,3] camera frame
+    int64_t n_points;
+    const double* pose;   // [16] row-major T_world_cam
+    const uint16_t* tsdf; // float16 bits, bricked, nvox + 16 padding
+    int dim[3];
+    const float* geom;    // origin xyz, voxel size
+    float trunc;          // metres per tsdf unit
+    float huber;          // Huber threshold (metres)
+};
+
+// Gauss-Newton terms of the dense point-to-TSDF refinement (kernels/refine/refine_impl.h):
+// out[29] = H upper triangle (21, row-major), g (6), Huber cost, point count.
+void refine_accumulate_cpu(const RefineArgs& a, int simd, double* out);
+
 }  // namespace pf

@@ -45,6 +45,13 @@ tracking:
   regressor_weights: null # path of profusion_pr.pth; null = weight-free starts only
   regressor_arch: vitl    # vitl | vitb | vits
   regressor_policy: auto  # auto | always
+  refine: true            # dense point-to-TSDF Gauss-Newton after RO (off in method: reference)
+  refine_levels: [[16, 2], [8, 2], [4, 2]]   # (pixel stride, iterations), coarse to fine
+  refine_huber: 0.01      # metres
+  refine_max_trans: 0.03  # reject (keep RO's pose) beyond 3 cm ...
+  refine_max_rot_deg: 3.0 # ... or 3 degrees, or when the robust cost rises
+  refine_min_points: 200
+  refine_degenerate: 0.001   # directions weaker than this x the strongest keep RO's estimate
 data:
   stride: 1
   drop: 0.0

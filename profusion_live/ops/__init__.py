@@ -23,7 +23,8 @@ import torch
 
 from profusion_live.ops import _reference
 
-__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES"]
+__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES",
+           "refine_accumulate", "unpack_refine"]
 
 log = logging.getLogger(__name__)
 
@@ -217,6 +218,37 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
         raise ValueError(f"mark_stride must be >= 1, got {mark_stride}")
     return _reference.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims, geom, trunc, max_weight,
                                 depth_max, mark_stride)
+
+
+def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor, dims: tuple[int, int, int],
+                      geom: torch.Tensor, trunc: float, huber: float = 0.01, simd: int = -1) -> np.ndarray:
+    """Gauss-Newton terms of the dense point-to-TSDF refinement of ``pose`` (4x4 float64 T_world_cam).
+
+    ``points`` [N,3] float32 camera frame. A point counts where all 8 trilinear corners are observed inside the
+    truncation band (|tsdf| < 1); residual = trunc * trilinear tsdf (metres), Huber threshold ``huber`` (metres).
+    Returns float64 [29]: H upper triangle (21, row-major), g (6), Huber cost, point count (see
+    :func:`unpack_refine`). ``simd``: -1 auto, 0 scalar, 1 avx2, 2 avx512.
+    """
+    dims = _dims3(dims)
+    p64 = np.ascontiguousarray(pose, dtype=np.float64)
+    if has_kernel("refine_accumulate"):
+        return torch.ops.profusion.refine_accumulate(points, torch.from_numpy(p64), tsdf, dims[0], dims[1], dims[2],
+                                                     geom, float(trunc), float(huber), int(simd)).numpy()
+    if simd not in (-1, 0):
+        raise RuntimeError(f"simd level {simd} requested but the C++ kernels are unavailable ({_WHY})")
+    _check_ref_args(tsdf, dims, geom)
+    return _reference.refine_accumulate(points, p64, tsdf, dims, geom, trunc, huber)
+
+
+_TRIU = np.triu_indices(6)
+
+
+def unpack_refine(acc: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """(H 6x6 symmetric, g 6, Huber cost, point count) from the [29] output of :func:`refine_accumulate`."""
+    H = np.zeros((6, 6))
+    H[_TRIU] = acc[:21]
+    H = H + np.triu(H, 1).T
+    return H, np.asarray(acc[21:27], dtype=np.float64), float(acc[27]), int(round(float(acc[28])))
 
 
 def advise_hugepage(t: torch.Tensor) -> bool:

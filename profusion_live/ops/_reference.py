@@ -13,7 +13,8 @@ import torch
 
 from profusion_live.geometry import quat_to_rot
 
-__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate"]
+__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate", "refine_residuals", "huber",
+           "refine_accumulate"]
 
 _F32 = torch.float32
 
@@ -219,3 +220,101 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
         old = rgb[ci].to(_F32)
         rgb[ci] = torch.floor((old * cwo + col) / (cwo + 1.0) + 0.5).to(torch.uint8)
     return touched
+
+
+@torch.no_grad()
+def refine_residuals(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor, dims: tuple[int, int, int],
+                     geom: torch.Tensor, trunc: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per point of the dense refinement: (valid [N] bool, residual r [N] metres, Jacobian J [N,6]), float32.
+
+    r = trunc * trilinear tsdf at the world point, valid where all 8 corners are inside the volume with
+    |tsdf| < 1 (r and J are 0 elsewhere); J = [n, p x n] (right perturbation, camera frame), n = R^T grad r.
+    Same float32 operations as ``kernels/refine/refine_impl.h``.
+    """
+    T = np.asarray(pose, dtype=np.float64)
+    g64 = geom.detach().to(torch.float64)
+    inv_vs = 1.0 / float(g64[3])
+    Gm = torch.zeros(3, 4, dtype=torch.float64)
+    Gm[:, :3] = torch.from_numpy(T[:3, :3]) * inv_vs
+    Gm[:, 3] = (torch.from_numpy(T[:3, 3]) - g64[:3]) * inv_vs - 0.5
+    G = Gm.to(_F32)
+    R = torch.from_numpy(T[:3, :3]).to(_F32)
+    gs = torch.tensor(float(trunc) * inv_vs, dtype=_F32)
+    tr = torch.tensor(trunc, dtype=_F32)
+    pts = points.detach().to(_F32).reshape(-1, 3)
+    N = pts.shape[0]
+    valid = torch.zeros(N, dtype=torch.bool)
+    r_out = torch.zeros(N, dtype=_F32)
+    J_out = torch.zeros(N, 6, dtype=_F32)
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    g = [((G[r, 0] * x + G[r, 1] * y) + G[r, 2] * z) + G[r, 3] for r in range(3)]
+    f0 = [torch.floor(a) for a in g]
+    keep = torch.ones(N, dtype=torch.bool)
+    for a in range(3):
+        keep &= (f0[a] >= 0) & (f0[a] < dims[a] - 1)
+    sel = keep.nonzero(as_tuple=True)[0]
+    g = [a[sel] for a in g]
+    f0 = [a[sel] for a in f0]
+    i, j, k = (a.to(torch.int64) for a in f0)
+    c = [tsdf[brick_voxel_index(i + (q >> 2), j + ((q >> 1) & 1), k + (q & 1), dims)].to(_F32) for q in range(8)]
+    obs = torch.ones(sel.numel(), dtype=torch.bool)
+    for v in c:
+        obs &= v.abs() < 1
+    sel = sel[obs]
+    c = [v[obs] for v in c]
+    u, v, w = (g[a][obs] - f0[a][obs] for a in range(3))
+    x, y, z = x[sel], y[sel], z[sel]
+    x00 = c[0] + u * (c[4] - c[0])
+    x01 = c[1] + u * (c[5] - c[1])
+    x10 = c[2] + u * (c[6] - c[2])
+    x11 = c[3] + u * (c[7] - c[3])
+    d00, d01, d10, d11 = c[4] - c[0], c[5] - c[1], c[6] - c[2], c[7] - c[3]
+    xy0 = x00 + v * (x10 - x00)
+    xy1 = x01 + v * (x11 - x01)
+    dxy0 = d00 + v * (d10 - d00)
+    dxy1 = d01 + v * (d11 - d01)
+    ey0, ey1 = x10 - x00, x11 - x01
+    val = xy0 + w * (xy1 - xy0)
+    dvx = dxy0 + w * (dxy1 - dxy0)
+    dvy = ey0 + w * (ey1 - ey0)
+    dvz = xy1 - xy0
+    nw = (gs * dvx, gs * dvy, gs * dvz)
+    n = [(R[0, a] * nw[0] + R[1, a] * nw[1]) + R[2, a] * nw[2] for a in range(3)]
+    valid[sel] = True
+    r_out[sel] = tr * val
+    J_out[sel] = torch.stack([n[0], n[1], n[2], y * n[2] - z * n[1], z * n[0] - x * n[2], x * n[1] - y * n[0]], 1)
+    return valid, r_out, J_out
+
+
+def huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(weight, cost) of residuals ``r`` under the Huber loss with threshold ``delta`` (float32)."""
+    d = torch.tensor(delta, dtype=_F32)
+    ar = r.abs()
+    inl = ar <= d
+    w = torch.where(inl, torch.ones_like(r), d / torch.maximum(ar, d))
+    cost = torch.where(inl, 0.5 * r * r, d * (ar - 0.5 * d))
+    return w, cost
+
+
+@torch.no_grad()
+def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor, dims: tuple[int, int, int],
+                      geom: torch.Tensor, trunc: float, huber_delta: float) -> np.ndarray:
+    """Gauss-Newton terms of the dense point-to-TSDF refinement (``kernels/refine/refine_impl.h``) from
+    :func:`refine_residuals` with Huber weights. Returns float64 [29]: H = sum w J J^T upper triangle (21,
+    row-major), g = sum w J r (6), Huber cost, count. Float32 per point (as the scalar kernel), float64 sums."""
+    out = np.zeros(29)
+    valid, r, J = refine_residuals(points, pose, tsdf, dims, geom, trunc)
+    r, J = r[valid], J[valid]
+    if r.numel() == 0:
+        return out
+    wt, cost = huber(r, huber_delta)
+    q = 0
+    for a in range(6):
+        wj = wt * J[:, a]
+        for b in range(a, 6):
+            out[q] = float((wj * J[:, b]).double().sum())
+            q += 1
+        out[21 + a] = float((wj * r).double().sum())
+    out[27] = float(cost.double().sum())
+    out[28] = float(r.numel())
+    return out

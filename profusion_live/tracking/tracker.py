@@ -15,6 +15,7 @@ Per frame:
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -31,6 +32,7 @@ from profusion_live.tracking.initialisers import (FeatureFrame, RelPose, extract
                                                   imu_relative_rotation)
 from profusion_live.tracking.keyframes import KeyframeStore, pose_distance
 from profusion_live.tracking.ro import FramePoints, RandomizedOptimizer, ROResult, prepare_points
+from profusion_live.tracking.refine import DenseRefiner, refine_enabled
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +101,7 @@ class Tracker:
         self.cfg = tcfg
         self.vcfg = vcfg
         self.ro = RandomizedOptimizer(volume, tcfg)
+        self.refiner = DenseRefiner(volume, tcfg) if refine_enabled(tcfg) else None
         self.extra_starts = extra_starts  # callable(frame, tracker) -> list[(name, pose)]
         self.regressor = regressor  # object with relative_pose(prev_frame, cur_frame) -> T_prev_cur
         if self.regressor is None and tcfg.regressor_weights:
@@ -341,6 +344,10 @@ class Tracker:
                     cands, res, quality, st = [rc], res2, q2, st2
         t3 = time.perf_counter()
         ms["ro"] = (t3 - t2) * 1e3
+        if self.refiner is not None and res.ok:  # sub-voxel polish of RO's pose; RO's pose kept when rejected
+            rf = self.refiner.refine(fp, res.pose)
+            res = dataclasses.replace(res, pose=rf.pose)
+            ms["refine"], st["refine"] = rf.ms, rf.reason
         mode = cands[res.start_index][0]
         if reg_used and mode == "regressor":
             self.policy["regressor_wins"] += 1
