@@ -227,9 +227,11 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
     return out;
 }
 
-Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
+// extra: pix_weight / weight_units / deintegrate of integrate_ex (nullptr: plain integration).
+Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
-                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
+                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
+                 const pf::IntegrateArgs* extra) {
     check_f32(depth, "depth", {-1, -1}, "HxW");
     const int64_t H = depth.size(0), W = depth.size(1);
     const bool has_color = color.numel() > 0;
@@ -255,6 +257,11 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     const Tensor d = depth.contiguous(), in = intr.contiguous(), cw = cam_world.contiguous(), ge = geom.contiguous();
     const Tensor col = has_color ? color.contiguous() : color;
     pf::IntegrateArgs a;
+    if (extra != nullptr) {
+        a.pix_weight = extra->pix_weight;
+        a.weight_units = extra->weight_units;
+        a.deintegrate = extra->deintegrate;
+    }
     a.depth = d.data_ptr<float>();
     a.height = (int)H;
     a.width = (int)W;
@@ -276,6 +283,32 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
     if (!touched.empty()) memcpy(out.data_ptr<int64_t>(), touched.data(), touched.size() * sizeof(int64_t));
     return out;
+}
+
+Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
+                 Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
+                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
+    return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
+                          max_weight, depth_max, mark_stride, nullptr);
+}
+
+// integrate with per-pixel weights (pix_weight [H,W] float32, or empty: all 1) and/or de-integration
+// (kernels/integrate/integrate_impl.h, integrate_voxel_ex). Same arguments as integrate otherwise.
+Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
+                    Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
+                    const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
+                    const Tensor& pix_weight, int64_t weight_units, bool deintegrate) {
+    check_f32(depth, "depth", {-1, -1}, "HxW");
+    const bool has_pw = pix_weight.numel() > 0;
+    if (has_pw) check_f32(pix_weight, "pix_weight", {depth.size(0), depth.size(1)}, "HxW (matching depth)");
+    TORCH_CHECK(weight_units >= 1 && weight_units <= 255, "weight_units must be in [1, 255], got ", weight_units);
+    const Tensor pw = has_pw ? pix_weight.contiguous() : pix_weight;
+    pf::IntegrateArgs extra;
+    extra.pix_weight = has_pw ? pw.data_ptr<float>() : nullptr;
+    extra.weight_units = (int)weight_units;
+    extra.deintegrate = deintegrate;
+    return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
+                          max_weight, depth_max, mark_stride, &extra);
 }
 
 // Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
@@ -340,6 +373,10 @@ TORCH_LIBRARY(profusion, m) {
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride) -> Tensor");
+    m.def("integrate_ex(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
+          "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
+          "int max_weight, float depth_max, int mark_stride, Tensor pix_weight, int weight_units, "
+          "bool deintegrate) -> Tensor");
     m.def("refine_accumulate(Tensor points, Tensor pose, Tensor tsdf, int dim_x, int dim_y, int dim_z, Tensor geom, "
           "float trunc, float huber, int simd) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
@@ -353,6 +390,7 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
     m.impl("refine_accumulate", &refine_accumulate);
+    m.impl("integrate_ex", &integrate_ex);
 }
 
 // Importing profusion_live._C registers torch.ops.profusion.* (static initialisers above).

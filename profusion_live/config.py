@@ -35,6 +35,9 @@ class VolumeConfig:
     """Cap of the per-voxel fusion weight."""
     mark_stride: int = 2
     """Pixel stride used to find the bricks a frame touches."""
+    weighting: str = "none"
+    """Per-pixel fusion weights: 'none' (each observation 1), 'depth' (falls as 1/z^2 beyond 1 m, like the sensor
+    noise) or 'depth_angle' (also times the cosine of the viewing angle to the surface normal)."""
 
 
 @dataclass(frozen=True)

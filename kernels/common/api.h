@@ -97,6 +97,9 @@ struct IntegrateArgs {
     int max_weight;
     float depth_max;
     int mark_stride;
+    const float* pix_weight = nullptr;  // [H,W] per-pixel weights in (0, 1] (integrate_voxel_ex); nullptr: 1
+    int weight_units = 1;               // with pix_weight: stored weight units per full-weight observation
+    bool deintegrate = false;           // subtract the frame's contribution (integrate_voxel_ex)
 };
 
 // Updates tsdf/weight/rgb in place; returns the touched bricks (ascending).

@@ -208,6 +208,10 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
     p.depth_max = a.depth_max;
     p.mark_stride = a.mark_stride;
     p.n_samples = (int)std::ceil(2.0 * (double)a.trunc / (4.0 * (double)p.vs)) + 1;
+    p.pix_weight = a.pix_weight;
+    p.weight_units = a.weight_units < 1 ? 1 : a.weight_units;
+    p.deintegrate = a.deintegrate;
+    const bool ex = p.pix_weight != nullptr || p.deintegrate;  // weighted / de-integration: scalar voxel update
 
     const int64_t nbricks = (int64_t)p.nb[0] * p.nb[1] * p.nb[2];
     std::vector<uint8_t> marks((size_t)nbricks, 0);
@@ -251,6 +255,12 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
         const int by = (int)((br / nbz) % nby);
         const int bx = (int)(br / ((int64_t)nbz * nby));
         const int64_t base = br * 512;
+        if (ex) {
+            for (int l = 0; l < 512; ++l)
+                integrate_voxel_ex(p, bx * 8 + (l >> 6), by * 8 + ((l >> 3) & 7), bz * 8 + (l & 7), base + l, a.tsdf,
+                                   a.weight, a.rgb);
+            continue;
+        }
         if (use_simd) {
             integrate_brick_avx512(p, bx, by, bz, base, a.tsdf, a.weight, a.rgb);
             continue;

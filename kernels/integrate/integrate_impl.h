@@ -22,6 +22,9 @@ struct IntegrateParams {
     float depth_max;
     int mark_stride;
     int n_samples;  // ceil(2*trunc/(4*vs)) + 1
+    const float* pix_weight = nullptr;  // [H,W] per-pixel fusion weight in (0, 1]; nullptr: every pixel 1
+    int weight_units = 1;    // with pix_weight: weights stored in units of 1/weight_units (cap max_weight * units)
+    bool deintegrate = false;  // subtract the frame's contribution instead of adding it
 };
 
 PF_HD PF_INLINE bool depth_valid(float d, float dmax) { return d > 0.f && d <= dmax; }  // NaN -> false
@@ -86,6 +89,76 @@ PF_HD inline void integrate_voxel(const IntegrateParams& p, int i, int j, int k,
         for (int ch = 0; ch < 3; ++ch)
             dst[ch] = (uint8_t)floorf(((float)dst[ch] * wo + (float)col[ch]) / (wo + 1.f) + 0.5f);
     }
+}
+
+// integrate_voxel with per-pixel weights and/or de-integration (p.pix_weight, p.deintegrate). The weight of a
+// pixel is quantised to inc = round(w * weight_units) in [1, weight_units]; the voxel keeps the weighted running
+// average t = (t W + inc tnew) / (W + inc), W capped at max_weight * weight_units (max_weight without pix_weight).
+// De-integration inverts it: t = (t W - inc tnew) / (W - inc); a voxel whose weight reaches 0 becomes unobserved
+// again (tsdf 1, weight 0, rgb 0). Exact up to float16 rounding while no weight hit the cap.
+PF_HD inline void integrate_voxel_ex(const IntegrateParams& p, int i, int j, int k, int64_t idx, uint16_t* tsdf,
+                                     uint8_t* weight, uint8_t* rgb) {
+    const float wx = p.origin[0] + ((float)i + 0.5f) * p.vs;
+    const float wy = p.origin[1] + ((float)j + 0.5f) * p.vs;
+    const float wz = p.origin[2] + ((float)k + 0.5f) * p.vs;
+    const float cx = ((p.cw[0] * wx + p.cw[1] * wy) + p.cw[2] * wz) + p.cw[3];
+    const float cy = ((p.cw[4] * wx + p.cw[5] * wy) + p.cw[6] * wz) + p.cw[7];
+    const float cz = ((p.cw[8] * wx + p.cw[9] * wy) + p.cw[10] * wz) + p.cw[11];
+    if (!(cz > 0.f)) return;
+    const float uf = floorf(((p.fx * cx) / cz + p.cx) + 0.5f);
+    const float vf = floorf(((p.fy * cy) / cz + p.cy) + 0.5f);
+    if (!(uf >= 0.f && uf < (float)p.width && vf >= 0.f && vf < (float)p.height)) return;
+    const int u = (int)uf, v = (int)vf;
+    const int64_t pix = (int64_t)v * p.width + u;
+    const float d = p.depth[pix];
+    if (!depth_valid(d, p.depth_max)) return;
+    const float a = (uf - p.cx) / p.fx;
+    const float b = (vf - p.cy) / p.fy;
+    const float ray = sqrtf((a * a + b * b) + 1.f);
+    const float dist = sqrtf((cx * cx + cy * cy) + cz * cz);
+    const float sdf = d - dist / ray;
+    if (!(sdf >= -p.trunc)) return;
+    int inc = 1, cap = p.max_weight;
+    if (p.pix_weight != nullptr) {
+        const float pw = p.pix_weight[pix];
+        if (!(pw > 0.f)) return;
+        inc = (int)floorf(pw * (float)p.weight_units + 0.5f);
+        inc = inc < 1 ? 1 : (inc > p.weight_units ? p.weight_units : inc);
+        cap = p.max_weight * p.weight_units;
+        cap = cap > 255 ? 255 : cap;
+    }
+    const float tnew = fminf(1.f, sdf / p.trunc);
+    const int wold = weight[idx];
+    const float wo = (float)wold, wi = (float)inc;
+    const float told = half_to_float(tsdf[idx]);
+    const bool col = p.color != nullptr && fabsf(sdf) <= p.trunc;
+    const uint8_t* src = col ? p.color + 3 * pix : nullptr;
+    uint8_t* dst = rgb + 3 * idx;
+    if (!p.deintegrate) {
+        tsdf[idx] = float_to_half((told * wo + wi * tnew) / (wo + wi));
+        weight[idx] = (uint8_t)(wold + inc < cap ? wold + inc : cap);
+        if (col)
+            for (int ch = 0; ch < 3; ++ch)
+                dst[ch] = (uint8_t)floorf(((float)dst[ch] * wo + wi * (float)src[ch]) / (wo + wi) + 0.5f);
+        return;
+    }
+    if (wold == 0) return;
+    const int wn = wold - inc;
+    if (wn <= 0) {
+        tsdf[idx] = 0x3c00;  // 1.0: unobserved
+        weight[idx] = 0;
+        dst[0] = dst[1] = dst[2] = 0;
+        return;
+    }
+    const float wnf = (float)wn;
+    const float t = (told * wo - wi * tnew) / wnf;
+    tsdf[idx] = float_to_half(fminf(1.f, fmaxf(-1.f, t)));
+    weight[idx] = (uint8_t)wn;
+    if (col)
+        for (int ch = 0; ch < 3; ++ch) {
+            const float c = floorf(((float)dst[ch] * wo - wi * (float)src[ch]) / wnf + 0.5f);
+            dst[ch] = (uint8_t)fminf(255.f, fmaxf(0.f, c));
+        }
 }
 
 }  // namespace pf

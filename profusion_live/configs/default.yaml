@@ -9,6 +9,7 @@ volume:
   depth_max: 8.0
   max_weight: 40
   mark_stride: 2
+  weighting: none         # none | depth (1/z^2) | depth_angle (1/z^2 x cos of the viewing angle)
 tracking:
   start: mix              # zero | const_vel | features | imu | mix (all available)
   levels: [[10240, 32], [3072, 16], [1024, 8]]

@@ -6,10 +6,10 @@
 from profusion_live.eval.reconstruction import load_points, reconstruction_metrics, sample_points
 from profusion_live.eval.trajectory import (
     AteResult, RpeResult, TrajectoryError, associate, ate, evaluate, evaluate_files, format_report,
-    read_tum, rpe, write_tum,
+    interpolate_poses, read_tum, rpe, time_offset_scan, write_tum,
 )
 
 __all__ = [
     "AteResult", "RpeResult", "TrajectoryError", "associate", "ate", "evaluate", "evaluate_files",
-    "format_report", "read_tum", "rpe", "write_tum", "reconstruction_metrics", "sample_points", "load_points",
+    "format_report", "read_tum", "rpe", "write_tum", "interpolate_poses", "time_offset_scan", "reconstruction_metrics", "sample_points", "load_points",
 ]

@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "TrajectoryError", "AteResult", "RpeResult", "read_tum", "write_tum", "associate", "ate", "rpe",
-    "evaluate_files", "format_report",
+    "evaluate_files", "format_report", "interpolate_poses", "time_offset_scan",
 ]
 
 
@@ -272,6 +272,70 @@ def rpe(est_t: np.ndarray, est_poses: np.ndarray, gt_t: np.ndarray, gt_poses: np
         rot_min_deg=rs["min"], rot_max_deg=rs["max"],
         n_pairs=int(len(tr)), delta=int(delta), trans_errors_cm=tr, rot_errors_deg=rot,
     )
+
+
+# ------------------------------------------------------------------------------------- time offset
+
+def interpolate_poses(t_query: np.ndarray, t: np.ndarray, poses: np.ndarray,
+                      max_gap: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at ``t_query`` interpolated in a timed trajectory (positions linearly, rotations by SLERP).
+
+    Returns ``(ok, P)``: ``ok`` marks the query times inside the trajectory whose bracketing samples are at
+    most ``max_gap`` seconds apart (no interpolation across gaps); ``P`` holds their poses (``ok.sum()`` x 4x4).
+    """
+    from scipy.spatial.transform import Rotation
+
+    tq = np.asarray(t_query, dtype=np.float64).reshape(-1)
+    t, poses = _check_traj("trajectory", t, poses)
+    order = np.argsort(t, kind="stable")
+    t, poses = t[order], poses[order]
+    if len(t) < 2:
+        return np.zeros(len(tq), dtype=bool), np.zeros((0, 4, 4))
+    j = np.clip(np.searchsorted(t, tq, side="right"), 1, len(t) - 1)  # t[j-1] <= tq < t[j]
+    t0, t1 = t[j - 1], t[j]
+    ok = (tq >= t[0]) & (tq <= t[-1]) & (t1 - t0 <= max_gap) & (t1 > t0)
+    j, t0, t1, q = j[ok], t0[ok], t1[ok], tq[ok]
+    a = ((q - t0) / (t1 - t0))[:, None]
+    P = np.tile(np.eye(4), (len(q), 1, 1))
+    P[:, :3, 3] = (1 - a) * poses[j - 1, :3, 3] + a * poses[j, :3, 3]
+    r0 = Rotation.from_matrix(poses[j - 1, :3, :3])
+    rel = (r0.inv() * Rotation.from_matrix(poses[j, :3, :3])).as_rotvec()
+    P[:, :3, :3] = (r0 * Rotation.from_rotvec(rel * a)).as_matrix()
+    return ok, P
+
+
+def time_offset_scan(est_t: np.ndarray, est_poses: np.ndarray, gt_t: np.ndarray, gt_poses: np.ndarray,
+                     max_offset: float = 0.05, step: float = 0.005) -> dict[str, Any]:
+    """ATE and orientation error with the estimate's clock shifted by each offset in ``[-max_offset, max_offset]``.
+
+    The ground truth is interpolated at ``t_est + offset`` (:func:`interpolate_poses`), so that the scan is not
+    quantised by the ground-truth rate. On fast rotation a few tens of milliseconds between the depth and the
+    motion-capture clocks change the orientation error noticeably; reporting offset 0 (the benchmark's
+    convention) beside the best offset shows whether a gain is a timing artefact. The best offset minimises the
+    orientation RMSE (orientation-aligned, as ``rot_rmse_rotalign_deg``). Returns a JSON-able dict with the
+    offset-0 and best rows (``offset_ms``, ``rmse_cm``, ``rot_rmse_deg``, ``rpe_rot_median_deg``, ``n``) and
+    the whole scan.
+    """
+    est_t, est_poses = _check_traj("estimate", est_t, est_poses)
+    gt_t, gt_poses = _check_traj("ground truth", gt_t, gt_poses)
+    n_steps = int(round(max_offset / step))
+    rows = []
+    for k in range(-n_steps, n_steps + 1):
+        off = k * step
+        ok, G = interpolate_poses(est_t + off, gt_t, gt_poses)
+        if ok.sum() < 3:
+            continue
+        tt = est_t[ok]
+        a = ate(tt, est_poses[ok], tt, G, max_diff=1e-6)
+        r = rpe(tt, est_poses[ok], tt, G, max_diff=1e-6)
+        rows.append({"offset_ms": round(off * 1e3, 3), "rmse_cm": a.rmse_m * 100,
+                     "rot_rmse_deg": a.rot_rmse_rotalign_deg, "rpe_rot_median_deg": r.rot_median_deg,
+                     "n": int(ok.sum())})
+    if not rows:
+        raise TrajectoryError("no estimated pose lies inside the ground-truth time range at any offset")
+    zero = min(rows, key=lambda d: abs(d["offset_ms"]))
+    best = min(rows, key=lambda d: d["rot_rmse_deg"])
+    return {"offset0": zero, "best": best, "scan": rows}
 
 
 # ------------------------------------------------------------------------------------------ reports

@@ -28,6 +28,52 @@ def volume_memory_bytes(dims: tuple[int, int, int]) -> int:
     return int(np.prod(dims)) * BYTES_PER_VOXEL
 
 
+WEIGHTINGS = ("none", "depth", "depth_angle")
+WEIGHT_REF_DEPTH = 1.0
+"""Depth (metres) up to which a pixel has full weight under the depth weighting (beyond: (z_ref / z)^2)."""
+MIN_PIXEL_WEIGHT = 0.05
+
+
+def fusion_weights(depth: np.ndarray, intr: Intrinsics, mode: str) -> np.ndarray | None:
+    """Per-pixel fusion weights in (0, 1] (float32 HxW), or None for ``mode='none'`` (every pixel 1).
+
+    ``depth``: min(1, (z_ref / z)^2), as the depth noise of structured-light / ToF sensors grows ~ z^2 (its
+    variance ~ z^4; weights ~ 1/sigma would be 1/z^2). ``depth_angle``: times the cosine between the viewing ray
+    and the surface normal (from central depth differences), which falls at grazing angles where depth is least
+    reliable. Weights are floored at ``MIN_PIXEL_WEIGHT`` so that no observation is dropped outright.
+    """
+    if mode == "none":
+        return None
+    if mode not in WEIGHTINGS:
+        raise ConfigError(f"volume.weighting must be one of {WEIGHTINGS}, got {mode!r}")
+    z = np.asarray(depth, dtype=np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.minimum(1.0, (np.float32(WEIGHT_REF_DEPTH) / z) ** 2)
+    w = np.where(z > 0, w, 0).astype(np.float32)
+    if mode == "depth_angle":
+        H, W = z.shape
+        u = (np.arange(W, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
+        v = (np.arange(H, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
+        X, Y = u[None, :] * z, v[:, None] * z
+        P = np.stack([X, Y, z], -1)
+        du = np.zeros_like(P)
+        dv = np.zeros_like(P)
+        du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+        dv[1:-1] = P[2:] - P[:-2]
+        n = np.cross(du, dv)
+        nn = np.linalg.norm(n, axis=-1)
+        rn = np.linalg.norm(P, axis=-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cos = np.abs((n * P).sum(-1)) / (nn * rn)
+        ok = (nn > 0) & np.isfinite(cos)
+        ok[:, [0, -1]] = False
+        ok[[0, -1], :] = False
+        nb = np.zeros_like(ok)
+        nb[1:-1, 1:-1] = (z[1:-1, 2:] > 0) & (z[1:-1, :-2] > 0) & (z[2:, 1:-1] > 0) & (z[:-2, 1:-1] > 0)
+        w = np.where(ok & nb, w * np.clip(cos, 0.0, 1.0), w).astype(np.float32)
+    return np.where(z > 0, np.maximum(w, np.float32(MIN_PIXEL_WEIGHT)), 0).astype(np.float32)
+
+
 def available_memory_bytes() -> int:
     """MemAvailable from /proc/meminfo (Linux), else physical memory, else a large number."""
     try:
@@ -47,7 +93,8 @@ class TSDFVolume:
     """A dense bricked TSDF grid placed in the world by ``origin`` (corner of voxel 0,0,0)."""
 
     def __init__(self, dims: tuple[int, int, int], voxel_size: float, origin: np.ndarray, trunc: float,
-                 max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2) -> None:
+                 max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2,
+                 weighting: str = "none") -> None:
         dims = tuple(int(d) for d in dims)
         if len(dims) != 3 or any(d <= 0 or d % 8 for d in dims):
             raise ConfigError(f"volume dims must be positive multiples of 8, got {dims}")
@@ -59,6 +106,11 @@ class TSDFVolume:
                 f"but only {avail / 2**30:.2f} GiB are available; use a larger --voxel-size or smaller --dims")
         if not (0 < max_weight <= 255):
             raise ConfigError(f"max_weight must be in 1..255, got {max_weight}")
+        if weighting not in WEIGHTINGS:
+            raise ConfigError(f"volume.weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+        self.weighting = weighting
+        # Per-pixel weights are stored in units of 1/weight_units (the cap max_weight * units must fit uint8).
+        self.weight_units = 1 if weighting == "none" else max(1, min(8, 255 // int(max_weight)))
         self.dims = dims
         self.voxel_size = float(voxel_size)
         self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
@@ -105,12 +157,37 @@ class TSDFVolume:
              else torch.empty(0, dtype=torch.uint8))
         intr_t = torch.tensor(intr.as_tuple(), dtype=torch.float32)
         cw = torch.from_numpy(inv_se3(T_world_cam).astype(np.float32))
-        touched = ops.integrate(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
-                                self.trunc, self.max_weight, self.depth_max, self.mark_stride)
+        if self.weighting == "none":
+            touched = ops.integrate(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
+                                    self.trunc, self.max_weight, self.depth_max, self.mark_stride)
+        else:
+            pw = torch.from_numpy(fusion_weights(depth, intr, self.weighting))
+            touched = ops.integrate_ex(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
+                                       self.trunc, self.max_weight, self.depth_max, self.mark_stride, pw,
+                                       self.weight_units)
         idx = touched.numpy()
         self.touched[idx] = True
         self.frames_integrated += 1
         return int(idx.size)
+
+    def deintegrate(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
+                    T_world_cam: np.ndarray) -> int:
+        """Subtract a frame fused earlier by :meth:`integrate` with the same depth, colour and pose (BundleFusion's
+        de-integration: re-fuse it at a corrected pose with :meth:`integrate`). Voxels whose weight falls to 0 are
+        unobserved again. Exact up to float16 rounding while no voxel weight hit ``max_weight`` in between.
+        Returns the number of bricks visited."""
+        d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
+        c = (torch.from_numpy(np.ascontiguousarray(color, dtype=np.uint8)) if color is not None
+             else torch.empty(0, dtype=torch.uint8))
+        intr_t = torch.tensor(intr.as_tuple(), dtype=torch.float32)
+        cw = torch.from_numpy(inv_se3(T_world_cam).astype(np.float32))
+        w = fusion_weights(depth, intr, self.weighting)
+        pw = None if w is None else torch.from_numpy(w)
+        touched = ops.integrate_ex(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
+                                   self.trunc, self.max_weight, self.depth_max, self.mark_stride, pw,
+                                   self.weight_units, deintegrate=True)
+        self.frames_integrated -= 1
+        return int(touched.numel())
 
     # ------------------------------------------------------------------ dense views
     def _brick_bbox(self) -> tuple[np.ndarray, np.ndarray] | None:

@@ -143,8 +143,12 @@ def _rigid_inverse_rows(cw: torch.Tensor) -> list[list[float]]:
 def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tensor, cam_world: torch.Tensor,
               tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
               geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
-              mark_stride: int = 2) -> torch.Tensor:
-    """Block-sparse TSDF/colour update in place; returns the touched brick ids (int64, ascending)."""
+              mark_stride: int = 2, pix_weight: torch.Tensor | None = None, weight_units: int = 1,
+              deintegrate: bool = False) -> torch.Tensor:
+    """Block-sparse TSDF/colour update in place; returns the touched brick ids (int64, ascending).
+
+    ``pix_weight`` [H,W] (per-pixel weights in (0, 1]) and ``deintegrate`` follow ``integrate_voxel_ex`` in
+    ``kernels/integrate/integrate_impl.h``: weights quantised to 1/``weight_units``, de-integration subtracts."""
     depth = depth.detach().to(_F32)
     H, W = depth.shape
     fx, fy, cx, cy = (float(v) for v in intr.detach().to(_F32))
@@ -208,6 +212,10 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     sel = sdf >= -tr
     sdf, idx, pix = sdf[sel], idx[sel], pix[sel]
     tnew = torch.clamp(sdf / tr, max=1.0)
+    if pix_weight is not None or deintegrate:
+        _update_ex(tsdf, weight, rgb, color, idx, pix, sdf, tnew, tr, max_weight, pix_weight, weight_units,
+                   deintegrate)
+        return touched
     wold = weight[idx]
     wo = wold.to(_F32)
     told = tsdf[idx].to(_F32)
@@ -220,6 +228,50 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
         old = rgb[ci].to(_F32)
         rgb[ci] = torch.floor((old * cwo + col) / (cwo + 1.0) + 0.5).to(torch.uint8)
     return touched
+
+
+def _update_ex(tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, color: torch.Tensor | None,
+               idx: torch.Tensor, pix: torch.Tensor, sdf: torch.Tensor, tnew: torch.Tensor, tr: torch.Tensor,
+               max_weight: int, pix_weight: torch.Tensor | None, weight_units: int, deintegrate: bool) -> None:
+    """The voxel update of ``integrate_voxel_ex`` (weighted and/or de-integration) for selected voxels."""
+    inc = torch.ones_like(idx, dtype=torch.int32)
+    cap = max_weight
+    if pix_weight is not None:
+        pw = pix_weight.detach().to(_F32).reshape(-1)[pix]
+        ok = pw > 0
+        idx, pix, sdf, tnew, pw = idx[ok], pix[ok], sdf[ok], tnew[ok], pw[ok]
+        inc = torch.clamp(torch.floor(pw * float(weight_units) + 0.5), 1, weight_units).to(torch.int32)
+        cap = min(255, max_weight * weight_units)
+    wold = weight[idx].to(torch.int32)
+    wo, wi = wold.to(_F32), inc.to(_F32)
+    told = tsdf[idx].to(_F32)
+    has_col = color is not None and color.numel() > 0
+    csel = (sdf.abs() <= tr) if has_col else torch.zeros_like(sdf, dtype=torch.bool)
+    if not deintegrate:
+        tsdf[idx] = ((told * wo + wi * tnew) / (wo + wi)).to(torch.float16)
+        weight[idx] = torch.clamp(wold + inc, max=cap).to(torch.uint8)
+        if has_col:
+            ci, cwo, cwi = idx[csel], wo[csel, None], wi[csel, None]
+            col = color.reshape(-1, 3)[pix[csel]].to(_F32)
+            rgb[ci] = torch.floor((rgb[ci].to(_F32) * cwo + cwi * col) / (cwo + cwi) + 0.5).to(torch.uint8)
+        return
+    seen = wold > 0
+    wn = wold - inc
+    gone = seen & (wn <= 0)
+    keep = seen & (wn > 0)
+    tsdf[idx[gone]] = 1.0
+    weight[idx[gone]] = 0
+    rgb[idx[gone]] = 0
+    k_idx, wnf = idx[keep], wn[keep].to(_F32)
+    t = (told[keep] * wo[keep] - wi[keep] * tnew[keep]) / wnf
+    tsdf[k_idx] = torch.clamp(t, -1.0, 1.0).to(torch.float16)
+    weight[k_idx] = wn[keep].to(torch.uint8)
+    if has_col:
+        cs = csel & keep
+        ci, cwo, cwi = idx[cs], wo[cs, None], wi[cs, None]
+        col = color.reshape(-1, 3)[pix[cs]].to(_F32)
+        c = torch.floor((rgb[ci].to(_F32) * cwo - cwi * col) / (wn[cs, None].to(_F32)) + 0.5)
+        rgb[ci] = torch.clamp(c, 0, 255).to(torch.uint8)
 
 
 @torch.no_grad()

@@ -72,7 +72,7 @@ class Reconstruction:
         pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
-            depth_max=v.depth_max, mark_stride=v.mark_stride)
+            depth_max=v.depth_max, mark_stride=v.mark_stride, weighting=v.weighting)
         self.tracker = Tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
 
@@ -201,6 +201,12 @@ class Reconstruction:
                               "rot_rmse_se3align_deg": round(a.rot_rmse_deg, 3), "n_matched": a.n_matched}
                 rep["rpe"] = {"trans_median_cm": round(r.trans_median_cm, 3), "trans_max_cm": round(r.trans_max_cm, 3),
                               "rot_median_deg": round(r.rot_median_deg, 3), "rot_max_deg": round(r.rot_max_deg, 3)}
+                # Clock offset between depth and ground truth: the best shift within +-50 ms beside offset 0.
+                from profusion_live.eval.trajectory import time_offset_scan
+                b = time_offset_scan(t, p, gt_t, gt_p)["best"]
+                rep["ate_best_offset"] = {"offset_ms": b["offset_ms"], "rmse_cm": round(b["rmse_cm"], 3),
+                                          "rot_rmse_deg": round(b["rot_rmse_deg"], 3),
+                                          "rpe_rot_median_deg": round(b["rpe_rot_median_deg"], 3)}
             except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
                 log.warning("ATE could not be computed: %s", e)
                 rep["ate"] = {"error": str(e)}
