@@ -1,16 +1,23 @@
 #!/usr/bin/env python3
-"""ATE table of the shared real sequences: every start mode x stride, as in the README.
+"""ATE table of the shared real sequences: every start mode x stride, as in the README; or the accuracy ablation.
 
     python benchmarks/ate_table.py                 # all shared sequences, strides 1 and 3, modes zero and mix
     python benchmarks/ate_table.py --modes zero const_vel mix --strides 1 2 3
+    python benchmarks/ate_table.py --ablation      # RO only / + refinement / + weighting ..., start mix,
+                                                   # strides 1 and 3, shared sequences + the synthetic demo sequence
 
-Prints a markdown table (ATE-RMSE cm after SE(3) alignment, orientation RMSE deg, RPE median,
-untracked frames, FPS). FPS is for this machine at the time of the run; compare ratios only.
+Prints a markdown table (ATE-RMSE cm after SE(3) alignment, orientation RMSE deg, the same at the best clock
+offset within +-50 ms (ms: offset), RPE median, untracked frames, FPS, median ms of the refinement step).
+FPS is for this machine at the time of the run; compare ratios only. The synthetic demo sequence (90 frames,
+640x480, fast motion, raw sensor, exact ground truth; rendered once into out/bench/) is reconstructed as ``profusion demo`` does: the first camera at
+its ground-truth pose in a grid holding the room.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import math
 import sys
 import tempfile
 from pathlib import Path
@@ -18,37 +25,109 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 SEQS = ["tum_fr1_rpy_first40", "tum_fr1_desk_first9", "7scenes_redkitchen_0000-0199"]
+SYNTH = "synthetic_demo_fast"
+# Ablation variants: name -> config overrides (each adds one component to the previous row).
+VARIANTS = {
+    "RO only": dict(tracking=dict(refine=False)),
+    "+ refinement": dict(tracking=dict(refine=True)),
+    "+ refinement + weighting": dict(tracking=dict(refine=True), volume=dict(weighting="depth_angle")),
+}
+
+
+def _synthetic(cache: Path) -> Path:
+    """The demo's input sequence (rendered once)."""
+    from profusion_live.pipeline.demo import ROOM
+    from profusion_live.synth import generate_sequence
+
+    d = cache / SYNTH
+    if not (d / "synth.json").is_file():
+        generate_sequence(d, scene_seed=0, room_size=ROOM, motion="fast", n_frames=90, width=640, height=480,
+                          overwrite=True)
+    return d
+
+
+def _run_synthetic(seq: Path, cfg, stride: int) -> dict:
+    """Reconstruct the synthetic sequence with the demo's volume placement (first camera at its GT pose)."""
+    import numpy as np
+
+    from profusion_live.datasets import open_dataset
+    from profusion_live.pipeline.demo import MARGIN
+    from profusion_live.pipeline.reconstruct import reconstruct_dataset
+
+    info = json.loads((seq / "synth.json").read_text())
+    ds = open_dataset(seq, stride=stride)
+    gt_t, gt_p = ds.groundtruth()
+    voxel = cfg.volume.voxel_size or 0.02
+    room = np.asarray(info.get("room_size", (4.0, 5.0, 2.7)), dtype=np.float64)
+    dims = tuple(int(math.ceil((r + 2 * MARGIN) / voxel / 8) * 8) for r in room)
+    first_cam = tuple(float(x) for x in (gt_p[0][:3, 3] + MARGIN) / (np.asarray(dims) * voxel))
+    cfg = cfg.with_overrides(volume=dict(voxel_size=voxel, dims=dims, first_cam=first_cam))
+    with tempfile.TemporaryDirectory() as td:
+        return reconstruct_dataset(ds, td, cfg, progress=False, mesh=False, first_pose=gt_p[0])
+
+
+def _row(name: str, stride: int, label: str, r: dict) -> str:
+    at, rp, bo = r.get("ate", {}), r.get("rpe", {}), r.get("ate_best_offset", {})
+    nan = float("nan")
+    rm = r.get("stage_ms", {}).get("refine")
+    ref_ms = f"{rm['median']:.1f}" if rm else "-"
+    best = (f"{bo['offset_ms']:+.0f}: {bo['rmse_cm']:.2f} / {bo['rot_rmse_deg']:.2f}" if bo
+            else "- (no clock)")
+    return (f"| {name} | {stride} | {label} | {r['frames']} | {at.get('rmse_cm', nan):.2f} | "
+            f"{at.get('rot_rmse_deg', nan):.2f} | {best} | {rp.get('trans_median_cm', nan):.2f} / "
+            f"{rp.get('rot_median_deg', nan):.2f} | {r['failed'] + r['gated']} | {r['fps']:.1f} | {ref_ms} |")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seqs", nargs="*", default=SEQS)
+    ap.add_argument("--seqs", nargs="*", default=None, help=f"default: {SEQS} (+ {SYNTH} with --ablation)")
     ap.add_argument("--strides", nargs="*", type=int, default=[1, 3])
-    ap.add_argument("--modes", nargs="*", default=["zero", "mix"])
+    ap.add_argument("--modes", nargs="*", default=None, help="start modes (default: zero mix; mix with --ablation)")
+    ap.add_argument("--ablation", action="store_true", help="rows per accuracy component (see VARIANTS)")
+    ap.add_argument("--variants", nargs="*", default=list(VARIANTS), help="ablation rows to run")
+    ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench", help="where the synthetic input is kept")
+    ap.add_argument("--json", type=Path, help="also write the reports of every run to this JSON file")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     from profusion_live import ops
     from profusion_live.config import load_config
     from profusion_live.pipeline.reconstruct import reconstruct
 
+    seqs = a.seqs if a.seqs is not None else SEQS + ([SYNTH] if a.ablation else [])
+    modes = a.modes or (["mix"] if a.ablation else ["zero", "mix"])
+    runs = [(m, v) for m in modes for v in (a.variants if a.ablation else [None])]
+    bad = [v for _, v in runs if v is not None and v not in VARIANTS]
+    if bad:
+        raise SystemExit(f"unknown variant(s) {bad}; known: {list(VARIANTS)}")
     print(f"kernels: {ops.backend()}")
-    print("| sequence | stride | start | frames | ATE cm | rot deg | RPE median cm / deg | untracked | FPS |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name in a.seqs:
-        seq = SHARED / name
+    print("| sequence | stride | " + ("variant (start)" if a.ablation else "start") + " | frames | ATE cm | rot deg | "
+          "best offset ms: ATE cm / rot deg | RPE median cm / deg | untracked | FPS | refine ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    out = []
+    for name in seqs:
+        synthetic = name == SYNTH
+        seq = _synthetic(a.cache) if synthetic else SHARED / name
         if not seq.is_dir():
             print(f"skip {name}: {seq} not found")
             continue
         for stride in a.strides:
-            for mode in a.modes:
-                cfg = load_config().with_overrides(data=dict(stride=stride), tracking=dict(start=mode))
-                with tempfile.TemporaryDirectory() as td:
-                    r = reconstruct(seq, td, cfg, progress=False, mesh=False)
-                at, rp = r.get("ate", {}), r.get("rpe", {})
-                print(f"| {name} | {stride} | {mode} | {r['frames']} | {at.get('rmse_cm', float('nan')):.2f} | "
-                      f"{at.get('rot_rmse_deg', float('nan')):.2f} | {rp.get('trans_median_cm', float('nan')):.2f} / "
-                      f"{rp.get('rot_median_deg', float('nan')):.2f} | {r['failed'] + r['gated']} | {r['fps']:.1f} |",
-                      flush=True)
+            for mode, variant in runs:
+                over = {k: dict(v) for k, v in VARIANTS[variant].items()} if variant else {}
+                over.setdefault("tracking", {})["start"] = mode
+                cfg = load_config().with_overrides(data=dict(stride=stride), **over)
+                if synthetic:
+                    r = _run_synthetic(seq, cfg, stride)
+                else:
+                    with tempfile.TemporaryDirectory() as td:
+                        r = reconstruct(seq, td, cfg, progress=False, mesh=False)
+                label = f"{variant} ({mode})" if variant else mode
+                print(_row(name, stride, label, r), flush=True)
+                out.append({"sequence": name, "stride": stride, "start": mode, "variant": variant,
+                            **{k: r.get(k) for k in ("frames", "failed", "gated", "fps", "ate", "ate_best_offset",
+                                                     "rpe", "stage_ms")}})
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(out, indent=2, default=str))
     return 0
 
 

@@ -1,5 +1,7 @@
 """Benchmark torch.ops.profusion kernels: RO fitness (ms/call, G lookups/s) per SIMD level and the torch
-reference, and integrate (ms/frame, 640x480), on TUM fr1/desk frames (or a synthetic plane scene if absent).
+reference, integrate (ms/frame, 640x480) and the dense refinement terms (refine_accumulate, ms/call at the
+refinement strides and per frame for the default schedule), on TUM fr1/desk frames (or a synthetic plane scene
+if absent).
 
     python benchmarks/bench_kernels.py [--voxel 0.01] [--reps 20]
 """
@@ -164,6 +166,36 @@ def main(argv=None):
                                                   fit_geom), 3, 1)
             cells["torch ref"] = f"{ms:.1f} ms {K * N / ms / 1e6:.3f} G/s"
         rows.append((f"ro_fitness K={K} N={N}", cells))
+
+    # --- dense refinement terms (refine_accumulate) at the refinement strides, and the per-frame schedule
+    from profusion_live.config import TrackingConfig
+
+    sched = TrackingConfig().refine_levels
+    T64 = np.asarray(T, dtype=np.float64)
+    per_stride: dict[str, dict[int, float]] = {}
+    for stride in sorted({s for s, _ in sched}, reverse=True):
+        H, W = depth.shape
+        v, u = torch.meshgrid(torch.arange(stride, H, stride), torch.arange(stride, W, stride), indexing="ij")
+        d = depth[v, u]
+        ok = d > 0
+        d, uu, vv = d[ok], u[ok].float(), v[ok].float()
+        pts = torch.stack([(uu - cx) / fx * d, (vv - cy) / fy * d, d], 1).contiguous()
+        cells = {}
+        n_obs = 0
+        for lv, name in zip(levels, names):
+            ms, mn = timeit(lambda: ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv),
+                            args.reps)
+            n_obs = int(ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv)[28])
+            cells[name] = f"{ms:.3f} ({mn:.3f}) ms"
+            per_stride.setdefault(name, {})[stride] = mn
+        if not args.no_reference:
+            ms, _ = timeit(lambda: ref.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01), 3, 1)
+            cells["torch ref"] = f"{ms:.1f} ms"
+            per_stride.setdefault("torch ref", {})[stride] = ms
+        rows.append((f"refine_accumulate stride {stride} N={len(pts)} ({n_obs} used)", cells))
+    fine = sched[-1][0]
+    cells = {n: f"{sum(k * t[s] for s, k in sched) + 2 * t[fine]:.2f} ms" for n, t in per_stride.items()}
+    rows.append((f"refinement kernels per frame ({'+'.join(f'{k}x{s}' for s, k in sched)} + 2 cost evals)", cells))
 
     w0 = max(len(r[0]) for r in rows) + 2
     w = max(22, *(len(c) for _, cells in rows for c in cells.values())) + 2

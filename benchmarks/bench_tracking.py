@@ -10,7 +10,9 @@ baseline checkout and this one alternate ``--reps`` times, so both see the same 
 
 Columns: FPS over the timed frames, ms per frame, RO kernel ms per frame (``ro_fitness`` / ``ro_iterate`` /
 ``ro_loop`` calls: fitness, update, and the C++ loop), RO iterations per frame, G point lookups/s inside those calls, the rest of the RO phase
-(Python glue, quality probe) and everything else (integration, start poses, keyframes).
+(Python glue, quality probe), the dense refinement after RO (``refine``) and everything else (integration,
+start poses, keyframes). ``--config LABEL=YAML`` adds rows of this checkout run with another config (e.g. the
+refinement off: ``tracking: {refine: false}``), alternating with the others in every repetition.
 """
 from __future__ import annotations
 
@@ -54,7 +56,7 @@ if hasattr(ops, "ro_loop"):  # the C++ loop after the first sweep: its iteration
         acc["t"] += time.perf_counter() - t0; acc["n"] += r[3] - 1; acc["lk"] += r[4]
         return r
     ro.ops.ro_loop = loop
-rec = Reconstruction(load_config(None), ds.layout)
+rec = Reconstruction(load_config(sys.argv[4] if len(sys.argv) > 4 else None), ds.layout)
 rec.run(iter(frames[:warm]), progress=False)
 acc.update(t=0.0, n=0, lk=0)
 t0 = time.perf_counter()
@@ -62,17 +64,20 @@ rec.run(iter(frames[warm:]), progress=False)
 el = time.perf_counter() - t0
 m = len(frames) - warm
 ro_ms = float(np.mean([r.ms.get("ro", 0.0) for r in rec.results[warm:]]))
+refine_ms = float(np.mean([r.ms.get("refine", 0.0) for r in rec.results[warm:]]))
 print(json.dumps({"fps": m / el, "frame_ms": el / m * 1e3, "kernel_ms": acc["t"] / m * 1e3, "calls": acc["n"] / m,
                   "gls": acc["lk"] / max(acc["t"], 1e-9) / 1e9, "ro_glue_ms": ro_ms - acc["t"] / m * 1e3,
-                  "other_ms": el / m * 1e3 - ro_ms, "backend": ops.backend()}))
+                  "other_ms": el / m * 1e3 - ro_ms - refine_ms, "refine_ms": refine_ms,
+                  "backend": ops.backend()}))
 """
 
 
-def measure(tree: Path | None, seq: str, n: int) -> dict:
+def measure(tree: Path | None, seq: str, n: int, config: Path | None = None) -> dict:
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = str(tree) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    out = subprocess.run([sys.executable, "-c", _CHILD, seq, str(n), str(DATA / seq)], env=env, capture_output=True,
+    cmd = [sys.executable, "-c", _CHILD, seq, str(n), str(DATA / seq)] + ([str(config.resolve())] if config else [])
+    out = subprocess.run(cmd, env=env, capture_output=True,
                          text=True, timeout=900, cwd=str(tree or ROOT))
     if out.returncode != 0:
         raise SystemExit(f"measurement failed ({tree or 'this checkout'}, {seq}):\n{out.stderr[-2000:]}")
@@ -83,14 +88,19 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seq", action="append", help="NAME[:FRAMES] under ../shared/data (repeatable)")
     ap.add_argument("--baseline", type=Path, help="another checkout of the project with its _C built in place")
+    ap.add_argument("--config", action="append", default=[], metavar="LABEL=YAML",
+                    help="also measure this checkout with a config file (repeatable), e.g. ro_only=norefine.yaml")
     ap.add_argument("--reps", type=int, default=2, help="measurements per checkout and sequence")
     ap.add_argument("--json", help="also write the rows to this JSON file")
     a = ap.parse_args()
     seqs = [(s.split(":")[0], int(s.split(":")[1]) if ":" in s else 40) for s in a.seq] if a.seq else list(DEFAULT)
-    trees = ([("baseline", a.baseline.resolve())] if a.baseline else []) + [("this", None)]
+    trees = ([("baseline", a.baseline.resolve(), None)] if a.baseline else []) + [("this", None, None)]
+    for spec in a.config:
+        label, _, path = spec.partition("=")
+        trees.append((label, None, Path(path)))
     rows = []
     hdr = (f"{'sequence':30s} {'checkout':9s} {'FPS':>6s} {'ms/frame':>8s} {'kernel':>7s} {'calls':>6s} "
-           f"{'G/s':>5s} {'RO glue':>7s} {'other':>6s}")
+           f"{'G/s':>5s} {'RO glue':>7s} {'refine':>6s} {'other':>6s}")
     print(hdr)
     print("-" * len(hdr))
     for seq, n in seqs:
@@ -98,11 +108,12 @@ def main() -> int:
             print(f"skipping {seq}: {DATA / seq} not found", file=sys.stderr)
             continue
         for rep in range(a.reps):
-            for label, tree in trees:
-                r = {"sequence": seq, "frames": n, "checkout": label, "rep": rep, **measure(tree, seq, n)}
+            for label, tree, config in trees:
+                r = {"sequence": seq, "frames": n, "checkout": label, "rep": rep, **measure(tree, seq, n, config)}
                 rows.append(r)
                 print(f"{seq:30s} {label:9s} {r['fps']:6.1f} {r['frame_ms']:8.1f} {r['kernel_ms']:7.1f} "
-                      f"{r['calls']:6.1f} {r['gls']:5.2f} {r['ro_glue_ms']:7.1f} {r['other_ms']:6.1f}", flush=True)
+                      f"{r['calls']:6.1f} {r['gls']:5.2f} {r['ro_glue_ms']:7.1f} {r['refine_ms']:6.2f} {r['other_ms']:6.1f}",
+                      flush=True)
         if a.baseline:
             import statistics as st
             fb = st.median(r["frame_ms"] for r in rows if r["sequence"] == seq and r["checkout"] == "baseline")

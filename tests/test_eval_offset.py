@@ -53,3 +53,10 @@ def test_offset_scan_without_overlap_raises():
     t = np.arange(0, 1, 0.01)
     with pytest.raises(TrajectoryError):
         time_offset_scan(t + 10, _rot_traj(t), t, _rot_traj(t))
+
+
+def test_offset_scan_needs_a_real_clock():
+    """7-Scenes stamps frames by index (1 s apart): shifting by milliseconds means nothing there."""
+    t = np.arange(0, 50, 1.0)
+    with pytest.raises(TrajectoryError, match="no real clock"):
+        time_offset_scan(t, _rot_traj(t / 30), t, _rot_traj(t / 30))

@@ -1,4 +1,4 @@
-// Dense refinement terms on the CPU (see refine_impl.h): OpenMP over points, each thread walks tiles of
+// Dense refinement terms on the CPU (see refine_impl.h): OpenMP over points (from 64k points on), each thread walks tiles of
 // kTile points and accumulates the 29 sums (H upper triangle, g, cost, count) in float32 lanes per tile,
 // added into a double per thread. SIMD: AVX-512 (16 points per step, 8 dword gathers of f16 bits) and
 // AVX2 (8 points per step), chosen at run time; the scalar path is the kernel body of refine_impl.h.
@@ -18,6 +18,7 @@ namespace pf {
 namespace {
 
 constexpr int kTile = 256;
+constexpr int64_t kParallelMin = 65536;
 
 #define PF_AVX512 __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,fma,f16c")))
 #define PF_AVX2 __attribute__((target("avx2,fma,f16c")))
@@ -265,7 +266,11 @@ void refine_accumulate_cpu(const RefineArgs& a, int simd, double* out) {
     for (int q = 0; q < kRefineAcc; ++q) out[q] = 0.0;
     const int64_t N = a.n_points;
     if (N == 0) return;
-    const int nt = (int)std::max<int64_t>(1, std::min<int64_t>(omp_get_max_threads(), (N + kTile - 1) / kTile));
+    // One call is short (~0.1 ms for 20k points with AVX-512): below kParallelMin points a single thread is
+    // faster and, on a loaded machine, far more predictable than waking the OpenMP team for every iteration.
+    const int nt = N < kParallelMin ? 1
+                                    : (int)std::max<int64_t>(1, std::min<int64_t>(omp_get_max_threads(),
+                                                                                  (N + kTile - 1) / kTile));
     std::vector<double> part((size_t)nt * kRefineAcc, 0.0);
 #pragma omp parallel num_threads(nt)
     {

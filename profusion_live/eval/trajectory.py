@@ -314,15 +314,20 @@ def time_offset_scan(est_t: np.ndarray, est_poses: np.ndarray, gt_t: np.ndarray,
     convention) beside the best offset shows whether a gain is a timing artefact. The best offset minimises the
     orientation RMSE (orientation-aligned, as ``rot_rmse_rotalign_deg``). Returns a JSON-able dict with the
     offset-0 and best rows (``offset_ms``, ``rmse_cm``, ``rot_rmse_deg``, ``rpe_rot_median_deg``, ``n``) and
-    the whole scan.
+    the whole scan. Raises :class:`TrajectoryError` when the ground truth has no real clock (samples more than
+    0.2 s apart, as the frame indices of 7-Scenes) or no overlap.
     """
     est_t, est_poses = _check_traj("estimate", est_t, est_poses)
     gt_t, gt_poses = _check_traj("ground truth", gt_t, gt_poses)
+    spacing = float(np.median(np.diff(np.sort(gt_t)))) if len(gt_t) > 1 else math.inf
+    if not spacing <= 0.2:
+        raise TrajectoryError(f"ground-truth samples are {spacing:g} s apart: no real clock to shift by tens of ms "
+                              "(e.g. 7-Scenes frame indices)")
     n_steps = int(round(max_offset / step))
     rows = []
     for k in range(-n_steps, n_steps + 1):
         off = k * step
-        ok, G = interpolate_poses(est_t + off, gt_t, gt_poses)
+        ok, G = interpolate_poses(est_t + off, gt_t, gt_poses, max_gap=max(0.05, 2.5 * spacing))
         if ok.sum() < 3:
             continue
         tt = est_t[ok]

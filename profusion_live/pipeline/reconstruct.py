@@ -201,15 +201,20 @@ class Reconstruction:
                               "rot_rmse_se3align_deg": round(a.rot_rmse_deg, 3), "n_matched": a.n_matched}
                 rep["rpe"] = {"trans_median_cm": round(r.trans_median_cm, 3), "trans_max_cm": round(r.trans_max_cm, 3),
                               "rot_median_deg": round(r.rot_median_deg, 3), "rot_max_deg": round(r.rot_max_deg, 3)}
-                # Clock offset between depth and ground truth: the best shift within +-50 ms beside offset 0.
-                from profusion_live.eval.trajectory import time_offset_scan
+            except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
+                log.warning("ATE could not be computed: %s", e)
+                rep["ate"] = {"error": str(e)}
+            # Clock offset between depth and ground truth: the best shift within +-50 ms beside offset 0.
+            from profusion_live.eval.trajectory import TrajectoryError, time_offset_scan
+            try:
                 b = time_offset_scan(t, p, gt_t, gt_p)["best"]
                 rep["ate_best_offset"] = {"offset_ms": b["offset_ms"], "rmse_cm": round(b["rmse_cm"], 3),
                                           "rot_rmse_deg": round(b["rot_rmse_deg"], 3),
                                           "rpe_rot_median_deg": round(b["rpe_rot_median_deg"], 3)}
+            except TrajectoryError as e:
+                log.info("no time-offset scan: %s", e)
             except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
-                log.warning("ATE could not be computed: %s", e)
-                rep["ate"] = {"error": str(e)}
+                log.warning("time-offset scan failed: %s", e)
         return rep
 
 
