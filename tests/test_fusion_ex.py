@@ -12,7 +12,7 @@ from profusion_live.geometry import inv_se3
 from profusion_live.ops import _reference as ref
 from test_refine import K, render, room_poses
 
-needs_ext = pytest.mark.skipif(not ops.simd_levels(), reason="profusion_live._C not built")
+needs_ext = pytest.mark.usefixtures("kernels")  # skips without profusion_live._C (fails with CI=true)
 
 
 def _volume(weighting: str = "none") -> TSDFVolume:

@@ -20,7 +20,7 @@ from profusion_live.tracking.refine import DenseRefiner, refine_enabled, refine_
 from profusion_live.tracking.ro import prepare_points
 
 LEVELS = ops.simd_levels()
-needs_ext = pytest.mark.skipif(not LEVELS, reason="profusion_live._C not built (pip install --no-build-isolation -e .)")
+needs_ext = pytest.mark.usefixtures("kernels")  # skips without profusion_live._C (fails with CI=true)
 
 # ------------------------------------------------------------------ an analytic room (exact depth, exact poses)
 ROOM = np.array([3.2, 2.4, 3.6])
