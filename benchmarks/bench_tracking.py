@@ -10,7 +10,8 @@ baseline checkout and this one alternate ``--reps`` times, so both see the same 
 
 Columns: FPS over the timed frames, ms per frame, RO kernel ms per frame (``ro_fitness`` / ``ro_iterate`` /
 ``ro_loop`` calls: fitness, update, and the C++ loop), RO iterations per frame, G point lookups/s inside those calls, the rest of the RO phase
-(Python glue, quality probe), the dense refinement after RO (``refine``) and everything else (integration,
+(Python glue, quality probe), the dense refinement after RO (``refine``: wall ms, ``cpu``: its thread CPU ms,
+``acc.``: share of frames whose refined pose was accepted) and everything else (integration,
 start poses, keyframes). ``--config LABEL=YAML`` adds rows of this checkout run with another config (e.g. the
 refinement off: ``tracking: {refine: false}``), alternating with the others in every repetition.
 """
@@ -65,9 +66,12 @@ el = time.perf_counter() - t0
 m = len(frames) - warm
 ro_ms = float(np.mean([r.ms.get("ro", 0.0) for r in rec.results[warm:]]))
 refine_ms = float(np.mean([r.ms.get("refine", 0.0) for r in rec.results[warm:]]))
+refine_cpu = float(np.mean([r.ms.get("refine_cpu", 0.0) for r in rec.results[warm:]]))
+acc_ok = [r.stats.get("refine") for r in rec.results[warm:] if r.stats.get("refine")]
 print(json.dumps({"fps": m / el, "frame_ms": el / m * 1e3, "kernel_ms": acc["t"] / m * 1e3, "calls": acc["n"] / m,
                   "gls": acc["lk"] / max(acc["t"], 1e-9) / 1e9, "ro_glue_ms": ro_ms - acc["t"] / m * 1e3,
-                  "other_ms": el / m * 1e3 - ro_ms - refine_ms, "refine_ms": refine_ms,
+                  "other_ms": el / m * 1e3 - ro_ms - refine_ms, "refine_ms": refine_ms, "refine_cpu_ms": refine_cpu,
+                  "refine_accepted": sum(x == "ok" for x in acc_ok) / max(1, len(acc_ok)),
                   "backend": ops.backend()}))
 """
 
@@ -100,7 +104,7 @@ def main() -> int:
         trees.append((label, None, Path(path)))
     rows = []
     hdr = (f"{'sequence':30s} {'checkout':9s} {'FPS':>6s} {'ms/frame':>8s} {'kernel':>7s} {'calls':>6s} "
-           f"{'G/s':>5s} {'RO glue':>7s} {'refine':>6s} {'other':>6s}")
+           f"{'G/s':>5s} {'RO glue':>7s} {'refine':>6s} {'cpu':>5s} {'acc.':>5s} {'other':>6s}")
     print(hdr)
     print("-" * len(hdr))
     for seq, n in seqs:
@@ -112,7 +116,8 @@ def main() -> int:
                 r = {"sequence": seq, "frames": n, "checkout": label, "rep": rep, **measure(tree, seq, n, config)}
                 rows.append(r)
                 print(f"{seq:30s} {label:9s} {r['fps']:6.1f} {r['frame_ms']:8.1f} {r['kernel_ms']:7.1f} "
-                      f"{r['calls']:6.1f} {r['gls']:5.2f} {r['ro_glue_ms']:7.1f} {r['refine_ms']:6.2f} {r['other_ms']:6.1f}",
+                      f"{r['calls']:6.1f} {r['gls']:5.2f} {r['ro_glue_ms']:7.1f} {r['refine_ms']:6.2f} {r['refine_cpu_ms']:5.2f} "
+                      f"{r['refine_accepted']:5.2f} {r['other_ms']:6.1f}",
                       flush=True)
         if a.baseline:
             import statistics as st

@@ -56,6 +56,9 @@ class RefineResult:
     move: tuple[float, float] = (0.0, 0.0)
     """Distance of ``raw_pose`` from the input: (metres, degrees)."""
     ms: float = 0.0
+    """Wall time of the step (milliseconds)."""
+    cpu_ms: float = 0.0
+    """CPU time of the calling thread in the step (milliseconds): what it costs on an idle core."""
 
 
 def refine_enabled(cfg: TrackingConfig) -> bool:
@@ -125,14 +128,14 @@ class DenseRefiner:
         return -S * (V[:, keep] @ (gs / w[keep]))
 
     def refine(self, fp: FramePoints, pose: np.ndarray) -> RefineResult:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         pose = np.asarray(pose, dtype=np.float64)
         samples = {s: torch.from_numpy(fp.sample(s, 0)) for s, _ in self.levels}
         fine = samples[self.levels[-1][0]]
         cost0, n0 = self._cost(fine, pose)
         res = RefineResult(pose, False, "few_points", pose, cost0, math.nan, n0, 0, 0)
         if n0 < self.min_points:
-            res.ms = (time.perf_counter() - t0) * 1e3
+            res.ms, res.cpu_ms = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
             return res
         T = pose.copy()
         it = 0
@@ -147,7 +150,7 @@ class DenseRefiner:
                 xi = self._step(H, g, scale)
                 if xi is None:
                     res.reason = "singular"
-                    res.ms = (time.perf_counter() - t0) * 1e3
+                    res.ms, res.cpu_ms = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
                     return res
                 T = orthonormalize(T @ se3_exp(xi))
                 it += 1
@@ -161,7 +164,7 @@ class DenseRefiner:
             res.reason = "cost_rose"
         else:
             res.pose, res.accepted, res.reason = T, True, "ok"
-        res.ms = (time.perf_counter() - t0) * 1e3
+        res.ms, res.cpu_ms = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
         return res
 
 

@@ -347,7 +347,7 @@ class Tracker:
         if self.refiner is not None and res.ok:  # sub-voxel polish of RO's pose; RO's pose kept when rejected
             rf = self.refiner.refine(fp, res.pose)
             res = dataclasses.replace(res, pose=rf.pose)
-            ms["refine"], st["refine"] = rf.ms, rf.reason
+            ms["refine"], ms["refine_cpu"], st["refine"] = rf.ms, rf.cpu_ms, rf.reason
         mode = cands[res.start_index][0]
         if reg_used and mode == "regressor":
             self.policy["regressor_wins"] += 1
