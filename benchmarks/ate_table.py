@@ -56,7 +56,7 @@ def _run_synthetic(seq: Path, cfg, stride: int) -> dict:
 
     info = json.loads((seq / "synth.json").read_text())
     ds = open_dataset(seq, stride=stride)
-    gt_t, gt_p = ds.groundtruth()
+    _, gt_p = ds.groundtruth()
     voxel = cfg.volume.voxel_size or 0.02
     room = np.asarray(info.get("room_size", (4.0, 5.0, 2.7)), dtype=np.float64)
     dims = tuple(int(math.ceil((r + 2 * MARGIN) / voxel / 8) * 8) for r in room)

@@ -4,13 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_refine import K, render, room_poses
 
 from profusion_live import ops
 from profusion_live.errors import ConfigError
 from profusion_live.fusion.volume import TSDFVolume, fusion_weights
 from profusion_live.geometry import inv_se3
 from profusion_live.ops import _reference as ref
-from test_refine import K, render, room_poses
 
 needs_ext = pytest.mark.usefixtures("kernels")  # skips without profusion_live._C (fails with CI=true)
 

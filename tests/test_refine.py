@@ -8,8 +8,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-
 from conftest import shared_seq
+
 from profusion_live import ops
 from profusion_live.config import TrackingConfig
 from profusion_live.frame import Intrinsics

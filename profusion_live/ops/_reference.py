@@ -245,14 +245,15 @@ def _update_ex(tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, colo
     wold = weight[idx].to(torch.int32)
     wo, wi = wold.to(_F32), inc.to(_F32)
     told = tsdf[idx].to(_F32)
-    has_col = color is not None and color.numel() > 0
+    col_img = color if color is not None and color.numel() > 0 else None
+    has_col = col_img is not None
     csel = (sdf.abs() <= tr) if has_col else torch.zeros_like(sdf, dtype=torch.bool)
     if not deintegrate:
         tsdf[idx] = ((told * wo + wi * tnew) / (wo + wi)).to(torch.float16)
         weight[idx] = torch.clamp(wold + inc, max=cap).to(torch.uint8)
-        if has_col:
+        if col_img is not None:
             ci, cwo, cwi = idx[csel], wo[csel, None], wi[csel, None]
-            col = color.reshape(-1, 3)[pix[csel]].to(_F32)
+            col = col_img.reshape(-1, 3)[pix[csel]].to(_F32)
             rgb[ci] = torch.floor((rgb[ci].to(_F32) * cwo + cwi * col) / (cwo + cwi) + 0.5).to(torch.uint8)
         return
     seen = wold > 0
@@ -266,10 +267,10 @@ def _update_ex(tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, colo
     t = (told[keep] * wo[keep] - wi[keep] * tnew[keep]) / wnf
     tsdf[k_idx] = torch.clamp(t, -1.0, 1.0).to(torch.float16)
     weight[k_idx] = wn[keep].to(torch.uint8)
-    if has_col:
+    if col_img is not None:
         cs = csel & keep
         ci, cwo, cwi = idx[cs], wo[cs, None], wi[cs, None]
-        col = color.reshape(-1, 3)[pix[cs]].to(_F32)
+        col = col_img.reshape(-1, 3)[pix[cs]].to(_F32)
         c = torch.floor((rgb[ci].to(_F32) * cwo - cwi * col) / (wn[cs, None].to(_F32)) + 0.5)
         rgb[ci] = torch.clamp(c, 0, 255).to(torch.uint8)
 

@@ -33,7 +33,7 @@ from profusion_live.tracking.ro import FramePoints
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RefineResult", "DenseRefiner", "refine_pose", "refine_enabled", "se3_exp"]
+__all__ = ["DenseRefiner", "RefineResult", "refine_enabled", "refine_pose", "se3_exp"]
 
 
 @dataclass
