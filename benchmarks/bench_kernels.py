@@ -67,15 +67,16 @@ def load_frames(n):
     return out, "synthetic"
 
 
-def timeit(fn, reps, warmup=2):
-    """(median, min) ms; the min is the better estimate on a shared, noisy 2-core VM."""
+def timeit(fn, reps, warmup=2, clock=time.perf_counter):
+    """(median, min) ms; the min is the better estimate on a shared, noisy 2-core VM. ``clock=time.thread_time``
+    measures the CPU time of the calling thread instead (for single-threaded calls on a loaded machine)."""
     for _ in range(warmup):
         fn()
     ts = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
     return statistics.median(ts) * 1e3, min(ts) * 1e3
 
 
@@ -183,8 +184,9 @@ def main(argv=None):
         cells = {}
         n_obs = 0
         for lv, name in zip(levels, names):
+            # single-threaded below 64k points (kernels/refine/refine_cpu.cpp): thread CPU time is robust to load
             ms, mn = timeit(lambda: ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv),
-                            args.reps)
+                            args.reps, clock=time.thread_time)
             n_obs = int(ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv)[28])
             cells[name] = f"{ms:.3f} ({mn:.3f}) ms"
             per_stride.setdefault(name, {})[stride] = mn
@@ -196,10 +198,26 @@ def main(argv=None):
     fine = sched[-1][0]
     cells = {n: f"{sum(k * t[s] for s, k in sched) + 2 * t[fine]:.2f} ms" for n, t in per_stride.items()}
     rows.append((f"refinement kernels per frame ({'+'.join(f'{k}x{s}' for s, k in sched)} + 2 cost evals)", cells))
+    # the whole step (sampling, kernels, Gauss-Newton algebra) on a frame of the fused volume, thread CPU time
+    from types import SimpleNamespace
+
+    from profusion_live.frame import Intrinsics
+    from profusion_live.tracking.refine import DenseRefiner
+    from profusion_live.tracking.ro import prepare_points
+
+    # the refiner reads tsdf / dims / geom / trunc only: the benchmark volume as is (no second allocation)
+    vol = SimpleNamespace(tsdf=fit_tsdf, dims=fit_dims, geom=fit_geom, trunc=0.05)
+    refiner = DenseRefiner(vol, TrackingConfig())  # type: ignore[arg-type]
+    intr_o = Intrinsics(fx, fy, cx, cy, depth.shape[1], depth.shape[0])
+    ms, mn = timeit(lambda: refiner.refine(prepare_points(depth.numpy(), intr_o), T64), args.reps,
+                    clock=time.thread_time)
+    best = f"C++ {ops.SIMD_NAMES[max(levels)]}" if levels else "torch ref"
+    rows.append(("refinement step per frame (DenseRefiner.refine, CPU ms)", {best: f"{ms:.2f} ({mn:.2f}) ms"}))
 
     w0 = max(len(r[0]) for r in rows) + 2
     w = max(22, *(len(c) for _, cells in rows for c in cells.values())) + 2
-    print("cells: median (min) over repetitions; G/s = K*N lookups / median time. integrate uses the best level.")
+    print("cells: median (min) over repetitions; G/s = K*N lookups / median time. integrate uses the best level. "
+          "refine rows: CPU time of the (single) calling thread.")
     print("".ljust(w0) + "".join(n.ljust(w) for n in names))
     for label, cells in rows:
         print(label.ljust(w0) + "".join(cells.get(n, "-").ljust(w) for n in names))

@@ -107,8 +107,9 @@ class DenseRefiner:
 
     def _cost(self, pts: torch.Tensor, pose: np.ndarray) -> tuple[float, int]:
         """Mean robust cost over all sampled points (a point without valid interpolation: residual = trunc)."""
-        _, _, c, n = self._terms(pts, pose)
-        m = len(pts)
+        v = self.vol
+        acc = ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd)
+        c, n, m = float(acc[27]), int(acc[28]), len(pts)
         d, tr = self.huber, self.vol.trunc
         worst = d * (tr - 0.5 * d) if tr > d else 0.5 * tr * tr
         return (c + worst * (m - n)) / max(m, 1), n
@@ -152,8 +153,9 @@ class DenseRefiner:
                     res.reason = "singular"
                     res.ms, res.cpu_ms = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
                     return res
-                T = orthonormalize(T @ se3_exp(xi))
+                T = T @ se3_exp(xi)  # exact rotations: re-orthonormalised once at the end
                 it += 1
+        T = orthonormalize(T)
         cost1, n1 = self._cost(fine, T)
         dt = float(np.linalg.norm(T[:3, 3] - pose[:3, 3]))
         dr = float(np.degrees(rotation_angle(T[:3, :3] @ pose[:3, :3].T)))
