@@ -8,7 +8,9 @@ Per frame:
    (ORB/SIFT + depth + RANSAC), IMU gyro rotation, the learned regressor (when weights are given,
    by policy) — one (10240, 32) RO sweep scores them all and the best continues (METHOD §3 "mix").
 2. Quality from RO statistics and a probe of the refined pose against the map: ``GOOD`` (fused),
-   ``POOR`` (not fused) or ``LOST`` (after ``lost_after`` consecutive non-GOOD frames).
+   ``POOR`` (not fused) or ``LOST`` (after ``lost_after`` consecutive non-GOOD frames). Then
+   (``tracking.refine``) a dense point-to-TSDF Gauss-Newton polish of RO's pose below the voxel size;
+   RO's pose is kept when the polish is rejected (see :mod:`profusion_live.tracking.refine`).
 3. While LOST: match the frame against stored keyframes (features + RANSAC), verify each hypothesis
    with RO against the TSDF seen from that keyframe; fusion resumes only after ``reloc_confirm``
    consecutive GOOD frames. No frame is fused while LOST or confirming.
