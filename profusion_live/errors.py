@@ -24,3 +24,11 @@ class RecordingError(ProfusionError):
 
 class DeviceError(ProfusionError):
     """A camera could not be found, opened or read."""
+
+
+class OutputError(ProfusionError):
+    """An output folder cannot be written, is locked by another run, or is not an output folder."""
+
+
+class TrackingError(ProfusionError):
+    """A run tracked too few of its frames to be a reconstruction (its outputs are still written)."""

@@ -1,10 +1,10 @@
-"""Small shared helpers with no engine dependencies: atomic file writes, a prefetch thread, and the one
-way the package imports Open3D (with a bundled libusb when the system has none)."""
+"""Small shared helpers with no engine dependencies: atomic file writes, image files read/written by bytes
+(any path), a prefetch thread, and the one way the package imports Open3D (with a bundled libusb when the system has none)."""
 from __future__ import annotations
 
-import logging
 import ctypes
 import ctypes.util
+import logging
 import os
 import queue
 import sys
@@ -56,6 +56,51 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
         raise
 
 
+def read_image(path: str | os.PathLike[str], flags: int | None = None) -> Any:
+    """Decode the image file at ``path`` (``cv2.imdecode`` of the bytes read by Python), or None when it is
+    missing, unreadable or not an image.
+
+    ``cv2.imread`` takes the path as a C string and crashes (or fails) on paths that are not valid
+    UTF-8; reading the bytes in Python works for every path the OS accepts. ``flags`` default:
+    ``cv2.IMREAD_UNCHANGED``.
+    """
+    import cv2
+    import numpy as np
+
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError:
+        return None
+    if not data:
+        return None
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    except cv2.error:
+        return None
+
+
+def write_image(path: str | os.PathLike[str], img: Any, params: list[int] | None = None) -> None:
+    """Encode ``img`` by the file extension of ``path`` (``cv2.imencode``) and write the bytes with Python
+    (any path the OS accepts, see :func:`read_image`); OSError if it cannot be encoded or written."""
+    import cv2
+
+    ok, buf = cv2.imencode(Path(path).suffix or ".png", img, params or [])
+    if not ok:
+        raise OSError(f"could not encode an image for {path}")
+    with open(path, "wb") as f:
+        f.write(buf.tobytes())
+
+
+def cache_dir() -> Path:
+    """The package's cache folder: ``$PROFUSION_CACHE_DIR`` when set and non-empty, else ``~/.cache/profusion_live``.
+
+    The one definition (particle sets, the JIT-built kernels, SDK logs and shims). Not created here.
+    """
+    env = os.environ.get("PROFUSION_CACHE_DIR", "").strip()
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "profusion_live"
+
+
 def progress_enabled(requested: bool = True) -> bool:
     """Whether to show a progress bar: asked for, and stderr is a terminal (logs and pipes stay readable)."""
     try:
@@ -99,7 +144,7 @@ def import_open3d() -> Any:
     Raises ``ImportError`` with a one-line reason when Open3D cannot be imported.
     """
     libusb_path()
-    import open3d  # noqa: PLC0415 - lazy on purpose: heavy, and only some commands need it
+    import open3d
 
     return open3d
 

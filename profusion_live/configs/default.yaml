@@ -60,3 +60,4 @@ data:
   max_frames: null
   depth_scale: null
   intrinsics: null
+  intrinsics_scale: null

@@ -7,8 +7,11 @@ surface as the all-voxel reference).
 """
 from __future__ import annotations
 
+import io
 import logging
 import os
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -237,12 +240,13 @@ class TSDFVolume:
         t = self.tsdf[:nvox].view(self.n_bricks, 512).numpy()[ids]
         w = self.weight.view(self.n_bricks, 512).numpy()[ids]
         c = self.rgb.view(self.n_bricks, 512, 3).numpy()[ids]
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, format="profusion-tsdf-v1", dims=np.array(self.dims), voxel_size=self.voxel_size,
-                                origin=self.origin, trunc=self.trunc, max_weight=self.max_weight,
-                                depth_max=self.depth_max, bricks=ids, tsdf=t, weight=w, rgb=c)
-        os.replace(tmp, path)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, format="profusion-tsdf-v1", dims=np.array(self.dims), voxel_size=self.voxel_size,
+                            origin=self.origin, trunc=self.trunc, max_weight=self.max_weight,
+                            depth_max=self.depth_max, bricks=ids, tsdf=t, weight=w, rgb=c)
+        from profusion_live.util import atomic_write
+
+        atomic_write(path, buf.getvalue())
 
     @classmethod
     def load(cls, path: str | Path) -> "TSDFVolume":
@@ -260,6 +264,8 @@ class TSDFVolume:
             vol.weight.view(vol.n_bricks, 512)[torch.from_numpy(ids)] = torch.from_numpy(z["weight"])
             vol.rgb.view(vol.n_bricks, 512, 3)[torch.from_numpy(ids)] = torch.from_numpy(z["rgb"])
             vol.touched[ids] = True
-        except (KeyError, ValueError, OSError) as e:
-            raise ProfusionError(f"{path} is not a readable profusion volume ({e})") from None
+        except (KeyError, ValueError, OSError, EOFError, IndexError, RuntimeError, zipfile.BadZipFile,
+                zlib.error) as e:  # truncated / corrupt archives raise any of these
+            raise ProfusionError(f"{path} is not a readable profusion volume (truncated or corrupt? "
+                                 f"{type(e).__name__}: {e})") from None
         return vol

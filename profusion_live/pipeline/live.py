@@ -38,8 +38,10 @@ import numpy as np
 from profusion_live.config import Config
 from profusion_live.errors import DeviceError, ProfusionError
 from profusion_live.frame import RGBDFrame
+from profusion_live.outputs import OutputSet
 from profusion_live.pipeline.reconstruct import Reconstruction, write_outputs
 from profusion_live.pipeline.stats import PipelineStats
+from profusion_live.pipeline.viewer import frame_stamp_ns
 from profusion_live.tracking.tracker import TrackResult
 
 log = logging.getLogger(__name__)
@@ -122,9 +124,11 @@ class MapSnapshot:
     origin: np.ndarray
     voxel_size: float
     copy_ms: float = 0.0
+    stamp_ns: int | None = None
+    """Capture time of the frame the snapshot was taken after (the viewers' time base), ns."""
 
     @staticmethod
-    def of(volume: Any, frame_index: int, pose: np.ndarray) -> MapSnapshot:
+    def of(volume: Any, frame_index: int, pose: np.ndarray, stamp_ns: int | None = None) -> MapSnapshot:
         t0 = time.perf_counter()
         ids = np.flatnonzero(volume.touched)
         n = volume.n_bricks
@@ -133,7 +137,7 @@ class MapSnapshot:
         rgb = volume.rgb.view(n, 512, 3).numpy()[ids]
         ms = (time.perf_counter() - t0) * 1e3
         return MapSnapshot(frame_index, np.array(pose, copy=True), ids, tsdf, weight, rgb, tuple(volume.brick_dims),
-                           np.array(volume.origin, copy=True), float(volume.voxel_size), ms)
+                           np.array(volume.origin, copy=True), float(volume.voxel_size), ms, stamp_ns)
 
     def _voxel_coords(self, sel_b: np.ndarray, sel_v: np.ndarray) -> np.ndarray:
         _nbx, nby, nbz = self.brick_dims
@@ -451,7 +455,7 @@ class LivePipeline:
                 if self._want_snapshots and rec.volume is not None and \
                         time.monotonic() - self._last_snapshot >= self.opt.snapshot_every:
                     self._last_snapshot = time.monotonic()
-                    snap = MapSnapshot.of(rec.volume, res.index, res.pose)
+                    snap = MapSnapshot.of(rec.volume, res.index, res.pose, frame_stamp_ns(frame))
                     st.add("snapshot_copy", snap.copy_ms)
                     st.snapshots += 1
                     for c in self.consumers:
@@ -544,8 +548,9 @@ class LivePipeline:
 
         prev = None
         if threading.current_thread() is threading.main_thread():
-            try:  # a second Ctrl-C must not cut the output writing short
-                prev = signal.signal(signal.SIGINT, lambda *_: log.warning("still finishing; please wait"))
+            try:  # a second Ctrl-C (or SIGTERM) must not cut the shutdown short
+                prev = {sig: signal.signal(sig, lambda *_: log.warning("still finishing; please wait"))
+                        for sig in (signal.SIGINT, signal.SIGTERM)}
             except ValueError:
                 prev = None
         try:
@@ -572,7 +577,8 @@ class LivePipeline:
             self.stats.finish()
         finally:
             if prev is not None:
-                signal.signal(signal.SIGINT, prev)
+                for sig, h in prev.items():
+                    signal.signal(sig, h)
 
     # -- outputs ------------------------------------------------------------------------------
     def report(self, groundtruth: Any = None, source: str = "") -> dict[str, Any]:
@@ -593,7 +599,25 @@ class LivePipeline:
         return write_outputs(self.rec, Path(out_dir), report, mesh=mesh)
 
 
-def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOptions | None = None,
+def _first_lap_ate(rec: Reconstruction, groundtruth: Any, last_index: int) -> dict[str, Any]:
+    """ATE of the first lap of a looped replay (later laps repeat the frames, not the ground-truth motion)."""
+    from profusion_live.eval.trajectory import ate
+
+    res = [r for r in rec.results if r.index <= last_index]
+    if len(res) < 3:
+        return {"error": "looped replay: fewer than 3 frames of the first lap were tracked"}
+    t = np.array([r.timestamp for r in res], dtype=np.float64)
+    p = np.array([r.pose for r in res], dtype=np.float64).reshape(-1, 4, 4)
+    try:
+        a = ate(t, p, *groundtruth)
+    except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
+        return {"error": str(e)}
+    return {"rmse_cm": round(a.rmse_m * 100, 3), "rot_rmse_deg": round(a.rot_rmse_rotalign_deg, 3),
+            "rot_rmse_se3align_deg": round(a.rot_rmse_deg, 3), "n_matched": a.n_matched,
+            "scope": f"first lap of a looped replay ({len(res)} of {len(rec.results)} frames)"}
+
+
+def run_live(source: Any, out_dir: str | Path | OutputSet, cfg: Config, *, options: LiveOptions | None = None,
              layout: str | None = None, consumers: list[Any] | None = None, recorder: Any | None = None,
              groundtruth: Any = None, progress: bool = True, mesh: bool = True,
              extra: dict[str, Any] | None = None,
@@ -601,7 +625,15 @@ def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOpti
     """Run the live pipeline on ``source`` and always write trajectory, mesh, config and report.
 
     Returns the report. Re-raises a stage failure (:class:`PipelineError`) after the outputs are written.
+    ``out_dir``: a folder (locked and staged here, see :class:`OutputSet`) or the caller's open OutputSet
+    (consumers writing into the set, e.g. :class:`SnapshotWriter`, then write into its ``dir``).
     """
+    if not isinstance(out_dir, OutputSet):
+        with OutputSet(out_dir) as outs:
+            return run_live(source, outs, cfg, options=options, layout=layout, consumers=consumers,
+                            recorder=recorder, groundtruth=groundtruth, progress=progress, mesh=mesh, extra=extra,
+                            on_result=on_result)
+    outs = out_dir
     pipe = LivePipeline(source, cfg, options=options, layout=layout, consumers=consumers, recorder=recorder,
                         progress=progress, on_result=on_result)
     err: PipelineError | None = None
@@ -621,19 +653,25 @@ def run_live(source: Any, out_dir: str | Path, cfg: Config, *, options: LiveOpti
             groundtruth = source.groundtruth()
         except Exception:  # noqa: BLE001
             groundtruth = None
-    rep = pipe.report(groundtruth=groundtruth, source=str(getattr(source, "_arg", "")) or
-                      str(getattr(getattr(source, "metadata", None), "backend", "")))
-    if rec_stats is not None:
-        rep["recording"] = rec_stats.as_dict() if hasattr(rec_stats, "as_dict") else dict(rec_stats)
-    if extra:
-        rep.update(extra)
-    if pipe.rec.results or pipe.rec.volume is not None:
-        pipe.write(out_dir, rep, mesh=mesh)
-    else:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        pipe.write(out, rep, mesh=False)
-        log.warning("no frame was tracked; wrote an empty trajectory and the report to %s", out)
+    lap_end = getattr(source, "first_lap_last_index", None)  # a looped replay: ground truth fits lap 1 only
+    with outs.finishing():
+        rep = pipe.report(groundtruth=None if lap_end is not None else groundtruth,
+                          source=str(getattr(source, "_arg", "")) or
+                          str(getattr(getattr(source, "metadata", None), "backend", "")))
+        if lap_end is not None and groundtruth is not None:
+            rep["ate"] = _first_lap_ate(pipe.rec, groundtruth, lap_end)
+        if rec_stats is not None:
+            rep["recording"] = rec_stats.as_dict() if hasattr(rec_stats, "as_dict") else dict(rec_stats)
+        if extra:
+            rep.update(extra)
+        if pipe.rec.results or pipe.rec.volume is not None:
+            pipe.write(outs.dir, rep, mesh=mesh)
+        else:
+            pipe.write(outs.dir, rep, mesh=False)
+            log.warning("no frame was tracked; wrote an empty trajectory and the report to %s", outs.out)
+        outs.commit()
+    if outs.interrupted:
+        rep["interrupted_while_writing"] = True
     if err is not None:
         raise err
     return rep
