@@ -37,7 +37,7 @@ class VolumeConfig:
     """Cap of the per-voxel fusion weight."""
     mark_stride: int = 2
     """Pixel stride used to find the bricks a frame touches."""
-    weighting: str = "none"
+    weighting: Literal["none", "depth", "depth_angle"] = "none"
     """Per-pixel fusion weights: 'none' (each observation 1), 'depth' (falls as 1/z^2 beyond 1 m, like the sensor
     noise) or 'depth_angle' (also times the cosine of the viewing angle to the surface normal)."""
 
@@ -181,12 +181,13 @@ class Config:
 _AT_LEAST_1 = {
     "volume": ("max_weight", "mark_stride"),
     "tracking": ("iterations", "max_advantage", "feature_count", "feature_min_inliers", "feature_ransac_iters",
-                 "lost_after", "keyframe_every", "keyframe_max", "reloc_candidates", "reloc_confirm"),
+                 "lost_after", "keyframe_every", "keyframe_max", "reloc_candidates", "reloc_confirm",
+                 "refine_min_points"),
     "data": ("stride", "max_frames"),
 }
 _POSITIVE = {
     "volume": ("voxel_size", "trunc", "depth_max"),
-    "tracking": ("s0", "feature_scale", "feature_inlier_m"),
+    "tracking": ("s0", "feature_scale", "feature_inlier_m", "refine_huber", "refine_max_trans", "refine_max_rot_deg"),
     "data": ("depth_scale", "intrinsics_scale"),
 }
 
