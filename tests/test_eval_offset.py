@@ -60,3 +60,16 @@ def test_offset_scan_needs_a_real_clock():
     t = np.arange(0, 50, 1.0)
     with pytest.raises(TrajectoryError, match="no real clock"):
         time_offset_scan(t, _rot_traj(t / 30), t, _rot_traj(t / 30))
+
+
+def test_evaluate_reports_offset_zero_and_best_offset():
+    from profusion_live.eval.trajectory import evaluate, format_report
+
+    gt_t = np.arange(0, 2, 0.01)
+    gt = _rot_traj(gt_t)
+    est_t = np.arange(0.1, 1.9, 1 / 30)
+    _, est = interpolate_poses(est_t - 0.02, gt_t, gt)  # the estimate's clock runs 20 ms early
+    d = evaluate(est_t, est, gt_t, gt)
+    assert d["best_offset"]["offset_ms"] == pytest.approx(-20.0)
+    assert d["ate"]["rot_rmse_rotalign_deg"] > 5 * d["best_offset"]["rot_rmse_deg"]
+    assert "best offset   -20 ms" in format_report(d)

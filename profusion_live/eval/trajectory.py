@@ -352,7 +352,12 @@ def evaluate(est_t: np.ndarray, est_poses: np.ndarray, gt_t: np.ndarray, gt_pose
     r = rpe(est_t, est_poses, gt_t, gt_poses, max_diff=max_diff, delta=1)
     span_gt = float(gt_t[-1] - gt_t[0]) if len(gt_t) > 1 else 0.0
     span_m = float(est_t[a.idx_est[-1]] - est_t[a.idx_est[0]])
+    try:  # the same trajectory with its clock shifted by the best offset within +-50 ms (None: no real clock)
+        best: dict[str, Any] | None = time_offset_scan(est_t, est_poses, gt_t, gt_poses)["best"]
+    except TrajectoryError:
+        best = None
     return {
+        "best_offset": best,
         "n_est": int(len(est_t)), "n_gt": int(len(gt_t)), "n_matched": a.n_matched, "max_diff_s": float(max_diff),
         "gt_duration_s": span_gt, "matched_duration_s": span_m,
         "ate": {
@@ -407,6 +412,10 @@ def format_report(d: dict[str, Any]) -> str:
         f"RPE rot       rmse {r['rot_rmse_deg']:.3f} deg  median {r['rot_median_deg']:.3f}  "
         f"min {r['rot_min_deg']:.3f}  max {r['rot_max_deg']:.3f} deg",
     ]
+    b = d.get("best_offset")
+    if b:
+        lines.append(f"best offset   {b['offset_ms']:+.0f} ms (within +-50 ms): ATE rmse {b['rmse_cm']:.2f} cm, "
+                     f"rot {b['rot_rmse_deg']:.2f} deg (orientation-aligned)")
     if not math.isfinite(a["rmse_m"]):
         lines.append("warning: non-finite ATE")
     return "\n".join(lines)
