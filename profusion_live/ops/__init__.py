@@ -260,6 +260,32 @@ def unpack_refine(acc: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
     return acc[_SYM], np.asarray(acc[21:27], dtype=np.float64), float(acc[27]), int(round(float(acc[28])))
 
 
+def integrate_ex(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tensor, cam_world: torch.Tensor,
+                 tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
+                 geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
+                 mark_stride: int = 2, pix_weight: torch.Tensor | None = None, weight_units: int = 1,
+                 deintegrate: bool = False) -> torch.Tensor:
+    """:func:`integrate` with per-pixel weights and/or de-integration.
+
+    ``pix_weight`` [H,W] float32 in (0, 1] (None: every pixel 1): each observation adds
+    ``round(w * weight_units)`` (at least 1) to the voxel weight, capped at ``max_weight * weight_units``, and
+    the TSDF/colour keep the weighted running average. ``deintegrate``: subtract the frame's contribution
+    instead (a voxel whose weight reaches 0 is unobserved again) — call it with the same depth, pose and
+    weights the frame was fused with. Returns the touched brick ids.
+    """
+    dims = _dims3(dims)
+    if color is None:
+        color = _EMPTY_U8
+    pw = torch.empty(0, dtype=torch.float32) if pix_weight is None else pix_weight
+    if has_kernel("integrate_ex"):
+        return torch.ops.profusion.integrate_ex(depth, color, intr, cam_world, tsdf, weight, rgb, dims[0], dims[1],
+                                                dims[2], geom, float(trunc), int(max_weight), float(depth_max),
+                                                int(mark_stride), pw, int(weight_units), bool(deintegrate))
+    _check_ref_args(tsdf, dims, geom)
+    return _reference.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims, geom, trunc, max_weight,
+                                depth_max, mark_stride, pix_weight, int(weight_units), bool(deintegrate))
+
+
 def advise_hugepage(t: torch.Tensor) -> bool:
     """Ask for transparent huge pages on a large CPU tensor (madvise). Call on ``torch.empty`` storage before
     filling it (e.g. ``tsdf = torch.empty(n, dtype=torch.float16); advise_hugepage(tsdf); tsdf.fill_(1)``).
