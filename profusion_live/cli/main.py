@@ -26,7 +26,7 @@ EPILOG = """examples:
 
 # Each module has ``register(subparsers)`` adding its subcommands (with ``set_defaults(func=...)``).
 EXTRA_COMMAND_MODULES = ("profusion_live.cli.capture_cmds", "profusion_live.cli.train_cmds",
-                         "profusion_live.cli.live_cmds")
+                         "profusion_live.cli.live_cmds", "profusion_live.cli.calib_cmds")
 
 
 def _add_data_args(p: argparse.ArgumentParser) -> None:
@@ -226,6 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--height", type=int, default=480)
     d.add_argument("--motion", default="fast", choices=["smooth", "fast", "shake", "fast_rotation"])
     d.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--intrinsics", help="camera profile used instead of the renderer's exact intrinsics")
     _add_engine_args(d)
     d.set_defaults(func=cmd_demo)
 
