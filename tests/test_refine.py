@@ -245,3 +245,23 @@ def test_tracker_refines_ro_pose_on_synthetic_frames(room):
             assert all("refine" in r.ms for r in out[1:])
     assert errs[True] < 0.004, errs  # the first frames see a map of one or two views
     assert errs[True] < errs[False], errs
+
+
+def test_live_frame_budget_skips_the_refinement(room):
+    """Past the live frame budget the polish is skipped (RO's pose kept, counted), as the other optional steps."""
+    import time
+
+    from profusion_live.config import VolumeConfig
+    from profusion_live.frame import RGBDFrame
+    from profusion_live.tracking.tracker import Tracker
+
+    poses = room_poses(3)
+    vol = TSDFVolume((168, 128, 184), 0.02, np.array([-0.08, -0.08, -0.08]), trunc=0.08, depth_max=6.0)
+    tr = Tracker(vol, replace(TrackingConfig(), start="zero"), VolumeConfig(voxel_size=0.02, trunc=0.08, depth_max=6.0))
+    out = []
+    for i, T in enumerate(poses):
+        fr = RGBDFrame(index=i, timestamp=i / 30, depth=render(T), color=None, intrinsics=K)
+        out.append(tr.process(fr, first_pose=T if i == 0 else None,
+                              deadline=None if i < 2 else time.perf_counter() - 1.0))
+    assert "refine" in out[1].ms and "refine" not in out[2].ms
+    assert tr.policy.get("budget_skipped_refine") == 1

@@ -10,7 +10,8 @@ Per frame:
 2. Quality from RO statistics and a probe of the refined pose against the map: ``GOOD`` (fused),
    ``POOR`` (not fused) or ``LOST`` (after ``lost_after`` consecutive non-GOOD frames). Then
    (``tracking.refine``) a dense point-to-TSDF Gauss-Newton polish of RO's pose below the voxel size;
-   RO's pose is kept when the polish is rejected (see :mod:`profusion_live.tracking.refine`).
+   RO's pose is kept when the polish is rejected (see :mod:`profusion_live.tracking.refine`) and, in live
+   mode, when the frame budget is already spent.
 3. While LOST: match the frame against stored keyframes (features + RANSAC), verify each hypothesis
    with RO against the TSDF seen from that keyframe; fusion resumes only after ``reloc_confirm``
    consecutive GOOD frames. No frame is fused while LOST or confirming.
@@ -346,7 +347,9 @@ class Tracker:
                     cands, res, quality, st = [rc], res2, q2, st2
         t3 = time.perf_counter()
         ms["ro"] = (t3 - t2) * 1e3
-        if self.refiner is not None and res.ok:  # sub-voxel polish of RO's pose; RO's pose kept when rejected
+        if self.refiner is not None and res.ok and deadline is not None and t3 >= deadline:
+            self.policy["budget_skipped_refine"] = self.policy.get("budget_skipped_refine", 0) + 1
+        elif self.refiner is not None and res.ok:  # sub-voxel polish of RO's pose; RO's pose kept when rejected
             rf = self.refiner.refine(fp, res.pose)
             res = dataclasses.replace(res, pose=rf.pose)
             ms["refine"], ms["refine_cpu"], st["refine"] = rf.ms, rf.cpu_ms, rf.reason
