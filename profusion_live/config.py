@@ -41,6 +41,9 @@ class VolumeConfig:
     device: str = "auto"
     """Where the volume, the frames and the RO loop live: 'auto' (the GPU when torch sees one and the kernels
     were built with CUDA, else the CPU), 'cpu' or 'cuda' / 'cuda:N'. Mesh extraction always runs on the CPU."""
+    weighting: Literal["none", "depth", "depth_angle"] = "none"
+    """Per-pixel fusion weights: 'none' (each observation 1), 'depth' (falls as 1/z^2 beyond 1 m, like the sensor
+    noise) or 'depth_angle' (also times the cosine of the viewing angle to the surface normal)."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,21 @@ class TrackingConfig:
     regressor_policy: Literal["auto", "always"] = "auto"
     """'always' run the regressor each frame, or 'auto': each frame on a GPU (--device cuda, as in the paper), on
     the CPU only when cheap candidates disagree or score badly."""
+    refine: bool = True
+    """Dense point-to-TSDF Gauss-Newton refinement of the RO pose (trilinear TSDF, Huber); never in method 'reference'."""
+    refine_levels: tuple[tuple[int, int], ...] = ((16, 2), (8, 2), (4, 2))
+    """Refinement schedule, coarse to fine: (pixel stride at 640 px width, Gauss-Newton iterations)."""
+    refine_huber: float = 0.01
+    """Huber threshold of the refinement residuals (metres)."""
+    refine_max_trans: float = 0.03
+    """Rejection: keep RO's pose when the refinement moves it more than this (metres) ..."""
+    refine_max_rot_deg: float = 3.0
+    """... or more than this (degrees), or when the robust cost at the finest stride rises."""
+    refine_min_points: int = 200
+    """Rejection: keep RO's pose when fewer usable points (all 8 corners observed) remain at the finest stride."""
+    refine_degenerate: float = 1e-3
+    """Degeneracy: eigen-directions of the Gauss-Newton matrix (rotation scaled by the mean depth) weaker than this
+    share of the strongest are not refined (RO's estimate kept there, e.g. along a single wall)."""
 
 
 @dataclass(frozen=True)
@@ -168,12 +186,13 @@ class Config:
 _AT_LEAST_1 = {
     "volume": ("max_weight", "mark_stride"),
     "tracking": ("iterations", "max_advantage", "feature_count", "feature_min_inliers", "feature_ransac_iters",
-                 "lost_after", "keyframe_every", "keyframe_max", "reloc_candidates", "reloc_confirm"),
+                 "lost_after", "keyframe_every", "keyframe_max", "reloc_candidates", "reloc_confirm",
+                 "refine_min_points"),
     "data": ("stride", "max_frames"),
 }
 _POSITIVE = {
     "volume": ("voxel_size", "trunc", "depth_max"),
-    "tracking": ("s0", "feature_scale", "feature_inlier_m"),
+    "tracking": ("s0", "feature_scale", "feature_inlier_m", "refine_huber", "refine_max_trans", "refine_max_rot_deg"),
     "data": ("depth_scale", "intrinsics_scale"),
 }
 

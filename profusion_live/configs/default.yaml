@@ -10,6 +10,7 @@ volume:
   max_weight: 40
   mark_stride: 2
   device: auto            # auto (GPU when usable) | cpu | cuda | cuda:N
+  weighting: none         # none | depth (1/z^2) | depth_angle (1/z^2 x cos of the viewing angle)
 tracking:
   start: mix              # zero | const_vel | features | imu | mix (all available)
   levels: [[10240, 32], [3072, 16], [1024, 8]]
@@ -46,6 +47,13 @@ tracking:
   regressor_weights: null # path of profusion_pr.pth; null = weight-free starts only
   regressor_arch: vitl    # vitl | vitb | vits
   regressor_policy: auto  # auto | always
+  refine: true            # dense point-to-TSDF Gauss-Newton after RO (off in method: reference)
+  refine_levels: [[16, 2], [8, 2], [4, 2]]   # (pixel stride, iterations), coarse to fine
+  refine_huber: 0.01      # metres
+  refine_max_trans: 0.03  # reject (keep RO's pose) beyond 3 cm ...
+  refine_max_rot_deg: 3.0 # ... or 3 degrees, or when the robust cost rises
+  refine_min_points: 200
+  refine_degenerate: 0.001   # directions weaker than this x the strongest keep RO's estimate
 data:
   stride: 1
   drop: 0.0
