@@ -1,5 +1,7 @@
 """Benchmark torch.ops.profusion kernels: RO fitness (ms/call, G lookups/s) per SIMD level and the torch
-reference, and integrate (ms/frame, 640x480), on TUM fr1/desk frames (or a synthetic plane scene if absent).
+reference, integrate (ms/frame, 640x480) and the dense refinement terms (refine_accumulate, ms/call at the
+refinement strides and per frame for the default schedule), on TUM fr1/desk frames (or a synthetic plane scene
+if absent).
 
     python benchmarks/bench_kernels.py [--voxel 0.01] [--reps 20]
 """
@@ -61,15 +63,16 @@ def load_frames(n):
     return out, "synthetic"
 
 
-def timeit(fn, reps, warmup=2):
-    """(median, min) ms; the min is the better estimate on a shared, noisy 2-core VM."""
+def timeit(fn, reps, warmup=2, clock=time.perf_counter):
+    """(median, min) ms; the min is the better estimate on a shared, noisy 2-core VM. ``clock=time.thread_time``
+    measures the CPU time of the calling thread instead (for single-threaded calls on a loaded machine)."""
     for _ in range(warmup):
         fn()
     ts = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
     return statistics.median(ts) * 1e3, min(ts) * 1e3
 
 
@@ -161,9 +164,56 @@ def main(argv=None):
             cells["torch ref"] = f"{ms:.1f} ms {K * N / ms / 1e6:.3f} G/s"
         rows.append((f"ro_fitness K={K} N={N}", cells))
 
+    # --- dense refinement terms (refine_accumulate) at the refinement strides, and the per-frame schedule
+    from profusion_live.config import TrackingConfig
+
+    sched = TrackingConfig().refine_levels
+    T64 = np.asarray(T, dtype=np.float64)
+    per_stride: dict[str, dict[int, float]] = {}
+    for stride in sorted({s for s, _ in sched}, reverse=True):
+        H, W = depth.shape
+        v, u = torch.meshgrid(torch.arange(stride, H, stride), torch.arange(stride, W, stride), indexing="ij")
+        d = depth[v, u]
+        ok = d > 0
+        d, uu, vv = d[ok], u[ok].float(), v[ok].float()
+        pts = torch.stack([(uu - cx) / fx * d, (vv - cy) / fy * d, d], 1).contiguous()
+        cells = {}
+        n_obs = 0
+        for lv, name in zip(levels, names):
+            # single-threaded below 64k points (kernels/refine/refine_cpu.cpp): thread CPU time is robust to load
+            ms, mn = timeit(lambda: ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv),
+                            args.reps, clock=time.thread_time)
+            n_obs = int(ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv)[28])
+            cells[name] = f"{ms:.3f} ({mn:.3f}) ms"
+            per_stride.setdefault(name, {})[stride] = mn
+        if not args.no_reference:
+            ms, _ = timeit(lambda: ref.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01), 3, 1)
+            cells["torch ref"] = f"{ms:.1f} ms"
+            per_stride.setdefault("torch ref", {})[stride] = ms
+        rows.append((f"refine_accumulate stride {stride} N={len(pts)} ({n_obs} used)", cells))
+    fine = sched[-1][0]
+    cells = {n: f"{sum(k * t[s] for s, k in sched) + 2 * t[fine]:.2f} ms" for n, t in per_stride.items()}
+    rows.append((f"refinement kernels per frame ({'+'.join(f'{k}x{s}' for s, k in sched)} + 2 cost evals)", cells))
+    # the whole step (sampling, kernels, Gauss-Newton algebra) on a frame of the fused volume, thread CPU time
+    from types import SimpleNamespace
+
+    from profusion_live.frame import Intrinsics
+    from profusion_live.tracking.refine import DenseRefiner
+    from profusion_live.tracking.ro import prepare_points
+
+    # the refiner reads tsdf / dims / geom / trunc only: the benchmark volume as is (no second allocation)
+    vol = SimpleNamespace(tsdf=fit_tsdf, dims=fit_dims, geom=fit_geom, trunc=0.05)
+    refiner = DenseRefiner(vol, TrackingConfig())  # type: ignore[arg-type]
+    intr_o = Intrinsics(fx, fy, cx, cy, depth.shape[1], depth.shape[0])
+    ms, mn = timeit(lambda: refiner.refine(prepare_points(depth.numpy(), intr_o), T64), args.reps,
+                    clock=time.thread_time)
+    best = f"C++ {ops.SIMD_NAMES[max(levels)]}" if levels else "torch ref"
+    rows.append(("refinement step per frame (DenseRefiner.refine, CPU ms)", {best: f"{ms:.2f} ({mn:.2f}) ms"}))
+
     w0 = max(len(r[0]) for r in rows) + 2
     w = max(22, *(len(c) for _, cells in rows for c in cells.values())) + 2
-    print("cells: median (min) over repetitions; G/s = K*N lookups / median time. integrate uses the best level.")
+    print("cells: median (min) over repetitions; G/s = K*N lookups / median time. integrate uses the best level. "
+          "refine rows: CPU time of the (single) calling thread.")
     print("".ljust(w0) + "".join(n.ljust(w) for n in names))
     for label, cells in rows:
         print(label.ljust(w0) + "".join(cells.get(n, "-").ljust(w) for n in names))

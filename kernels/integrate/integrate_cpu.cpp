@@ -180,6 +180,10 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
     IntegrateParams p;
     integrate_make_params(a.depth, a.height, a.width, a.color, a.intr, a.cam_world, a.dim, a.geom, a.trunc,
                           a.max_weight, a.depth_max, a.mark_stride, &p);
+    p.pix_weight = a.pix_weight;
+    p.weight_units = a.weight_units < 1 ? 1 : a.weight_units;
+    p.deintegrate = a.deintegrate;
+    const bool ex = p.pix_weight != nullptr || p.deintegrate;  // weighted / de-integration: scalar voxel update
 
     const int64_t nbricks = (int64_t)p.nb[0] * p.nb[1] * p.nb[2];
     std::vector<uint8_t> marks((size_t)nbricks, 0);
@@ -223,6 +227,12 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
         const int by = (int)((br / nbz) % nby);
         const int bx = (int)(br / ((int64_t)nbz * nby));
         const int64_t base = br * 512;
+        if (ex) {
+            for (int l = 0; l < 512; ++l)
+                integrate_voxel_ex(p, bx * 8 + (l >> 6), by * 8 + ((l >> 3) & 7), bz * 8 + (l & 7), base + l, a.tsdf,
+                                   a.weight, a.rgb);
+            continue;
+        }
         if (use_simd) {
             integrate_brick_avx512(p, bx, by, bz, base, a.tsdf, a.weight, a.rgb);
             continue;

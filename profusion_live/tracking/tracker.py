@@ -8,13 +8,17 @@ Per frame:
    (ORB/SIFT + depth + RANSAC), IMU gyro rotation, the learned regressor (when weights are given,
    by policy) — one (10240, 32) RO sweep scores them all and the best continues (METHOD §3 "mix").
 2. Quality from RO statistics and a probe of the refined pose against the map: ``GOOD`` (fused),
-   ``POOR`` (not fused) or ``LOST`` (after ``lost_after`` consecutive non-GOOD frames).
+   ``POOR`` (not fused) or ``LOST`` (after ``lost_after`` consecutive non-GOOD frames). Then
+   (``tracking.refine``) a dense point-to-TSDF Gauss-Newton polish of RO's pose below the voxel size;
+   RO's pose is kept when the polish is rejected (see :mod:`profusion_live.tracking.refine`) and, in live
+   mode, when the frame budget is already spent.
 3. While LOST: match the frame against stored keyframes (features + RANSAC), verify each hypothesis
    with RO against the TSDF seen from that keyframe; fusion resumes only after ``reloc_confirm``
    consecutive GOOD frames. No frame is fused while LOST or confirming.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -31,6 +35,7 @@ from profusion_live.tracking.initialisers import (FeatureFrame, RelPose, extract
                                                   imu_relative_rotation)
 from profusion_live.tracking.keyframes import KeyframeStore, pose_distance
 from profusion_live.tracking.ro import FramePoints, RandomizedOptimizer, ROResult, prepare_points
+from profusion_live.tracking.refine import DenseRefiner, refine_enabled
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +104,9 @@ class Tracker:
         self.cfg = tcfg
         self.vcfg = vcfg
         self.ro = RandomizedOptimizer(volume, tcfg)
+        # the refinement kernel has a CPU body only so far: GPU volumes keep RO's pose (issue: CUDA refine)
+        on_cpu = getattr(getattr(volume, "device", None), "type", "cpu") == "cpu"
+        self.refiner = DenseRefiner(volume, tcfg) if refine_enabled(tcfg) and on_cpu else None
         self.extra_starts = extra_starts  # callable(frame, tracker) -> list[(name, pose)]
         self.regressor = regressor  # object with relative_pose(prev_frame, cur_frame) -> T_prev_cur
         if self.regressor is None and tcfg.regressor_weights:
@@ -376,6 +384,12 @@ class Tracker:
                     cands, res, quality, st = [rc], res2, q2, st2
         t3 = time.perf_counter()
         ms["ro"] = (t3 - t2) * 1e3
+        if self.refiner is not None and res.ok and deadline is not None and t3 >= deadline:
+            self.policy["budget_skipped_refine"] = self.policy.get("budget_skipped_refine", 0) + 1
+        elif self.refiner is not None and res.ok:  # sub-voxel polish of RO's pose; RO's pose kept when rejected
+            rf = self.refiner.refine(fp, res.pose)
+            res = dataclasses.replace(res, pose=rf.pose)
+            ms["refine"], ms["refine_cpu"], st["refine"] = rf.ms, rf.cpu_ms, rf.reason
         mode = cands[res.start_index][0]
         if reg_used and mode == "regressor":
             self.policy["regressor_wins"] += 1
