@@ -72,3 +72,36 @@ class RGBDFrame:
         """Share of pixels with valid (finite, > 0) depth."""
         d = self.depth
         return float(np.count_nonzero((d > 0) & (d < np.inf))) / max(1, d.size)  # NaN compares False
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """One IMU reading: the single IMU type from capture to tracker (``frame.meta["imu"]`` is a list of these).
+
+    ``gyro`` is the angular rate in rad/s, ``accel`` the specific force in m/s^2 (either may be None when the
+    device delivered only one of them at this time), both in the axes named by ``frame``: ``"imu"`` (the
+    device's IMU axes; ``frame.meta["imu_R_cam_imu"]``, a 3x3 rotation of IMU axes into the camera's, maps
+    them to the camera) or ``"camera"`` (already in the OpenCV camera axes of the frame).
+    """
+
+    t_ns: int
+    """Device timestamp in nanoseconds (the clock of the frames' ``device_ts_ns``)."""
+    gyro: tuple[float, float, float] | None = None
+    accel: tuple[float, float, float] | None = None
+    frame: str = "imu"
+
+    def __post_init__(self) -> None:
+        if self.frame not in IMU_FRAMES:
+            raise ValueError(f"ImuSample.frame must be one of {IMU_FRAMES}, got {self.frame!r}")
+        for name in ("gyro", "accel"):
+            v = getattr(self, name)
+            if v is not None:
+                t = tuple(float(x) for x in v)
+                if len(t) != 3:
+                    raise ValueError(f"ImuSample.{name} needs 3 values, got {len(t)}")
+                object.__setattr__(self, name, t)
+        object.__setattr__(self, "t_ns", int(self.t_ns))
+
+
+#: Axes an :class:`ImuSample` can be expressed in.
+IMU_FRAMES = ("imu", "camera")

@@ -8,6 +8,7 @@ from conftest import shared_seq
 from profusion_live.config import TrackingConfig, VolumeConfig, load_config
 from profusion_live.fusion.volume import TSDFVolume
 from profusion_live.geometry import inv_se3, make_se3, quat_to_rot, rotation_angle
+from profusion_live.frame import ImuSample
 from profusion_live.tracking.initialisers import (estimate_relative_pose, extract_features, feature_relative_pose,
                                                   integrate_gyro)
 from profusion_live.tracking.tracker import START_MODES, Tracker
@@ -58,7 +59,7 @@ def test_gyro_integration_matches_ground_truth_rotation():
     w = np.array([0.3, -2.0, 0.5])  # rad/s, body frame
     R_ci = quat_to_rot(rng.normal(size=4))
     dt_ns = 5_000_000  # 200 Hz
-    samples = [(k * dt_ns, R_ci.T @ w, (0, 9.81, 0)) for k in range(0, 8)]
+    samples = [ImuSample(k * dt_ns, gyro=R_ci.T @ w, accel=(0, 9.81, 0)) for k in range(0, 8)]
     R = integrate_gyro(samples, 0, 7 * dt_ns + 1_000_000, R_cam_imu=R_ci)  # 36 ms
     th = 0.036 * np.linalg.norm(w)
     k = w / np.linalg.norm(w)
@@ -87,7 +88,7 @@ def _imu_frames(fr):
         ang = rotation_angle(R)
         ax = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(ang) + 1e-12)
         out.append(dataclasses.replace(fr[i], meta={"t_ns": int((i + 1) * 1e8),
-                                                    "imu": [(int(i * 1e8), ax * ang / 0.1, (0.0, 0.0, 0.0))]}))
+                                                    "imu": [ImuSample(int(i * 1e8), gyro=ax * ang / 0.1, frame="camera")]}))
     return out
 
 

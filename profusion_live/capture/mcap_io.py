@@ -13,7 +13,9 @@ topic                           schema                       contents
                                                              convention; datasets keep their own)
 ``/camera/color/calibration``   ``foxglove.CameraCalibration``
 ``/camera/depth/calibration``   ``foxglove.CameraCalibration``
-``/imu``                        JSON                         ``{"t_ns", "kind", "x", "y", "z"}``
+``/imu``                        JSON                         ``{"t_ns", "kind", "x", "y", "z", "frame"}``
+                                                             (one message per gyro / accel reading of an
+                                                             :class:`~profusion_live.frame.ImuSample`)
 ``/groundtruth``                ``foxglove.FrameTransform``   ``world`` -> ``camera_gt`` poses
 ==============================  ===========================  ========================================
 
@@ -40,7 +42,7 @@ import numpy as np
 
 from profusion_live.capture.source import SourceMetadata
 from profusion_live.errors import RecordingError
-from profusion_live.frame import Intrinsics, RGBDFrame
+from profusion_live.frame import ImuSample, Intrinsics, RGBDFrame
 
 log = logging.getLogger(__name__)
 
@@ -59,8 +61,29 @@ MAGIC = b"\x89MCAP0\r\n"
 IMU_JSON_SCHEMA = json.dumps({
     "type": "object", "title": "profusion.ImuSample",
     "properties": {"t_ns": {"type": "integer"}, "kind": {"type": "string", "enum": ["accel", "gyro"]},
-                   "x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
+                   "x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"},
+                   "frame": {"type": "string", "enum": ["imu", "camera"]}},
 }).encode()
+
+
+def imu_messages(sample: ImuSample) -> list[dict[str, Any]]:
+    """The ``/imu`` JSON messages of one sample: one per reading it holds (gyro rad/s, accel m/s^2)."""
+    out = []
+    for kind, v in (("gyro", sample.gyro), ("accel", sample.accel)):
+        if v is not None:
+            out.append({"t_ns": int(sample.t_ns), "kind": kind, "x": float(v[0]), "y": float(v[1]),
+                        "z": float(v[2]), "frame": sample.frame})
+    return out
+
+
+def imu_sample_from_message(d: dict[str, Any]) -> ImuSample:
+    """An ``/imu`` JSON message back to an :class:`ImuSample` (recordings without ``frame``: IMU axes)."""
+    kind = d.get("kind")
+    if kind not in ("gyro", "accel"):
+        raise RecordingError(f"IMU message of unknown kind {kind!r}")
+    v = (float(d["x"]), float(d["y"]), float(d["z"]))
+    return ImuSample(int(d["t_ns"]), gyro=v if kind == "gyro" else None, accel=v if kind == "accel" else None,
+                     frame=str(d.get("frame", "imu")))
 
 
 def _pb():
@@ -247,12 +270,13 @@ class McapFrameWriter:
                 self.write_imu(s, host)
         self.frames += 1
 
-    def write_imu(self, sample: dict[str, Any], host_ns: int | None = None) -> None:
-        t = int(sample["t_ns"])
-        data = json.dumps({"t_ns": t, "kind": str(sample["kind"]), "x": float(sample["x"]), "y": float(sample["y"]),
-                           "z": float(sample["z"])}).encode()
-        self._w.add_message(self._ch[TOPIC_IMU], log_time=int(host_ns if host_ns is not None else t), data=data,
-                            publish_time=t)
+    def write_imu(self, sample: ImuSample, host_ns: int | None = None) -> None:
+        if not isinstance(sample, ImuSample):
+            raise RecordingError(f"IMU samples must be profusion_live.frame.ImuSample, got {type(sample).__name__}")
+        t = int(sample.t_ns)
+        for m in imu_messages(sample):
+            self._w.add_message(self._ch[TOPIC_IMU], log_time=int(host_ns if host_ns is not None else t),
+                                data=json.dumps(m).encode(), publish_time=t)
 
     def write_groundtruth(self, t_ns: int, T_world_cam: np.ndarray) -> None:
         if TOPIC_GT not in self._ch:  # registered on first use (a Channel record may come mid-file)

@@ -4,7 +4,9 @@ Covers Femto Bolt / Mega, Astra+ / Astra 2, Gemini 2 / 330. Depth is aligned to 
 ``AlignFilter`` by default: hardware D2C returned zero intrinsics on some Femto Bolt firmware),
 frames are synchronised (``enable_frame_sync`` + full-frame aggregation), intrinsics are read per
 stream profile, and network device discovery is switched off (the SDK's bundled config enables it).
-IMU (accel + gyro) is read by a second pipeline in its own thread when ``imu=True``.
+IMU (accel + gyro) is read by a second pipeline in its own thread when ``imu=True``: each reading becomes an
+:class:`~profusion_live.frame.ImuSample` in IMU axes (gyro rad/s, accel m/s^2, SDK v2 units), and the
+gyro-to-camera rotation from the SDK's extrinsics goes into ``frame.meta["imu_R_cam_imu"]``.
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from profusion_live.capture.source import RGBDSource, SourceMetadata, make_frame, now_ns
 from profusion_live.errors import DeviceError
-from profusion_live.frame import Intrinsics, RGBDFrame
+from profusion_live.frame import ImuSample, Intrinsics, RGBDFrame
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +94,20 @@ def _extrinsic(e: Any) -> np.ndarray | None:
     return T
 
 
+def _imu_rotation(ob: Any, pipe: Any, target: Any) -> np.ndarray | None:
+    """Rotation of the gyro axes into the frames' camera axes (SDK extrinsics gyro -> ``target``), or None."""
+    try:
+        gp = pipe.get_stream_profile_list(ob.OBSensorType.GYRO_SENSOR).get_stream_profile_by_index(0)
+        T = _extrinsic(gp.get_extrinsic_to(target))
+    except Exception as e:  # noqa: BLE001 - optional calibration
+        log.debug("no IMU extrinsics: %s", e)
+        return None
+    if T is None or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3):
+        log.warning("the camera reports no usable IMU-to-camera rotation; IMU axes are taken as the camera's")
+        return None
+    return T[:3, :3].copy()
+
+
 def _call(obj: Any, name: str, default: Any = "") -> Any:
     try:
         return getattr(obj, name)()
@@ -111,7 +127,8 @@ class OrbbecSource(RGBDSource):
         self.serial, self.depth_size, self.color_size, self.fps_req = serial, depth_size, color_size, int(fps)
         self.align, self.want_imu, self.net = align, imu, net
         self._ob = sdk
-        self._imu: list[dict[str, Any]] = []
+        self._imu: list[ImuSample] = []
+        self._imu_R: np.ndarray | None = None
         self._imu_lock = threading.Lock()
         self._imu_stop = threading.Event()
         self._imu_thread: threading.Thread | None = None
@@ -193,6 +210,8 @@ class OrbbecSource(RGBDSource):
             pass
         self._registered = registered
         self._frame_intr = c_intr if registered else d_intr
+        if has_imu and self.want_imu:
+            self._imu_R = _imu_rotation(ob, pipe, cp if registered else dp)
         return SourceMetadata(
             backend="orbbec", model=str(info.get_name()), serial=str(info.get_serial_number()),
             firmware=str(_call(info, "get_firmware_version")), depth_intrinsics=self._frame_intr,
@@ -200,7 +219,8 @@ class OrbbecSource(RGBDSource):
             depth_scale=1000.0, fps=float(self.fps_req), has_imu=has_imu and self.want_imu,
             extra={"pid": f"{int(_call(info, 'get_pid', 0) or 0):04x}", "align": self.align,
                    "depth_profile_intrinsics": None if d_intr is None else d_intr.__dict__,
-                   "T_color_depth_raw": None if T is None else T.tolist()})
+                   "T_color_depth_raw": None if T is None else T.tolist(),
+                   "imu_R_cam_imu": None if self._imu_R is None else self._imu_R.tolist()})
 
     def _start(self) -> None:
         ob = self._ob
@@ -237,8 +257,9 @@ class OrbbecSource(RGBDSource):
                 if f is None:
                     continue
                 f = getattr(f, conv)()
-                out.append({"t_ns": int(f.get_timestamp_us()) * 1000, "kind": kind,
-                            "x": float(f.get_x()), "y": float(f.get_y()), "z": float(f.get_z())})
+                v = (float(f.get_x()), float(f.get_y()), float(f.get_z()))
+                out.append(ImuSample(int(f.get_timestamp_us()) * 1000, gyro=v if kind == "gyro" else None,
+                                     accel=v if kind == "accel" else None, frame="imu"))
             with self._imu_lock:
                 self._imu.extend(out)
 
@@ -290,6 +311,8 @@ class OrbbecSource(RGBDSource):
         if self.metadata.has_imu:
             with self._imu_lock:
                 meta["imu"], self._imu = self._imu, []
+            if self._imu_R is not None:
+                meta["imu_R_cam_imu"] = self._imu_R
         return make_frame(int(df.get_index()), depth, color, intr,
                           device_ts_ns=int(df.get_timestamp_us()) * 1000, host_ts_ns=host, **meta)
 

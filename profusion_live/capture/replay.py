@@ -212,8 +212,18 @@ class McapDataset:
         host = int(parts["depth"].log_time)
         f = make_frame(seq, depth, color, intr, device_ts_ns=dev, host_ts_ns=host, source=str(self.path))
         if parts.get("imu"):
-            f.meta["imu"] = parts["imu"]
+            f.meta["imu"] = [mio.imu_sample_from_message(m) for m in parts["imu"]]
+            R = self.imu_R_cam_imu
+            if R is not None:
+                f.meta["imu_R_cam_imu"] = R
         return f
+
+    @property
+    def imu_R_cam_imu(self) -> np.ndarray | None:
+        """IMU-to-camera rotation recorded with the device metadata (``extra['imu_R_cam_imu']``), or None."""
+        dev = self.device_metadata
+        R = dev.extra.get("imu_R_cam_imu") if dev is not None else None
+        return None if R is None else np.asarray(R, dtype=np.float64).reshape(3, 3)
 
     def _iter_parts(self) -> Iterator[tuple[int, dict[str, Any]]]:
         from mcap.records import Channel, Message, Schema
@@ -231,11 +241,16 @@ class McapDataset:
                 continue
             topic = topics.get(r.channel_id, ("", ""))[0]
             if topic == mio.TOPIC_DEPTH:
+                carry: list = []
                 if cur is not None and "depth" in parts and cur in wanted:
                     yield cur, parts
+                elif parts.get("imu"):
+                    carry = parts["imu"]  # IMU of a skipped frame (stride, drop) belongs to the next kept one
                 if cur is not None and cur == last:
                     return
                 cur, parts = r.sequence, {"depth": r}
+                if carry:
+                    parts["imu"] = carry
             elif topic in (mio.TOPIC_COLOR_JPEG, mio.TOPIC_COLOR_RAW) and r.sequence == cur:
                 parts["color"] = r
             elif topic == mio.TOPIC_IMU:

@@ -120,7 +120,7 @@ def cmd_synth(a: argparse.Namespace) -> int:
 
     info = generate_sequence(a.out, scene_seed=a.scene_seed, motion=a.motion, n_frames=a.frames, sensor=a.sensor,
                              width=a.width, height=a.height, seed=a.seed, drop_rate=a.drop_rate,
-                             room_size=tuple(a.room))
+                             room_size=tuple(a.room), imu=a.imu)
     print(f"wrote {a.frames} frames to {a.out}")
     stats = info.get("motion_stats") if isinstance(info, dict) else None
     if stats:
@@ -184,6 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scene-seed", type=int, default=0)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--drop-rate", type=float, default=0.0)
+    s.add_argument("--imu", action="store_true", help="also write imu.txt: gyro + accel at 8x the frame rate, "
+                   "seeded noise, IMU axes rotated against the camera (synth.json imu.R_cam_imu)")
     s.set_defaults(func=cmd_synth)
 
     d = sub.add_parser("demo", help="render a small fast-motion scene, reconstruct it, write pictures (no camera, no download)",

@@ -145,13 +145,15 @@ def generate_sequence(out_dir: str | os.PathLike, *, scene_seed: int = 0,
                       n_frames: int = 60, fps: float = 30.0, sensor: str = "raw", width: int = 640,
                       height: int = 480, intrinsics: Intrinsics | None = None, seed: int = 0,
                       drop_rate: float = 0.0, write_reference_mesh: bool = True,
-                      progress: Callable[[int, int], None] | None = None, overwrite: bool = False) -> dict:
+                      progress: Callable[[int, int], None] | None = None, overwrite: bool = False,
+                      imu: bool = False, imu_per_frame: int = 8) -> dict:
     """Render a synthetic sequence and write it as a TUM RGB-D folder at ``out_dir``.
 
     ``motion``: smooth | fast | shake | fast_rotation; ``sensor``: raw | noisy; ``drop_rate``:
     share of frames dropped at random (their timestamps are missing from rgb.txt / depth.txt,
     groundtruth.txt keeps every frame). ``progress(k, n)`` is called after each written frame.
-    An existing ``out_dir`` raises ``DatasetError`` unless ``overwrite``.
+    An existing ``out_dir`` raises ``DatasetError`` unless ``overwrite``. ``imu``: also write ``imu.txt``
+    (gyro + accel, ``imu_per_frame`` samples per frame interval, see :mod:`profusion_live.synth.imu`).
     Returns a summary: paths, counts, motion statistics, timings.
     """
     t_start = time.perf_counter()
@@ -213,6 +215,13 @@ def generate_sequence(out_dir: str | os.PathLike, *, scene_seed: int = 0,
             "motion_stats": stats_all,
             "motion_stats_kept": motion_stats(seq.poses[seq.kept], seq.fps) if len(seq.kept) else None,
         }
+        if imu:
+            from profusion_live.synth.imu import R_CAM_IMU, imu_samples, write_imu_txt
+
+            noise = {"gyro_noise": 0.003, "gyro_bias": 0.002, "accel_noise": 0.02}
+            write_imu_txt(tmp / "imu.txt", *imu_samples(seq.poses, seq.fps, imu_per_frame, seed=seq.seed, **noise))
+            meta["imu"] = {"file": "imu.txt", "rate_hz": seq.fps * imu_per_frame, "axes": "imu",
+                           "units": "t_ns, gyro rad/s, accel m/s^2", "R_cam_imu": R_CAM_IMU.tolist(), **noise}
         with open(tmp / "synth.json", "w") as f:
             json.dump(meta, f, indent=2)
         # move into place (atomic rename of the whole folder)

@@ -4,21 +4,26 @@ Every initialiser returns a relative pose ``T_prev_cur`` (maps points of the cur
 previous camera, METHOD §1) or nothing; the tracker turns it into a start pose
 ``T_world_cam[t-1] @ T_prev_cur`` and lets one RO sweep score all candidates.
 
-IMU format (``frame.meta["imu"]``): a sequence of samples ``(t_ns, (gx, gy, gz), (ax, ay, az))`` —
-timestamp in nanoseconds, gyro in rad/s, accelerometer in m/s^2 (unused here) — covering the interval
-from the previous frame to this one. Gyro axes are the camera's (OpenCV) unless
-``frame.meta["imu_R_cam_imu"]`` (3x3, rotation of IMU axes into camera axes) is given.
-Frame times for the integration window come from ``frame.meta["t_ns"]`` or the frame timestamp (s).
+IMU format (``frame.meta["imu"]``): a list of :class:`profusion_live.frame.ImuSample` (timestamp ns, gyro
+rad/s, accel m/s^2, axes) covering the interval from the previous frame to this one. Only samples with a
+gyro reading are integrated (accelerometer readings are never taken for rates). Samples in ``"imu"`` axes
+are rotated into the camera's by ``frame.meta["imu_R_cam_imu"]`` (3x3, IMU axes -> camera axes; identity,
+with a warning, when a source gives none). Frame times for the integration window come from
+``frame.meta["t_ns"]``, ``frame.meta["device_ts_ns"]`` or the frame timestamp (s).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import logging
+
 import cv2
 import numpy as np
 
-from profusion_live.frame import RGBDFrame
+from profusion_live.frame import ImuSample, RGBDFrame
 from profusion_live.geometry import make_se3, umeyama
+
+log = logging.getLogger(__name__)
 
 __all__ = ["FeatureFrame", "RelPose", "extract_features", "match_features", "estimate_relative_pose",
            "feature_relative_pose", "integrate_gyro", "imu_relative_rotation"]
@@ -204,39 +209,61 @@ def _so3_exp(w: np.ndarray) -> np.ndarray:
 
 
 def integrate_gyro(samples, t0_ns: int, t1_ns: int, R_cam_imu: np.ndarray | None = None) -> np.ndarray | None:
-    """Rotation ``R_prev_cur`` from gyro samples over [t0, t1] (piecewise-constant rates, body frame).
+    """Rotation ``R_prev_cur`` (camera axes) from gyro samples over [t0, t1] (piecewise-constant rates).
 
-    ``samples``: iterable of ``(t_ns, gyro_xyz, accel_xyz)``; each rate holds from its time to the next
-    sample's. Returns None when no sample overlaps the window.
+    ``samples``: iterable of :class:`ImuSample`; samples without a gyro reading are skipped. Each rate holds
+    from its time to the next gyro sample's (the first one also covers the start of the window). Rates in
+    ``"imu"`` axes are rotated by ``R_cam_imu`` (IMU -> camera; None = identity). Returns None when no gyro
+    sample overlaps the window.
     """
-    S = sorted(((int(s[0]), np.asarray(s[1], np.float64)) for s in samples), key=lambda x: x[0])
+    S = []
+    for s in samples:
+        if not isinstance(s, ImuSample):
+            raise TypeError(f"IMU samples must be profusion_live.frame.ImuSample, got {type(s).__name__}")
+        if s.gyro is None:
+            continue
+        g = np.asarray(s.gyro, np.float64)
+        if s.frame == "imu" and R_cam_imu is not None:
+            g = R_cam_imu @ g
+        S.append((s.t_ns, g))
+    S.sort(key=lambda x: x[0])
     if not S or t1_ns <= t0_ns:
         return None
     R = np.eye(3)
     used = 0
-    for i, (ts, g) in enumerate(S):
+    for i, (ts, w) in enumerate(S):
         te = S[i + 1][0] if i + 1 < len(S) else max(ts, t1_ns)
         a, b = max(ts, t0_ns), min(te, t1_ns)
         if i == 0 and ts > t0_ns:
             a = t0_ns  # the first rate also covers the start of the window
         if b <= a:
             continue
-        w = g if R_cam_imu is None else R_cam_imu @ g
         R = R @ _so3_exp(w * (b - a) * 1e-9)
         used += 1
     return R if used else None
 
 
-def _frame_ns(frame: RGBDFrame) -> int:
-    t = frame.meta.get("t_ns")
+def frame_time_ns(frame: RGBDFrame) -> int:
+    """The frame's device time in ns (``meta['t_ns']``, ``meta['device_ts_ns']`` or the timestamp)."""
+    t = frame.meta.get("t_ns", frame.meta.get("device_ts_ns"))
     return int(t) if t is not None else int(round(frame.timestamp * 1e9))
 
 
-def imu_relative_rotation(prev: RGBDFrame, cur: RGBDFrame) -> np.ndarray | None:
-    """``R_prev_cur`` from the gyro samples the current frame carries (``cur.meta['imu']``), or None."""
-    samples = cur.meta.get("imu")
+_warned_no_extrinsics = False
+
+
+def imu_relative_rotation(prev: RGBDFrame, cur: RGBDFrame, samples=None) -> np.ndarray | None:
+    """``R_prev_cur`` from gyro samples (``samples``, default the current frame's ``meta['imu']``), or None."""
+    global _warned_no_extrinsics
+    if samples is None:
+        samples = cur.meta.get("imu")
     if not samples:
         return None
     R_ci = cur.meta.get("imu_R_cam_imu")
-    return integrate_gyro(samples, _frame_ns(prev), _frame_ns(cur),
-                          None if R_ci is None else np.asarray(R_ci, np.float64))
+    if R_ci is None and not _warned_no_extrinsics and any(s.frame == "imu" for s in samples
+                                                          if isinstance(s, ImuSample)):
+        _warned_no_extrinsics = True
+        log.warning("IMU samples without imu_R_cam_imu (IMU-to-camera rotation): assuming the IMU axes are the "
+                    "camera's")
+    return integrate_gyro(samples, frame_time_ns(prev), frame_time_ns(cur),
+                          None if R_ci is None else np.asarray(R_ci, np.float64).reshape(3, 3))

@@ -28,7 +28,7 @@ from profusion_live.frame import Intrinsics, RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
 from profusion_live.geometry import inv_se3, make_se3, orthonormalize
 from profusion_live.tracking.initialisers import (FeatureFrame, RelPose, extract_features, feature_relative_pose,
-                                                  imu_relative_rotation)
+                                                  frame_time_ns, imu_relative_rotation)
 from profusion_live.tracking.keyframes import KeyframeStore, pose_distance
 from profusion_live.tracking.ro import FramePoints, RandomizedOptimizer, ROResult, prepare_points
 
@@ -125,6 +125,7 @@ class Tracker:
         self.policy = {"regressor_runs": 0, "regressor_wins": 0, "regressor_ms": 0.0, "relocalisations": 0,
                        "reloc_attempts": 0}
         self._feat: RelPose | None = None
+        self._imu: list = []  # IMU samples since the previous tracked frame (frames in between may be gated)
 
     # ------------------------------------------------------------------ candidates
     def _uses(self, name: str) -> bool:
@@ -147,9 +148,10 @@ class Tracker:
                                           for _, p in out):
                 out.append(("features", fpose))
         if self._uses("imu") and self.prev_frame is not None:
-            R = imu_relative_rotation(self.prev_frame, frame)
+            R = imu_relative_rotation(self.prev_frame, frame, self._imu)
             if R is not None:
-                out.append(("imu", orthonormalize(prev @ make_se3(R, np.zeros(3)))))
+                base = prev if self.prev_feat_pose is None else self.prev_feat_pose  # the pose of prev_frame
+                out.append(("imu", orthonormalize(base @ make_se3(R, np.zeros(3)))))
         if self.extra_starts is not None:
             out.extend(self.extra_starts(frame, self))
         if not out:  # e.g. 'features' without a usable feature pose: fall back to zero motion
@@ -260,6 +262,10 @@ class Tracker:
         self.pose_ok.append(ok)
         self.prev_feats, self.prev_feat_pose = feats, pose
         self.prev_frame = frame
+        if self._imu:  # keep the samples from the last one at or before this frame on (it covers the next window)
+            t = frame_time_ns(frame)
+            i = max(0, sum(1 for s in self._imu if s.t_ns <= t) - 1)
+            self._imu = self._imu[i:][-20000:]
 
     # ------------------------------------------------------------------ main
     def process(self, frame: RGBDFrame, first_pose: np.ndarray | None = None,
@@ -269,6 +275,7 @@ class Tracker:
         retries (feature matching, the regressor) are skipped past it. None: no time limit (offline)."""
         vr = frame.valid_ratio
         c = self.cfg
+        self._imu.extend(frame.meta.get("imu") or ())
         if not self.poses:
             pose = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
             feats = _LazyFeatures(self._features, frame)
