@@ -110,6 +110,8 @@ class TrackingConfig:
     """Regressor size: 'vitl' (released checkpoint), 'vitb' or 'vits'."""
     regressor_policy: str = "auto"
     """'always' run the regressor each frame, or 'auto': only when cheap candidates disagree or score badly."""
+    regressor_ignore_keys: tuple[str, ...] = ()
+    """Key prefixes of the weights file dropped before the strict load (extra heads of a checkpoint)."""
 
 
 @dataclass(frozen=True)

@@ -159,16 +159,20 @@ def test_preprocess_real_frame_centres_principal_point_and_backprojects():
     valid = z > 0
     assert valid.mean() > 0.8 and np.all(xyz.numpy()[:, ~valid] == 0)
     # XYZ is metric and consistent with the original frame: project back with the original intrinsics
-    # and compare with the original depth there (nearest resampling -> the same source pixel).
+    # and compare with the original depth there. The method's nearest rule (OpenCV, src = floor(dst * W/W'))
+    # and its pixel-centre intrinsics differ by up to 1/(2 s) + 1 pixels (s ~ 0.5 here): the source pixel is
+    # at most 2 pixels left of / above the projection (exact rule: test_preprocess_640x480_end_to_end_...).
     P = xyz.numpy()[:, valid]
     K = fr.intrinsics
-    u = np.round(P[0] / P[2] * K.fx + K.cx).astype(int)
-    v = np.round(P[1] / P[2] * K.fy + K.cy).astype(int)
-    inside = (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+    uf, vf = P[0] / P[2] * K.fx + K.cx, P[1] / P[2] * K.fy + K.cy
+    match = np.zeros(len(uf), bool)
+    for u in (np.floor(uf) + k for k in (-2, -1, 0, 1)):
+        for v in (np.floor(vf) + k for k in (-2, -1, 0, 1)):
+            u, v = np.clip(u.astype(int), 0, K.width - 1), np.clip(v.astype(int), 0, K.height - 1)
+            match |= np.abs(fr.depth[v, u] - P[2]) < 1e-4
+    inside = (uf > -1) & (uf < K.width) & (vf > -1) & (vf < K.height)
     assert inside.mean() > 0.999
-    d0 = fr.depth[v[inside], u[inside]]
-    match = np.abs(d0 - P[2][inside]) < 1e-4
-    assert match.mean() > 0.9, match.mean()
+    assert match.mean() > 0.97, match.mean()
 
 
 def test_preprocess_off_centre_principal_point():
@@ -181,7 +185,7 @@ def test_preprocess_off_centre_principal_point():
     pre = preprocess_full(_frame(depth, color, intr))
     k = pre.intrinsics
     assert abs(k.cx - 111.5) <= 1.0 and abs(k.cy - 111.5) <= 1.0
-    assert abs(k.fx - 200.0 * 224 / 200) < 1e-6
+    assert abs(k.fx - 200.0 * (224 / 200 + 1e-8)) < 1e-9  # the method scales by max(224/W, 224/H) + 1e-8
     assert float(pre.img[:, :, :100].mean()) > 0.95 and float(pre.img[:, :, 124:].mean()) < -0.95
     assert np.allclose(pre.xyz[2].numpy(), 2.0)  # rows y < 10 lie outside the crop (y0 = 40)
 
@@ -338,3 +342,129 @@ def test_cli_train_regressor_reports_user_errors_in_one_line(tmp_path, capsys):
     assert main(["train-regressor", str(data), "--out", str(tmp_path / "o"), "--max-angle-deg", "0.001",
                  "--max-dist-m", "0.0001", "--arch", "tiny"]) == 1
     assert "no training pair" in capsys.readouterr().err
+
+
+# -- fidelity to the method (issue 11) --------------------------------------------------------------
+
+
+def test_residual_block_relu_after_each_conv_none_after_the_sum():
+    from profusion_live.tracking.regressor.model import ResConvBlock
+
+    blk = ResConvBlock(2)
+    with torch.no_grad():
+        for c in (blk.res_conv1, blk.res_conv2):
+            c.weight.copy_(torch.eye(2)[:, :, None, None])
+            c.bias.zero_()
+        blk.res_conv3.weight.copy_(torch.tensor([[2.0, 0.0], [0.0, 0.0]])[:, :, None, None])
+        blk.res_conv3.bias.copy_(torch.tensor([-3.0, 1.0]))
+    x = torch.tensor([1.0, -2.0])[None, :, None, None]
+    # c1 -> relu [1, 0]; c2 -> relu [1, 0]; c3 [-1, 1] -> relu [0, 1]; + x = [1, -1]
+    # (the old relu(x + c3(...)) gave [0, 0])
+    assert torch.equal(blk(x)[0, :, 0, 0], torch.tensor([1.0, -1.0]))
+
+
+def test_pose_head_runs_fp32_on_fp32_tokens_under_bf16():
+    torch.manual_seed(3)
+    model = build_model("tiny")
+    ref = PoseNet(CONFIGS["tiny"])
+    ref.load_state_dict(model.state_dict())
+    model.to(torch.bfloat16)
+    head = model.pose_downstream_head2
+    assert all(p.dtype == torch.float32 for p in head.parameters())
+    assert model.decoder_embed.weight.dtype == torch.bfloat16
+    tok = torch.randn(1, CONFIGS["tiny"].grid ** 2, CONFIGS["tiny"].dec_dim).to(torch.bfloat16)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):
+        R, t = head(tok)
+        R32, t32 = ref.pose_downstream_head2(tok.float())
+    assert R.dtype == torch.float32 and t.dtype == torch.float32
+    assert torch.allclose(R, R32, atol=1e-6) and torch.allclose(t, t32, atol=1e-6)
+
+
+def test_preprocess_step1_crop_on_the_rounded_principal_point():
+    from profusion_live.tracking.regressor.preprocess import crop_box
+
+    # 640x480, cx = 319.5: the old half-size min(319.5, 320.5) cropped [0, 639); now c = 320, [0, 640)
+    assert crop_box(Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)) == (0, 0, 640, 480)
+    # half to even: 318.5 -> 318, m = 318: [0, 636)
+    assert crop_box(Intrinsics(525.0, 525.0, 318.5, 255.3, 640, 480)) == (0, 30, 636, 480)
+
+
+def test_preprocess_step2_resize_floors():
+    from profusion_live.tracking.regressor.preprocess import resize_size
+
+    s, w, h = resize_size(640, 480)
+    assert (w, h) == (298, 224)  # 640 * 224/480 = 298.67: floor 298 (round gave 299)
+    assert abs(s - 224 / 480) < 1e-7
+    for W in range(400, 700, 7):  # the 1e-8 keeps the short side at 224 despite float rounding
+        for H in range(300, 500, 11):
+            _, w, h = resize_size(W, H)
+            assert min(w, h) == 224 and max(w, h) >= 224
+
+
+def test_preprocess_step3_isotropic_intrinsics_minus_half_the_floor_margin():
+    from profusion_live.tracking.regressor.preprocess import resize_size, resized_intrinsics
+
+    s, w, h = resize_size(640, 480)
+    fx, fy, cx, cy = resized_intrinsics(525.0, 520.0, 319.5, 239.5, 640, 480, s)
+    assert fx / 525.0 == pytest.approx(s, abs=1e-12) and fy / 520.0 == pytest.approx(s, abs=1e-12)
+    # (319.5 + 0.5) s - 0.5 (640 s - 298) - 0.5 = 148.5: the centre of the 298-wide image
+    # (the old per-axis rule (c + 0.5) * 298/640 - 0.5 gave 148.5 only by luck of a 640-wide crop;
+    #  on the old 639-wide crop it gave (319.5 + 0.5) * 299/639 - 0.5 = 149.24)
+    assert cx == pytest.approx(148.5, abs=1e-5) and cy == pytest.approx(111.5, abs=1e-5)
+    assert abs((319.5 + 0.5) * 299 / 639 - 0.5 - cx) > 0.7
+
+
+def test_preprocess_step4_centre_crop_rounds_half_margin():
+    from profusion_live.tracking.regressor.preprocess import centre_offset
+
+    assert centre_offset(298) == 37 and centre_offset(224) == 0
+    assert centre_offset(299) == 38  # round(37.5) half to even; the old (299 - 224) // 2 gave 37
+    assert centre_offset(301) == 38  # round(38.5) -> 38
+
+
+def test_preprocess_step5_depth_nearest_follows_opencv():
+    import cv2
+
+    from profusion_live.tracking.regressor.preprocess import resize_depth_nearest
+
+    d = np.tile(np.arange(10, dtype=np.float32), (3, 1))
+    got = resize_depth_nearest(d, 4, 3)
+    assert got[0].tolist() == [0.0, 2.0, 5.0, 7.0]  # floor(dst * 10/4); PIL's pixel centres give 1, 3, 6, 8
+    from PIL import Image
+
+    pil = np.asarray(Image.fromarray(d, mode="F").resize((4, 3), Image.Resampling.NEAREST))
+    assert pil[0].tolist() != got[0].tolist()
+    rng = np.random.default_rng(0)
+    big = rng.random((480, 640), dtype=np.float32)
+    assert np.array_equal(resize_depth_nearest(big, 298, 224), cv2.resize(big, (298, 224),
+                                                                            interpolation=cv2.INTER_NEAREST))
+
+
+def test_preprocess_640x480_end_to_end_intrinsics_and_backprojection():
+    H, W = 480, 640
+    intr = Intrinsics(525.0, 525.0, 319.5, 239.5, W, H)
+    rng = np.random.default_rng(1)
+    depth = (1.0 + rng.random((H, W))).astype(np.float32)
+    pre = preprocess_full(_frame(depth, None, intr))
+    k = pre.intrinsics
+    s = 224 / 480 + 1e-8
+    assert k.fx == pytest.approx(525.0 * s) and k.cx == pytest.approx(148.5 - 37, abs=1e-5)
+    assert k.cy == pytest.approx(111.5, abs=1e-5)
+    # every output depth pixel is the source pixel floor((x + 37) * 640 / 298), floor(y * 480 / 224)
+    xs = np.floor((np.arange(224) + 37) * (640 / 298)).astype(int)
+    ys = np.floor(np.arange(224) * (480 / 224)).astype(int)
+    assert np.array_equal(pre.depth, depth[ys[:, None], xs[None, :]])
+
+
+def test_strict_loader_names_extra_keys_and_the_option_that_accepts_them(tmp_path, caplog):
+    sd = build_model("tiny").state_dict()
+    sd["depth_head.dpt.weight"] = torch.zeros(2)
+    sd["depth_head.dpt.bias"] = torch.zeros(2)
+    torch.save(sd, tmp_path / "extra.pth")
+    with pytest.raises(ConfigError) as e:
+        load_regressor(tmp_path / "extra.pth", "tiny")
+    msg = str(e.value)
+    assert "depth_head.dpt.weight" in msg and "depth_head.dpt.bias" in msg
+    assert "regressor_ignore_keys: ['depth_head.']" in msg and "ignore_keys=('depth_head.',)" in msg
+    reg = load_regressor(tmp_path / "extra.pth", "tiny", ignore_keys=("depth_head.",))
+    assert reg.model.cfg == CONFIGS["tiny"]

@@ -45,6 +45,7 @@ tracking:
   regressor_weights: null # path of profusion_pr.pth; null = weight-free starts only
   regressor_arch: vitl    # vitl | vitb | vits
   regressor_policy: auto  # auto | always
+  regressor_ignore_keys: []  # key prefixes of the weights file to drop (extra heads)
 data:
   stride: 1
   drop: 0.0

@@ -107,7 +107,8 @@ class Tracker:
             except ImportError as e:
                 from profusion_live.errors import ConfigError
                 raise ConfigError(f"tracking.regressor_weights is set but the pose regressor is unavailable: {e}") from None
-            self.regressor = load_regressor(tcfg.regressor_weights, tcfg.regressor_arch)
+            self.regressor = load_regressor(tcfg.regressor_weights, tcfg.regressor_arch,
+                                            ignore_keys=tuple(getattr(tcfg, "regressor_ignore_keys", ())))
         self.poses: list[np.ndarray] = []
         self.pose_ok: list[bool] = []
         self.last_fused_pose: np.ndarray | None = None

@@ -124,8 +124,20 @@ def _shapes_fit(model_sd: dict[str, torch.Tensor], sd: dict[str, torch.Tensor]) 
     return set(model_sd) == set(sd) and all(tuple(model_sd[k].shape) == tuple(sd[k].shape) for k in sd)
 
 
+def _key_prefixes(keys: list[str]) -> list[str]:
+    """Shortest prefixes (up to the first dot, or two levels for numbered lists) covering ``keys``."""
+    out: list[str] = []
+    for k in keys:
+        parts = k.split(".")
+        pre = parts[0] + "." if len(parts) > 1 else k
+        if pre not in out:
+            out.append(pre)
+    return out
+
+
 def load_state_dict_into(model: PoseNet, sd: dict[str, torch.Tensor], *, assign: bool = False, what: str = "checkpoint") -> None:
-    """Load a (remapped) state_dict strictly; a ConfigError names missing/unexpected/mis-shaped keys."""
+    """Load a (remapped) state_dict strictly; a ConfigError names missing/unexpected/mis-shaped keys and, for
+    unexpected ones, the loading option that drops them (``ignore_keys`` / ``tracking.regressor_ignore_keys``)."""
     own = model.state_dict()
     missing = sorted(set(own) - set(sd))
     unexpected = sorted(set(sd) - set(own))
@@ -138,7 +150,10 @@ def load_state_dict_into(model: PoseNet, sd: dict[str, torch.Tensor], *, assign:
         if missing:
             parts.append(f"{len(missing)} missing: {few(missing)}")
         if unexpected:
-            parts.append(f"{len(unexpected)} unexpected: {few(unexpected)}")
+            pre = _key_prefixes(unexpected)
+            parts.append(f"{len(unexpected)} unexpected: {few(unexpected)} (if these belong to another head, "
+                         f"drop them with tracking.regressor_ignore_keys: {pre!r} or "
+                         f"load_regressor(..., ignore_keys={tuple(pre)!r}))")
         if bad:
             parts.append(f"{len(bad)} shape mismatches (file vs model): {few(bad)}")
         raise ConfigError(f"{what} does not fit the pose regressor: " + "; ".join(parts))
@@ -146,12 +161,14 @@ def load_state_dict_into(model: PoseNet, sd: dict[str, torch.Tensor], *, assign:
 
 
 def load_regressor(weights_path: str | os.PathLike[str], arch: str = "vitl", *, device: str | torch.device | None = None,
-                   dtype: torch.dtype | None = None) -> PoseRegressor:
+                   dtype: torch.dtype | None = None, ignore_keys: tuple[str, ...] | list[str] = ()) -> PoseRegressor:
     """Build the network, load ``weights_path`` (``torch.load(weights_only=True)``), wrap it for inference.
 
     A checkpoint of ``profusion train-regressor`` carries its own config, which wins over ``arch``;
     for a flat state_dict whose shapes do not fit ``arch`` but fit another config, that one is used
-    (with a warning). Anything else that does not fit raises ConfigError naming the keys.
+    (with a warning). ``ignore_keys``: key prefixes of the file to drop before the (strict) load, for
+    checkpoints that carry extra heads; each dropped key is logged. Anything else that does not fit raises
+    ConfigError naming the keys.
     """
     path = Path(weights_path).expanduser()
     if not path.is_file():
@@ -162,6 +179,12 @@ def load_regressor(weights_path: str | os.PathLike[str], arch: str = "vitl", *, 
         raise ConfigError(f"cannot read regressor weights {path}: {e}") from None
     sd, saved_cfg = _unwrap(raw)
     sd = remap_state_dict(sd)
+    if ignore_keys:
+        drop = [k for k in sd if k.startswith(tuple(ignore_keys))]
+        for k in drop:
+            del sd[k]
+        if drop:
+            log.info("regressor weights %s: dropped %d keys by ignore_keys %s", path, len(drop), list(ignore_keys))
     if saved_cfg is not None:
         cfg = RegressorConfig.from_dict(saved_cfg)
     else:

@@ -249,7 +249,8 @@ class PatchEmbed(nn.Module):
 
 
 class ResConvBlock(nn.Module):
-    """Three 1x1 convolutions with a skip: ``relu(x + c3(relu(c2(relu(c1(x))))))``."""
+    """Three 1x1 convolutions with a skip: ``x + relu(c3(relu(c2(relu(c1(x))))))`` (a ReLU after each
+    convolution, none after the sum; METHOD §3)."""
 
     def __init__(self, dim: int) -> None:
         super().__init__()
@@ -260,7 +261,7 @@ class ResConvBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.res_conv1(x))
         y = F.relu(self.res_conv2(y))
-        return F.relu(x + self.res_conv3(y))
+        return x + F.relu(self.res_conv3(y))
 
 
 def rotation_from_9d(m: torch.Tensor) -> torch.Tensor:
@@ -278,7 +279,12 @@ def rotation_from_9d(m: torch.Tensor) -> torch.Tensor:
 
 
 class PoseHead(nn.Module):
-    """Tokens [B, N, D] -> (R [B,3,3] float32, t [B,3] float32 metres)."""
+    """Tokens [B, N, D] -> (R [B,3,3] float32, t [B,3] float32 metres).
+
+    The whole head runs in fp32 on fp32 tokens, whatever precision the transformer runs in (METHOD §3):
+    its parameters stay fp32 when the network is cast (``.to(bfloat16)``, ``.half()``) and autocast is off
+    inside it.
+    """
 
     def __init__(self, dec_dim: int, width: int, grid: int) -> None:
         super().__init__()
@@ -289,13 +295,23 @@ class PoseHead(nn.Module):
         self.fc_t = nn.Linear(width, 3)
         self.fc_rot = nn.Linear(width, 9)
 
+    def _apply(self, fn, recurse: bool = True):  # type: ignore[override]
+        def keep_fp32(t: torch.Tensor) -> torch.Tensor:  # casts move the head's tensors, never its precision
+            out = fn(t)
+            if t.is_floating_point() and t.dtype == torch.float32 and out.dtype != torch.float32:
+                return t.to(out.device)
+            return out
+
+        return super()._apply(keep_fp32, recurse)
+
     def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, _n, _ = tokens.shape
-        x = self.proj(tokens).transpose(1, 2).reshape(b, -1, self.grid, self.grid)
-        for blk in self.res_conv:
-            x = blk(x)
-        x = self.more_mlps(x.mean(dim=(2, 3)))
-        return rotation_from_9d(self.fc_rot(x)), self.fc_t(x).float()
+        with torch.autocast(device_type=tokens.device.type, enabled=False):
+            x = self.proj(tokens.float()).transpose(1, 2).reshape(b, -1, self.grid, self.grid)
+            for blk in self.res_conv:
+                x = blk(x)
+            x = self.more_mlps(x.mean(dim=(2, 3)))
+            return rotation_from_9d(self.fc_rot(x)), self.fc_t(x)
 
 
 # --------------------------------------------------------------------------------------------------
