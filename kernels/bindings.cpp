@@ -229,7 +229,8 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
 
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
-                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
+                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
+                 int64_t carve_stride) {
     check_f32(depth, "depth", {-1, -1}, "HxW");
     const int64_t H = depth.size(0), W = depth.size(1);
     const bool has_color = color.numel() > 0;
@@ -252,6 +253,7 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     TORCH_CHECK(trunc > 0, "trunc must be > 0, got ", trunc);
     TORCH_CHECK(max_weight >= 1 && max_weight <= 255, "max_weight must be in [1, 255], got ", max_weight);
     TORCH_CHECK(mark_stride >= 1, "mark_stride must be >= 1, got ", mark_stride);
+    TORCH_CHECK(carve_stride >= 0, "carve_stride must be >= 0 (0 = no carving), got ", carve_stride);
     const Tensor d = depth.contiguous(), in = intr.contiguous(), cw = cam_world.contiguous(), ge = geom.contiguous();
     const Tensor col = has_color ? color.contiguous() : color;
     pf::IntegrateArgs a;
@@ -272,6 +274,7 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     a.max_weight = (int)max_weight;
     a.depth_max = (float)depth_max;
     a.mark_stride = (int)mark_stride;
+    a.carve_stride = (int)carve_stride;
     std::vector<int64_t> touched = pf::integrate_cpu(a);
     Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
     if (!touched.empty()) memcpy(out.data_ptr<int64_t>(), touched.data(), touched.size() * sizeof(int64_t));
@@ -311,7 +314,7 @@ TORCH_LIBRARY(profusion, m) {
           "int max_advantage, int simd, float budget_s, int budget_min_iterations) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
-          "int max_weight, float depth_max, int mark_stride) -> Tensor");
+          "int max_weight, float depth_max, int mark_stride, int carve_stride=0) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
     m.def("advise_hugepage(Tensor t) -> bool", &advise_hugepage);
 }

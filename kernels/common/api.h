@@ -97,6 +97,7 @@ struct IntegrateArgs {
     int max_weight;
     float depth_max;
     int mark_stride;
+    int carve_stride = 0;  // > 0: free-space carving, rays of every carve_stride-th pixel
 };
 
 // Updates tsdf/weight/rgb in place; returns the touched bricks (ascending).

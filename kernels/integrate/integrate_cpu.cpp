@@ -227,6 +227,16 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
         for (int u = 0; u < p.width; u += st)
             integrate_mark_pixel(p, u, v, [mk](int64_t b) { __atomic_store_n(mk + b, (uint8_t)1, __ATOMIC_RELAXED); });
     }
+    if (a.carve_stride > 0) {  // free-space carving (scalar; off by default)
+        p.carve_stride = a.carve_stride;
+        const int cs = a.carve_stride;
+        const int crows = (p.height + cs - 1) / cs;
+#pragma omp parallel for schedule(dynamic, 4)
+        for (int r = 0; r < crows; ++r)
+            for (int u = 0; u < p.width; u += cs)
+                integrate_mark_free_pixel(p, u, r * cs,
+                                          [mk](int64_t b) { __atomic_store_n(mk + b, (uint8_t)1, __ATOMIC_RELAXED); });
+    }
     std::vector<int64_t> touched;
     touched.reserve(4096);
     // Scan 8 bytes at a time; marked bricks are sparse.

@@ -22,6 +22,7 @@ struct IntegrateParams {
     float depth_max;
     int mark_stride;
     int n_samples;  // ceil(2*trunc/(4*vs)) + 1
+    int carve_stride = 0;  // > 0: also mark the bricks between the camera and the band (every n-th pixel)
 };
 
 PF_HD PF_INLINE bool depth_valid(float d, float dmax) { return d > 0.f && d <= dmax; }  // NaN -> false
@@ -48,6 +49,53 @@ PF_HD inline void integrate_mark_pixel(const IntegrateParams& p, int u, int v, M
               bz < (float)p.nb[2]))
             continue;
         mark(((int64_t)bx * p.nb[1] + (int64_t)by) * p.nb[2] + (int64_t)bz);
+    }
+}
+
+// Free-space carving: marks the bricks crossed by the ray of pixel (u, v) from the camera up to the start of
+// its truncation band (depth d - trunc), sampled every 4 voxels of camera depth, clipped to the volume. The
+// voxel update then writes those voxels too (sdf > trunc there: tsdf 1, weight + 1), as integrating the
+// whole frustum does.
+template <class Mark>
+PF_HD inline void integrate_mark_free_pixel(const IntegrateParams& p, int u, int v, Mark mark) {
+    const float d = p.depth[(int64_t)v * p.width + u];
+    if (!depth_valid(d, p.depth_max)) return;
+    const float x0 = ((float)u - p.cx) / p.fx;
+    const float y0 = ((float)v - p.cy) / p.fy;
+    const float o[3] = {p.wc[3], p.wc[7], p.wc[11]};
+    const float dir[3] = {(p.wc[0] * x0 + p.wc[1] * y0) + p.wc[2], (p.wc[4] * x0 + p.wc[5] * y0) + p.wc[6],
+                          (p.wc[8] * x0 + p.wc[9] * y0) + p.wc[10]};
+    float t0 = 0.f, t1 = d - p.trunc;  // ray parameter = camera depth z
+    for (int a = 0; a < 3; ++a) {
+        const float lo = p.origin[a], hi = p.origin[a] + (float)p.dim[a] * p.vs;
+        if (dir[a] == 0.f) {
+            if (!(o[a] >= lo && o[a] <= hi)) return;
+            continue;
+        }
+        float ta = (lo - o[a]) / dir[a], tb = (hi - o[a]) / dir[a];
+        if (ta > tb) { const float tmp = ta; ta = tb; tb = tmp; }
+        t0 = fmaxf(t0, ta);
+        t1 = fminf(t1, tb);
+    }
+    if (!(t0 < t1)) return;
+    const float step = 4.f * p.vs;
+    int64_t last = -1;
+    for (int s = 0;; ++s) {
+        const float z = t0 + (float)s * step;
+        if (!(z < t1)) break;
+        const float X = x0 * z, Y = y0 * z;
+        const float wx = ((p.wc[0] * X + p.wc[1] * Y) + p.wc[2] * z) + p.wc[3];
+        const float wy = ((p.wc[4] * X + p.wc[5] * Y) + p.wc[6] * z) + p.wc[7];
+        const float wz = ((p.wc[8] * X + p.wc[9] * Y) + p.wc[10] * z) + p.wc[11];
+        const float bx = floorf(((wx - p.origin[0]) / p.vs) / 8.f);
+        const float by = floorf(((wy - p.origin[1]) / p.vs) / 8.f);
+        const float bz = floorf(((wz - p.origin[2]) / p.vs) / 8.f);
+        if (!(bx >= 0.f && bx < (float)p.nb[0] && by >= 0.f && by < (float)p.nb[1] && bz >= 0.f &&
+              bz < (float)p.nb[2]))
+            continue;
+        const int64_t b = ((int64_t)bx * p.nb[1] + (int64_t)by) * p.nb[2] + (int64_t)bz;
+        if (b != last) mark(b);
+        last = b;
     }
 }
 

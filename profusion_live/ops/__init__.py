@@ -197,11 +197,13 @@ _EMPTY_U8 = torch.empty(0, dtype=torch.uint8)
 def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tensor, cam_world: torch.Tensor,
               tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
               geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
-              mark_stride: int = 2) -> torch.Tensor:
+              mark_stride: int = 2, carve_stride: int = 0) -> torch.Tensor:
     """Fuse one depth (+ colour) frame into the bricked volume in place.
 
     ``depth`` [H,W] float32 metres (0/NaN/> depth_max invalid), ``color`` [H,W,3] uint8 RGB or None/empty,
     ``intr`` (fx, fy, cx, cy), ``cam_world`` = T_cam_world. Returns the touched brick ids (int64, ascending).
+    ``carve_stride`` > 0: free-space carving — the bricks between the camera and each truncation band (rays of
+    every ``carve_stride``-th pixel) are updated too, as integrating the whole frustum does.
     """
     dims = _dims3(dims)
     if color is None:
@@ -209,14 +211,16 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     if _HAVE_EXT:
         return torch.ops.profusion.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims[0], dims[1],
                                              dims[2], geom, float(trunc), int(max_weight), float(depth_max),
-                                             int(mark_stride))
+                                             int(mark_stride), int(carve_stride))
     _check_ref_args(tsdf, dims, geom)
     if depth.dim() != 2 or depth.dtype != torch.float32:
         raise ValueError(f"depth must be HxW float32, got {depth.dtype} {tuple(depth.shape)}")
     if mark_stride < 1:
         raise ValueError(f"mark_stride must be >= 1, got {mark_stride}")
+    if carve_stride < 0:
+        raise ValueError(f"carve_stride must be >= 0 (0 = no carving), got {carve_stride}")
     return _reference.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims, geom, trunc, max_weight,
-                                depth_max, mark_stride)
+                                depth_max, mark_stride, carve_stride)
 
 
 def advise_hugepage(t: torch.Tensor) -> bool:

@@ -138,12 +138,63 @@ def _rigid_inverse_rows(cw: torch.Tensor) -> list[list[float]]:
     return out
 
 
+def _free_space_bricks(depth: torch.Tensor, dmax: torch.Tensor, tr: torch.Tensor, fx: float, fy: float, cx: float,
+                       cy: float, wc: list[list[float]], origin: tuple[float, float, float], vs: float,
+                       dims: tuple[int, int, int], nb: list[int], stride: int) -> list[torch.Tensor]:
+    """Bricks on the ray of every ``stride``-th pixel from the camera to depth - trunc, sampled every 4 voxels of
+    camera depth and clipped to the volume (the kernel's ``integrate_mark_free_pixel``, same float32 order)."""
+    H, W = depth.shape
+    vv, uu = torch.meshgrid(torch.arange(0, H, stride), torch.arange(0, W, stride), indexing="ij")
+    d = depth[vv, uu]
+    ok = (d > 0) & (d <= dmax)
+    d, u, v = d[ok], uu[ok].to(_F32), vv[ok].to(_F32)
+    x0, y0 = (u - cx) / fx, (v - cy) / fy
+    f = lambda x: torch.tensor(x, dtype=_F32)  # noqa: E731
+    o = [f(wc[r][3]) for r in range(3)]
+    dirs = [(wc[r][0] * x0 + wc[r][1] * y0) + f(wc[r][2]) for r in range(3)]
+    t0 = torch.zeros_like(d)
+    t1 = d - tr
+    keep = torch.ones_like(d, dtype=torch.bool)
+    for a in range(3):
+        lo = f(origin[a])
+        hi = lo + f(float(dims[a])) * f(vs)
+        da = dirs[a]
+        zero = da == 0
+        keep &= ~zero | ((o[a] >= lo) & (o[a] <= hi))
+        dd = torch.where(zero, torch.ones_like(da), da)
+        ta, tb = (lo - o[a]) / dd, (hi - o[a]) / dd
+        ta, tb = torch.minimum(ta, tb), torch.maximum(ta, tb)
+        t0 = torch.where(zero, t0, torch.maximum(t0, ta))
+        t1 = torch.where(zero, t1, torch.minimum(t1, tb))
+    keep &= t0 < t1
+    x0, y0, t0, t1 = x0[keep], y0[keep], t0[keep], t1[keep]
+    step = f(4.0) * f(vs)
+    out = []
+    n_max = int(torch.ceil((t1 - t0) / step).max().item()) + 1 if len(t0) else 0
+    for s in range(n_max):
+        z = t0 + f(float(s)) * step
+        live = z < t1
+        if not bool(live.any()):
+            break
+        zl, xl, yl = z[live], x0[live], y0[live]
+        X, Y = xl * zl, yl * zl
+        w = [((r[0] * X + r[1] * Y) + r[2] * zl) + r[3] for r in wc]
+        b = [torch.floor(((w[a] - origin[a]) / vs) / 8.0) for a in range(3)]
+        inside = torch.ones_like(zl, dtype=torch.bool)
+        for a in range(3):
+            inside &= (b[a] >= 0) & (b[a] < nb[a])
+        bi = [bb[inside].to(torch.int64) for bb in b]
+        out.append((bi[0] * nb[1] + bi[1]) * nb[2] + bi[2])
+    return out
+
+
 @torch.no_grad()
 def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tensor, cam_world: torch.Tensor,
               tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
               geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
-              mark_stride: int = 2) -> torch.Tensor:
-    """Block-sparse TSDF/colour update in place; returns the touched brick ids (int64, ascending)."""
+              mark_stride: int = 2, carve_stride: int = 0) -> torch.Tensor:
+    """Block-sparse TSDF/colour update in place; returns the touched brick ids (int64, ascending).
+    ``carve_stride`` > 0 also marks the bricks on the rays from the camera to the bands (free-space carving)."""
     depth = depth.detach().to(_F32)
     H, W = depth.shape
     fx, fy, cx, cy = (float(v) for v in intr.detach().to(_F32))
@@ -174,6 +225,9 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
             inside &= (b[a] >= 0) & (b[a] < nb[a])
         bi = [bb[inside].to(torch.int64) for bb in b]
         bricks.append((bi[0] * nb[1] + bi[1]) * nb[2] + bi[2])
+    if carve_stride > 0:
+        bricks.extend(_free_space_bricks(depth, dmax, tr, fx, fy, cx, cy, wc, (ox, oy, oz), vs, dims, nb,
+                                         carve_stride))
     touched = torch.unique(torch.cat(bricks)) if bricks else torch.zeros(0, dtype=torch.int64)
 
     # 2. update voxels of the touched bricks
