@@ -35,10 +35,16 @@ class VolumeConfig:
     """Cap of the per-voxel fusion weight."""
     mark_stride: int = 2
     """Pixel stride used to find the bricks a frame touches."""
+    carve_free_space: bool = False
+    """Also update the voxels between the camera and the surface (free-space carving: surfaces fused in the
+    wrong place or objects that moved are erased over time); rays of every ``mark_stride``-th pixel."""
 
 
 @dataclass(frozen=True)
 class TrackingConfig:
+    method: str = "ours"
+    """'ours' (the tracker below: more starts, quality-gated fusion, LOST/relocalisation) or 'reference': the
+    paper's tracker exactly (tracking/reference.py), for fair comparisons."""
     start: str = "mix"
     """Start poses for RO: 'zero' (previous pose, = ROSEFusion), 'const_vel', 'features', 'imu', or 'mix' (all available, best wins)."""
     levels: tuple[tuple[int, int], ...] = ((10240, 32), (3072, 16), (1024, 8))

@@ -52,6 +52,10 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
                         "only when the cheap starts fail, see tracking.feature_policy)")
     g.add_argument("--iterations", type=int, help="RO iterations per frame (default 20)")
     g.add_argument("--no-early-stop", action="store_true", help="always run all RO iterations")
+    g.add_argument("--method", choices=["ours", "reference"],
+                   help="tracker: ours (default) or reference = the paper's tracker exactly (starts {previous, "
+                        "previous x network}, 20 iterations, fusion of every tracked frame, free-space carving)")
+    g.add_argument("--carve", action="store_true", help="free-space carving in our mode (volume.carve_free_space)")
     p.add_argument("--config", help="YAML config file (sections volume/tracking/data) applied over the defaults")
 
 
@@ -64,8 +68,10 @@ def _config_from_args(a: argparse.Namespace):
                   max_frames=getattr(a, "max_frames", None), depth_scale=getattr(a, "depth_scale", None),
                   intrinsics=getattr(a, "intrinsics", None)),
         volume=dict(voxel_size=getattr(a, "voxel_size", None), trunc=getattr(a, "trunc", None),
-                    dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None)),
-        tracking=dict(start=getattr(a, "start", None), iterations=getattr(a, "iterations", None),
+                    dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None),
+                    carve_free_space=True if getattr(a, "carve", False) else None),
+        tracking=dict(method=getattr(a, "method", None), start=getattr(a, "start", None),
+                      iterations=getattr(a, "iterations", None),
                       early_stop=False if getattr(a, "no_early_stop", False) else None),
     )
 

@@ -9,7 +9,9 @@ volume:
   depth_max: 8.0
   max_weight: 40
   mark_stride: 2
+  carve_free_space: false # also update the voxels between camera and surface (free-space carving)
 tracking:
+  method: ours            # ours | reference (the paper's tracker exactly, tracking/reference.py)
   start: mix              # zero | const_vel | features | imu | mix (all available)
   levels: [[10240, 32], [3072, 16], [1024, 8]]
   iterations: 20

@@ -77,6 +77,8 @@ class TSDFVolume:
         self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32)
         self.touched = np.zeros(self.n_bricks, dtype=bool)
         self.frames_integrated = 0
+        self.carve_free_space = False
+        """Free-space carving on every :meth:`integrate` (``volume.carve_free_space``)."""
 
     # ------------------------------------------------------------------ placement
     @classmethod
@@ -98,15 +100,22 @@ class TSDFVolume:
 
     # ------------------------------------------------------------------ fusion
     def integrate(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
-                  T_world_cam: np.ndarray) -> int:
-        """Fuse one frame (depth in metres) at pose ``T_world_cam``; returns the number of bricks updated."""
+                  T_world_cam: np.ndarray, *, depth_max: float | None = None, carve: bool | None = None) -> int:
+        """Fuse one frame (depth in metres) at pose ``T_world_cam``; returns the number of bricks updated.
+
+        ``depth_max`` (default the volume's) caps the depth fused (``inf``: every depth > 0); ``carve`` (default
+        ``carve_free_space``) also updates the voxels between the camera and the surface (free-space carving).
+        """
         d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
         c = (torch.from_numpy(np.ascontiguousarray(color, dtype=np.uint8)) if color is not None
              else torch.empty(0, dtype=torch.uint8))
         intr_t = torch.tensor(intr.as_tuple(), dtype=torch.float32)
         cw = torch.from_numpy(inv_se3(T_world_cam).astype(np.float32))
+        dmax = self.depth_max if depth_max is None else float(depth_max)
+        carve = self.carve_free_space if carve is None else bool(carve)
         touched = ops.integrate(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
-                                self.trunc, self.max_weight, self.depth_max, self.mark_stride)
+                                self.trunc, self.max_weight, dmax, self.mark_stride,
+                                self.mark_stride if carve else 0)
         idx = touched.numpy()
         self.touched[idx] = True
         self.frames_integrated += 1

@@ -23,7 +23,7 @@ from profusion_live.config import Config, resolve_volume
 from profusion_live.errors import DatasetError
 from profusion_live.frame import RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
-from profusion_live.tracking.tracker import Tracker, TrackResult
+from profusion_live.tracking.tracker import Tracker, TrackResult, make_tracker
 from profusion_live.util import atomic_write
 
 log = logging.getLogger(__name__)
@@ -73,7 +73,8 @@ class Reconstruction:
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
             depth_max=v.depth_max, mark_stride=v.mark_stride)
-        self.tracker = Tracker(self.volume, self.cfg.tracking, v)
+        self.volume.carve_free_space = bool(v.carve_free_space)
+        self.tracker = make_tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
 
     def step(self, frame: RGBDFrame, deadline: float | None = None) -> TrackResult | None:

@@ -442,3 +442,17 @@ class Tracker:
         self._remember(frame, res.pose, True, feats)
         return TrackResult(frame.index, frame.timestamp, res.pose, state, fused, res.fit, res.start_fit, name, vr, ms,
                            res, "GOOD", st, True)
+
+
+def make_tracker(volume: TSDFVolume, tcfg: TrackingConfig, vcfg: VolumeConfig, **kw):
+    """The tracker ``tracking.method`` names: :class:`Tracker` ('ours') or the paper's reference tracker."""
+    method = getattr(tcfg, "method", "ours")
+    if method == "reference":
+        from profusion_live.tracking.reference import ReferenceTracker
+
+        return ReferenceTracker(volume, tcfg, vcfg, **kw)
+    if method != "ours":
+        from profusion_live.errors import ConfigError
+
+        raise ConfigError(f"tracking.method must be 'ours' or 'reference', got {method!r}")
+    return Tracker(volume, tcfg, vcfg, **kw)
