@@ -3,6 +3,10 @@
 
     python benchmarks/ate_table.py                 # all shared sequences, strides 1 and 3, modes zero and mix
     python benchmarks/ate_table.py --modes zero const_vel mix --strides 1 2 3
+    python benchmarks/ate_table.py --modes mix zero reference:zero mix+carve   # the paper's tracker, carving
+
+A mode ``reference:<start>`` runs ``tracking.method: reference`` (tracking/reference.py); ``<mode>+carve``
+runs our tracker with ``volume.carve_free_space``.
 
 Prints a markdown table (ATE-RMSE cm after SE(3) alignment, orientation RMSE deg, RPE median,
 untracked frames, FPS). FPS is for this machine at the time of the run; compare ratios only.
@@ -17,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
-SEQS = ["tum_fr1_rpy_first40", "tum_fr1_desk_first9", "7scenes_redkitchen_0000-0199"]
+SEQS = ["tum_fr1_rpy_first40", "tum_fr1_desk_first9", "7scenes_redkitchen_0000-0199", "tum_fr3_cabinet_keyframes58"]
 
 
 def main() -> int:
@@ -25,6 +29,7 @@ def main() -> int:
     ap.add_argument("--seqs", nargs="*", default=SEQS)
     ap.add_argument("--strides", nargs="*", type=int, default=[1, 3])
     ap.add_argument("--modes", nargs="*", default=["zero", "mix"])
+    ap.add_argument("--max-frames", type=int, help="first N frames of each sequence (before the stride)")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     from profusion_live import ops
@@ -41,7 +46,13 @@ def main() -> int:
             continue
         for stride in a.strides:
             for mode in a.modes:
-                cfg = load_config().with_overrides(data=dict(stride=stride), tracking=dict(start=mode))
+                method, start = ("reference", mode.split(":", 1)[1]) if mode.startswith("reference:") else ("ours", mode)
+                carve = start.endswith("+carve")
+                start = start.removesuffix("+carve")
+                n = None if a.max_frames is None else -(-a.max_frames // stride)  # the same span at every stride
+                cfg = load_config().with_overrides(data=dict(stride=stride, max_frames=n),
+                                                   tracking=dict(start=start, method=method),
+                                                   volume=dict(carve_free_space=carve or None))
                 with tempfile.TemporaryDirectory() as td:
                     r = reconstruct(seq, td, cfg, progress=False, mesh=False)
                 at, rp = r.get("ate", {}), r.get("rpe", {})

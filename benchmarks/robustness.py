@@ -12,6 +12,10 @@ Inputs
 Methods
   ours:<mode> for every mode in ``tracking.tracker.START_MODES`` (zero = RO only, as ROSEFusion;
              'imu' is skipped on inputs without IMU samples: there it would be 'zero' again);
+  reference:zero  ``tracking.method: reference`` (the paper's tracker exactly, tracking/reference.py): without
+             network weights its candidates are {previous pose} only, i.e. the zero-only (ROSEFusion) path with
+             s0 smoothing / re-derivation, strides 32/16/8 unscaled, 20 iterations, fusion of every tracked
+             frame, free-space carving (``--no-reference`` skips it; ``--reference-starts mix`` with weights);
   start-only:features  the feature start pose chained frame to frame, no RO (the "PR" of the ablation);
   open3d     Open3D 0.20 ``t.pipelines.slam.Model`` on CPU (benchmarks/bench_vs_open3d.run_open3d).
 Metrics
@@ -208,8 +212,11 @@ def run_ours(seq: Sequence_, frames: list, mode: str, voxel: float, depth_max: f
     from profusion_live.eval.reconstruction import reconstruction_metrics, sample_points
     from profusion_live.pipeline.reconstruct import Reconstruction
 
+    method = "ours"
+    if mode.startswith("reference:"):
+        method, mode = "reference", mode.split(":", 1)[1]
     cfg = load_config(CONFIG_PATH).with_overrides(volume=_volume_overrides(seq, voxel, depth_max),
-                                                  tracking={"start": mode})
+                                                  tracking={"start": mode, "method": method})
     rec = Reconstruction(cfg, seq.layout, first_pose=_first_gt_pose(seq, frames))
     rec.run(frames, total=len(frames), progress=False)
     t, p = rec.trajectory()
@@ -291,7 +298,7 @@ def run_method(seq: Sequence_, frames: list, drop: float, method: str, args, plo
             t, poses, run.tracked, run.fps = run_start_only(seq, frames, args.depth_max)
             evaluate_run(run, t, poses, seq.gt)
         else:
-            mode = method.split(":", 1)[1]
+            mode = method.split(":", 1)[1] if method.startswith("ours:") else method
             recon = seq.kind == "synthetic" and any(abs(drop - d) < 1e-9 for d in args.recon_drops)
             t, poses, run.tracked, run.fps, rm = run_ours(seq, frames, mode, voxel, args.depth_max, recon)
             evaluate_run(run, t, poses, seq.gt)
@@ -342,7 +349,8 @@ def _median(xs: Sequence[float]) -> float:
 def method_order(methods: list[str]) -> list[str]:
     order = {m: i for i, m in enumerate(available_modes())}
     ours = sorted((m for m in methods if m.startswith("ours:")), key=lambda m: (order.get(m[5:], 99), m))
-    return ours + [m for m in (START_ONLY, OPEN3D) if m in methods]
+    ref = sorted(m for m in methods if m.startswith("reference:"))
+    return ours + ref + [m for m in (START_ONLY, OPEN3D) if m in methods]
 
 
 def summary_table(runs: list[Run], drops: Sequence[float]) -> str:
@@ -412,6 +420,8 @@ ABLATION = (
     ("ours:const_vel", "const. velocity start + RO"),
     ("ours:features", "PR + RO: feature start + RO"),
     ("ours:mix", "PR + RO: all starts (mix) + RO"),
+    ("reference:zero", "the paper's tracker, zero-only (no weights): RO from the previous pose"),
+    ("reference:mix", "the paper's tracker: previous + network starts"),
 )
 
 
@@ -527,6 +537,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--modes", nargs="*", default=None,
                     help="our start modes (default: every mode in tracking.tracker.START_MODES)")
     ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--no-reference", action="store_true", help="skip the paper's reference tracker row(s)")
+    ap.add_argument("--reference-starts", nargs="*", default=["zero"], choices=["zero", "mix"],
+                    help="reference-mode rows (mix equals zero without network weights)")
     ap.add_argument("--no-start-only", action="store_true", help="skip the feature start-pose-only (no RO) baseline")
     ap.add_argument("--voxel", type=float, default=0.02, help="voxel size on synthetic rooms, both methods (m)")
     ap.add_argument("--real-voxel", type=float, default=0.01, help="voxel size on real sequences (m)")
@@ -563,6 +576,8 @@ def run_suite(args: argparse.Namespace) -> dict[str, Any]:
     seqs = build_inputs(args, cache, lambda s: pbar.set_description_str(s, refresh=True))
     t_inputs = time.perf_counter() - t_start
     methods = [f"ours:{m}" for m in modes]
+    if not args.no_reference:
+        methods += [f"reference:{m}" for m in args.reference_starts]
     if not args.no_start_only:
         methods.append(START_ONLY)
     if not args.no_open3d:
