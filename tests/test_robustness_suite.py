@@ -36,7 +36,7 @@ def suite_run(tmp_path_factory):
 def test_runs_and_metrics(suite_run):
     rb, _, _, res = suite_run
     runs = res["runs"]
-    methods = ["ours:zero", rb.START_ONLY, rb.OPEN3D]
+    methods = ["ours:zero", "reference:zero", rb.START_ONLY, rb.OPEN3D]
     assert res["methods"] == methods
     assert len(runs) == 2 * 2 * len(methods)  # scenes x drops x methods
     assert {(r.scene, r.drop) for r in runs} == {(0, 0.0), (0, 0.5), (1, 0.0), (1, 0.5)}
@@ -46,7 +46,7 @@ def test_runs_and_metrics(suite_run):
         assert 0 < r.fps < 1e4
         assert math.isfinite(r.ate_cm) and r.ate_cm >= 0
         assert 0 <= r.tracked <= r.frames
-    ours0 = [r for r in runs if r.method.startswith("ours:") and r.drop == 0]
+    ours0 = [r for r in runs if r.method.startswith(("ours:", "reference:")) and r.drop == 0]
     for r in ours0:
         # Smooth motion, raw depth, first pose given: tracking works and the map covers what was seen.
         assert r.ate_cm < 5.0 and not r.failed
@@ -55,7 +55,8 @@ def test_runs_and_metrics(suite_run):
         assert 0 < r.accuracy_cm < 5.0
         assert r.rpe_min_cm <= r.rpe_median_cm <= r.rpe_max_cm
     # Reconstruction metrics only where asked (drop 0), not for the peer.
-    assert all(math.isnan(r.completeness_10cm) for r in runs if r.drop > 0 or not r.method.startswith("ours:"))
+    assert all(math.isnan(r.completeness_10cm) for r in runs
+               if r.drop > 0 or not r.method.startswith(("ours:", "reference:")))
 
 
 def test_tables_and_files(suite_run):
@@ -66,9 +67,10 @@ def test_tables_and_files(suite_run):
     summary = rb.summary_table(res["runs"], [0.0, 0.5]).splitlines()
     assert summary[0].startswith("| method | runs | failures | mean ATE cm")
     assert "fail @50%" in summary[0] and "compl. 10 cm" in summary[0]
-    assert [ln.split("|")[1].strip() for ln in summary[2:]] == ["ours:zero", rb.START_ONLY, rb.OPEN3D]
+    assert [ln.split("|")[1].strip() for ln in summary[2:]] == ["ours:zero", "reference:zero", rb.START_ONLY,
+                                                                rb.OPEN3D]
     details = rb.details_table(res["runs"]).splitlines()
-    assert len(details) == 2 + 2 * 3  # header + (drop 0, drop 50%) x 3 methods
+    assert len(details) == 2 + 2 * 4  # header + (drop 0, drop 50%) x 4 methods
     abl = rb.ablation_table(res["runs"], [0.0, 0.5])
     assert "PR only" in abl and "RO only" in abl
     for f in ("runs.csv", "runs.json", "ate_vs_drop.png", "failures_vs_drop.png"):

@@ -8,8 +8,9 @@ manager (``with source: ...`` opens, starts and stops). Units are converted once
 * ``frame.meta["device_ts_ns"]`` (sensor clock) and ``frame.meta["host_ts_ns"]`` (host wall clock
   when the frame arrived), both int nanoseconds; ``frame.timestamp`` = device time in seconds
   (host time where the device gives none; the dataset's time for replays);
-* ``frame.meta["seq"]`` the source's frame counter; ``frame.meta["imu"]`` IMU samples since the
-  previous frame where the source has an IMU stream.
+* ``frame.meta["seq"]`` the source's frame counter; ``frame.meta["imu"]`` the
+  :class:`~profusion_live.frame.ImuSample` readings that arrived since the previous frame where the source has
+  an IMU stream, and ``frame.meta["imu_R_cam_imu"]`` (3x3, IMU axes -> camera axes) where it knows it.
 
 Replay sources set ``end_of_stream`` once every frame has been read; ``read`` then returns None.
 """
