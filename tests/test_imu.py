@@ -12,7 +12,6 @@ import sys
 import threading
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
@@ -114,7 +113,7 @@ def _fake_sdk_streaming(tmp_path: Path, folder: Path):
     frames = list(ds)
     K = frames[0].intrinsics
     samples, R_cam_imu = load_imu(folder)
-    gyro = [s for s in samples]
+    gyro = list(samples)  # every reading (gyro and accel), in time order
     state = {"frame": -1, "imu_next": 0}
     cond = threading.Condition()
     f_us = [int(round(f.timestamp * 1e6)) for f in frames]
@@ -250,8 +249,8 @@ def _fake_sdk_streaming(tmp_path: Path, folder: Path):
                 i = state["frame"] + 1
                 if i >= len(frames):
                     return None
-                cond.wait_for(lambda: not state.get("imu_on") or state["imu_next"] >= len(gyro) or gyro[state["imu_next"]].t_ns
-                              > f_us[i] * 1000, timeout=5.0)
+                cond.wait_for(lambda: not state.get("imu_on") or state["imu_next"] >= len(gyro)
+                              or gyro[state["imu_next"]].t_ns > f_us[i] * 1000, timeout=5.0)
                 state["frame"] = i
                 cond.notify_all()
             f = frames[i]
@@ -308,7 +307,7 @@ def test_record_imu_then_replay_mix_uses_the_imu(tmp_path, monkeypatch):
         rep = json.loads((out / "report.json").read_text())
         results[imu] = (rep, _ate_deg(out, syn / "groundtruth.txt"))
     rep_imu, (ate_imu, rot_imu) = results[True]
-    rep_no, (ate_no, rot_no) = results[False]
+    _, (ate_no, rot_no) = results[False]
     won = rep_imu["tracking"]["start_modes_won"] if "tracking" in rep_imu else rep_imu["start_modes_won"]
     assert won.get("imu", 0) >= 5, won  # the IMU start wins most frames ...
     assert rot_imu < 0.6 * rot_no and rot_imu < 1.0, (rot_imu, rot_no, ate_imu, ate_no)  # ... and it helps

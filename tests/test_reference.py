@@ -5,8 +5,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import shared_seq
+
 from profusion_live.config import TrackingConfig, VolumeConfig, load_config
 from profusion_live.errors import ConfigError
 from profusion_live.frame import Intrinsics, RGBDFrame
@@ -108,9 +108,9 @@ def test_reference_fuses_every_depth_above_zero_and_carves():
         tr = make_tracker(v, TrackingConfig(method=method), VolumeConfig())
         tr.process(_frame(0, _plane(9.0)))
         k = int((9.0 - v.origin[2]) / 0.02) - 1  # the voxel just in front of the wall
-        from profusion_live.ops._reference import brick_voxel_index
-
         import torch
+
+        from profusion_live.ops._reference import brick_voxel_index
 
         idx = int(brick_voxel_index(torch.tensor([8]), torch.tensor([8]), torch.tensor([k]), v.dims)[0])
         w = int(v.weight.numpy()[idx])
@@ -133,7 +133,7 @@ def test_zero_only_smooths_the_first_success_with_s0(monkeypatch):
         calls = []
         real = refmod.ops.ro_iterate
 
-        def spy(pts, parts, s, pose, *a, **kw):
+        def spy(pts, parts, s, pose, *a, real=real, calls=calls, **kw):
             out = real(pts, parts, s, pose, *a, **kw)
             calls.append((np.array(s, dtype=np.float64), out))
             return out

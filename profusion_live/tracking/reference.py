@@ -43,7 +43,8 @@ from profusion_live.tracking.tracker import TrackResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReferenceTracker", "LEVELS", "ITERATIONS", "S0", "MAX_ADVANTAGE", "GATE", "TRACK_DEPTH_MAX"]
+__all__ = ["GATE", "ITERATIONS", "LEVELS", "MAX_ADVANTAGE", "S0", "TRACK_DEPTH_MAX", "ReferenceTracker",
+           "tracking_valid_ratio"]
 
 LEVELS = ((10240, 32), (3072, 16), (1024, 8))
 ITERATIONS = 20
