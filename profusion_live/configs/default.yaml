@@ -55,3 +55,4 @@ data:
   max_frames: null
   depth_scale: null
   intrinsics: null
+  intrinsics_scale: null
