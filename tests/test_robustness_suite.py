@@ -52,7 +52,9 @@ def test_runs_and_metrics(suite_run):
         assert r.ate_cm < 5.0 and not r.failed
         assert r.tracked == r.frames
         assert 0.5 < r.completeness_10cm <= 1.0 and r.completeness_5cm <= r.completeness_10cm
-        assert 0 < r.accuracy_cm < 5.0
+        # the reference fuses every depth > 0 (no --depth-max): its mesh holds walls beyond the 3 m the
+        # visible reference keeps, so only ours is held to the accuracy bound
+        assert 0 < r.accuracy_cm < (5.0 if r.method.startswith("ours:") else 50.0)
         assert r.rpe_min_cm <= r.rpe_median_cm <= r.rpe_max_cm
     # Reconstruction metrics only where asked (drop 0), not for the peer.
     assert all(math.isnan(r.completeness_10cm) for r in runs
