@@ -102,171 +102,85 @@ def test_synth_imu_integrates_to_the_ground_truth_rotation(tmp_path):
 
 # ------------------------------------------------------------------------------------- end to end
 def _fake_sdk_streaming(tmp_path: Path, folder: Path):
-    """The fake pyorbbecsdk of test_capture, streaming a synthetic folder (+ its imu.txt) like a Femto Bolt."""
-    from test_capture import _fake_pyorbbecsdk
+    """The fake pyorbbecsdk of the driver tests, streaming a synthetic folder (+ its imu.txt) like a Femto Bolt
+    whose IMU axes differ from the camera's (the gyro profile's extrinsics carry that rotation)."""
+    from fake_orbbec import fake_pyorbbecsdk
 
     from profusion_live.datasets import open_dataset
     from profusion_live.synth.imu import load_imu
 
-    ob = _fake_pyorbbecsdk(tmp_path)
-    ds = open_dataset(folder)
-    frames = list(ds)
+    ob = fake_pyorbbecsdk(tmp_path)
+    frames = list(open_dataset(folder))
     K = frames[0].intrinsics
     samples, R_cam_imu = load_imu(folder)
-    gyro = list(samples)  # every reading (gyro and accel), in time order
-    state = {"frame": -1, "imu_next": 0}
+    imu = list(samples)  # in time order
+    state = {"frame": -1, "imu_next": 0, "imu_on": False}
     cond = threading.Condition()
     f_us = [int(round(f.timestamp * 1e6)) for f in frames]
 
-    class Intr:
-        fx, fy, cx, cy, width, height = K.fx, K.fy, K.cx, K.cy, K.width, K.height
-
-    class NoDist:
-        k1 = k2 = k3 = k4 = k5 = k6 = p1 = p2 = 0.0
-
-    class Extr:
-        def __init__(self, R):
-            self.rot = [float(v) for v in np.asarray(R).reshape(-1)]
-            self.transform = [0.0, 0.0, 0.0]
-
-    class Profile:
-        def __init__(self, sensor, fmt):
-            self.sensor, self.fmt = sensor, fmt
-
-        def as_video_stream_profile(self):
-            return self
-
+    class Profile(ob.VideoStreamProfile):
         def get_intrinsic(self):
-            return Intr()
+            i = ob.OBCameraIntrinsic()
+            i.fx, i.fy, i.cx, i.cy, i.width, i.height = K.fx, K.fy, K.cx, K.cy, K.width, K.height
+            return i
 
         def get_distortion(self):
-            return NoDist()
+            return ob.OBCameraDistortion()
 
-        def get_extrinsic_to(self, other):
-            return Extr(R_cam_imu if self.sensor == ob.OBSensorType.GYRO_SENSOR else np.eye(3))
+        def get_extrinsic_to(self, arg0):
+            e = ob.OBExtrinsic()
+            e.transform = np.zeros(3, np.float32)
+            if self._sensor == ob.OBSensorType.GYRO_SENSOR:
+                e.rot = np.asarray(R_cam_imu, np.float32)
+            return e
 
-    class ProfileList:
-        def __init__(self, sensor):
-            self.sensor = sensor
-            self.fmt = {ob.OBSensorType.DEPTH_SENSOR: ob.OBFormat.Y16,
-                        ob.OBSensorType.COLOR_SENSOR: ob.OBFormat.RGB}.get(sensor)
+    def profiles(sensor):
+        fmt = ob.OBFormat.Y16 if sensor == ob.OBSensorType.DEPTH_SENSOR else ob.OBFormat.RGB
+        return ob.StreamProfileList([Profile(sensor, K.width, K.height, fmt, 30)])
 
-        def get_video_stream_profile(self, width=0, height=0, format=None, fps=0):
-            if format != self.fmt:
-                raise RuntimeError("no such profile")
-            return Profile(self.sensor, self.fmt)
+    class Pipeline(ob.Pipeline):
+        def get_stream_profile_list(self, arg0):
+            return profiles(arg0)
 
-        def get_default_video_stream_profile(self):
-            return Profile(self.sensor, self.fmt)
+        def start(self, arg0=None):
+            super().start(arg0)
+            if arg0 is not None and arg0._imu:
+                state["imu_on"] = True
 
-        def get_stream_profile_by_index(self, i):
-            return Profile(self.sensor, self.fmt)
-
-    class Config:
-        def __init__(self):
-            self.imu = False
-
-        def enable_stream(self, p):
-            pass
-
-        def enable_accel_stream(self):
-            self.imu = True
-
-        def enable_gyro_stream(self):
-            self.imu = True
-
-        def set_frame_aggregate_output_mode(self, mode):
-            pass
-
-        def set_align_mode(self, mode):
-            pass
-
-    class ImuFrame:
-        def __init__(self, t_ns, v):
-            self.t_ns, self.v = t_ns, v
-
-        def as_accel_frame(self):
-            return self
-
-        def as_gyro_frame(self):
-            return self
-
-        def get_timestamp_us(self):
-            return self.t_ns // 1000
-
-        def get_x(self):
-            return self.v[0]
-
-        def get_y(self):
-            return self.v[1]
-
-        def get_z(self):
-            return self.v[2]
-
-    class ImuSet:
-        def __init__(self, s):
-            self.s = s
-
-        def get_frame(self, ftype):
-            v = self.s.gyro if ftype == ob.OBFrameType.GYRO_FRAME else self.s.accel
-            return ImuFrame(self.s.t_ns, v)
-
-    Frame, FrameSet = ob.Frame, ob.FrameSet
-
-    class Pipeline:
-        def __init__(self, device=None):
-            self.imu = False
-
-        def get_stream_profile_list(self, sensor):
-            return ProfileList(sensor)
-
-        def enable_frame_sync(self):
-            pass
-
-        def start(self, config=None):
-            self.imu = bool(getattr(config, "imu", False))
-            state["imu_on"] = state.get("imu_on", False) or self.imu
-
-        def stop(self):
-            pass
-
-        def wait_for_frames(self, timeout_ms):
-            if self.imu:  # samples up to the next frame's time, once the frame before it was delivered
+        def wait_for_frames(self, arg0):
+            if self._config is not None and self._config._imu:
+                # samples up to the next frame's time, once the frame before it was delivered
                 with cond:
                     k = state["imu_next"]
-                    if k >= len(gyro):
-                        cond.wait(timeout_ms / 1000)
-                        return None
                     nxt = state["frame"] + 1
                     limit = f_us[nxt] * 1000 if nxt < len(f_us) else 1 << 62
-                    if gyro[k].t_ns > limit:
-                        cond.wait(timeout_ms / 1000)
+                    if k >= len(imu) or imu[k].t_ns > limit:
+                        cond.wait(arg0 / 1000)
                         return None
                     state["imu_next"] = k + 1
                     cond.notify_all()
-                return ImuSet(gyro[k])
+                s, t = imu[k], imu[k].t_ns // 1000
+                return ob.FrameSet(accel=ob.Frame(ts_us=t, index=k, xyz=s.accel),
+                                   gyro=ob.Frame(ts_us=t, index=k, xyz=s.gyro))
             with cond:  # a frame only after every IMU sample up to its time (as a real device's FIFO)
                 i = state["frame"] + 1
                 if i >= len(frames):
                     return None
-                cond.wait_for(lambda: not state.get("imu_on") or state["imu_next"] >= len(gyro)
-                              or gyro[state["imu_next"]].t_ns > f_us[i] * 1000, timeout=5.0)
+                cond.wait_for(lambda: not state["imu_on"] or state["imu_next"] >= len(imu)
+                              or imu[state["imu_next"]].t_ns > f_us[i] * 1000, timeout=5.0)
                 state["frame"] = i
                 cond.notify_all()
             f = frames[i]
             mm = np.rint(f.depth * 1000).astype(np.uint16)
-            return FrameSet(Frame("depth", K.width, K.height, mm.tobytes(), ob.OBFormat.Y16, f_us[i], i, 1.0),
-                            Frame("color", K.width, K.height, np.ascontiguousarray(f.color).tobytes(),
-                                  ob.OBFormat.RGB, f_us[i], i))
+            return ob.FrameSet(ob.DepthFrame(K.width, K.height, mm.tobytes(), ob.OBFormat.Y16, f_us[i], i, 1.0),
+                               ob.ColorFrame(K.width, K.height, np.ascontiguousarray(f.color).tobytes(),
+                                             ob.OBFormat.RGB, f_us[i], i))
 
-    class AlignFilter:
-        def __init__(self, align_to_stream):
-            pass
+    class AlignFilter(ob.AlignFilter):
+        def process(self, arg0):
+            return arg0  # the synthetic depth is already on the colour grid
 
-        def process(self, frames):
-            return frames
-
-    ob.Pipeline, ob.Config, ob.AlignFilter = Pipeline, Config, AlignFilter
+    ob.Pipeline, ob.AlignFilter = Pipeline, AlignFilter
     return ob
 
 
@@ -286,6 +200,7 @@ def test_record_imu_then_replay_mix_uses_the_imu(tmp_path, monkeypatch):
     for imu in (True, False):
         ob = _fake_sdk_streaming(tmp_path / f"site{imu}", syn)
         monkeypatch.setitem(sys.modules, "pyorbbecsdk", ob)
+        monkeypatch.chdir(tmp_path)  # the SDK's log folder
         rec = tmp_path / f"rec_{imu}.mcap"
         args = ["record", "--camera", "orbbec", "--out", str(rec), "--max-frames", "46", "--queue", "256",
                 "--color", "raw"] + (["--imu"] if imu else [])
