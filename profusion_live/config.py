@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -40,6 +41,9 @@ class VolumeConfig:
     carve_free_space: bool = False
     """Also update the voxels between the camera and the surface (free-space carving: surfaces fused in the
     wrong place or objects that moved are erased over time); rays of every ``mark_stride``-th pixel."""
+    device: str = "auto"
+    """Where the volume, the frames and the RO loop live: 'auto' (the GPU when torch sees one and the kernels
+    were built with CUDA, else the CPU), 'cpu' or 'cuda' / 'cuda:N'. Mesh extraction always runs on the CPU."""
 
 
 @dataclass(frozen=True)
@@ -117,7 +121,8 @@ class TrackingConfig:
     regressor_arch: Literal["vitl", "vitb", "vits"] = "vitl"
     """Regressor size: 'vitl' (released checkpoint), 'vitb' or 'vits'."""
     regressor_policy: Literal["auto", "always"] = "auto"
-    """'always' run the regressor each frame, or 'auto': only when cheap candidates disagree or score badly."""
+    """'always' run the regressor each frame, or 'auto': each frame on a GPU (--device cuda, as in the paper), on
+    the CPU only when cheap candidates disagree or score badly."""
     regressor_ignore_keys: tuple[str, ...] = ()
     """Key prefixes of the weights file dropped before the strict load (extra heads of a checkpoint)."""
 
@@ -340,6 +345,8 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
     trunc = vc.trunc if vc.trunc is not None else max(0.03, 4 * voxel)
     if trunc <= 0:
         raise ConfigError(f"trunc must be > 0, got {trunc}")
+    if not (vc.device in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", str(vc.device))):
+        raise ConfigError(f"volume.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {vc.device!r}")
     if vc.depth_max <= vc.depth_min:
         raise ConfigError(f"depth_max ({vc.depth_max}) must exceed depth_min ({vc.depth_min})")
     return replace(vc, voxel_size=float(voxel), dims=dims, trunc=float(trunc))

@@ -26,6 +26,10 @@ class DeviceError(ProfusionError):
     """A camera could not be found, opened or read."""
 
 
+class BackendError(ProfusionError):
+    """The compute backend cannot run what was asked (e.g. --device cuda without a GPU or a CUDA build)."""
+
+
 class OutputError(ProfusionError):
     """An output folder cannot be written, is locked by another run, or is not an output folder."""
 

@@ -10,6 +10,7 @@ volume:
   max_weight: 40
   mark_stride: 2
   carve_free_space: false # also update the voxels between camera and surface (free-space carving)
+  device: auto            # auto (GPU when usable) | cpu | cuda | cuda:N
 tracking:
   method: ours            # ours | reference (the paper's tracker exactly, tracking/reference.py)
   start: mix              # zero | const_vel | features | imu | mix (all available)
