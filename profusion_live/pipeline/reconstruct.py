@@ -71,7 +71,9 @@ class Reconstruction:
         # Allocate the volume and load the particle sets up front: a grid that does not fit fails
         # before any frame is read, and setup time is kept out of the per-frame figures.
         t0 = time.perf_counter()
-        dev = resolve_device(self.vcfg.device)
+        # the reference tracker (free-space carving, its RO loop) runs on the CPU: 'auto' picks it there
+        ref_cpu = cfg.tracking.method == "reference" and self.vcfg.device == "auto"
+        dev = resolve_device("cpu" if ref_cpu else self.vcfg.device)
         self.vcfg = v = dataclasses.replace(self.vcfg, device=str(dev))  # config.yaml records the device used
         pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
         self.volume = TSDFVolume.around_camera(

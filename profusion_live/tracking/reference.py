@@ -71,6 +71,9 @@ class ReferenceTracker:
                               f"'zero' (previous pose only), got tracking.start {tcfg.start!r}")
         if extra_starts is not None:
             raise ConfigError("tracking.method 'reference' takes no extra start candidates")
+        if getattr(volume, "device", torch.device("cpu")).type != "cpu":
+            raise ConfigError("tracking.method 'reference' runs on the CPU (free-space carving and its RO loop are "
+                              "CPU-only): use --device cpu")
         self.vol, self.cfg, self.vcfg = volume, tcfg, vcfg
         self.sets = {k: torch.from_numpy(particle_sets(k, tcfg.particle_seed)) for k, _ in LEVELS}
         self.regressor = regressor
