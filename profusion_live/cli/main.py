@@ -26,7 +26,7 @@ EPILOG = """examples:
 
 # Each module has ``register(subparsers)`` adding its subcommands (with ``set_defaults(func=...)``).
 EXTRA_COMMAND_MODULES = ("profusion_live.cli.capture_cmds", "profusion_live.cli.train_cmds",
-                         "profusion_live.cli.live_cmds", "profusion_live.cli.bench_cmds")
+                         "profusion_live.cli.live_cmds", "profusion_live.cli.bench_cmds", "profusion_live.cli.regress_cmds")
 
 
 def _add_data_args(p: argparse.ArgumentParser) -> None:
