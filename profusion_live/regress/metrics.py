@@ -160,39 +160,35 @@ def drift(t: np.ndarray, poses: np.ndarray, base_t: np.ndarray, base_poses: np.n
 
 # --------------------------------------------------------------------------------------------- map quality
 
-def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    n = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(n, F[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def sample_map(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, n_points: int = 10000,
                seed: int = 0) -> dict[str, Any]:
-    """Area-uniform points of a mesh with normals and colours (of the nearest vertex), and the spacing."""
-    from scipy.spatial import cKDTree
-
-    from profusion_live.eval.reconstruction import sample_points
-
+    """Area-uniform points of a mesh (as :func:`profusion_live.eval.reconstruction.sample_points` draws them)
+    with the normal of the face each lies on, the colour interpolated there, and the mean spacing."""
     V = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if len(V) == 0 or len(F) == 0:
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]) if len(F) else np.zeros((0, 3))
+    area2 = np.linalg.norm(fn, axis=1)
+    total = float(area2.sum())
+    if len(V) == 0 or len(F) == 0 or not np.isfinite(total) or total <= 0:
         return {"points": np.zeros((0, 3), np.float32), "normals": np.zeros((0, 3), np.float32),
                 "colors": np.zeros((0, 3), np.uint8), "spacing": 0.0, "area": 0.0}
-
-    class _M:
-        pass
-
-    m = _M()
-    m.vertices, m.faces = V, F  # type: ignore[attr-defined]
-    P = sample_points(m, n_points=n_points, seed=seed)
-    _, vi = cKDTree(V).query(P, k=1)
-    N = _vertex_normals(V, F)[vi]
-    C = (np.full((len(P), 3), 180, np.uint8) if colors is None else np.asarray(colors, np.uint8).reshape(-1, 3)[vi])
-    area = float(0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
+    rng = np.random.default_rng(seed)
+    n = int(n_points)
+    fi = rng.choice(len(F), size=n, p=area2 / total)
+    r1 = np.sqrt(rng.random(n))
+    r2 = rng.random(n)
+    w = np.stack([1.0 - r1, r1 * (1.0 - r2), r1 * r2], 1)
+    tri = F[fi]
+    P = np.einsum("nk,nkj->nj", w, V[tri])
+    N = fn[fi] / np.maximum(area2[fi], 1e-30)[:, None]
+    if colors is None:
+        C = np.full((n, 3), 180, np.uint8)
+    else:
+        Cv = np.asarray(colors, np.float64).reshape(-1, 3)
+        C = np.clip(np.rint(np.einsum("nk,nkj->nj", w, Cv[tri])), 0, 255).astype(np.uint8)
+    area = 0.5 * total
     return {"points": P.astype(np.float32), "normals": N.astype(np.float32), "colors": C,
-            "spacing": math.sqrt(area / max(1, len(P))), "area": area}
+            "spacing": math.sqrt(area / max(1, n)), "area": area}
 
 
 def encode_points(m: dict[str, Any]) -> dict[str, Any]:
@@ -216,7 +212,7 @@ def decode_points(d: dict[str, Any]) -> dict[str, Any]:
             "spacing": float(d["spacing"]), "area": float(d["area"])}
 
 
-def _surface_distance(q: np.ndarray, ref: dict[str, Any], k: int = 4) -> np.ndarray:
+def _surface_distance(q: np.ndarray, ref: dict[str, Any], k: int = 8) -> np.ndarray:
     """Distance of points ``q`` to the surface that the sampled points of ``ref`` stand for: each sample is a
     disc of radius ``spacing`` in its tangent plane (so equal surfaces sampled differently are ~0 apart and a
     hole wider than the spacing is not bridged)."""

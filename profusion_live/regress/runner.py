@@ -105,7 +105,7 @@ def config_for(spec: Any, overrides: dict[str, dict[str, Any]] | None = None) ->
     cfg = config_from_dict(spec.config, cfg)
     cfg = cfg.with_overrides(data=dict(spec.data))
     for sec, vals in (overrides or {}).items():
-        cfg = cfg.with_overrides(**{sec: vals})
+        cfg = cfg.with_overrides(**{sec: {k: _tuples(v) for k, v in vals.items()}})
     if config_from_dict(cfg.to_dict()) != cfg:  # what travels to the workers must rebuild the same config
         raise ConfigError(f"{spec.name}: the configuration does not survive a round trip through its dict form")
     return cfg
