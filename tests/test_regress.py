@@ -229,7 +229,7 @@ def _html_checks(path: Path, statuses: dict) -> None:
 
     page = path.read_text()
     for name, st in statuses.items():
-        m = re.search(rf"<section id='{name}' class='{st}'>(.*?)</section>", page, re.S)
+        m = re.search(rf"<section id='{name}' class='{st}'>(.*?)</section>", page, re.DOTALL)
         assert m, f"no {st} section for {name}"
         imgs = re.findall(r"<img alt='([^']+)'[^>]*src='data:image/png;base64,([^']+)'", m.group(1))
         assert [a for a, _ in imgs] == ["trajectory overlay", "metrics with tolerance bands", "map render"]
@@ -279,11 +279,10 @@ def test_junit_has_pytest_shape_and_validates(baseline, tmp_path):
                                    "@pytest.fixture\ndef broken():\n    raise RuntimeError('x')\n\n"
                                    "def test_err(broken):\n    pass\n\ndef test_skip():\n    pytest.skip('no')\n")
     subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--junitxml", "ref.xml",
-                    "-o", "junit_family=xunit2", "test_ref.py"], cwd=t, capture_output=True, timeout=120)
+                    "-o", "junit_family=xunit2", "test_ref.py"], cwd=t, capture_output=True, timeout=120, check=False)
     ref = t / "ref.xml"
     schema = xmlschema.XMLSchema(str(XSD))
     assert schema.is_valid(str(ref))
-    _, run = baseline
     ours = baseline[1].out_dir / "junit.xml"
     _validate_junit(ours)
 
@@ -305,21 +304,22 @@ def test_pytest_plugin_turns_the_suite_into_test_cases(baseline, suite_dir, tmp_
     r = subprocess.run([sys.executable, "-m", "pytest", "-p", "profusion_live.regress.pytest_plugin", "-q",
                         "-p", "no:cacheprovider", "--profusion-suite", str(suite_dir / "planted.yaml"),
                         "--profusion-baseline", str(base), "-k", "room or orbit", "--junitxml", "j.xml"],
-                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600, check=False)
     assert r.returncode == 1, r.stdout + r.stderr
     assert re.search(r"1 failed, 1 passed", r.stdout), r.stdout
     assert re.search(r"FAILED .*orbit.*ate_cm", r.stdout), r.stdout
     _validate_junit(tmp_path / "j.xml")
 
 
-def test_batch_reconstructs_every_recording(suite_dir, tmp_path):
+def test_batch_reconstructs_the_selected_recordings_through_the_live_pipeline(suite_dir, tmp_path):
     out = tmp_path / "batch"
     assert main(["batch", str(suite_dir / "recordings"), "--out", str(out), "--jobs", "0", "--only", "orbit",
-                 "--voxel-size", "0.02", "--dims", "160", "128", "160"]) == 0
+                 "--live", "--voxel-size", "0.02", "--dims", "160", "128", "160"]) == 0
     for n in ("orbit",):
         assert {"trajectory.txt", "mesh.ply", "config.yaml", "report.json"} <= {p.name for p in (out / n).iterdir()}
     assert not (out / "room").exists() and not (out / "handheld").exists()
-    assert json.loads((out / "orbit" / "report.json").read_text())["ate"]["rmse_cm"] < 2.0
+    rep = json.loads((out / "orbit" / "report.json").read_text())
+    assert rep["live"]["processed"] == N and rep["ate"]["rmse_cm"] < 2.0  # replay mode: every frame, in order
     with pytest.raises(ProfusionError, match="needs --ray"):
         from profusion_live.regress.runner import execute
 

@@ -31,7 +31,8 @@ def _options(a: argparse.Namespace) -> Any:
     from profusion_live.regress import RunOptions
 
     return RunOptions(jobs=a.jobs, ray=a.ray, ship_data=a.ship_data, threads=a.threads, timeout=a.timeout,
-                      live=getattr(a, "live", False), overrides=_overrides(a), map_points=getattr(a, "map_points", 10000))
+                      live=getattr(a, "live", False), overrides=_overrides(a),
+                      map_points=getattr(a, "map_points", 10000))
 
 
 def _progress(total: int) -> Any:
@@ -140,7 +141,8 @@ def register(sub: Any) -> None:
     r.add_argument("suite", help="folder of recordings (*.mcap, dataset folders) or YAML manifest")
     r.add_argument("--baseline", required=True, help="baseline JSON (written by --update-baseline)")
     r.add_argument("--update-baseline", action="store_true",
-                   help="accept this run: write it as the new baseline (atomically; the old one kept as NAME.prev.json)")
+                   help="accept this run: write it as the new baseline (atomically; the old one kept as "
+                        "NAME.prev.json)")
     r.add_argument("--out", help="report folder (default out/regress/<suite name>)")
     r.add_argument("--junit", metavar="FILE", help="also copy the JUnit XML here (for CI)")
     r.add_argument("--live", action="store_true", help="replay through the threaded live pipeline (replay --live)")

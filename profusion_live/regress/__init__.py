@@ -8,4 +8,4 @@ Markdown and an HTML page (:mod:`.report`). :mod:`.pytest_plugin` turns a suite 
 from profusion_live.regress.core import RunOptions, SuiteRun, run_suite
 from profusion_live.regress.suite import RecordingSpec, Suite, SuiteError, load_suite
 
-__all__ = ["RunOptions", "SuiteRun", "run_suite", "RecordingSpec", "Suite", "SuiteError", "load_suite"]
+__all__ = ["RecordingSpec", "RunOptions", "Suite", "SuiteError", "SuiteRun", "load_suite", "run_suite"]

@@ -20,7 +20,7 @@ import numpy as np
 from profusion_live.errors import ProfusionError
 from profusion_live.util import atomic_write
 
-__all__ = ["BaselineError", "Baseline", "machine_info", "software_info", "same_machine", "FORMAT"]
+__all__ = ["FORMAT", "Baseline", "BaselineError", "machine_info", "same_machine", "software_info"]
 
 FORMAT = 1
 
@@ -59,7 +59,7 @@ def software_info() -> dict[str, Any]:
     if (here / ".git").exists():
         try:
             r = subprocess.run(["git", "-C", str(here), "describe", "--always", "--dirty", "--tags"],
-                               capture_output=True, text=True, timeout=10)
+                               capture_output=True, text=True, timeout=10, check=False)
             if r.returncode == 0:
                 info["git"] = r.stdout.strip()
         except (OSError, subprocess.SubprocessError):
@@ -143,7 +143,9 @@ class Baseline:
             if o["status"] == "error" or res is None or res.get("status") != "ok":
                 continue
             e: dict[str, Any] = {
-                "metrics": {k: v for k, v in o["metrics"].items() if not k.startswith("_") and not k.startswith(("drift", "completeness", "accuracy"))},
+                # the run's own measurements; drift and map quality are relative to a baseline, not stored
+                "metrics": {k: v for k, v in o["metrics"].items()
+                            if not k.startswith(("_", "drift", "completeness", "accuracy"))},
                 "config_hash": o["config_hash"],
                 "frames": int(res["report"].get("frames", 0)),
                 "has_groundtruth": o["has_groundtruth"],

@@ -4,15 +4,24 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from profusion_live.regress.baseline import Baseline, machine_info, same_machine, software_info, trajectory_from_rows
 from profusion_live.regress.metrics import (
-    DRIFT_METRICS, GT_METRICS, MAP_METRICS, METRICS, decode_points, drift, judge, map_quality, metrics_from_report,
+    DRIFT_METRICS,
+    GT_METRICS,
+    MAP_METRICS,
+    METRICS,
+    decode_points,
+    drift,
+    judge,
+    map_quality,
+    metrics_from_report,
     tolerance_for,
 )
 from profusion_live.regress.runner import Task, config_for, config_hash, cpu_share, execute
@@ -21,7 +30,7 @@ from profusion_live.util import atomic_write
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RunOptions", "SuiteRun", "make_tasks", "evaluate", "run_suite", "outcome_counts"]
+__all__ = ["RunOptions", "SuiteRun", "evaluate", "make_tasks", "outcome_counts", "run_suite"]
 
 
 @dataclass
@@ -192,8 +201,8 @@ def run_suite(suite: Suite, out_dir: str | Path, *, baseline: str | Path | None 
     tasks, hashes = make_tasks(suite, out, opts)
     mode = (f"ray ({opts.ray}{', data shipped' if opts.ship_data else ''})" if opts.ray
             else ("in-process" if opts.jobs <= 0 else f"{opts.jobs} local worker(s)"))
-    log.info("suite %s: %d recording(s), %s, %d OpenMP thread(s) each", suite.name, len(tasks), mode,
-             tasks[0].threads if tasks else 0)
+    log.info("suite %s: %d recording(s), %s%s", suite.name, len(tasks), mode,
+             f", {tasks[0].threads} OpenMP thread(s) each" if tasks and opts.jobs > 0 or opts.ray else "")
     t0 = time.perf_counter()
     results = execute(tasks, jobs=opts.jobs, ray_address=opts.ray, ship_data=opts.ship_data, timeout=opts.timeout,
                       on_start=on_start, on_done=on_done)

@@ -20,8 +20,20 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Metric", "METRICS", "TOLERANCE_KEYS", "Check", "tolerance_for", "judge", "metrics_from_report",
-           "drift", "encode_points", "decode_points", "map_quality", "sample_map"]
+__all__ = [
+    "METRICS",
+    "TOLERANCE_KEYS",
+    "Check",
+    "Metric",
+    "decode_points",
+    "drift",
+    "encode_points",
+    "judge",
+    "map_quality",
+    "metrics_from_report",
+    "sample_map",
+    "tolerance_for",
+]
 
 TOLERANCE_KEYS = frozenset({"abs", "rel", "max", "min", "judge"})
 
@@ -197,7 +209,7 @@ def encode_points(m: dict[str, Any]) -> dict[str, Any]:
         return base64.b64encode(zlib.compress(np.ascontiguousarray(a).tobytes(), 6)).decode("ascii")
 
     n8 = np.clip(np.rint(np.asarray(m["normals"]) * 127), -127, 127).astype(np.int8)
-    return {"n": int(len(m["points"])), "spacing": float(m["spacing"]), "area": float(m["area"]),
+    return {"n": len(m["points"]), "spacing": float(m["spacing"]), "area": float(m["area"]),
             "points_f32": b64(np.asarray(m["points"], "<f4")), "normals_i8": b64(n8),
             "colors_u8": b64(np.asarray(m["colors"], np.uint8))}
 

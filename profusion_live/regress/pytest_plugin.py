@@ -46,7 +46,8 @@ class RecordingItem(pytest.Item):
             out_dir = Path(out)
         else:
             factory = getattr(cfg, "_tmp_path_factory", None)
-            out_dir = factory.mktemp("profusion-regress") if factory else Path(tempfile.mkdtemp(prefix="profusion-regress-"))
+            out_dir = (factory.mktemp("profusion-regress") if factory
+                       else Path(tempfile.mkdtemp(prefix="profusion-regress-")))
         update = cfg.getoption("--profusion-update-baseline")
         suite = Suite(self.parent.name, Path(self.parent.suite_path), (self.spec,))
         run = run_suite(suite, Path(out_dir), baseline=base, options=RunOptions(jobs=0), reports=False,

@@ -15,7 +15,7 @@ import numpy as np
 
 from profusion_live.regress.metrics import METRICS, Check
 
-__all__ = ["junit_xml", "markdown", "html", "failure_lines"]
+__all__ = ["failure_lines", "html", "junit_xml", "markdown"]
 
 KEY_METRICS = ("ate_cm", "drift_cm", "tracked", "failed", "lost", "fps", "completeness_2cm", "accuracy_2cm")
 
@@ -250,7 +250,7 @@ def map_png(o: dict[str, Any], res: dict[str, Any]) -> str | None:
     dist = o.get("_extra", {}).get("map_distances")
     panels = 2 if dist is not None else 1
     fig = _figure(3.6 * panels, 3.0)
-    s = max(1.0, 9000.0 / max(1, len(P)))
+    s = max(1.5, 14000.0 / max(1, len(P)))
     ax = fig.add_subplot(1, panels, 1)
     ax.scatter(u[order], v[order], c=rgb[order], s=s * 2.2, marker="s", linewidths=0)
     ax.set_title("map now (colour)", fontsize=9)
@@ -303,14 +303,16 @@ def html(run: Any) -> str:
              + (f", <span class='new'>{c['new']} new</span>" if c["new"] else "")
              + f" &middot; {run.wall_s:.1f} s, {esc(run.mode)} &middot; profusion_live {esc(str(sw.get('version')))}"
              + (f" ({esc(sw['git'])})" if sw.get("git") else "")
-             + f" &middot; {esc(str(run.machine.get('cpu')))} &middot; baseline <code>{esc(str(run.baseline.path))}</code></div>",
+             + f" &middot; {esc(str(run.machine.get('cpu')))}"
+             + f" &middot; baseline <code>{esc(str(run.baseline.path))}</code></div>",
              "<table><tr><th>recording</th><th>status</th>" + "".join(f"<th>{k}</th>" for k in KEY_METRICS) + "</tr>"]
     for o in run.outcomes:
         parts.append(f"<tr><td class='n'><a href='#{esc(o['name'])}'>{esc(o['name'])}</a></td>"
                      f"<td class='{o['status']}'>{o['status']}</td>"
                      + "".join(f"<td>{esc(_val(o, k))}</td>" for k in KEY_METRICS) + "</tr>")
     parts.append("</table>")
-    for o in run.outcomes:
+    severity = {"error": 0, "fail": 1, "new": 2, "pass": 3}
+    for o in sorted(run.outcomes, key=lambda o: severity[o["status"]]):  # what needs a look comes first
         res = run.results.get(o["name"], {})
         base = run.baseline.entry(o["name"])
         parts.append(f"<section id='{esc(o['name'])}' class='{o['status']}'><h2>{esc(o['name'])} "
@@ -325,11 +327,11 @@ def html(run: Any) -> str:
         if o.get("notes"):
             parts.append("<div class='sub'>" + "<br>".join(esc(n) for n in o["notes"]) + "</div>")
         imgs = []
-        for alt, fn in (("trajectory overlay", lambda: trajectory_png(o, res, base)),
-                        ("metrics with tolerance bands", lambda: metrics_png(o)),
-                        ("map render", lambda: map_png(o, res))):
+        for alt, fn, args in (("trajectory overlay", trajectory_png, (o, res, base)),
+                              ("metrics with tolerance bands", metrics_png, (o,)),
+                              ("map render", map_png, (o, res))):
             try:
-                png = fn()
+                png = fn(*args)  # type: ignore[operator]
             except Exception as e:  # noqa: BLE001 - a picture must never lose the report
                 png = None
                 imgs.append(f"<div class='sub'>{alt}: not drawn ({esc(type(e).__name__)}: {esc(str(e))})</div>")

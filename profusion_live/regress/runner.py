@@ -36,7 +36,7 @@ from profusion_live.errors import ConfigError, ProfusionError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Task", "run_task", "execute", "config_for", "config_from_dict", "config_hash", "cpu_share"]
+__all__ = ["Task", "config_for", "config_from_dict", "config_hash", "cpu_share", "execute", "run_task"]
 
 SECTIONS = ("volume", "tracking", "data")
 
@@ -254,7 +254,7 @@ def run_task(task: Task, blob: bytes | None = None) -> dict[str, Any]:
             V, F, C = _read_ply(mesh_path)
             res["map"] = sample_map(V, F, C, n_points=task.map_points)
         res["files"] = {n: (out / n).read_bytes() for n in task.return_files if (out / n).is_file()}
-    except BaseException as e:  # noqa: BLE001 - one recording's failure must not stop the suite
+    except BaseException as e:
         if isinstance(e, KeyboardInterrupt):
             raise
         res.update(status="error", error=f"{type(e).__name__}: {e}", traceback=traceback.format_exc())
@@ -431,7 +431,7 @@ def _run_ray(tasks: list[Task], address: str, jobs: int | None, threads: int, sh
             kw["address"] = address
         try:
             ray.init(**kw)
-        except Exception as e:  # noqa: BLE001 - one clear line
+        except Exception as e:
             raise ConfigError(f"could not start/connect Ray ({address or 'local'}): {type(e).__name__}: {e}") from e
         started = True
     remote = ray.remote(num_cpus=threads, max_retries=0)(_ray_task)

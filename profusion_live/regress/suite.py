@@ -28,6 +28,7 @@ Unknown keys are errors (one clear line), so a typo never silently drops an opti
 from __future__ import annotations
 
 import copy
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +38,7 @@ import yaml
 
 from profusion_live.errors import ProfusionError
 
-__all__ = ["SuiteError", "RecordingSpec", "Suite", "load_suite", "DATA_KEYS"]
+__all__ = ["DATA_KEYS", "RecordingSpec", "Suite", "SuiteError", "load_suite"]
 
 DATA_KEYS = ("stride", "drop", "seed", "max_frames", "depth_scale", "intrinsics")
 _ENTRY_KEYS = {"path", "name", "config", "tolerances", "groundtruth", "live", *DATA_KEYS}
@@ -80,7 +81,8 @@ class Suite:
         known = {r.name for r in self.recordings}
         bad = [n for n in names if n not in known]
         if bad:
-            raise SuiteError(f"no recording named {', '.join(bad)} in suite {self.name} (have: {', '.join(sorted(known))})")
+            raise SuiteError(f"no recording named {', '.join(bad)} in suite {self.name} "
+                             f"(have: {', '.join(sorted(known))})")
         return Suite(self.name, self.source, tuple(r for r in self.recordings if r.name in names))
 
 
@@ -155,7 +157,7 @@ def _check_tolerances(tol: Any, where: str) -> dict[str, dict[str, Any]]:
             if k == "judge":
                 if not isinstance(v, bool):
                     raise SuiteError(f"{where}: {m}.judge must be true or false, got {v!r}")
-            elif v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or v != v):
+            elif v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v)):
                 raise SuiteError(f"{where}: {m}.{k} must be a number, got {v!r}")
             elif k in ("abs", "rel") and v is not None and v < 0:
                 raise SuiteError(f"{where}: {m}.{k} must be >= 0, got {v}")
