@@ -201,6 +201,30 @@ def test_planted_regressions_are_caught_and_named(planted):
     _html_checks(out / "r" / "report.html", {"room": "pass", "orbit": "fail", "handheld": "fail"})
 
 
+def test_html_report_renders_in_headless_chromium(planted, tmp_path):
+    """The page opens in a real browser and the pictures are drawn (skipped where no Chromium is installed;
+    ``apt-get install chromium`` on Debian)."""
+    import shutil
+
+    import cv2
+
+    exe = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+    if exe is None:
+        pytest.skip("no headless Chromium on this machine")
+    _, out, _ = planted
+    shot = tmp_path / "shot.png"
+    subprocess.run([exe, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", f"--screenshot={shot}",
+                    "--window-size=1100,1400", (out / "r" / "report.html").resolve().as_uri()],
+                   capture_output=True, timeout=180, check=False)
+    im = cv2.imread(str(shot))
+    assert im is not None and im.shape[:2] == (1400, 1100)
+    # the failing recording comes first: its red header band and the plots below it (many distinct colours)
+    body = im[500:1400]
+    assert len(np.unique(body.reshape(-1, 3) // 16, axis=0)) > 40
+    red = (im[..., 2] > 150) & (im[..., 1] < 90) & (im[..., 0] < 90)
+    assert red[200:1400].sum() > 500  # the regressed bars and the failure list
+
+
 def test_local_parallel_and_ray_give_the_same_verdicts_as_one_job(planted, baseline, suite_dir, tmp_path):
     ray = pytest.importorskip("ray")
     base, _ = baseline
@@ -258,6 +282,14 @@ def test_killed_worker_is_reported_as_errored(baseline, suite_dir, tmp_path):
     xml = (tmp_path / "k" / "junit.xml").read_text()
     assert re.search(r'<testcase [^>]*name="orbit"[^>]*>\s*<error message="worker process killed by SIGKILL"', xml)
     _validate_junit(tmp_path / "k" / "junit.xml")
+
+
+def test_a_recording_past_the_timeout_is_errored(baseline, suite_dir, tmp_path):
+    base, _ = baseline
+    run = run_suite(load_suite(suite_dir / "suite.yaml").select(["room"]), tmp_path / "t", baseline=base,
+                    options=RunOptions(jobs=1, timeout=0.2))
+    o = run.outcomes[0]
+    assert o["status"] == "error" and "timed out after 0.2 s" in o["error"] and run.exit_code == 1
 
 
 def _validate_junit(path: Path) -> None:

@@ -80,7 +80,7 @@ def _read_gt(spec: RecordingSpec) -> Any:
         return spec.groundtruth
     from profusion_live.eval.trajectory import read_tum
 
-    return read_tum(spec.groundtruth)
+    return read_tum(Path(spec.groundtruth))
 
 
 def make_tasks(suite: Suite, out_dir: Path, opts: RunOptions) -> tuple[list[Task], dict[str, str]]:

@@ -49,7 +49,8 @@ class RecordingItem(pytest.Item):
             out_dir = (factory.mktemp("profusion-regress") if factory
                        else Path(tempfile.mkdtemp(prefix="profusion-regress-")))
         update = cfg.getoption("--profusion-update-baseline")
-        suite = Suite(self.parent.name, Path(self.parent.suite_path), (self.spec,))
+        parent: Any = self.parent
+        suite = Suite(parent.name, Path(parent.suite_path), (self.spec,))
         run = run_suite(suite, Path(out_dir), baseline=base, options=RunOptions(jobs=0), reports=False,
                         update_baseline=bool(update and base))
         o = run.outcomes[0]

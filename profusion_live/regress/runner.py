@@ -184,7 +184,7 @@ def _replay(task: Task, out: Path) -> dict[str, Any]:
 
         ds: Any = McapDataset(task.path, **kw)
         ns = SimpleNamespace(voxel_size=cfg.volume.voxel_size, dims=cfg.volume.dims)
-        _volume_from_source_layout(ns, ds)  # the volume preset `profusion replay` picks for the recorded layout
+        _volume_from_source_layout(ns, ds)  # type: ignore[arg-type]  # the volume preset `profusion replay` picks for the recorded layout
         cfg = cfg.with_overrides(volume=dict(voxel_size=ns.voxel_size, dims=tuple(ns.dims) if ns.dims else None))
         extra = {"recording": {"path": task.path, "frames_in_file": ds.frames_total, "complete": ds.walk.complete}}
     else:
@@ -367,7 +367,13 @@ def _run_local(tasks: list[Task], jobs: int, threads: int, timeout: float | None
                 w = idle.pop()
                 w.task = pending.popleft()
                 w.started = time.monotonic()
-                w.conn.send(w.task)
+                try:
+                    w.conn.send(w.task)
+                except OSError:  # the idle worker died meanwhile: the task goes to a fresh one
+                    pending.appendleft(w.task)
+                    w.proc.join(1.0)
+                    idle.append(_Worker(ctx, threads))
+                    continue
                 busy.append(w)
                 log.info("%s: started on worker pid %d (%d thread(s))", w.task.name, w.proc.pid, threads)
                 if on_start is not None:
@@ -441,7 +447,7 @@ def _run_ray(tasks: list[Task], address: str, jobs: int | None, threads: int, sh
         t_start: dict[Any, float] = {}
         for t in tasks:
             blob = ray.put(pack(t)) if ship else None
-            r = remote.remote(t, blob)
+            r = remote.remote(t, blob)  # type: ignore[arg-type]
             refs[r] = t
             t_start[r] = time.monotonic()
         while refs:
