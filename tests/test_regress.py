@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import missing
 
 from profusion_live.cli.main import main
 from profusion_live.errors import ProfusionError
@@ -74,6 +75,16 @@ def baseline(suite_dir, tmp_path_factory):
                     options=RunOptions(jobs=1), update_baseline=True)
     assert [o["status"] for o in run.outcomes] == ["new"] * 3, [o.get("error") for o in run.outcomes]
     return base, run
+
+
+def _need(module: str):
+    """An optional test dependency (in the ``test`` extra): skip without it, fail under CI=true."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        missing(f"{module} is not installed (pip install -e '.[test]')")
 
 
 def _comparable(outcomes) -> dict:
@@ -226,7 +237,7 @@ def test_html_report_renders_in_headless_chromium(planted, tmp_path):
 
 
 def test_local_parallel_and_ray_give_the_same_verdicts_as_one_job(planted, baseline, suite_dir, tmp_path):
-    ray = pytest.importorskip("ray")
+    ray = _need("ray")
     base, _ = baseline
     _, out, _ = planted
     one = json.loads((out / "r" / "results.json").read_text())["outcomes"]
@@ -293,7 +304,7 @@ def test_a_recording_past_the_timeout_is_errored(baseline, suite_dir, tmp_path):
 
 
 def _validate_junit(path: Path) -> None:
-    xmlschema = pytest.importorskip("xmlschema")
+    xmlschema = _need("xmlschema")
     schema = xmlschema.XMLSchema(str(XSD))
     errors = list(schema.iter_errors(str(path)))
     assert not errors, str(errors[0])
@@ -302,7 +313,7 @@ def _validate_junit(path: Path) -> None:
 def test_junit_has_pytest_shape_and_validates(baseline, tmp_path):
     """pytest's own --junitxml output is the reference: it validates against the schema, and ours uses the same
     elements and attributes."""
-    xmlschema = pytest.importorskip("xmlschema")
+    xmlschema = _need("xmlschema")
     import xml.etree.ElementTree as ET
 
     t = tmp_path / "ref"

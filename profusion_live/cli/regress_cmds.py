@@ -57,7 +57,7 @@ def cmd_regress(a: argparse.Namespace) -> int:
     suite = load_suite(a.suite).select(a.only)
     out = Path(a.out) if a.out else Path("out") / "regress" / suite.name
     run = run_suite(suite, out, baseline=a.baseline, options=_options(a), update_baseline=a.update_baseline,
-                    on_done=_progress(len(suite.recordings)))
+                    on_done=None if getattr(a, "quiet", False) else _progress(len(suite.recordings)))
     width = max(len(o["name"]) for o in run.outcomes)
     for o in run.outcomes:
         line = f"{o['name']:<{width}}  {o['status'].upper():<5}"
@@ -96,7 +96,7 @@ def cmd_batch(a: argparse.Namespace) -> int:
     tasks, _ = make_tasks(suite, out, opts)
     tasks = [t.__class__(**{**t.__dict__, "out_dir": str(out / t.name), "map_points": 1}) for t in tasks]
     results = execute(tasks, jobs=opts.jobs, ray_address=opts.ray, ship_data=opts.ship_data, timeout=opts.timeout,
-                      on_done=_progress(len(tasks)))
+                      on_done=None if getattr(a, "quiet", False) else _progress(len(tasks)))
     bad = 0
     for t in tasks:
         r = results.get(t.name, {"status": "error", "error": "no result"})
