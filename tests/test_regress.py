@@ -51,6 +51,12 @@ def suite_dir(tmp_path_factory) -> Path:
     generate_sequence(rec / "room", scene_seed=0, motion="smooth", n_frames=N, width=W, height=H)
     generate_sequence(d / "src_orbit", scene_seed=1, motion="smooth", n_frames=N, width=W, height=H)
     convert_dataset(d / "src_orbit", rec / "orbit.mcap")
+    try:  # the same recording as a ROS 2 bag (rosbags is in the test extra), for the batch test
+        from profusion_live.capture.rosbag import convert_to_ros2
+
+        convert_to_ros2(d / "src_orbit", d / "bags" / "orbit_bag")
+    except ImportError:
+        pass
     generate_sequence(rec / "handheld", scene_seed=2, motion="shake", n_frames=N, width=W, height=H)
     (rec / "handheld" / "groundtruth.txt").unlink()  # a user's recording: no ground truth, judged by drift
     _manifest(d / "suite.yaml", ["recordings/room", "recordings/orbit.mcap", {"path": "recordings/handheld"}])
@@ -363,6 +369,12 @@ def test_batch_reconstructs_the_selected_recordings_through_the_live_pipeline(su
     assert not (out / "room").exists() and not (out / "handheld").exists()
     rep = json.loads((out / "orbit" / "report.json").read_text())
     assert rep["live"]["processed"] == N and rep["ate"]["rmse_cm"] < 2.0  # replay mode: every frame, in order
+    if not (suite_dir / "bags" / "orbit_bag").is_dir():
+        missing("rosbags is not installed (pip install -e '.[test]')")
+    assert main(["batch", str(suite_dir / "bags"), "--out", str(out), "--jobs", "0", "--voxel-size", "0.02",
+                 "--dims", "160", "128", "160"]) == 0  # a folder suite holding a ROS 2 bag
+    bag = json.loads((out / "orbit_bag" / "report.json").read_text())
+    assert bag["recording"]["format"] == "rosbag2" and bag["ate"]["rmse_cm"] == pytest.approx(rep["ate"]["rmse_cm"])
     with pytest.raises(ProfusionError, match="needs --ray"):
         from profusion_live.regress.runner import execute
 

@@ -30,7 +30,8 @@ def _overrides(a: argparse.Namespace) -> dict[str, dict[str, Any]]:
 def _options(a: argparse.Namespace) -> Any:
     from profusion_live.regress import RunOptions
 
-    return RunOptions(jobs=a.jobs, ray=a.ray, ship_data=a.ship_data, threads=a.threads, timeout=a.timeout,
+    jobs = a.jobs if a.jobs is not None else (None if a.ray else 1)  # a local Ray takes every core by default
+    return RunOptions(jobs=jobs, ray=a.ray, ship_data=a.ship_data, threads=a.threads, timeout=a.timeout,
                       live=getattr(a, "live", False), overrides=_overrides(a),
                       map_points=getattr(a, "map_points", 10000))
 
@@ -116,10 +117,11 @@ def cmd_batch(a: argparse.Namespace) -> int:
 
 def _add_runner_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("where it runs")
-    g.add_argument("--jobs", "-j", type=int, default=1,
-                   help="local worker processes, each with its share of the cores for OpenMP (0: in this process)")
+    g.add_argument("--jobs", "-j", type=int,
+                   help="local worker processes, each with its share of the cores for OpenMP (0: in this process; "
+                        "default 1); with --ray and no ADDRESS: the CPUs of the local Ray (default: all)")
     g.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
-                   help="run on Ray: without ADDRESS a local Ray with --jobs CPUs; 'auto' or ray://HOST:PORT for a "
+                   help="run on Ray: without ADDRESS a local Ray started here; 'auto' or ray://HOST:PORT for a "
                         "cluster (needs pip install 'profusion-live[ray]'; recordings must be at the same path on "
                         "every node unless --ship-data)")
     g.add_argument("--ship-data", action="store_true",

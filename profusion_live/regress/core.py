@@ -35,8 +35,9 @@ __all__ = ["RunOptions", "SuiteRun", "evaluate", "make_tasks", "outcome_counts",
 
 @dataclass
 class RunOptions:
-    jobs: int = 1
-    """0: in this process; N >= 1: N local worker processes (each with cores / N OpenMP threads)."""
+    jobs: int | None = 1
+    """0: in this process; N >= 1: N local worker processes (each with cores / N OpenMP threads). With
+    ``ray="local"``: the CPUs of the Ray started here (None: all cores)."""
     ray: str | None = None
     """None: local; "local": a Ray started here; an address: that cluster."""
     ship_data: bool = False
@@ -86,7 +87,8 @@ def _read_gt(spec: RecordingSpec) -> Any:
 def make_tasks(suite: Suite, out_dir: Path, opts: RunOptions) -> tuple[list[Task], dict[str, str]]:
     """One task per recording (configs resolved and validated here, before any worker starts); and the config
     hash of each."""
-    threads = opts.threads or (1 if opts.ray else cpu_share(opts.jobs if opts.jobs > 0 else 1))
+    jobs = opts.jobs or 0
+    threads = opts.threads or (1 if opts.ray else cpu_share(jobs if jobs > 0 else 1))
     tasks, hashes = [], {}
     for spec in suite.recordings:
         cfg = config_for(spec, opts.overrides)
@@ -200,9 +202,9 @@ def run_suite(suite: Suite, out_dir: str | Path, *, baseline: str | Path | None 
     base = Baseline.load_or_empty(baseline)
     tasks, hashes = make_tasks(suite, out, opts)
     mode = (f"ray ({opts.ray}{', data shipped' if opts.ship_data else ''})" if opts.ray
-            else ("in-process" if opts.jobs <= 0 else f"{opts.jobs} local worker(s)"))
+            else ("in-process" if (opts.jobs or 0) <= 0 else f"{opts.jobs} local worker(s)"))
     log.info("suite %s: %d recording(s), %s%s", suite.name, len(tasks), mode,
-             f", {tasks[0].threads} OpenMP thread(s) each" if tasks and opts.jobs > 0 or opts.ray else "")
+             f", {tasks[0].threads} OpenMP thread(s) each" if tasks and ((opts.jobs or 0) > 0 or opts.ray) else "")
     t0 = time.perf_counter()
     results = execute(tasks, jobs=opts.jobs, ray_address=opts.ray, ship_data=opts.ship_data, timeout=opts.timeout,
                       on_start=on_start, on_done=on_done)

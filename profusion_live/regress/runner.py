@@ -184,9 +184,15 @@ def _replay(task: Task, out: Path) -> dict[str, Any]:
 
         ds: Any = McapDataset(task.path, **kw)
         ns = SimpleNamespace(voxel_size=cfg.volume.voxel_size, dims=cfg.volume.dims)
-        _volume_from_source_layout(ns, ds)  # type: ignore[arg-type]  # the volume preset `profusion replay` picks for the recorded layout
+        # the volume preset `profusion replay` picks for the recorded layout
+        _volume_from_source_layout(ns, ds)  # type: ignore[arg-type]
         cfg = cfg.with_overrides(volume=dict(voxel_size=ns.voxel_size, dims=tuple(ns.dims) if ns.dims else None))
         extra = {"recording": {"path": task.path, "frames_in_file": ds.frames_total, "complete": ds.walk.complete}}
+    elif task.kind == "rosbag":  # as `profusion replay BAG`
+        from profusion_live.capture.rosbag import RosbagDataset
+
+        ds = RosbagDataset(task.path, **kw)
+        extra = {"recording": {"path": task.path, "format": "rosbag2", "frames_in_file": ds.frames_total}}
     else:
         from profusion_live.datasets import open_dataset
 
@@ -267,10 +273,10 @@ def run_task(task: Task, blob: bytes | None = None) -> dict[str, Any]:
 
 def _own_groundtruth(task: Task) -> Any:
     try:
-        if task.kind == "mcap":
-            from profusion_live.capture.replay import McapDataset
+        if task.kind in ("mcap", "rosbag"):
+            from profusion_live.capture.replay import open_recording
 
-            return McapDataset(task.path).groundtruth()
+            return open_recording(task.path).groundtruth()
         from profusion_live.datasets import open_dataset
 
         return open_dataset(task.path).groundtruth()
@@ -476,7 +482,7 @@ def _run_ray(tasks: list[Task], address: str, jobs: int | None, threads: int, sh
 
 # ----------------------------------------------------------------------------------------------- front door
 
-def execute(tasks: list[Task], *, jobs: int = 1, ray_address: str | None = None, ship_data: bool = False,
+def execute(tasks: list[Task], *, jobs: int | None = 1, ray_address: str | None = None, ship_data: bool = False,
             timeout: float | None = None, on_start: Callable[[str, int], None] | None = None,
             on_done: Callable[[dict[str, Any]], None] | None = None) -> dict[str, dict[str, Any]]:
     """Run ``tasks``; returns ``{name: result}``. ``jobs=0``: in this process, one after the other (no crash
@@ -489,6 +495,7 @@ def execute(tasks: list[Task], *, jobs: int = 1, ray_address: str | None = None,
     threads = tasks[0].threads
     if ray_address is not None:
         return _run_ray(tasks, ray_address, jobs, threads, ship_data, timeout, on_done)
+    jobs = jobs or 0
     if jobs <= 0:
         results = {}
         for t in tasks:

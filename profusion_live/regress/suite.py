@@ -1,7 +1,7 @@
 """Regression suites: a folder of recordings, or a YAML manifest listing them with per-recording options.
 
-A **folder suite** is every MCAP recording (``*.mcap``) and every dataset folder (layout detected as
-``profusion reconstruct`` does) directly inside the folder, in name order, with default options.
+A **folder suite** is every MCAP recording (``*.mcap``), ROS 2 bag folder and dataset folder (layout detected
+as ``profusion reconstruct`` does) directly inside the folder, in name order, with default options.
 
 A **manifest** (``suite.yaml``)::
 
@@ -56,7 +56,7 @@ class RecordingSpec:
     name: str
     path: Path
     kind: str
-    """'mcap' (a recording) or 'folder' (a dataset folder)."""
+    """'mcap' (a recording), 'rosbag' (a ROS 2 bag folder) or 'folder' (a dataset folder)."""
     data: dict[str, Any] = field(default_factory=dict)
     """Data options (stride, drop, seed, max_frames, depth_scale, intrinsics); unset ones are absent."""
     config: dict[str, Any] = field(default_factory=dict)
@@ -87,11 +87,14 @@ class Suite:
 
 
 def _kind(path: Path) -> str | None:
-    """'mcap', 'folder' or None (not a recording)."""
+    """'mcap', 'rosbag' (a ROS 2 bag folder), 'folder' (a dataset folder) or None (not a recording)."""
     from profusion_live.capture.replay import is_recording
+    from profusion_live.capture.rosbag import is_rosbag
 
     if path.is_file():
         return "mcap" if (path.suffix == ".mcap" or is_recording(path)) else None
+    if is_rosbag(path):
+        return "rosbag"
     if path.is_dir():
         from profusion_live.datasets.registry import detect_layout
         from profusion_live.errors import DatasetError
