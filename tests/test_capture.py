@@ -1,7 +1,6 @@
 """Capture backends against fakes at the SDK boundary, the real OpenNI2 Dummy device, `profusion devices`."""
 from __future__ import annotations
 
-import enum
 import subprocess
 import sys
 import textwrap
@@ -12,13 +11,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from conftest import shared_seq
+
 from profusion_live.capture.replay import DatasetSource
 from profusion_live.cli.main import main
 from profusion_live.errors import DeviceError
-
-
 
 
 # ------------------------------------------------------------------------------------- devices
@@ -129,321 +126,8 @@ def test_dataset_source_paces_loops_and_ends(tmp_path):
     assert all(b > a for a, b in zip(ts, ts[1:]))
 
 
-# ---------------------------------------------------------------------------- fake Orbbec SDK
-def _fake_pyorbbecsdk(tmp_path: Path, *, n_devices: int = 1, color_format: str = "MJPG"):
-    """A stand-in for pyorbbecsdk (SDK v2 API names and call shapes), recording what was called."""
-    ob = types.ModuleType("pyorbbecsdk")
-    pkg = tmp_path / "pyorbbecsdk"
-    (pkg / "config").mkdir(parents=True)
-    (pkg / "config" / "OrbbecSDKConfig.xml").write_text(
-        "<Config><Device><EnumerateNetDevice>true</EnumerateNetDevice></Device></Config>")
-    ob.__file__ = str(pkg / "__init__.py")
-    log: dict[str, list] = {"context": [], "align": [], "started": [], "stopped": 0, "enabled": [], "sync": 0}
-    ob._log = log
-
-    class OBSensorType(enum.Enum):
-        DEPTH_SENSOR = 3
-        COLOR_SENSOR = 2
-        ACCEL_SENSOR = 5
-        GYRO_SENSOR = 6
-
-    class OBFormat(enum.Enum):
-        Y16 = 1
-        RGB = 2
-        BGR = 3
-        MJPG = 4
-        YUYV = 5
-
-    class OBStreamType(enum.Enum):
-        COLOR_STREAM = 2
-        DEPTH_STREAM = 3
-
-    class OBFrameAggregateOutputMode(enum.Enum):
-        FULL_FRAME_REQUIRE = 1
-
-    class OBAlignMode(enum.Enum):
-        DISABLE = 0
-        HW_MODE = 1
-
-    class OBFrameType(enum.Enum):
-        ACCEL_FRAME = 1
-        GYRO_FRAME = 2
-
-    for e in (OBSensorType, OBFormat, OBStreamType, OBFrameAggregateOutputMode, OBAlignMode, OBFrameType):
-        setattr(ob, e.__name__, e)
-
-    class OBCameraIntrinsic:
-        def __init__(self, fx, fy, cx, cy, w, h):
-            self.fx, self.fy, self.cx, self.cy, self.width, self.height = fx, fy, cx, cy, w, h
-
-    class OBCameraDistortion:
-        k1, k2, k3, k4, k5, k6, p1, p2 = 0.1, -0.05, 0.01, 0.0, 0.0, 0.0, 0.001, -0.002
-
-    class OBExtrinsic:
-        rot = [1, 0, 0, 0, 1, 0, 0, 0, 1]
-        transform = [-32.0, 0.5, 1.0]  # mm
-
-    class VideoStreamProfile:
-        def __init__(self, sensor, w, h, fmt, fps):
-            self.sensor, self.w, self.h, self.fmt, self.fps = sensor, w, h, fmt, fps
-
-        def as_video_stream_profile(self):
-            return self
-
-        def get_width(self):
-            return self.w
-
-        def get_height(self):
-            return self.h
-
-        def get_format(self):
-            return self.fmt
-
-        def get_fps(self):
-            return self.fps
-
-        def get_intrinsic(self):
-            if self.sensor == OBSensorType.COLOR_SENSOR:
-                return OBCameraIntrinsic(373.9, 373.6, 317.4, 186.3, self.w, self.h)
-            return OBCameraIntrinsic(252.6, 252.6, 160.3, 144.2, self.w, self.h)
-
-        def get_distortion(self):
-            return OBCameraDistortion()
-
-        def get_extrinsic_to(self, other):
-            return OBExtrinsic()
-
-    class StreamProfileList:
-        def __init__(self, sensor):
-            self.sensor = sensor
-            if sensor == OBSensorType.DEPTH_SENSOR:
-                self.profiles = [VideoStreamProfile(sensor, 320, 288, OBFormat.Y16, 30)]
-            else:
-                self.profiles = [VideoStreamProfile(sensor, 640, 360, OBFormat[color_format], 30)]
-
-        def get_count(self):
-            return len(self.profiles)
-
-        def get_video_stream_profile(self, width=0, height=0, format=None, fps=0):
-            for p in self.profiles:
-                if (width in (0, p.w)) and (height in (0, p.h)) and format in (None, p.fmt) and fps in (0, p.fps):
-                    return p
-            raise RuntimeError("Invalid input, No matched video stream profile found!")
-
-        def get_default_video_stream_profile(self):
-            return self.profiles[0]
-
-    class DeviceInfo:
-        def __init__(self, i):
-            self.i = i
-
-        def get_name(self):
-            return "Femto Bolt"
-
-        def get_serial_number(self):
-            return f"CL8F{self.i:04d}"
-
-        def get_firmware_version(self):
-            return "1.0.9"
-
-        def get_pid(self):
-            return 0x066B
-
-        def get_vid(self):
-            return 0x2BC5
-
-    class SensorList:
-        def get_count(self):
-            return 3
-
-        def get_type_by_index(self, i):
-            return [OBSensorType.DEPTH_SENSOR, OBSensorType.COLOR_SENSOR, OBSensorType.ACCEL_SENSOR][i]
-
-    class Device:
-        def __init__(self, i):
-            self.i = i
-
-        def get_device_info(self):
-            return DeviceInfo(self.i)
-
-        def get_sensor_list(self):
-            return SensorList()
-
-    class DeviceList:
-        def get_count(self):
-            return n_devices
-
-        def get_device_by_index(self, i):
-            if i >= n_devices:
-                raise RuntimeError("index out of range")
-            return Device(i)
-
-    class Context:
-        def __init__(self, config_path: str = ""):
-            log["context"].append(config_path)
-
-        def query_devices(self):
-            return DeviceList()
-
-    class Frame:
-        def __init__(self, kind, w, h, data, fmt, ts_us, index, scale=1.0):
-            self.kind, self.w, self.h, self.data, self.fmt = kind, w, h, data, fmt
-            self.ts_us, self.index, self.scale = ts_us, index, scale
-
-        def get_width(self):
-            return self.w
-
-        def get_height(self):
-            return self.h
-
-        def get_data(self):
-            return self.data
-
-        def get_format(self):
-            return self.fmt
-
-        def get_timestamp_us(self):
-            return self.ts_us
-
-        def get_system_timestamp_us(self):
-            return 1_700_000_000_000_000 + self.ts_us
-
-        def get_index(self):
-            return self.index
-
-        def get_depth_scale(self):
-            return self.scale
-
-    class FrameSet:
-        def __init__(self, depth, color, aligned=False):
-            self.depth, self.color, self.aligned = depth, color, aligned
-
-        def get_depth_frame(self):
-            return self.depth
-
-        def get_color_frame(self):
-            return self.color
-
-        def as_frame_set(self):
-            return self
-
-    class Config:
-        def enable_stream(self, profile):
-            log["enabled"].append(profile)
-
-        def set_frame_aggregate_output_mode(self, mode):
-            log["aggregate"] = mode
-
-        def set_align_mode(self, mode):
-            log["align_mode"] = mode
-
-    class Pipeline:
-        def __init__(self, device=None):
-            if device is None:
-                raise RuntimeError("No device found")
-            self.device, self.n = device, 0
-
-        def get_stream_profile_list(self, sensor):
-            return StreamProfileList(sensor)
-
-        def enable_frame_sync(self):
-            log["sync"] += 1
-
-        def start(self, config=None):
-            log["started"].append(config)
-
-        def stop(self):
-            log["stopped"] += 1
-
-        def wait_for_frames(self, timeout_ms):
-            self.n += 1
-            if self.n == 2:
-                return None  # a timeout now and then
-            dh, dw = 288, 320
-            depth = (np.arange(dh * dw, dtype=np.uint16).reshape(dh, dw) % 4000 + 500).astype(np.uint16)
-            depth[0, 0] = 0
-            color = np.zeros((360, 640, 3), np.uint8)
-            color[..., 0] = 200  # red
-            if color_format == "MJPG":
-                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(color, cv2.COLOR_RGB2BGR))
-                cdata = buf.tobytes()
-            else:
-                cdata = color.tobytes()
-            ts = 1_000_000 + 33_333 * self.n
-            return FrameSet(Frame("depth", dw, dh, depth.tobytes(), OBFormat.Y16, ts, self.n),
-                            Frame("color", 640, 360, cdata, OBFormat[color_format], ts + 100, self.n))
-
-        def get_camera_param(self):
-            raise RuntimeError("not used")
-
-    class AlignFilter:
-        def __init__(self, align_to_stream):
-            log["align"].append(align_to_stream)
-
-        def process(self, frames):
-            # aligned to colour: depth resampled onto the 640x360 colour grid (nearest, enough for a fake)
-            d = np.frombuffer(frames.depth.data, np.uint16).reshape(frames.depth.h, frames.depth.w)
-            up = cv2.resize(d, (640, 360), interpolation=cv2.INTER_NEAREST)
-            f = frames.depth
-            return FrameSet(Frame("depth", 640, 360, up.tobytes(), OBFormat.Y16, f.ts_us, f.index, 1.0),
-                            frames.color, aligned=True)
-
-    for c in (Context, Pipeline, Config, AlignFilter, Frame, FrameSet, OBCameraIntrinsic, OBCameraDistortion):
-        setattr(ob, c.__name__, c)
-    return ob
-
-
-def test_orbbec_backend_against_fake_sdk(tmp_path, monkeypatch):
-    monkeypatch.setenv("PROFUSION_CACHE_DIR", str(tmp_path / "cache"))
-    ob = _fake_pyorbbecsdk(tmp_path / "site")
-    monkeypatch.setitem(sys.modules, "pyorbbecsdk", ob)
-    from profusion_live.capture.backends import open_source
-    from profusion_live.capture.orbbec import OrbbecSource
-
-    src = open_source("orbbec", fps=30)
-    assert isinstance(src, OrbbecSource)
-    with src:
-        m = src.metadata
-        frames = [f for f in (src.read(0.1) for _ in range(4)) if f is not None]
-    # network discovery switched off through a config copy
-    cfg_path = ob._log["context"][0]
-    assert cfg_path and "<EnumerateNetDevice>false</EnumerateNetDevice>" in Path(cfg_path).read_text()
-    assert ob._log["align"] == [ob.OBStreamType.COLOR_STREAM] and ob._log["sync"] == 1
-    assert ob._log["aggregate"] == ob.OBFrameAggregateOutputMode.FULL_FRAME_REQUIRE
-    assert len(ob._log["enabled"]) == 2 and ob._log["stopped"] == 1
-    assert m.backend == "orbbec" and m.model == "Femto Bolt" and m.serial == "CL8F0000" and m.firmware == "1.0.9"
-    assert m.registered and m.has_imu is False  # IMU present but not requested
-    # aligned depth uses the colour profile's intrinsics; Orbbec k1..k6,p1,p2 -> OpenCV order
-    assert (m.intrinsics.fx, m.intrinsics.width, m.intrinsics.height) == (373.9, 640, 360)
-    assert m.intrinsics.dist == (0.1, -0.05, 0.001, -0.002, 0.01, 0.0, 0.0, 0.0)
-    assert m.extra["T_color_depth_raw"][0][3] == pytest.approx(-0.032)  # mm -> m
-    assert len(frames) == 3  # one wait_for_frames timed out
-    f = frames[0]
-    assert f.depth.shape == (360, 640) and f.depth.dtype == np.float32 and f.depth[0, 0] == 0.0
-    assert f.depth[0, 2] == pytest.approx(0.501)  # raw 501 (1 mm per unit) after the 2x nearest upsampling
-    assert f.color.shape == (360, 640, 3) and abs(int(f.color[100, 100, 0]) - 200) < 8  # MJPG decoded to RGB
-    assert f.meta["device_ts_ns"] == (1_000_000 + 33_333) * 1000 and f.timestamp == pytest.approx(1.033333)
-    assert f.meta["host_ts_ns"] > 1.6e18 and f.meta["seq"] == 1
-
-
-def test_orbbec_backend_serial_selection_and_no_device(tmp_path, monkeypatch):
-    monkeypatch.setenv("PROFUSION_CACHE_DIR", str(tmp_path / "cache"))
-    from profusion_live.capture.orbbec import OrbbecSource, list_orbbec
-
-    ob = _fake_pyorbbecsdk(tmp_path / "a", n_devices=2, color_format="RGB")
-    assert [d["serial"] for d in list_orbbec(ob)] == ["CL8F0000", "CL8F0001"]
-    src = OrbbecSource("CL8F0001", sdk=ob, align="none")
-    with src:
-        f = src.read(0.1)
-    assert src.metadata.serial == "CL8F0001" and not src.metadata.registered
-    assert f.depth.shape == (288, 320) and f.color is None  # unregistered colour stays out of the RGB-D frame
-    assert src.metadata.intrinsics.fx == 252.6
-    with pytest.raises(DeviceError, match="serial NOPE"):
-        OrbbecSource("NOPE", sdk=ob).open()
-    with pytest.raises(DeviceError, match="no Orbbec camera found"):
-        OrbbecSource(sdk=_fake_pyorbbecsdk(tmp_path / "b", n_devices=0)).open()
-
-
+# ------------------------------------------------------------------------------ Orbbec SDK
+# The Orbbec driver is tested in test_drivers.py against a fake built from the real binding's manifest.
 def test_orbbec_missing_sdk_says_how_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyorbbecsdk", None)
     from profusion_live.capture.orbbec import OrbbecSource
@@ -453,16 +137,17 @@ def test_orbbec_missing_sdk_says_how_to_install(monkeypatch):
 
 
 # ----------------------------------------------------------------------------------- OpenNI2
-def _fake_openni2(*, orbbec_params: bool = True):
+def _fake_openni2(*, orbbec_params: bool = True, registration: bool = True, params_size: int | None = None):
     """A stand-in for ``openni.openni2`` (same function and attribute names) with one Astra device."""
     import ctypes
 
     n2 = types.SimpleNamespace()
-    state = {"init": False, "registration": None, "started": [], "mirroring": []}
+    state = {"init": False, "registration": None, "started": [], "mirroring": [], "calls": [], "sizes": []}
     n2._state = state
     n2.PIXEL_FORMAT_DEPTH_1_MM, n2.PIXEL_FORMAT_DEPTH_100_UM, n2.PIXEL_FORMAT_RGB888 = 100, 101, 200
     n2.IMAGE_REGISTRATION_DEPTH_TO_COLOR = 1
     n2.is_initialized = lambda: state["init"]
+    n2.unload = lambda: (state.update(init=False), state["calls"].append("unload"))
     n2.initialize = lambda d=None: state.update(init=True, dir=d)
     n2.get_version = lambda: types.SimpleNamespace(major=2, minor=3, maintenance=0, build=63)
 
@@ -510,7 +195,10 @@ def _fake_openni2(*, orbbec_params: bool = True):
             state["started"].append(self.kind)
 
         def stop(self):
-            pass
+            state["calls"].append(f"stop {self.kind}")
+
+        def close(self):
+            state["calls"].append(f"destroy {self.kind}")
 
         def read_frame(self):
             self.n += 1
@@ -546,7 +234,7 @@ def _fake_openni2(*, orbbec_params: bool = True):
             return Stream("color")
 
         def is_image_registration_mode_supported(self, mode):
-            return True
+            return registration
 
         def set_image_registration_mode(self, mode):
             state["registration"] = mode
@@ -555,17 +243,22 @@ def _fake_openni2(*, orbbec_params: bool = True):
             state["sync"] = v
 
         def get_property(self, pid, rettype):
+            state["sizes"].append(ctypes.sizeof(rettype))
             if not orbbec_params or pid != 14:
                 raise RuntimeError("ONI_STATUS_NOT_SUPPORTED")
+            if params_size is not None and ctypes.sizeof(rettype) != params_size:
+                raise RuntimeError("ONI_STATUS_BAD_PARAMETER")  # the driver checks the buffer size
             p = rettype()
             p.l_intr_p[:] = [577.0, 577.0, 319.0, 239.0]
             p.r_intr_p[:] = [517.0, 517.0, 318.0, 243.0]
             p.r2l_r[:] = [1, 0, 0, 0, 1, 0, 0, 0, 1]
             p.r2l_t[:] = [-25.0, 0, 0]
+            p.l_k[:] = [0.1, 0.2, 0.3, 0.4, 0.5]  # Orbbec order k1 k2 k3 p1 p2
             return p
 
         def close(self):
             state["closed"] = True
+            state["calls"].append("close device")
 
     n2.Device = Device
 
@@ -595,7 +288,10 @@ def test_openni2_backend_against_fake_binding(tmp_path):
     assert f.depth.shape == (480, 640) and f.depth[0, 0] == 0.0 and f.depth[0, 20] == pytest.approx(1.234)
     assert f.color is not None and f.color[5, 5, 1] == 77
     assert f.meta["device_ts_ns"] == 33_000_000 and f.index == 1
-    assert list_openni2(binding=n2)[0]["uri"] == "2bc5/0401@1/5"
+    assert list_openni2(str(redist), binding=n2)[0]["uri"] == "2bc5/0401@1/5"  # re-initialises after the unload
+    # shut down in order: streams stopped, then destroyed, device closed, library unloaded
+    assert st["calls"] == ["stop color", "stop depth", "destroy color", "destroy depth", "close device", "unload"]
+    assert st["sizes"][0] == 120  # OBCameraParams as in the OpenNI SDK header (30 floats)
     # without Orbbec's property: intrinsics from the field of view
     src2 = OpenNI2Source(binding=_fake_openni2(orbbec_params=False), register=False, redist=str(redist))
     src2.open()
@@ -616,7 +312,7 @@ def test_openni2_dummy_device_real_binding(tmp_path):
     pytest.importorskip("openni", reason="the openni binding is not installed (pip install openni)")
     if _openni2_lib_dir() is None:
         pytest.skip("libOpenNI2 is not installed (Debian: apt install libopenni2-0); the Dummy device needs it")
-    # In a child process: OpenNI2's atexit shutdown can crash the interpreter after streams were used.
+    # In a child process that exits normally: the ordered shutdown must not crash it (it did: exit 139).
     code = textwrap.dedent(f"""
         import json, os, sys
         os.environ["PROFUSION_CACHE_DIR"] = {str(tmp_path)!r}
@@ -630,8 +326,6 @@ def test_openni2_dummy_device_real_binding(tmp_path):
         print(json.dumps(dict(model=m.model, w=int(f.depth.shape[1]), h=int(f.depth.shape[0]),
             dtype=str(f.depth.dtype), ts=[x.meta["device_ts_ns"] for x in fs], idx=[x.index for x in fs],
             color=None if f.color is None else list(f.color.shape), fx=m.intrinsics.fx, cwd_kept=os.getcwd() == cwd)))
-        sys.stdout.flush()
-        os._exit(0)
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -640,7 +334,159 @@ def test_openni2_dummy_device_real_binding(tmp_path):
     d = json.loads(r.stdout.strip().splitlines()[-1])
     assert (d["w"], d["h"], d["dtype"]) == (320, 240, "float32")
     assert d["idx"] == sorted(d["idx"]) and len(set(d["ts"])) == 3 and all(t > 0 for t in d["ts"])
-    assert d["color"] == [240, 320, 3] and d["fx"] > 0 and d["cwd_kept"]
+    # the Dummy device neither registers colour nor has a calibration linking it to depth: depth only
+    assert d["color"] is None and d["fx"] > 0 and d["cwd_kept"]
+
+
+def _fake_redist(tmp_path: Path) -> str:
+    redist = tmp_path / "OpenNI2-redist"  # the fake binding stands in for the library: an empty redist folder
+    redist.mkdir(exist_ok=True)
+    (redist / "libOpenNI2.so").write_bytes(b"")
+    return str(redist)
+
+
+def test_openni2_unregistered_colour_is_registered_in_software_or_dropped(tmp_path):
+    from profusion_live.capture.openni2 import OpenNI2Source
+
+    # no device registration, but Orbbec's camera parameters link the cameras: depth moves to the colour grid
+    n2 = _fake_openni2(registration=False)
+    with OpenNI2Source(binding=n2, redist=_fake_redist(tmp_path)) as src:
+        f = src.read(0.5)
+    m = src.metadata
+    assert m.registered and m.extra["registration"] == "software" and m.has_color
+    assert (m.intrinsics.fx, m.intrinsics.cy) == (517.0, 243.0)  # the colour camera's pinhole
+    assert np.allclose(m.extra["T_color_depth_raw"][0][3], 0.025)  # r2l (colour -> depth) inverted, mm -> m
+    assert f.color is not None and f.color.shape == (480, 640, 3)
+    assert f.depth.shape == (480, 640) and (f.depth > 0).mean() > 0.5
+    assert np.allclose(f.depth[f.depth > 0], 1.234, atol=1e-3)  # a flat wall stays at its distance
+    # no registration and no calibration: colour stays out of the frames
+    n2 = _fake_openni2(registration=False, orbbec_params=False)
+    with OpenNI2Source(binding=n2, redist=_fake_redist(tmp_path)) as src:
+        f = src.read(0.5)
+    assert f.color is None and not src.metadata.registered and not src.metadata.has_color
+    assert src.metadata.extra["registration"] == "none"
+
+
+def test_openni2_camera_params_struct_size_and_distortion_order(tmp_path):
+    import ctypes
+
+    from profusion_live.capture.openni2 import OBCameraParams, OBCameraParamsMirror, OpenNI2Source
+
+    assert ctypes.sizeof(OBCameraParams) == 120 and ctypes.sizeof(OBCameraParamsMirror) == 124
+    n2 = _fake_openni2(params_size=124)  # a driver that only knows the 124-byte layout
+    src = OpenNI2Source(binding=n2, redist=_fake_redist(tmp_path), color=False)
+    src.open()
+    assert n2._state["sizes"][:2] == [120, 124]
+    assert src.metadata.intrinsics.fx == 577.0  # depth side (no colour stream)
+    assert src.metadata.intrinsics.dist == pytest.approx((0.1, 0.2, 0.4, 0.5, 0.3))  # k1 k2 p1 p2 k3
+    src.stop()
+
+
+def test_openni2_orbbec_abi_shim_reads_the_1028_byte_device_info(monkeypatch, tmp_path):
+    import ctypes
+    import types as _types
+
+    import profusion_live.capture.openni2 as on2
+
+    assert ctypes.sizeof(on2.OrbbecOniDeviceInfo) == 1028 and on2.OrbbecOniDeviceInfo.usbVendorId.offset == 1024
+
+    def orbbec_bytes(uri: bytes, serial: bytes, pid: int) -> bytes:
+        b = bytearray(1028)
+        for off, v in ((0, uri), (256, b"Orbbec"), (512, b"Astra"), (768, serial)):
+            b[off:off + len(v)] = v
+        b[1024:1028] = (0x2BC5).to_bytes(2, "little") + pid.to_bytes(2, "little")
+        return bytes(b)
+
+    devices = [orbbec_bytes(b"2bc5/0401@1/5", b"AD1234567", 0x0401), orbbec_bytes(b"2bc5/0402@1/6", b"AE7", 0x0402)]
+    arr = (ctypes.c_char * (1028 * 2)).from_buffer_copy(b"".join(devices))
+
+    class Fn:
+        def __init__(self, f):
+            self.f, self.restype = f, None
+
+        def __call__(self, *a):
+            return self.f(*a)
+
+    def get_info(handle, pinfo):  # Orbbec's library writes 1028 bytes
+        ctypes.memmove(ctypes.addressof(pinfo._obj), devices[0], 1028)
+        return 0
+
+    def get_list(ppdevs, pcount):
+        ctypes.memmove(ctypes.addressof(ppdevs._obj), ctypes.byref(ctypes.c_void_p(ctypes.addressof(arr))), 8)
+        pcount._obj.value = 2
+        return 0
+
+    fns = {"oniDeviceGetInfo": Fn(get_info), "oniGetDeviceList": Fn(get_list), "oniReleaseDeviceList": Fn(lambda p: 0)}
+
+    class BaseDevice:  # the binding's Device: reads the info on open
+        def __init__(self, uri):
+            self._handle, self._devinfo, self.uri = 1, None, uri
+            self.get_device_info()
+
+        @classmethod
+        def open_file(cls, uri):
+            return cls(uri)
+
+    drivers = tmp_path / "redist" / "OpenNI2" / "Drivers"
+    drivers.mkdir(parents=True)
+    (drivers / "liborbbec.so").write_bytes(b"")
+    binding = _types.SimpleNamespace(Device=BaseDevice, c_api=_types.SimpleNamespace(_the_dll=fns),
+                                     loaded_dll_directory=str(tmp_path / "redist"),
+                                     get_version=lambda: _types.SimpleNamespace(major=2, minor=3))
+    Dev = on2.device_class(binding)
+    assert Dev is not BaseDevice
+    info = Dev.open_file(b"x").get_device_info()
+    assert (info.usbVendorId, info.usbProductId, info.serialNumber) == (0x2BC5, 0x0401, b"AD1234567")
+    assert Dev.enumerate_uris() == [b"2bc5/0401@1/5", b"2bc5/0402@1/6"]
+    # read with the upstream 772-byte layout, the same bytes give a wrong vid/pid (from the serial number)
+    class UpstreamInfo(ctypes.Structure):  # the openni binding's OniDeviceInfo (772 bytes)
+        _fields_ = [("uri", ctypes.c_char * 256), ("vendor", ctypes.c_char * 256), ("name", ctypes.c_char * 256),
+                    ("usbVendorId", ctypes.c_uint16), ("usbProductId", ctypes.c_uint16)]
+
+    up = UpstreamInfo.from_buffer_copy(devices[0][:772])
+    assert ctypes.sizeof(UpstreamInfo) == 772 and up.usbVendorId != 0x2BC5  # "AD" of the serial number
+    # Debian's upstream build keeps the binding's own class
+    binding.loaded_dll_directory, binding.get_version = "/usr/lib", lambda: _types.SimpleNamespace(major=2, minor=2)
+    binding._profusion_orbbec_device = None
+    assert on2.device_class(binding) is BaseDevice
+    monkeypatch.setenv("PROFUSION_OPENNI2_ABI", "orbbec")
+    assert on2.device_class(binding) is not BaseDevice
+
+
+def test_openni2_replaces_the_bindings_atexit_shutdown(monkeypatch, tmp_path):
+    import atexit
+
+    import profusion_live.capture.openni2 as on2
+
+    reg, unreg = [], []
+    monkeypatch.setattr(atexit, "register", lambda f, *a: reg.append((f, a)))
+    monkeypatch.setattr(atexit, "unregister", lambda f: unreg.append(f))
+    monkeypatch.setattr(on2, "_atexit_for", set())
+    n2 = _fake_openni2()
+    src = on2.OpenNI2Source(binding=n2, redist=_fake_redist(tmp_path))
+    src.start()
+    assert unreg == [n2.unload] and reg == [(on2._shutdown_at_exit, (n2,))]
+    on2._shutdown_at_exit(n2)  # what runs at exit: the open source is stopped first, then the library unloaded
+    assert n2._state["calls"][-2:] == ["close device", "unload"] and not src._started
+
+
+def test_openni2_dummy_recording_exits_0_three_times(tmp_path):
+    pytest.importorskip("openni", reason="the openni binding is not installed (pip install openni)")
+    if _openni2_lib_dir() is None:
+        pytest.skip("libOpenNI2 is not installed (Debian: apt install libopenni2-0); the Dummy device needs it")
+    import os
+
+    from profusion_live.capture.replay import McapDataset
+
+    env = {**os.environ, "PROFUSION_CACHE_DIR": str(tmp_path / "cache"),
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+    for i in range(3):
+        out = tmp_path / f"dummy{i}.mcap"
+        r = subprocess.run([sys.executable, "-m", "profusion_live.cli.main", "record", "--camera", "openni2:Dummy",
+                            "--out", str(out), "--max-frames", "4"], capture_output=True, text=True, timeout=120,
+                           env=env)
+        assert r.returncode == 0, (i, r.returncode, r.stderr[-2000:])
+        assert len(McapDataset(out)) == 4
 
 
 def test_openni2_missing_library_is_clear(monkeypatch):
@@ -689,3 +535,77 @@ def test_v4l2_colour_only_against_fake_capture():
     assert f.color[0, 0].tolist() == [0, 0, 255] and f.meta["device_ts_ns"] == 33_000_000
     with pytest.raises(DeviceError, match="cannot open"):
         V4L2Source("/dev/video9", cv2_module=fake_cv2).open()
+
+
+def _negotiating_capture(modes: dict[str, list[tuple[int, int, int]]]):
+    """A fake cv2 whose VideoCapture behaves like a V4L2 camera offering ``modes`` (fourcc -> [(w, h, fps)])."""
+    from profusion_live.capture.v4l2 import fourcc_code, fourcc_text
+
+    log: list = []
+
+    class Cap:
+        def __init__(self, dev, api):
+            self.fmt = next(iter(modes), "")
+            self.w, self.h, self.fps = (modes[self.fmt][0] if modes else (640, 480, 30))
+
+        def isOpened(self):
+            return True
+
+        def set(self, k, v):
+            log.append((k, v))
+            if k == cv2.CAP_PROP_FOURCC and fourcc_text(v) in modes:  # the driver keeps its format otherwise
+                self.fmt = fourcc_text(v)
+                self.w, self.h, self.fps = modes[self.fmt][0]
+            elif k in (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT, cv2.CAP_PROP_FPS) and self.fmt in modes:
+                want = {cv2.CAP_PROP_FRAME_WIDTH: 0, cv2.CAP_PROP_FRAME_HEIGHT: 1, cv2.CAP_PROP_FPS: 2}[k]
+                cur = [self.w, self.h, self.fps]
+                cur[want] = int(v)
+                # the nearest mode the camera has (V4L2 drivers adjust, they do not fail)
+                best = min(modes[self.fmt], key=lambda m: sum(abs(a - b) for a, b in zip(m, cur)))
+                self.w, self.h, self.fps = best
+
+        def get(self, k):
+            return {cv2.CAP_PROP_FOURCC: float(fourcc_code(self.fmt)) if self.fmt else 0.0,
+                    cv2.CAP_PROP_FRAME_WIDTH: self.w, cv2.CAP_PROP_FRAME_HEIGHT: self.h,
+                    cv2.CAP_PROP_FPS: self.fps}.get(k, 0)
+
+        def read(self):
+            return True, np.zeros((self.h, self.w, 3), np.uint8)
+
+        def release(self):
+            log.append("release")
+
+    fake_cv2 = types.SimpleNamespace(**{k: getattr(cv2, k) for k in dir(cv2) if k.startswith(("CAP_", "COLOR_"))})
+    fake_cv2.VideoCapture, fake_cv2.cvtColor = Cap, cv2.cvtColor
+    fake_cv2._log = log
+    return fake_cv2
+
+
+def test_v4l2_negotiates_format_size_and_rate(caplog):
+    import logging
+
+    from profusion_live.capture.v4l2 import V4L2Source, fourcc_code
+
+    # MJPG at 1280x720@30 is there: asked for and read back, FOURCC set before the size
+    cv = _negotiating_capture({"YUYV": [(640, 480, 30)], "MJPG": [(640, 480, 30), (1280, 720, 30)]})
+    with V4L2Source(0, size=(1280, 720), fps=30, cv2_module=cv) as src:
+        f = src.read(0.1)
+    assert src.metadata.extra["fourcc"] == "MJPG" and f.color.shape == (720, 1280, 3)
+    keys = [k for k, _ in (e for e in cv._log if isinstance(e, tuple))]
+    assert keys[:4] == [cv2.CAP_PROP_FOURCC, cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT, cv2.CAP_PROP_FPS]
+    assert cv._log[0] == (cv2.CAP_PROP_FOURCC, fourcc_code("MJPG"))
+    # a YUYV-only camera that cannot do 1280x720 nor 60 fps: YUYV taken, the refusals said clearly
+    cv = _negotiating_capture({"YUYV": [(640, 480, 30)]})
+    with caplog.at_level(logging.WARNING, logger="profusion_live.capture.v4l2"):
+        src = V4L2Source("/dev/video0", size=(1280, 720), fps=60, cv2_module=cv)
+        src.open()
+    assert src.metadata.extra["fourcc"] == "YUYV" and src.metadata.fps == 30
+    assert src.metadata.intrinsics.width == 640
+    assert "refused MJPG; using YUYV" in caplog.text and "refused 1280x720 in YUYV; it delivers 640x480" in caplog.text
+    assert "refused 60 fps" in caplog.text
+    src.stop()
+    # a camera that takes neither format: a clear error naming what it did, and the capture released
+    cv = _negotiating_capture({"GREY": [(640, 480, 30)]})
+    with pytest.raises(DeviceError, match=r"takes neither MJPG nor YUYV \(MJPG -> GREY; YUYV -> GREY\).*v4l2-ctl"):
+        V4L2Source("/dev/video0", cv2_module=cv).open()
+    assert cv._log[-1] == "release"
