@@ -108,31 +108,26 @@ def cmd_replay(a: argparse.Namespace) -> int:
     d = cfg.data
     sel = dict(stride=d.stride, drop=d.drop, seed=d.seed, max_frames=d.max_frames, depth_scale=d.depth_scale,
                intrinsics=d.intrinsics)
+    ds: Any
     if is_rosbag(a.recording):  # a ROS 2 bag (OrbbecSDK_ROS2, realsense-ros, `convert --to ros2`)
-        rb = RosbagDataset(a.recording, topics=getattr(a, "topics", None), **sel)
-        cfg = _config_from_args(a)
-        out = Path(a.out) if a.out else Path("out") / rb.name
-        extra = {"recording": {"path": str(a.recording), "format": "rosbag2", "frames_in_file": rb.frames_total,
-                               "topics": {"depth": rb.depth_topic, "color": rb.color_topic, "info": rb.info_topic}}}
-        with OutputSet(out) as outs:
-            rep = reconstruct_dataset(rb, outs, cfg, progress=not a.quiet, save_volume=a.save_volume,
-                                      mesh=not a.no_mesh, extra=extra)
-        print(_summary(rep, out))
-        check_tracked(rep, out)
-        return 130 if rep.get("interrupted") or rep.get("interrupted_while_writing") else 0
-    if Path(a.recording).is_dir():
-        raise RecordingError(f"{a.recording} is a folder: `profusion replay` takes a recording (MCAP or ROS 2 bag); "
-                             f"reconstruct a dataset folder with `profusion reconstruct {a.recording}` (or replay it "
-                             f"through the live pipeline with `profusion live-replay {a.recording}`)")
-    ds = McapDataset(a.recording, **sel, intrinsics_scale=d.intrinsics_scale)
-    _volume_from_source_layout(a, ds)
+        ds = RosbagDataset(a.recording, topics=getattr(a, "topics", None), **sel)
+        extra = {"recording": {"path": str(a.recording), "format": "rosbag2", "frames_in_file": ds.frames_total,
+                               "topics": {"depth": ds.depth_topic, "color": ds.color_topic, "info": ds.info_topic}}}
+    else:
+        if Path(a.recording).is_dir():
+            raise RecordingError(f"{a.recording} is a folder: `profusion replay` takes a recording (MCAP or ROS 2 "
+                                 f"bag); reconstruct a dataset folder with `profusion reconstruct {a.recording}` (or "
+                                 f"replay it through the live pipeline with `profusion live-replay {a.recording}`)")
+        ds = McapDataset(a.recording, **sel, intrinsics_scale=d.intrinsics_scale)
+        _volume_from_source_layout(a, ds)
+        extra = {"recording": {"path": str(a.recording), "frames_in_file": ds.frames_total,
+                               "complete": ds.walk.complete, "lost_bytes": ds.walk.lost_bytes,
+                               "bad_chunks": len(ds.walk.bad_chunks)}}
+        if not ds.walk.complete or ds.walk.bad_chunks:
+            print(f"warning: {a.recording}: {ds.walk.describe()}; replaying {ds.frames_total} complete frames",
+                  file=sys.stderr)
     cfg = _config_from_args(a)
     out = Path(a.out) if a.out else Path("out") / ds.name
-    extra = {"recording": {"path": str(a.recording), "frames_in_file": ds.frames_total, "complete": ds.walk.complete,
-                           "lost_bytes": ds.walk.lost_bytes, "bad_chunks": len(ds.walk.bad_chunks)}}
-    if not ds.walk.complete or ds.walk.bad_chunks:
-        print(f"warning: {a.recording}: {ds.walk.describe()}; replaying {ds.frames_total} complete frames",
-              file=sys.stderr)
     with OutputSet(out) as outs:
         rep = reconstruct_dataset(ds, outs, cfg, progress=not a.quiet, save_volume=a.save_volume,
                                   mesh=not a.no_mesh, extra=extra)
