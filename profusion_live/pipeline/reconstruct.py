@@ -76,7 +76,7 @@ class Reconstruction:
         pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
-            depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev)
+            depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev, weighting=v.weighting)
         self.tracker = Tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
 
@@ -216,6 +216,17 @@ class Reconstruction:
             except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
                 log.warning("ATE could not be computed: %s", e)
                 rep["ate"] = {"error": str(e)}
+            # Clock offset between depth and ground truth: the best shift within +-50 ms beside offset 0.
+            from profusion_live.eval.trajectory import TrajectoryError, time_offset_scan
+            try:
+                b = time_offset_scan(t, p, gt_t, gt_p)["best"]
+                rep["ate_best_offset"] = {"offset_ms": b["offset_ms"], "rmse_cm": round(b["rmse_cm"], 3),
+                                          "rot_rmse_deg": round(b["rot_rmse_deg"], 3),
+                                          "rpe_rot_median_deg": round(b["rpe_rot_median_deg"], 3)}
+            except TrajectoryError as e:
+                log.info("no time-offset scan: %s", e)
+            except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
+                log.warning("time-offset scan failed: %s", e)
         return rep
 
 
