@@ -173,7 +173,7 @@ def _replay(task: Task, out: Path) -> dict[str, Any]:
         from profusion_live.cli.live_cmds import _source_layout
         from profusion_live.pipeline.live import LiveOptions, run_live
 
-        src = DatasetSource(task.path, **kw)
+        src = DatasetSource(task.path, **kw, intrinsics_scale=d.intrinsics_scale)
         src.open()
         opts = LiveOptions(mode="replay")
         return run_live(src, out, cfg, options=opts, layout=_source_layout(src.ds), progress=False, mesh=task.mesh,
@@ -182,7 +182,7 @@ def _replay(task: Task, out: Path) -> dict[str, Any]:
         from profusion_live.capture.replay import McapDataset
         from profusion_live.cli.capture_cmds import _volume_from_source_layout
 
-        ds: Any = McapDataset(task.path, **kw)
+        ds: Any = McapDataset(task.path, **kw, intrinsics_scale=d.intrinsics_scale)
         ns = SimpleNamespace(voxel_size=cfg.volume.voxel_size, dims=cfg.volume.dims)
         # the volume preset `profusion replay` picks for the recorded layout
         _volume_from_source_layout(ns, ds)  # type: ignore[arg-type]
@@ -196,7 +196,7 @@ def _replay(task: Task, out: Path) -> dict[str, Any]:
     else:
         from profusion_live.datasets import open_dataset
 
-        ds = open_dataset(task.path, **kw)
+        ds = open_dataset(task.path, **kw, intrinsics_scale=d.intrinsics_scale)
         extra = None
     if gt is not None and gt is not False:
         ds = _GroundTruthOverride(ds, gt)

@@ -40,7 +40,7 @@ from profusion_live.errors import ProfusionError
 
 __all__ = ["DATA_KEYS", "RecordingSpec", "Suite", "SuiteError", "load_suite"]
 
-DATA_KEYS = ("stride", "drop", "seed", "max_frames", "depth_scale", "intrinsics")
+DATA_KEYS = ("stride", "drop", "seed", "max_frames", "depth_scale", "intrinsics", "intrinsics_scale")
 _ENTRY_KEYS = {"path", "name", "config", "tolerances", "groundtruth", "live", *DATA_KEYS}
 _TOP_KEYS = {"name", "defaults", "recordings"}
 
