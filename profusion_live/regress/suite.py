@@ -14,7 +14,7 @@ A **manifest** (``suite.yaml``)::
         fps: {judge: false}
     recordings:
       - path: office.mcap           # relative to the manifest
-        stride: 2                   # data options: stride, drop, seed, max_frames, depth_scale, intrinsics
+        stride: 2                   # data options: stride, drop, seed, max_frames, depth_scale, intrinsics(_scale)
         drop: 0.2
         live: true                  # through the threaded live pipeline (``profusion replay --live``)
       - path: lab_folder
