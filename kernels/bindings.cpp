@@ -228,10 +228,11 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
     return out;
 }
 
-Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
+// extra: pix_weight / weight_units / deintegrate of integrate_ex (nullptr: plain integration).
+Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                 int64_t carve_stride) {
+                 int64_t carve_stride, const pf::IntegrateArgs* extra) {
     check_f32(depth, "depth", {-1, -1}, "HxW");
     const int64_t H = depth.size(0), W = depth.size(1);
     const bool has_color = color.numel() > 0;
@@ -258,6 +259,11 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     const Tensor d = depth.contiguous(), in = intr.contiguous(), cw = cam_world.contiguous(), ge = geom.contiguous();
     const Tensor col = has_color ? color.contiguous() : color;
     pf::IntegrateArgs a;
+    if (extra != nullptr) {
+        a.pix_weight = extra->pix_weight;
+        a.weight_units = extra->weight_units;
+        a.deintegrate = extra->deintegrate;
+    }
     a.depth = d.data_ptr<float>();
     a.height = (int)H;
     a.width = (int)W;
@@ -279,6 +285,61 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     std::vector<int64_t> touched = pf::integrate_cpu(a);
     Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
     if (!touched.empty()) memcpy(out.data_ptr<int64_t>(), touched.data(), touched.size() * sizeof(int64_t));
+    return out;
+}
+
+Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
+                 Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
+                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
+                 int64_t carve_stride) {
+    return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
+                          max_weight, depth_max, mark_stride, carve_stride, nullptr);
+}
+
+// integrate with per-pixel weights (pix_weight [H,W] float32, or empty: all 1) and/or de-integration
+// (kernels/integrate/integrate_impl.h, integrate_voxel_ex). Same arguments as integrate otherwise.
+Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
+                    Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
+                    const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
+                    const Tensor& pix_weight, int64_t weight_units, bool deintegrate) {
+    check_f32(depth, "depth", {-1, -1}, "HxW");
+    const bool has_pw = pix_weight.numel() > 0;
+    if (has_pw) check_f32(pix_weight, "pix_weight", {depth.size(0), depth.size(1)}, "HxW (matching depth)");
+    TORCH_CHECK(weight_units >= 1 && weight_units <= 255, "weight_units must be in [1, 255], got ", weight_units);
+    const Tensor pw = has_pw ? pix_weight.contiguous() : pix_weight;
+    pf::IntegrateArgs extra;
+    extra.pix_weight = has_pw ? pw.data_ptr<float>() : nullptr;
+    extra.weight_units = (int)weight_units;
+    extra.deintegrate = deintegrate;
+    return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
+                          max_weight, depth_max, mark_stride, 0, &extra);
+}
+
+// Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
+// Returns float64 [29]: H upper triangle (21, row-major), g (6), Huber cost, point count.
+Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
+                         int64_t dim_z, const Tensor& geom, double trunc, double huber, int64_t simd) {
+    check_f32(points, "points", {-1, 3}, "[N,3]");
+    TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.dim() == 2 && pose.size(0) == 4 && pose.size(1) == 4 &&
+                    pose.device().is_cpu(),
+                "pose must be [4,4] float64 on CPU, got ", pose.scalar_type(), " ", pose.sizes());
+    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    TORCH_CHECK(trunc > 0 && huber > 0, "trunc and huber must be > 0, got ", trunc, ", ", huber);
+    check_simd(simd);
+    const Tensor pts = points.contiguous(), po = pose.contiguous(), ge = geom.contiguous();
+    pf::RefineArgs a;
+    a.points = pts.data_ptr<float>();
+    a.n_points = pts.size(0);
+    a.pose = po.data_ptr<double>();
+    a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
+    a.dim[0] = (int)dim_x;
+    a.dim[1] = (int)dim_y;
+    a.dim[2] = (int)dim_z;
+    a.geom = ge.data_ptr<float>();
+    a.trunc = (float)trunc;
+    a.huber = (float)huber;
+    Tensor out = at::empty({29}, pose.options());
+    pf::refine_accumulate_cpu(a, (int)simd, out.data_ptr<double>());
     return out;
 }
 
@@ -363,6 +424,12 @@ TORCH_LIBRARY(profusion, m) {
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride, int carve_stride=0) -> Tensor");
+    m.def("integrate_ex(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
+          "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
+          "int max_weight, float depth_max, int mark_stride, Tensor pix_weight, int weight_units, "
+          "bool deintegrate) -> Tensor");
+    m.def("refine_accumulate(Tensor points, Tensor pose, Tensor tsdf, int dim_x, int dim_y, int dim_z, Tensor geom, "
+          "float trunc, float huber, int simd) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
     m.def("advise_hugepage(Tensor t) -> bool", &advise_hugepage);
     m.def("register_depth(Tensor depth, Tensor depth_intr, Tensor T_color_depth, Tensor color_intr, "
@@ -376,6 +443,8 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
+    m.impl("refine_accumulate", &refine_accumulate);
+    m.impl("integrate_ex", &integrate_ex);
     m.impl("register_depth", &register_depth);
 }
 
