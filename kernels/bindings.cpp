@@ -451,7 +451,8 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
 #ifndef PF_WITH_CUDA
 TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
     for (const char* op :
-         {"ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "integrate", "register_depth"})
+         {"ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "integrate", "register_depth", "integrate_ex",
+          "refine_accumulate"})
         m.impl(op, torch::CppFunction::makeFromBoxedFunction<&no_cuda>());
 }
 #endif

@@ -337,7 +337,14 @@ Tensor register_depth(const Tensor& depth, const Tensor& depth_intr, const Tenso
 
 }  // namespace
 
+// Ops with a CPU body only so far (weighted / de-integration, the dense refinement): one clear line on CUDA.
+void cpu_only(const c10::OperatorHandle& op, torch::jit::Stack*) {
+    TORCH_CHECK(false, op.schema().name(), ": has no CUDA body yet; run it on CPU tensors (--device cpu)");
+}
+
 TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
+    m.impl("integrate_ex", torch::CppFunction::makeFromBoxedFunction<&cpu_only>());
+    m.impl("refine_accumulate", torch::CppFunction::makeFromBoxedFunction<&cpu_only>());
     m.impl("ro_fitness", &ro_fitness);
     m.impl("ro_iterate", &ro_iterate);
     m.impl("ro_sample_points", &ro_sample_points);
