@@ -3,6 +3,10 @@
 
     python benchmarks/ate_table.py                 # all shared sequences, strides 1 and 3, modes zero and mix
     python benchmarks/ate_table.py --modes zero const_vel mix --strides 1 2 3
+    python benchmarks/ate_table.py --modes mix zero reference:zero mix+carve   # the paper's tracker, carving
+
+A mode ``reference:<start>`` runs ``tracking.method: reference`` (tracking/reference.py); ``<mode>+carve``
+runs our tracker with ``volume.carve_free_space``.
     python benchmarks/ate_table.py --ablation      # RO only / + refinement / + weighting ..., start mix,
                                                    # strides 1 and 3, shared sequences + the synthetic demo sequence
 
@@ -24,7 +28,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
-SEQS = ["tum_fr1_rpy_first40", "tum_fr1_desk_first9", "7scenes_redkitchen_0000-0199"]
+SEQS = ["tum_fr1_rpy_first40", "tum_fr1_desk_first9", "7scenes_redkitchen_0000-0199", "tum_fr3_cabinet_keyframes58"]
 SYNTH = "synthetic_demo_fast"
 # Ablation variants: name -> config overrides (each adds one component to the previous row).
 VARIANTS = {
@@ -87,6 +91,7 @@ def main() -> int:
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS), help="ablation rows to run")
     ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench", help="where the synthetic input is kept")
     ap.add_argument("--json", type=Path, help="also write the reports of every run to this JSON file")
+    ap.add_argument("--max-frames", type=int, help="first N frames of each sequence (before the stride)")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     from profusion_live import ops
@@ -113,8 +118,14 @@ def main() -> int:
         for stride in a.strides:
             for mode, variant in runs:
                 over = {k: dict(v) for k, v in VARIANTS[variant].items()} if variant else {}
-                over.setdefault("tracking", {})["start"] = mode
-                cfg = load_config().with_overrides(data=dict(stride=stride), **over)
+                method, start = ("reference", mode.split(":", 1)[1]) if mode.startswith("reference:") else ("ours", mode)
+                carve = start.endswith("+carve")
+                start = start.removesuffix("+carve")
+                over.setdefault("tracking", {}).update(start=start, method=method)
+                if carve:
+                    over.setdefault("volume", {})["carve_free_space"] = True
+                n = None if a.max_frames is None else -(-a.max_frames // stride)  # the same span at every stride
+                cfg = load_config().with_overrides(data=dict(stride=stride, max_frames=n), **over)
                 if synthetic:
                     r = _run_synthetic(seq, cfg, stride)
                 else:

@@ -232,7 +232,7 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
 Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                 const pf::IntegrateArgs* extra) {
+                 int64_t carve_stride, const pf::IntegrateArgs* extra) {
     check_f32(depth, "depth", {-1, -1}, "HxW");
     const int64_t H = depth.size(0), W = depth.size(1);
     const bool has_color = color.numel() > 0;
@@ -255,6 +255,7 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
     TORCH_CHECK(trunc > 0, "trunc must be > 0, got ", trunc);
     TORCH_CHECK(max_weight >= 1 && max_weight <= 255, "max_weight must be in [1, 255], got ", max_weight);
     TORCH_CHECK(mark_stride >= 1, "mark_stride must be >= 1, got ", mark_stride);
+    TORCH_CHECK(carve_stride >= 0, "carve_stride must be >= 0 (0 = no carving), got ", carve_stride);
     const Tensor d = depth.contiguous(), in = intr.contiguous(), cw = cam_world.contiguous(), ge = geom.contiguous();
     const Tensor col = has_color ? color.contiguous() : color;
     pf::IntegrateArgs a;
@@ -280,6 +281,7 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
     a.max_weight = (int)max_weight;
     a.depth_max = (float)depth_max;
     a.mark_stride = (int)mark_stride;
+    a.carve_stride = (int)carve_stride;
     std::vector<int64_t> touched = pf::integrate_cpu(a);
     Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
     if (!touched.empty()) memcpy(out.data_ptr<int64_t>(), touched.data(), touched.size() * sizeof(int64_t));
@@ -288,9 +290,10 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
 
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
-                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
+                 const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
+                 int64_t carve_stride) {
     return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                          max_weight, depth_max, mark_stride, nullptr);
+                          max_weight, depth_max, mark_stride, carve_stride, nullptr);
 }
 
 // integrate with per-pixel weights (pix_weight [H,W] float32, or empty: all 1) and/or de-integration
@@ -309,7 +312,7 @@ Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr
     extra.weight_units = (int)weight_units;
     extra.deintegrate = deintegrate;
     return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                          max_weight, depth_max, mark_stride, &extra);
+                          max_weight, depth_max, mark_stride, 0, &extra);
 }
 
 // Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
@@ -420,7 +423,7 @@ TORCH_LIBRARY(profusion, m) {
           "int max_advantage, int simd, float budget_s, int budget_min_iterations) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
-          "int max_weight, float depth_max, int mark_stride) -> Tensor");
+          "int max_weight, float depth_max, int mark_stride, int carve_stride=0) -> Tensor");
     m.def("integrate_ex(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride, Tensor pix_weight, int weight_units, "
@@ -448,7 +451,8 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
 #ifndef PF_WITH_CUDA
 TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
     for (const char* op :
-         {"ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "integrate", "register_depth"})
+         {"ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "integrate", "register_depth", "integrate_ex",
+          "refine_accumulate"})
         m.impl(op, torch::CppFunction::makeFromBoxedFunction<&no_cuda>());
 }
 #endif

@@ -234,8 +234,9 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
 
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world, Tensor& tsdf,
                  Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-                 double trunc, int64_t max_weight, double depth_max, int64_t mark_stride) {
+                 double trunc, int64_t max_weight, double depth_max, int64_t mark_stride, int64_t carve_stride) {
     const at::Device dev = depth.device();
+    TORCH_CHECK(carve_stride == 0, "free-space carving (carve_stride > 0) runs on the CPU only; use --device cpu");
     const c10::cuda::CUDAGuard guard(dev);
     check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", dev);
     const int64_t H = depth.size(0), W = depth.size(1);
@@ -336,7 +337,14 @@ Tensor register_depth(const Tensor& depth, const Tensor& depth_intr, const Tenso
 
 }  // namespace
 
+// Ops with a CPU body only so far (weighted / de-integration, the dense refinement): one clear line on CUDA.
+void cpu_only(const c10::OperatorHandle& op, torch::jit::Stack*) {
+    TORCH_CHECK(false, op.schema().name(), ": has no CUDA body yet; run it on CPU tensors (--device cpu)");
+}
+
 TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
+    m.impl("integrate_ex", torch::CppFunction::makeFromBoxedFunction<&cpu_only>());
+    m.impl("refine_accumulate", torch::CppFunction::makeFromBoxedFunction<&cpu_only>());
     m.impl("ro_fitness", &ro_fitness);
     m.impl("ro_iterate", &ro_iterate);
     m.impl("ro_sample_points", &ro_sample_points);

@@ -41,6 +41,9 @@ class VolumeConfig:
     """Cap of the per-voxel fusion weight."""
     mark_stride: int = 2
     """Pixel stride used to find the bricks a frame touches."""
+    carve_free_space: bool = False
+    """Also update the voxels between the camera and the surface (free-space carving: surfaces fused in the
+    wrong place or objects that moved are erased over time); rays of every ``mark_stride``-th pixel."""
     device: str = "auto"
     """Where the volume, the frames and the RO loop live: 'auto' (the GPU when torch sees one and the kernels
     were built with CUDA, else the CPU), 'cpu' or 'cuda' / 'cuda:N'. Mesh extraction always runs on the CPU."""
@@ -51,6 +54,9 @@ class VolumeConfig:
 
 @dataclass(frozen=True)
 class TrackingConfig:
+    method: Literal["ours", "reference"] = "ours"
+    """'ours' (the tracker below: more starts, quality-gated fusion, LOST/relocalisation) or 'reference': the
+    paper's tracker exactly (tracking/reference.py), for fair comparisons."""
     start: Literal["zero", "const_vel", "features", "imu", "mix"] = "mix"
     """Start poses for RO: 'zero' (previous pose, = ROSEFusion), 'const_vel', 'features', 'imu', or 'mix' (all available, best wins)."""
     levels: tuple[tuple[int, int], ...] = ((10240, 32), (3072, 16), (1024, 8))
@@ -123,6 +129,8 @@ class TrackingConfig:
     regressor_policy: Literal["auto", "always"] = "auto"
     """'always' run the regressor each frame, or 'auto': each frame on a GPU (--device cuda, as in the paper), on
     the CPU only when cheap candidates disagree or score badly."""
+    regressor_ignore_keys: tuple[str, ...] = ()
+    """Key prefixes of the weights file dropped before the strict load (extra heads of a checkpoint)."""
     refine: bool = True
     """Dense point-to-TSDF Gauss-Newton refinement of the RO pose (trilinear TSDF, Huber); never in method 'reference'."""
     refine_levels: tuple[tuple[int, int], ...] = ((16, 2), (8, 2), (4, 2))

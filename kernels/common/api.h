@@ -97,6 +97,7 @@ struct IntegrateArgs {
     int max_weight;
     float depth_max;
     int mark_stride;
+    int carve_stride = 0;  // > 0: free-space carving, rays of every carve_stride-th pixel
     const float* pix_weight = nullptr;  // [H,W] per-pixel weights in (0, 1] (integrate_voxel_ex); nullptr: 1
     int weight_units = 1;               // with pix_weight: stored weight units per full-weight observation
     bool deintegrate = false;           // subtract the frame's contribution (integrate_voxel_ex)

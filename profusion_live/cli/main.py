@@ -26,7 +26,8 @@ EPILOG = """examples:
 
 # Each module has ``register(subparsers)`` adding its subcommands (with ``set_defaults(func=...)``).
 EXTRA_COMMAND_MODULES = ("profusion_live.cli.capture_cmds", "profusion_live.cli.train_cmds",
-                         "profusion_live.cli.live_cmds", "profusion_live.cli.calib_cmds")
+                         "profusion_live.cli.live_cmds", "profusion_live.cli.calib_cmds",
+                         "profusion_live.cli.regress_cmds")
 
 
 def _add_data_args(p: argparse.ArgumentParser) -> None:
@@ -56,6 +57,10 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
                         "only when the cheap starts fail, see tracking.feature_policy)")
     g.add_argument("--iterations", type=int, help="RO iterations per frame (default 20)")
     g.add_argument("--no-early-stop", action="store_true", help="always run all RO iterations")
+    g.add_argument("--method", choices=["ours", "reference"],
+                   help="tracker: ours (default) or reference = the paper's tracker exactly (starts {previous, "
+                        "previous x network}, 20 iterations, fusion of every tracked frame, free-space carving)")
+    g.add_argument("--carve", action="store_true", help="free-space carving in our mode (volume.carve_free_space)")
     p.add_argument("--config", help="YAML config file (sections volume/tracking/data) applied over the defaults")
 
 
@@ -69,8 +74,10 @@ def _config_from_args(a: argparse.Namespace):
                   intrinsics=getattr(a, "intrinsics", None), intrinsics_scale=getattr(a, "intrinsics_scale", None)),
         volume=dict(voxel_size=getattr(a, "voxel_size", None), trunc=getattr(a, "trunc", None),
                     dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None),
+                    carve_free_space=True if getattr(a, "carve", False) else None,
                     device=getattr(a, "device", None)),
-        tracking=dict(start=getattr(a, "start", None), iterations=getattr(a, "iterations", None),
+        tracking=dict(method=getattr(a, "method", None), start=getattr(a, "start", None),
+                      iterations=getattr(a, "iterations", None),
                       early_stop=False if getattr(a, "no_early_stop", False) else None),
     )
 
@@ -149,7 +156,7 @@ def cmd_synth(a: argparse.Namespace) -> int:
 
     info = generate_sequence(a.out, scene_seed=a.scene_seed, motion=a.motion, n_frames=a.frames, sensor=a.sensor,
                              width=a.width, height=a.height, seed=a.seed, drop_rate=a.drop_rate,
-                             room_size=tuple(a.room))
+                             room_size=tuple(a.room), imu=a.imu)
     print(f"wrote {a.frames} frames to {a.out}")
     stats = info.get("motion_stats") if isinstance(info, dict) else None
     if stats:
@@ -219,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scene-seed", type=int, default=0)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--drop-rate", type=float, default=0.0)
+    s.add_argument("--imu", action="store_true", help="also write imu.txt: gyro + accel at 8x the frame rate, "
+                   "seeded noise, IMU axes rotated against the camera (synth.json imu.R_cam_imu)")
     s.set_defaults(func=cmd_synth)
 
     d = sub.add_parser("demo", help="render a small fast-motion scene, reconstruct it, write pictures (no camera, no download)",

@@ -36,7 +36,7 @@ def _ro_loop(depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, d
 
 @torch.library.register_fake(_lib + "integrate")
 def _integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc, max_weight,
-               depth_max, mark_stride):
+               depth_max, mark_stride, carve_stride=0):
     n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
     return depth.new_empty((n,), dtype=torch.int64)
 

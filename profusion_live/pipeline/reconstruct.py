@@ -26,7 +26,7 @@ from profusion_live.frame import RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
 from profusion_live.ops.device import resolve_device
 from profusion_live.outputs import OutputSet
-from profusion_live.tracking.tracker import Tracker, TrackResult
+from profusion_live.tracking.tracker import Tracker, TrackResult, make_tracker
 from profusion_live.util import atomic_write
 
 log = logging.getLogger(__name__)
@@ -71,13 +71,16 @@ class Reconstruction:
         # Allocate the volume and load the particle sets up front: a grid that does not fit fails
         # before any frame is read, and setup time is kept out of the per-frame figures.
         t0 = time.perf_counter()
-        dev = resolve_device(self.vcfg.device)
+        # the reference tracker (free-space carving, its RO loop) runs on the CPU: 'auto' picks it there
+        ref_cpu = cfg.tracking.method == "reference" and self.vcfg.device == "auto"
+        dev = resolve_device("cpu" if ref_cpu else self.vcfg.device)
         self.vcfg = v = dataclasses.replace(self.vcfg, device=str(dev))  # config.yaml records the device used
         pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
             depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev, weighting=v.weighting)
-        self.tracker = Tracker(self.volume, self.cfg.tracking, v)
+        self.volume.carve_free_space = bool(v.carve_free_space)
+        self.tracker = make_tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
 
     def step(self, frame: RGBDFrame, deadline: float | None = None) -> TrackResult | None:
