@@ -1,6 +1,6 @@
 // RO update and loop schedule bodies (METHOD.md section 3), written once for the CPU (ro_step_cpu.cpp,
-// ro_loop_cpu.cpp) and CUDA (ro_cuda.cuh). They mirror RandomizedOptimizer._step / _loop in
-// profusion_live/tracking/ro.py (the Python code is the oracle). All in double precision.
+// ro_loop_cpu.cpp) and CUDA (ro_cuda.cuh). They mirror ro_step in profusion_live/ops/_reference.py and
+// RandomizedOptimizer._loop in profusion_live/tracking/ro.py (the Python code is the oracle). All in double precision.
 #pragma once
 #include "common/api.h"
 #include "common/common.h"
