@@ -35,7 +35,8 @@ def _orbbec_style_bag(dst: Path, seq: Path, *, depth: str = "32FC1", n: int = 9,
         cc = w.add_connection("/camera/color/image_raw", Image.__msgtype__, typestore=ts)
         cd = w.add_connection("/camera/depth/image_raw", Image.__msgtype__, typestore=ts)
         ci = w.add_connection("/camera/color/camera_info", Info.__msgtype__, typestore=ts)
-        w.add_connection("/camera/imu", "sensor_msgs/msg/Imu", typestore=ts)  # an unrelated topic is ignored
+        ci_imu = w.add_connection("/camera/imu", "sensor_msgs/msg/Imu", typestore=ts)
+        Imu, V3, Q = T["sensor_msgs/msg/Imu"], T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
         for f in frames:
             t = int(round(f.timestamp * 1e6)) * 1000
             tc = int(round(f.meta["timestamp_rgb"] * 1e6)) * 1000
@@ -53,6 +54,14 @@ def _orbbec_style_bag(dst: Path, seq: Path, *, depth: str = "32FC1", n: int = 9,
                                                    encoding="bgr8", is_bigendian=0, step=3 * 640,
                                                    data=np.frombuffer(np.ascontiguousarray(f.color[..., ::-1]).tobytes(),
                                                                       np.uint8)), Image.__msgtype__))
+            for k in (1, 2):  # two gyro+accel samples just before each depth image (the first frame's too)
+                ti = t - k * 5_000_000
+                w.write(ci_imu, ti, ts.serialize_cdr(Imu(
+                    header=hdr(ti, "camera_gyro_optical_frame"), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0),
+                    orientation_covariance=np.array([-1.0] + [0.0] * 8),
+                    angular_velocity=V3(x=0.1 * k, y=0.0, z=0.0), angular_velocity_covariance=np.zeros(9),
+                    linear_acceleration=V3(x=0.0, y=9.81, z=0.0),
+                    linear_acceleration_covariance=np.zeros(9)), Imu.__msgtype__))
             if info:
                 K = f.intrinsics
                 w.write(ci, tc, ts.serialize_cdr(Info(
@@ -81,6 +90,13 @@ def test_orbbec_ros2_bag_replays_to_the_folder_trajectory(tmp_path: Path) -> Non
         assert np.array_equal(a.depth, b.depth) and np.array_equal(a.color, b.color)
         assert b.meta["device_ts_ns"] == round(a.timestamp * 1e6) * 1000
     assert rb.intrinsics.as_tuple() == pytest.approx(ref[0].intrinsics.as_tuple())
+    # sensor_msgs/Imu: the samples before each depth image arrive with that frame, as ImuSample
+    assert rb.imu_topic == "/camera/imu" and all(len(b.meta["imu"]) == 2 for b in got)
+    s0 = got[3].meta["imu"][0]
+    assert s0.gyro == pytest.approx((0.2, 0.0, 0.0)) and s0.accel == pytest.approx((0.0, 9.81, 0.0))
+    assert s0.t_ns == got[3].meta["device_ts_ns"] - 10_000_000 and s0.frame == "imu"
+    strided = list(RosbagDataset(bag, stride=2))  # skipped frames hand their samples on
+    assert [len(b.meta["imu"]) for b in strided] == [2, 4, 4, 4, 4]
     cfg = load_config().with_overrides(volume=dict(voxel_size=0.02, dims=(128, 128, 128)))
     rb2 = RosbagDataset(bag)  # its own camera_info
     fa = reconstruct_dataset(open_dataset(seq), tmp_path / "folder", cfg, progress=False, mesh=False)

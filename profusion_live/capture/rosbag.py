@@ -68,8 +68,8 @@ def parse_topics(spec: str | None) -> dict[str, str]:
         if not item:
             continue
         k, sep, v = item.partition("=")
-        if not sep or k.strip() not in ("depth", "color", "info", "color_info") or not v.strip().startswith("/"):
-            raise RecordingError(f"--topics: expected depth=/TOPIC,color=/TOPIC,info=/TOPIC, got {item!r}")
+        if not sep or k.strip() not in ("depth", "color", "info", "imu") or not v.strip().startswith("/"):
+            raise RecordingError(f"--topics: expected depth=/TOPIC,color=/TOPIC,info=/TOPIC[,imu=/TOPIC], got {item!r}")
         out[k.strip()] = v.strip()
     return out
 
@@ -137,6 +137,8 @@ class RosbagDataset:
             raise RecordingError(f"{self.path}: no depth image topic (sensor_msgs/Image) found; topics: "
                                  f"{sorted(c.topic for c in conns)} (choose one with --topics depth=/TOPIC)")
         self.color_topic = want.get("color") or _pick(color_like, COLOR_TOPIC_HINTS)
+        imus = sorted(set(by_type.get(IMU, [])))
+        self.imu_topic = want.get("imu") or (imus[0] if imus else None)
         aligned = any(h in self.depth_topic for h in ("aligned_depth_to_color", "depth_registered"))
         info = want.get("info")
         if info is None:
@@ -306,8 +308,10 @@ class RosbagDataset:
             tc = self._color_for(t) if use_color else None
             if tc is not None:
                 refs[tc] = refs.get(tc, 0) + 1
-        conns = [c for c in r.connections if c.topic == self.depth_topic or (use_color and c.topic == self.color_topic)]
+        conns = [c for c in r.connections if c.topic == self.depth_topic or (use_color and c.topic == self.color_topic)
+                 or (self.imu_topic is not None and c.topic == self.imu_topic)]
         colors: dict[int, np.ndarray | None] = {}
+        imu: list[Any] = []  # samples since the last depth frame (sensor_msgs/Imu: camera-agnostic IMU axes)
         pending: list[tuple[int, int, np.ndarray, int | None]] = []  # (index, t, depth, colour stamp)
         ordinal = -1
 
@@ -323,13 +327,27 @@ class RosbagDataset:
                 if col is not None and col.shape[:2] != depth.shape:
                     col = None
                 f = make_frame(index, depth, col, self.intrinsics, device_ts_ns=t, host_ts_ns=t, source=str(self.path))
+                if samples.get(t):
+                    f.meta["imu"] = samples.pop(t)
                 yield RGBDFrame(f.index, f.timestamp, f.depth, f.color, f.intrinsics, self._gt_at(t), f.meta)
 
+        samples: dict[int, list[Any]] = {}
         for conn, _t, raw in r.messages(connections=conns):
+            if conn.topic == self.imu_topic:
+                from profusion_live.frame import ImuSample
+
+                m = r.deserialize(raw, conn.msgtype)
+                w, a = m.angular_velocity, m.linear_acceleration
+                # covariance[0] == -1: that reading is not present (sensor_msgs/Imu's convention)
+                g = None if m.angular_velocity_covariance[0] == -1 else (w.x, w.y, w.z)
+                acc = None if m.linear_acceleration_covariance[0] == -1 else (a.x, a.y, a.z)
+                axes = "camera" if m.header.frame_id == "camera_color" else "imu"
+                imu.append(ImuSample(_stamp_ns(m.header), gyro=g, accel=acc, frame=axes))
+                continue
             if conn.topic == self.depth_topic:
                 ordinal += 1
                 if ordinal not in keep:
-                    continue
+                    continue  # its IMU samples stay for the next kept frame
                 index, t = keep[ordinal]
                 try:
                     depth = self._decode_depth(r.deserialize(raw, conn.msgtype))
@@ -341,6 +359,7 @@ class RosbagDataset:
                     self.skipped.append((index, str(e)))
                     continue
                 pending.append((index, t, depth, self._color_for(t) if use_color else None))
+                samples[t], imu = imu, []  # the IMU samples up to this frame (skipped frames pass theirs on)
             else:
                 msg = r.deserialize(raw, conn.msgtype)
                 tc = _stamp_ns(msg.header)
@@ -408,6 +427,20 @@ def _tf(ts: Any, t_ns: int, parent: str, child: str, T: np.ndarray) -> Any:
     return M[TF](transforms=[tr])
 
 
+def _imu(ts: Any, s: Any) -> Any:
+    """``sensor_msgs/Imu`` of one :class:`~profusion_live.frame.ImuSample` (a missing reading: covariance[0] = -1)."""
+    M = ts.types
+    V3, Q = M["geometry_msgs/msg/Vector3"], M["geometry_msgs/msg/Quaternion"]
+    unknown = np.array([-1.0] + [0.0] * 8)
+    g, a = s.gyro, s.accel
+    return M[IMU](header=_header(ts, s.t_ns, "camera_imu" if s.frame == "imu" else "camera_color"),
+                  orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=unknown,
+                  angular_velocity=V3(x=g[0], y=g[1], z=g[2]) if g else V3(x=0.0, y=0.0, z=0.0),
+                  angular_velocity_covariance=np.zeros(9) if g else unknown,
+                  linear_acceleration=V3(x=a[0], y=a[1], z=a[2]) if a else V3(x=0.0, y=0.0, z=0.0),
+                  linear_acceleration_covariance=np.zeros(9) if a else unknown)
+
+
 ORBBEC_TOPICS = {"color": "/camera/color/image_raw", "depth": "/camera/depth/image_raw",
                  "color_info": "/camera/color/camera_info", "depth_info": "/camera/depth/camera_info"}
 
@@ -449,6 +482,7 @@ def convert_to_ros2(path: str | Path, out: str | Path, *, depth_format: str = "m
             tf_static = w.add_connection("/tf_static", TF, typestore=ts)
             tf = w.add_connection("/tf", TF, typestore=ts)
             gtc = w.add_connection("/groundtruth", TF, typestore=ts) if gt is not None else None
+            imuc = w.add_connection("/camera/imu", IMU, typestore=ts) if meta.has_imu else None
             depth_frame = FRAME_COLOR if meta.registered else FRAME_DEPTH
 
             def put(conn: Any, t: int, msg: Any) -> None:
@@ -470,6 +504,8 @@ def convert_to_ros2(path: str | Path, out: str | Path, *, depth_format: str = "m
                         put(c["color_info"], tc, _camera_info(ts, f.intrinsics, tc, FRAME_COLOR))
                     if f.T_world_cam_gt is not None:
                         put(tf, t, _tf(ts, t, FRAME_WORLD, FRAME_COLOR, f.T_world_cam_gt))
+                    for smp in (f.meta.get("imu") or []) if imuc is not None else []:
+                        put(imuc, smp.t_ns, _imu(ts, smp))
                     n += 1
             if gt is not None and gtc is not None:
                 stamps = [int(round(x * 1e6)) * 1000 for x in ds.timestamps]
