@@ -113,8 +113,9 @@ class Reconstruction:
     def close(self) -> None:
         """Stop the tracker's keyframe worker thread (pending feature extractions finish first). The
         reconstruction stays usable: a later keyframe starts the worker again."""
-        if self.tracker is not None:
-            self.tracker.keyframes.close()
+        kf = getattr(self.tracker, "keyframes", None)
+        if kf is not None and hasattr(kf, "close"):  # the reference tracker keeps no keyframes
+            kf.close()
 
     def run(self, frames: Iterable[RGBDFrame], total: int | None = None, progress: bool = True,
             on_result: Callable[[TrackResult], None] | None = None) -> None:
