@@ -356,6 +356,9 @@ def test_viewer_client_receives_poses_and_points():
     viewer = FoxgloveViewer(port=0)
     viewer.start()
     assert viewer.server is not None and viewer.port
+    # The pipeline closes its consumers when the replay ends, which on a fast machine can be before this
+    # client has read everything: the test closes the viewer itself, after reading.
+    close_viewer, viewer.close = viewer.close, lambda: None
     pipe = LivePipeline(DatasetSource(ds), fast_cfg(), layout=ds.layout, progress=False, consumers=[viewer],
                         options=LiveOptions(mode="replay", snapshot_every=0.01))
     got: dict[str, list] = {"pose": [], "points": []}
@@ -398,7 +401,7 @@ def test_viewer_client_receives_poses_and_points():
     try:
         asyncio.run(client())
     finally:
-        viewer.close()
+        close_viewer()
     res = pipe.rec.results
     assert len(res) == 3
     for msg, r in zip(got["pose"], res):

@@ -350,7 +350,12 @@ def test_junit_has_pytest_shape_and_validates(baseline, tmp_path):
 def test_pytest_plugin_turns_the_suite_into_test_cases(baseline, suite_dir, tmp_path):
     base, _ = baseline
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    r = subprocess.run([sys.executable, "-m", "pytest", "-p", "profusion_live.regress.pytest_plugin", "-q",
+    from importlib.metadata import entry_points
+
+    # installed (pip install -e .): the pytest11 entry point loads the plugin; else it is named with -p
+    installed = any(ep.value.startswith("profusion_live.regress") for ep in entry_points(group="pytest11"))
+    plugin = [] if installed else ["-p", "profusion_live.regress.pytest_plugin"]
+    r = subprocess.run([sys.executable, "-m", "pytest", *plugin, "-q",
                         "-p", "no:cacheprovider", "--profusion-suite", str(suite_dir / "planted.yaml"),
                         "--profusion-baseline", str(base), "-k", "room or orbit", "--junitxml", "j.xml"],
                        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600, check=False)
