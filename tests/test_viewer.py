@@ -346,6 +346,9 @@ def test_one_time_base_across_channels_and_upright_map(viewers, tmp_path):
     src.open()
     assert not src.ds.has_timestamps
     c = Client(v.port).start()
+    # the pipeline closes its consumers when the replay ends, possibly before the client has read everything
+    # (a fast machine): keep the viewer open until the client has it; the fixture closes it afterwards
+    close_viewer, v.close = v.close, lambda: None
     try:
         assert v.wait_subscribed(ALL_TOPICS)
         pipe = LivePipeline(src, fast_cfg(), layout=src.ds.layout, progress=False, consumers=[v],
@@ -357,6 +360,7 @@ def test_one_time_base_across_channels_and_upright_map(viewers, tmp_path):
                           any(t == V.TOPIC_POINTS for t, _, _ in m))
     finally:
         c.close()
+        v.close = close_viewer
     period = round(1e9 / 30)
     frame_stamps = {r.index * period for r in res}
     decode = {V.TOPIC_POSE: PoseInFrame, V.TOPIC_TF: FrameTransform, V.TOPIC_POINTS: PointCloud,
