@@ -102,13 +102,7 @@ class ReferenceTracker:
         pts = fp._cache.get(key)
         if pts is None:
             v0 = max(o, 1) if o >= 1 else o + stride  # row/column 0 has no upper/left neighbour
-            if ops.has_kernel("ro_sample_points"):
-                it = fp.intr
-                pts = ops.ro_sample_points(fp.depth_tensor, stride, v0, it.fx, it.fy, it.cx, it.cy, fp.depth_min,
-                                           fp.depth_max).numpy()
-            else:
-                pts = fp.sample_numpy(stride, v0)
-            fp._cache[key] = pts
+            pts = fp._cache[key] = fp.sample_grid(stride, v0)
         return torch.from_numpy(pts)
 
     def _iterate(self, pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size):

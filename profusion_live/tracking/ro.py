@@ -76,14 +76,17 @@ class FramePoints:
         if self.device.type != "cpu":
             pts = self._cache[key] = self.sample_tensor(stride, offset).cpu().numpy()
             return pts
+        pts = self._cache[key] = self.sample_grid(stride, v0)
+        return pts
+
+    def sample_grid(self, stride: int, v0: int) -> np.ndarray:
+        """Points of the usable pixels on the grid of pixel ``stride`` starting at ``v0`` (no width scaling,
+        not cached): the C++ kernel where built, else :meth:`sample_numpy`."""
         if ops.has_kernel("ro_sample_points"):
             it = self.intr
-            pts = ops.ro_sample_points(self.depth_tensor, stride, v0, it.fx, it.fy, it.cx, it.cy, self.depth_min,
-                                       self.depth_max).numpy()
-        else:
-            pts = self.sample_numpy(stride, v0)
-        self._cache[key] = pts
-        return pts
+            return ops.ro_sample_points(self.depth_tensor, stride, v0, it.fx, it.fy, it.cx, it.cy, self.depth_min,
+                                        self.depth_max).numpy()
+        return self.sample_numpy(stride, v0)
 
     def _grid(self, stride: int, offset: int) -> tuple[int, int, tuple[int, int]]:
         """(stride, first row/column v0, cache key) of a sub-grid given for 640-pixel-wide images."""
