@@ -102,7 +102,7 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
     return {sum, count};
 }
 
-// One RO iteration: fitness of every particle + the update (see kernels/ro_fitness/ro_step_cpu.cpp).
+// One RO iteration: fitness of every particle + the update (see kernels/ro/ro_step_cpu.cpp).
 // scale: float64 [6]; pose: float64 [4,4].
 // Returns float64 [27]: new pose (16, row-major), fit, ok, |delta| (6), fit0, count0, n_better.
 Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& scale,
@@ -154,7 +154,7 @@ Tensor ro_sample_points(const Tensor& depth, int64_t stride, int64_t v0, double 
     return out;
 }
 
-// The RO loop after the first sweep (kernels/ro_fitness/ro_loop_cpu.cpp). sets[l]: float32 [n_sets, K_l, 6];
+// The RO loop after the first sweep (kernels/ro/ro_loop_cpu.cpp). sets[l]: float32 [n_sets, K_l, 6];
 // pose float64 [4,4], delta float64 [6]; budget_s > 0: stop after that many seconds (not before
 // budget_min_iterations). Returns float64 [21]: pose (16), fit, successes, iterations, lookups, budget stop.
 Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, double depth_min, double depth_max,

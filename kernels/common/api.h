@@ -46,7 +46,7 @@ RoStep ro_iterate_cpu(const RoFitnessArgs& a, const double* scale, const double*
 std::vector<float> ro_sample_points_cpu(const float* depth, int height, int width, int stride, int v0, float fx,
                                         float fy, float cx, float cy, float depth_min, float depth_max);
 
-// RO loop after the first sweep (see kernels/ro_fitness/ro_loop_cpu.cpp). fitness: reference camera, volume and
+// RO loop after the first sweep (see kernels/ro/ro_loop_cpu.cpp). fitness: reference camera, volume and
 // grid fields (points / particles are set per iteration); sets[l]: [n_sets, level_k[l], 6] particles of level l.
 struct RoLoopArgs {
     RoFitnessArgs fitness;

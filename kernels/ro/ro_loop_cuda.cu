@@ -12,7 +12,7 @@
 #include <vector>
 
 #include "common/api_cuda.h"
-#include "ro_fitness/ro_cuda.cuh"
+#include "ro/ro_cuda.cuh"
 
 namespace pf {
 static_assert(kRoMaxLevelsCuda == kRoMaxLevels, "api_cuda.h and ro_step_impl.h disagree on the RO level limit");

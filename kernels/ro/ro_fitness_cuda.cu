@@ -4,7 +4,7 @@
 #include <cuda_runtime.h>
 
 #include "common/api_cuda.h"
-#include "ro_fitness/ro_cuda.cuh"
+#include "ro/ro_cuda.cuh"
 
 namespace pf {
 namespace {

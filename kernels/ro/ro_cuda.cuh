@@ -11,9 +11,9 @@
 #include <cstdint>
 
 #include "common/api.h"
-#include "ro_fitness/ro_fitness_impl.h"
-#include "ro_fitness/ro_sample_impl.h"
-#include "ro_fitness/ro_step_impl.h"
+#include "ro/ro_fitness_impl.h"
+#include "ro/ro_sample_impl.h"
+#include "ro/ro_step_impl.h"
 
 namespace pf {
 namespace {

@@ -12,7 +12,7 @@
 #include <vector>
 
 #include "common/api.h"
-#include "ro_fitness/ro_step_impl.h"
+#include "ro/ro_step_impl.h"
 
 namespace pf {
 

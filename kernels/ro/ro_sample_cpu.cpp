@@ -4,7 +4,7 @@
 #include <vector>
 
 #include "common/api.h"
-#include "ro_fitness/ro_sample_impl.h"
+#include "ro/ro_sample_impl.h"
 
 namespace pf {
 

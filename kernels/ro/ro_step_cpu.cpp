@@ -8,7 +8,7 @@
 
 #include "common/api.h"
 #include "common/common.h"
-#include "ro_fitness/ro_step_impl.h"
+#include "ro/ro_step_impl.h"
 
 namespace pf {
 

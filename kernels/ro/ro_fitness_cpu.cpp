@@ -20,7 +20,7 @@
 #include <vector>
 
 #include "common/api.h"
-#include "ro_fitness/ro_fitness_impl.h"
+#include "ro/ro_fitness_impl.h"
 
 namespace pf {
 namespace {
