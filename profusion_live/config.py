@@ -179,7 +179,7 @@ class Config:
             return v
         return {f.name: {k: conv(v) for k, v in dataclasses.asdict(getattr(self, f.name)).items()} for f in fields(self)}
 
-    def with_overrides(self, **sections: dict[str, Any]) -> "Config":
+    def with_overrides(self, **sections: dict[str, Any]) -> Config:
         """New config with ``section={field: value}`` overrides; ``None`` values are ignored."""
         out = self
         for sec, vals in sections.items():
@@ -387,7 +387,7 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
         if not (vc.voxel_size > 0):
             raise ConfigError(f"voxel_size must be > 0, got {vc.voxel_size}")
         if vc.dims is None:  # keep the metric extent of the preset
-            dims = tuple(max(8, int(round(d * voxel / vc.voxel_size))) for d in dims)
+            dims = tuple(max(8, round(d * voxel / vc.voxel_size)) for d in dims)
         voxel = vc.voxel_size
     if vc.dims is not None:
         if len(vc.dims) != 3 or min(vc.dims) <= 0:

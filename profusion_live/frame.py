@@ -70,11 +70,11 @@ class Intrinsics:
         """3x3 camera matrix (float64)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def scaled(self, s: float) -> "Intrinsics":
+    def scaled(self, s: float) -> Intrinsics:
         """Intrinsics of the image resized by factor ``s`` (pixel-centre convention)."""
         return Intrinsics(
             self.fx * s, self.fy * s, (self.cx + 0.5) * s - 0.5, (self.cy + 0.5) * s - 0.5,
-            int(round(self.width * s)), int(round(self.height * s)), self.dist,
+            round(self.width * s), round(self.height * s), self.dist,
         )
 
     def as_tuple(self) -> tuple[float, float, float, float]:

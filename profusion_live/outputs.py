@@ -34,9 +34,12 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import FrameType, TracebackType
-from typing import Self
+from typing import TYPE_CHECKING
 
 from profusion_live.errors import OutputError
+
+if TYPE_CHECKING:
+    from typing_extensions import Self  # typing.Self is Python 3.11+; annotations only
 
 log = logging.getLogger(__name__)
 

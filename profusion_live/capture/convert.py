@@ -15,7 +15,7 @@ log = logging.getLogger(__name__)
 
 def _s_to_ns(t: float) -> int:
     """Seconds -> ns at µs precision, so that ``ns / 1e9`` gives back the same float."""
-    return int(round(float(t) * 1e6)) * 1000
+    return round(float(t) * 1e6) * 1000
 
 
 def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", jpeg_quality: int = 90,

@@ -177,7 +177,7 @@ def color_time_ns(frame: RGBDFrame, depth_ns: int) -> int:
     if "color_ts_ns" in frame.meta:
         return int(frame.meta["color_ts_ns"])
     if "timestamp_rgb" in frame.meta:
-        return int(round(float(frame.meta["timestamp_rgb"]) * 1e6)) * 1000
+        return round(float(frame.meta["timestamp_rgb"]) * 1e6) * 1000
     return depth_ns
 
 
@@ -227,7 +227,7 @@ class McapFrameWriter:
         self.depth_scale = 1000.0  # 16UC1 is millimetres (REP 118); 32FC1 is metres
         self.poses = poses
         self._tree_started = False
-        self._f: BinaryIO = open(self.path, "wb")
+        self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - the writer owns the file until close()
         self._w = Writer(self._f, chunk_size=chunk_size, compression=comp, enable_data_crcs=True)
         self._w.start(profile="", library="profusion_live")
         pb = _pb()

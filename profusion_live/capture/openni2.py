@@ -204,7 +204,7 @@ def _shim_dir(libdir: Path) -> Path | None:
     return shim
 
 
-_live: "weakref.WeakSet[OpenNI2Source]" = weakref.WeakSet()
+_live: weakref.WeakSet[OpenNI2Source] = weakref.WeakSet()
 _live_lock = threading.Lock()
 _atexit_for: set[int] = set()
 
@@ -271,7 +271,7 @@ class OpenNI2Source(RGBDSource):
     def _open(self) -> SourceMetadata:
         n2 = self._n2 = import_openni2(self.redist, self._binding)
         _take_over_shutdown(n2)
-        Device = device_class(n2)  # noqa: N806 - the binding's class (or the Orbbec ABI shim)
+        Device = device_class(n2)
         try:
             if self.uri:
                 dev = Device.open_file(self.uri.encode() if isinstance(self.uri, str) else self.uri)
@@ -293,8 +293,8 @@ class OpenNI2Source(RGBDSource):
             log.info("OpenNI2: keeping the default depth mode (%s)", e)
         try:
             ds.set_mirroring_enabled(False)  # OpenNI mirrors by default
-        except Exception:  # noqa: BLE001
-            pass
+        except Exception as e:  # noqa: BLE001
+            log.debug("OpenNI2: depth mirroring stays on (%s)", e)
         cs = None
         if self.want_color:
             try:
@@ -304,12 +304,12 @@ class OpenNI2Source(RGBDSource):
             if cs is not None:
                 try:
                     cs.configure_mode(w, h, self.fps_req, n2.PIXEL_FORMAT_RGB888)
-                except Exception:  # noqa: BLE001
-                    pass
+                except Exception as e:  # noqa: BLE001
+                    log.debug("OpenNI2: keeping the default colour mode (%s)", e)
                 try:
                     cs.set_mirroring_enabled(False)
-                except Exception:  # noqa: BLE001
-                    pass
+                except Exception as e:  # noqa: BLE001
+                    log.debug("OpenNI2: colour mirroring stays on (%s)", e)
         registered = False
         if cs is not None and self.want_register:
             try:
@@ -320,15 +320,15 @@ class OpenNI2Source(RGBDSource):
                 log.info("OpenNI2: depth-to-colour registration unavailable (%s)", e)
         try:
             dev.set_depth_color_sync_enabled(True)
-        except Exception:  # noqa: BLE001
-            pass
+        except Exception as e:  # noqa: BLE001
+            log.debug("OpenNI2: no depth-colour frame sync (%s)", e)
         self._ds, self._cs = ds, cs
         vm = ds.get_video_mode()
         dw, dh = int(vm.resolutionX), int(vm.resolutionY)
         self._depth_units = 10000.0 if vm.pixelFormat == n2.PIXEL_FORMAT_DEPTH_100_UM else 1000.0
         intr, T, c_intr = self._intrinsics(dev, ds, dw, dh, registered)
         info = dev.get_device_info()
-        dec = lambda v: v.decode(errors="replace") if isinstance(v, bytes) else str(v)  # noqa: E731
+        dec = lambda v: v.decode(errors="replace") if isinstance(v, bytes) else str(v)
         # colour rule: registered by the device, or registered here in software from a known calibration
         self._sw_reg = None
         prof = self._calibration  # a profile with T_color_depth: its Registrar registers instead (source.py)
@@ -371,7 +371,7 @@ class OpenNI2Source(RGBDSource):
             except Exception as e:  # noqa: BLE001 - only Orbbec's driver has this property
                 log.debug("OpenNI2: camera params as %d bytes: %s", ctypes.sizeof(layout), e)
                 continue
-            if list(p.l_intr_p)[0] > 0 or list(p.r_intr_p)[0] > 0:
+            if p.l_intr_p[0] > 0 or p.r_intr_p[0] > 0:
                 return p
         return None
 

@@ -131,8 +131,8 @@ class OrbbecSource(RGBDSource):
                     p = pl.get_video_stream_profile(0, 0, fmt, self.fps_req)  # 0 = any size
                     if p is not None:
                         return p
-                except Exception:  # noqa: BLE001
-                    continue
+                except Exception as e:  # noqa: BLE001 - this format is not offered: try the next
+                    log.debug("Orbbec: no %s profile at %s fps (%s)", fmt, self.fps_req, e)
             with sdk_call("choosing a default stream profile", offered=lambda: describe_profiles(pl)):
                 return pl.get_default_video_stream_profile()
         for fmt in formats:
@@ -140,8 +140,8 @@ class OrbbecSource(RGBDSource):
                 p = pl.get_video_stream_profile(size[0], size[1], fmt, self.fps_req)
                 if p is not None:
                     return p
-            except Exception:  # noqa: BLE001
-                continue
+            except Exception as e:  # noqa: BLE001 - this format is not offered: try the next
+                log.debug("Orbbec: no %s profile %dx%d at %s fps (%s)", fmt, size[0], size[1], self.fps_req, e)
         offers = describe_profiles(pl)
         raise DeviceError(f"the camera has no {size[0]}x{size[1]}@{self.fps_req} "
                           f"{'/'.join(getattr(f, 'name', str(f)) for f in formats)} profile; it offers "
@@ -166,8 +166,8 @@ class OrbbecSource(RGBDSource):
         for i in range(n):
             try:
                 cands.append(pl.get_stream_profile_by_index(i).as_video_stream_profile())
-            except Exception:  # noqa: BLE001
-                continue
+            except Exception as e:  # noqa: BLE001 - not a video profile
+                log.debug("Orbbec: profile %d skipped (%s)", i, e)
         y16 = [p for p in cands if p.get_format() == ob.OBFormat.Y16] or cands
 
         def rank(p: Any) -> tuple[bool, bool]:
@@ -232,8 +232,8 @@ class OrbbecSource(RGBDSource):
             sl = dev.get_sensor_list()
             types = {sl.get_type_by_index(i) for i in range(int(sl.get_count()))}
             has_imu = ob.OBSensorType.ACCEL_SENSOR in types
-        except Exception:  # noqa: BLE001
-            pass
+        except Exception as e:  # noqa: BLE001 - no sensor list: no IMU
+            log.debug("Orbbec: no sensor list, no IMU (%s)", e)
         self._registered = registered
         self._frame_intr = c_intr if registered else d_intr  # None: from get_camera_param() after start
         if has_imu and self.want_imu:
@@ -390,10 +390,8 @@ class OrbbecSource(RGBDSource):
         if self._imu_thread is not None:
             self._imu_thread.join(timeout=2.0)
             self._imu_thread = None
-            try:
+            with contextlib.suppress(Exception):  # stopping is best effort: the camera may be gone
                 self._imu_pipe.stop()
-            except Exception:  # noqa: BLE001
-                pass
         pipe = getattr(self, "_pipe", None)
         if pipe is not None and self._started:
             try:

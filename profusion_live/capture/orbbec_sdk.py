@@ -20,8 +20,9 @@ import re
 import sys
 import tempfile
 import threading
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from profusion_live.errors import DeviceError
 
@@ -257,7 +258,8 @@ def describe_profiles(pl: Any) -> list[str]:
             p = pl.get_stream_profile_by_index(i).as_video_stream_profile()
             fmt = p.get_format()
             s = f"{p.get_width()}x{p.get_height()}@{p.get_fps()} {getattr(fmt, 'name', fmt)}"
-        except Exception:  # noqa: BLE001 - not a video profile
+        except Exception as e:  # noqa: BLE001 - not a video profile
+            log.debug("Orbbec SDK: profile %d skipped (%s)", i, e)
             continue
         if s not in out:
             out.append(s)

@@ -9,6 +9,7 @@ to ``<out>`` on a clean stop (after an fsync). A process killed mid-recording le
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -68,7 +69,7 @@ class Recorder:
     def failed(self) -> BaseException | None:
         return self._error
 
-    def start(self) -> "Recorder":
+    def start(self) -> Recorder:
         check_new_recording(self.out, force=self.force)
         try:
             self.out.parent.mkdir(parents=True, exist_ok=True)
@@ -151,10 +152,8 @@ class Recorder:
         assert w is not None
         self.stats.seconds = round(time.monotonic() - self._t0, 3)
         if self._error is not None:
-            try:
+            with contextlib.suppress(Exception):  # the writer's own failure is the one to report
                 w.close(fsync=True)
-            except Exception:  # noqa: BLE001
-                pass
             raise RecordingError(f"recording failed, partial file kept at {self.partial}: {self._error}")
         w.add_metadata("recording_stats", {**{k: str(v) for k, v in self.stats.as_dict().items()},
                                            **{k: str(v) for k, v in (extra_stats or {}).items()}})

@@ -52,8 +52,7 @@ class McapDataset:
         self.path = Path(path)
         nm = self.path.name
         for suf in (".partial", ".mcap"):
-            if nm.endswith(suf):
-                nm = nm[: -len(suf)]
+            nm = nm.removesuffix(suf)
         self.name = nm
         self.skipped: list[tuple[int, str]] = []
         self.walk = mio.WalkReport(str(self.path), 0)
@@ -340,7 +339,7 @@ class DatasetSource(RGBDSource):
         self._t0_data: int | None = None
         self._last_ns = 0
         self._max_index = -1
-        self._period_ns = int(round(1e9 / 30.0))
+        self._period_ns = round(1e9 / 30.0)
         self._synthetic = False
 
     def _open(self) -> SourceMetadata:
@@ -375,7 +374,7 @@ class DatasetSource(RGBDSource):
                 fps = float(1.0 / np.median(np.diff(ts)))
             elif not ds.has_timestamps and dev is not None and dev.fps and np.isfinite(dev.fps) and dev.fps > 0:
                 fps = float(dev.fps)  # the recording's declared rate (30 unless the camera said otherwise)
-        self._period_ns = int(round(1e9 / fps))
+        self._period_ns = round(1e9 / fps)
         # data without timestamps (frame indices): a synthetic clock at that rate paces replays and stamps
         # the viewer's messages (frame.meta["stamp_ns"]); frame.timestamp stays the index (the ground truth's)
         self._synthetic = not ds.has_timestamps
@@ -434,7 +433,7 @@ class DatasetSource(RGBDSource):
         f = self._next_raw()
         if f is None:
             return None
-        t_ns = int(round(f.timestamp * 1e6)) * 1000
+        t_ns = round(f.timestamp * 1e6) * 1000
         if self._lap:
             if getattr(self, "_first_of_lap", False):
                 self._lap_base_ns = t_ns

@@ -14,6 +14,7 @@ OrbbecSDK_ROS2-style topics: images, camera_info, ``/tf_static`` (``camera_color
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -381,10 +382,8 @@ class RosbagDataset:
         return prefetch_items(iter(self), prefetch, f"profusion-rosbag-{self.name}", RecordingError)
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # closing is best effort (a reader that failed to open)
             self._reader.close()
-        except Exception:  # noqa: BLE001
-            pass
 
 
 # ------------------------------------------------------------------------------------------ writing
@@ -455,8 +454,14 @@ def convert_to_ros2(path: str | Path, out: str | Path, *, depth_format: str = "m
     from rosbags.rosbag2 import StoragePlugin, Writer
     from tqdm import tqdm
 
-    from profusion_live.capture.mcap_io import (FRAME_COLOR, FRAME_COLOR_GT, FRAME_DEPTH, FRAME_WORLD,
-                                                color_time_ns, depth_to_raw)
+    from profusion_live.capture.mcap_io import (
+        FRAME_COLOR,
+        FRAME_COLOR_GT,
+        FRAME_DEPTH,
+        FRAME_WORLD,
+        color_time_ns,
+        depth_to_raw,
+    )
     from profusion_live.capture.replay import DatasetSource
     from profusion_live.util import progress_enabled
 
@@ -508,10 +513,10 @@ def convert_to_ros2(path: str | Path, out: str | Path, *, depth_format: str = "m
                         put(imuc, smp.t_ns, _imu(ts, smp))
                     n += 1
             if gt is not None and gtc is not None:
-                stamps = [int(round(x * 1e6)) * 1000 for x in ds.timestamps]
+                stamps = [round(x * 1e6) * 1000 for x in ds.timestamps]
                 lo, hi = min(stamps) - 1_000_000_000, max(stamps) + 1_000_000_000
                 for t_s, T in zip(*gt):
-                    t = int(round(float(t_s) * 1e6)) * 1000
+                    t = round(float(t_s) * 1e6) * 1000
                     if lo <= t <= hi:
                         put(gtc, t, _tf(ts, t, FRAME_WORLD, FRAME_COLOR_GT, T))
                         g += 1

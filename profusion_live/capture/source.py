@@ -22,12 +22,16 @@ from __future__ import annotations
 
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from profusion_live.frame import Intrinsics, RGBDFrame, depth_to_metres  # noqa: F401 - re-exported for the sources
+
+if TYPE_CHECKING:
+    from typing_extensions import Self  # typing.Self is Python 3.11+; annotations only
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,7 @@ class SourceMetadata:
         return out
 
     @staticmethod
-    def from_strings(d: dict[str, str]) -> "SourceMetadata":
+    def from_strings(d: dict[str, str]) -> SourceMetadata:
         import json
 
         def intr(s: str | None) -> Intrinsics | None:
@@ -87,7 +91,7 @@ class SourceMetadata:
                                                      int(v["height"]), tuple(v.get("dist") or ()))
 
         T = json.loads(d.get("T_color_depth") or "null")
-        b = lambda k, dflt: d.get(k, str(dflt)) == "True"  # noqa: E731
+        b = lambda k, dflt: d.get(k, str(dflt)) == "True"
         return SourceMetadata(
             backend=d.get("backend", "unknown"), model=d.get("model", "unknown"), serial=d.get("serial", ""),
             firmware=d.get("firmware", ""), depth_intrinsics=intr(d.get("depth_intrinsics")),
@@ -138,7 +142,7 @@ class RGBDSource(ABC):
         assert self._metadata is not None
         return self._metadata
 
-    def open(self) -> "RGBDSource":
+    def open(self) -> Self:
         if not self._opened:
             self._metadata = self._open()
             self._opened = True
@@ -146,7 +150,7 @@ class RGBDSource(ABC):
                 self._apply_calibration()
         return self
 
-    def use_calibration(self, info: Any) -> "RGBDSource":
+    def use_calibration(self, info: Any) -> Self:
         """Use a profile (:class:`profusion_live.calib.CameraInfo`) instead of the device's own calibration.
 
         When the profile has the depth sensor and ``T_color_depth`` and the stream is not registered, depth
@@ -181,7 +185,7 @@ class RGBDSource(ABC):
             self._metadata = dataclasses.replace(self._metadata, extra={**self._metadata.extra,
                                                                           "profile_depth_scale": info.depth_scale})
 
-    def start(self) -> "RGBDSource":
+    def start(self) -> Self:
         self.open()
         if not self._started:
             self._start()
@@ -260,10 +264,10 @@ class RGBDSource(ABC):
             idle = 0.0
             yield f
 
-    def __enter__(self) -> "RGBDSource":
+    def __enter__(self) -> Self:
         return self.start()
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
     # -- implementation hooks -----------------------------------------------------------------

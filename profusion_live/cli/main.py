@@ -83,10 +83,11 @@ def _config_from_args(a: argparse.Namespace):
 
 
 def _summary(rep: dict, out: Path) -> str:
-    lines = [f"frames {rep['frames']}: tracked {rep['tracked']}, failed {rep['failed']}, gated {rep['gated']}, "
-             f"unreadable {len(rep['skipped_unreadable'])}",
-             f"speed: {rep['fps']:.1f} FPS end to end (RO {rep['stage_ms'].get('ro', {}).get('median', 0):.1f} ms, "
-             f"integrate {rep['stage_ms'].get('integrate', {}).get('median', 0):.1f} ms median; kernels {rep['kernel_backend']})"]
+    lines = [(f"frames {rep['frames']}: tracked {rep['tracked']}, failed {rep['failed']}, gated {rep['gated']}, "
+              f"unreadable {len(rep['skipped_unreadable'])}"),
+             (f"speed: {rep['fps']:.1f} FPS end to end (RO {rep['stage_ms'].get('ro', {}).get('median', 0):.1f} ms, "
+              f"integrate {rep['stage_ms'].get('integrate', {}).get('median', 0):.1f} ms median; "
+              f"kernels {rep['kernel_backend']})")]
     if "ate" in rep and "rmse_cm" in rep["ate"]:
         lines.append(f"ATE-RMSE {rep['ate']['rmse_cm']:.2f} cm, orientation RMSE {rep['ate']['rot_rmse_deg']:.2f} deg "
                      f"({rep['ate']['n_matched']} poses matched to ground truth"

@@ -121,7 +121,7 @@ def select_indices(n: int, *, stride: int = 1, drop: float = 0.0, seed: int = 0,
     """
     kept = list(range(0, n, stride))
     if drop > 0 and len(kept) > 1:
-        k = min(int(round(drop * len(kept))), len(kept) - 1)
+        k = min(round(drop * len(kept)), len(kept) - 1)
         if k > 0:
             rng = np.random.default_rng(seed)
             gone = set(rng.choice(np.arange(1, len(kept)), size=k, replace=False).tolist())

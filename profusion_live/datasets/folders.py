@@ -55,7 +55,7 @@ def _id_trajectory_shape(path: Path) -> bool:
 def find_id_trajectory(folder: Path) -> Path | None:
     """A ``*.txt`` in ``folder`` shaped ``id x y z qx qy qz qw`` (groundtruth/traj/pose names first)."""
     files = sorted(p for p in folder.glob("*.txt") if p.is_file())
-    files.sort(key=lambda p: 0 if re.search(r"gt|ground|traj|pose", p.name, re.I) else 1)
+    files.sort(key=lambda p: 0 if re.search(r"gt|ground|traj|pose", p.name, re.IGNORECASE) else 1)
     return next((p for p in files if _id_trajectory_shape(p)), None)
 
 

@@ -9,11 +9,14 @@ from pathlib import Path
 
 from profusion_live.calib import check_size, load_profile
 from profusion_live.datasets.base import (
-    Dataset, DatasetArgumentError, LayoutIndex, check_depth_scale, probe_depth_size, select_indices,
+    Dataset,
+    DatasetArgumentError,
+    LayoutIndex,
+    check_depth_scale,
+    probe_depth_size,
+    select_indices,
 )
-from profusion_live.datasets.folders import (
-    FASTCAMO_DEPTH_RE, FEMTO_DEPTH_RE, index_fastcamo, index_femto,
-)
+from profusion_live.datasets.folders import FASTCAMO_DEPTH_RE, FEMTO_DEPTH_RE, index_fastcamo, index_femto
 from profusion_live.datasets.seven_scenes import index_7scenes
 from profusion_live.datasets.tum import index_eth3d, index_tum, index_tum_keyframes
 from profusion_live.errors import CalibrationError, DatasetError
@@ -68,7 +71,7 @@ def _any_match(folder: Path, pattern: re.Pattern[str]) -> bool:
 
 
 def _detect(path: Path) -> str | None:
-    has = lambda name: (path / name).is_file()  # noqa: E731
+    has = lambda name: (path / name).is_file()
     if has("rgb.txt") and has("depth.txt") and has("truth_cam_poses.txt") and _first_entry_is_index(path / "depth.txt"):
         return "tum_keyframes"
     if has("associated.txt") and has("calibration.txt"):

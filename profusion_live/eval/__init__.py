@@ -5,8 +5,19 @@
 """
 from profusion_live.eval.reconstruction import load_points, reconstruction_metrics, sample_points
 from profusion_live.eval.trajectory import (
-    AteResult, RpeResult, TrajectoryError, associate, ate, evaluate, evaluate_files, format_report,
-    interpolate_poses, read_tum, rpe, time_offset_scan, write_tum,
+    AteResult,
+    RpeResult,
+    TrajectoryError,
+    associate,
+    ate,
+    evaluate,
+    evaluate_files,
+    format_report,
+    interpolate_poses,
+    read_tum,
+    rpe,
+    time_offset_scan,
+    write_tum,
 )
 
 __all__ = [

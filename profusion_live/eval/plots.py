@@ -149,6 +149,7 @@ def render_mesh_png(path_png: str | os.PathLike[str], vertices: np.ndarray, face
     renders at k-times the resolution and box-filters down (anti-aliasing).
     """
     import cv2
+
     from profusion_live.util import import_open3d
 
     o3d = import_open3d()

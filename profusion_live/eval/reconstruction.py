@@ -7,8 +7,9 @@ meshes first with :func:`sample_points` (area-uniform) so that dense and sparse 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -36,7 +37,7 @@ def reconstruction_metrics(rec_points: np.ndarray, ref_points: np.ndarray,
     ref = ref[np.all(np.isfinite(ref), axis=1)]
     if len(ref) == 0:
         raise ValueError("reference point set is empty")
-    out: dict[str, Any] = {"n_rec": int(len(rec)), "n_ref": int(len(ref)),
+    out: dict[str, Any] = {"n_rec": len(rec), "n_ref": len(ref),
                            "thresholds_m": [float(t) for t in thresholds]}
     if len(rec) == 0:
         out.update(accuracy_mean_m=float("nan"), accuracy_mean_cm=float("nan"), accuracy_median_cm=float("nan"),

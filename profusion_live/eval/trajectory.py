@@ -206,7 +206,7 @@ def ate(est_t: np.ndarray, est_poses: np.ndarray, gt_t: np.ndarray, gt_poses: np
     return AteResult(
         rmse_m=float(np.sqrt(np.mean(terr ** 2))), mean_m=float(terr.mean()),
         median_m=float(np.median(terr)), max_m=float(terr.max()),
-        rot_rmse_deg=float(np.sqrt(np.mean(rerr ** 2))), n_matched=int(len(ie)), alignment=A, scale=float(s),
+        rot_rmse_deg=float(np.sqrt(np.mean(rerr ** 2))), n_matched=len(ie), alignment=A, scale=float(s),
         rot_rmse_rotalign_deg=float(np.sqrt(np.mean(rerr_o ** 2))),
         trans_errors_m=terr, rot_errors_deg=rerr, idx_est=ie, idx_gt=ig,
     )
@@ -270,7 +270,7 @@ def rpe(est_t: np.ndarray, est_poses: np.ndarray, gt_t: np.ndarray, gt_poses: np
         trans_min_cm=ts["min"], trans_max_cm=ts["max"],
         rot_rmse_deg=rs["rmse"], rot_mean_deg=rs["mean"], rot_median_deg=rs["median"],
         rot_min_deg=rs["min"], rot_max_deg=rs["max"],
-        n_pairs=int(len(tr)), delta=int(delta), trans_errors_cm=tr, rot_errors_deg=rot,
+        n_pairs=len(tr), delta=int(delta), trans_errors_cm=tr, rot_errors_deg=rot,
     )
 
 
@@ -323,7 +323,7 @@ def time_offset_scan(est_t: np.ndarray, est_poses: np.ndarray, gt_t: np.ndarray,
     if not spacing <= 0.2:
         raise TrajectoryError(f"ground-truth samples are {spacing:g} s apart: no real clock to shift by tens of ms "
                               "(e.g. 7-Scenes frame indices)")
-    n_steps = int(round(max_offset / step))
+    n_steps = round(max_offset / step)
     rows = []
     for k in range(-n_steps, n_steps + 1):
         off = k * step
@@ -358,7 +358,7 @@ def evaluate(est_t: np.ndarray, est_poses: np.ndarray, gt_t: np.ndarray, gt_pose
         best = None
     return {
         "best_offset": best,
-        "n_est": int(len(est_t)), "n_gt": int(len(gt_t)), "n_matched": a.n_matched, "max_diff_s": float(max_diff),
+        "n_est": len(est_t), "n_gt": len(gt_t), "n_matched": a.n_matched, "max_diff_s": float(max_diff),
         "gt_duration_s": span_gt, "matched_duration_s": span_m,
         "ate": {
             "align": "se3",
@@ -401,16 +401,16 @@ def format_report(d: dict[str, Any]) -> str:
         lines.append(f"estimate      {d['est_path']}")
         lines.append(f"ground truth  {d['gt_path']}")
     lines += [
-        f"matched       {d['n_matched']} of {d['n_est']} estimated poses (within {d['max_diff_s']:g} s), "
-        f"{d['matched_duration_s']:.1f} s",
-        f"ATE (SE3)     rmse {a['rmse_cm']:.2f} cm  mean {a['mean_cm']:.2f}  median {a['median_cm']:.2f}  "
-        f"max {a['max_cm']:.2f} cm",
-        f"ATE rot       rmse {a['rot_rmse_deg']:.2f} deg (SE3-aligned), "
-        f"{a.get('rot_rmse_rotalign_deg', float('nan')):.2f} deg (orientation-aligned)",
-        f"RPE (1 frame) trans rmse {r['trans_rmse_cm']:.2f} cm  median {r['trans_median_cm']:.2f}  "
-        f"min {r['trans_min_cm']:.2f}  max {r['trans_max_cm']:.2f} cm",
-        f"RPE rot       rmse {r['rot_rmse_deg']:.3f} deg  median {r['rot_median_deg']:.3f}  "
-        f"min {r['rot_min_deg']:.3f}  max {r['rot_max_deg']:.3f} deg",
+        (f"matched       {d['n_matched']} of {d['n_est']} estimated poses (within {d['max_diff_s']:g} s), "
+         f"{d['matched_duration_s']:.1f} s"),
+        (f"ATE (SE3)     rmse {a['rmse_cm']:.2f} cm  mean {a['mean_cm']:.2f}  median {a['median_cm']:.2f}  "
+         f"max {a['max_cm']:.2f} cm"),
+        (f"ATE rot       rmse {a['rot_rmse_deg']:.2f} deg (SE3-aligned), "
+         f"{a.get('rot_rmse_rotalign_deg', float('nan')):.2f} deg (orientation-aligned)"),
+        (f"RPE (1 frame) trans rmse {r['trans_rmse_cm']:.2f} cm  median {r['trans_median_cm']:.2f}  "
+         f"min {r['trans_min_cm']:.2f}  max {r['trans_max_cm']:.2f} cm"),
+        (f"RPE rot       rmse {r['rot_rmse_deg']:.3f} deg  median {r['rot_median_deg']:.3f}  "
+         f"min {r['rot_min_deg']:.3f}  max {r['rot_max_deg']:.3f} deg"),
     ]
     b = d.get("best_offset")
     if b:

@@ -91,7 +91,7 @@ class MeshStreamer:
         any_brick = False
         for i in range(B + 1):
             for j in range(B + 1):
-                for l in range(B + 1):  # noqa: E741
+                for l in range(B + 1):
                     r = row.get((k[0] * B + i, k[1] * B + j, k[2] * B + l))
                     if r is None:
                         continue

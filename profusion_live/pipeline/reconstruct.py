@@ -13,8 +13,9 @@ import logging
 import os
 import platform
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 import yaml
@@ -260,7 +261,7 @@ def write_outputs(rec: Reconstruction, out_dir: Path, report: dict[str, Any], *,
         m = rec.volume.extract_mesh()
         paths["mesh"] = out_dir / "mesh.ply"
         write_ply(paths["mesh"], m)
-        report["mesh"] = {"vertices": int(len(m.vertices)), "faces": int(len(m.faces)),
+        report["mesh"] = {"vertices": len(m.vertices), "faces": len(m.faces),
                           "extract_ms": round((time.perf_counter() - t0) * 1e3, 1)}
     if save_volume and rec.volume is not None:
         paths["volume"] = out_dir / "volume.npz"

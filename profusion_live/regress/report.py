@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import html as _html
 import io
+import logging
 import socket
 import time
 import xml.etree.ElementTree as ET
@@ -14,6 +15,8 @@ from typing import Any
 import numpy as np
 
 from profusion_live.regress.metrics import METRICS, Check
+
+log = logging.getLogger(__name__)
 
 __all__ = ["failure_lines", "html", "junit_xml", "markdown"]
 
@@ -156,10 +159,10 @@ def trajectory_png(o: dict[str, Any], res: dict[str, Any], base: dict[str, Any] 
         ref_name = "ground truth"
         try:
             A_now = ate(t, P, gt_t, gt_p).alignment
-            if bt is not None:
+            if bt is not None and bp is not None:
                 A_base = ate(bt, bp, gt_t, gt_p).alignment
-        except Exception:  # noqa: BLE001 - unaligned is still worth a look
-            pass
+        except Exception as e:  # noqa: BLE001 - unaligned is still worth a look
+            log.debug("trajectory plot of %s: not aligned to the ground truth (%s)", o.get("name"), e)
         # only the part of the ground truth the run covers
         sel = (gt_t >= t.min() - 0.05) & (gt_t <= t.max() + 0.05)
         gpos = gpos[sel] if sel.any() else gpos
@@ -295,8 +298,8 @@ def html(run: Any) -> str:
     for o in run.outcomes:
         c[o["status"]] += 1
     sw = run.software
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>profusion regress: {esc(run.suite.name)}</title>"
-             f"<style>{_CSS}</style></head><body>",
+    parts = [(f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>profusion regress: {esc(run.suite.name)}</title>"
+              f"<style>{_CSS}</style></head><body>"),
              f"<h1>Regression suite <code>{esc(run.suite.name)}</code></h1>",
              f"<div class='sub'>{len(run.outcomes)} recordings: <span class='pass'>{c['pass']} passed</span>, "
              f"<span class='fail'>{c['fail']} regressed</span>, <span class='error'>{c['error']} errored</span>"
