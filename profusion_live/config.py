@@ -382,7 +382,8 @@ LAYOUT_SCALE = {"tum": "desk", "eth3d": "desk", "tum_keyframes": "desk", "7scene
 
 def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
     """Fill the null fields of the volume config from the dataset scale."""
-    voxel, dims = SCALE_PRESETS[LAYOUT_SCALE.get(layout or "", "room")]
+    voxel, preset = SCALE_PRESETS[LAYOUT_SCALE.get(layout or "", "room")]
+    dims: tuple[int, ...] = preset
     if vc.voxel_size is not None:
         if not (vc.voxel_size > 0):
             raise ConfigError(f"voxel_size must be > 0, got {vc.voxel_size}")
@@ -393,7 +394,7 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
         if len(vc.dims) != 3 or min(vc.dims) <= 0:
             raise ConfigError(f"dims must be three positive integers, got {vc.dims}")
         dims = tuple(int(d) for d in vc.dims)
-    dims = tuple(-(-int(d) // 8) * 8 for d in dims)
+    nx, ny, nz = (-(-int(d) // 8) * 8 for d in dims)  # whole 8^3 bricks
     trunc = vc.trunc if vc.trunc is not None else max(0.03, 4 * voxel)
     if trunc <= 0:
         raise ConfigError(f"trunc must be > 0, got {trunc}")
@@ -401,7 +402,7 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
         raise ConfigError(f"volume.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {vc.device!r}")
     if vc.depth_max <= vc.depth_min:
         raise ConfigError(f"depth_max ({vc.depth_max}) must exceed depth_min ({vc.depth_min})")
-    return replace(vc, voxel_size=float(voxel), dims=dims, trunc=float(trunc))
+    return replace(vc, voxel_size=float(voxel), dims=(nx, ny, nz), trunc=float(trunc))
 
 
 if __name__ == "__main__":  # python -m profusion_live.config: print the documented defaults

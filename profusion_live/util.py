@@ -10,7 +10,7 @@ import queue
 import sys
 import tempfile
 import threading
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -126,7 +126,7 @@ def libusb_path() -> str | None:
         _LIBUSB_LOADED = system
         return system
     try:
-        import libusb_package  # type: ignore[import-untyped]
+        import libusb_package
     except ImportError:
         return None
     path = libusb_package.get_library_path()
@@ -149,7 +149,8 @@ def import_open3d() -> Any:
     return open3d
 
 
-def prefetch(items: Iterable[T], depth: int, name: str, error: type[Exception] = RuntimeError) -> Iterator[T]:
+def prefetch(items: Iterable[T], depth: int, name: str,
+             error: type[Exception] = RuntimeError) -> Generator[T, None, None]:
     """Iterate ``items`` in a background thread, at most ``depth`` ahead (a bounded queue).
 
     Exceptions of the producer are raised in the consumer; closing the generator early

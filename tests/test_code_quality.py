@@ -7,35 +7,45 @@ ruff and mypy come with the ``test`` extra; without them these tests skip locall
 from __future__ import annotations
 
 import ast
+import importlib.metadata
 import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO, missing
 
 PKG = "profusion_live"
 
 
-def _tool(name: str, *args: str, timeout: float = 900) -> subprocess.CompletedProcess[str]:
-    """Run ``python -m <name> args`` from the repository root with this interpreter."""
-    if importlib.util.find_spec(name) is None:
-        missing(f"{name} is not installed (pip install -e '.[test]')")
+#: The stub packages of the ``test`` extra that mypy reads (without one, mypy reports the module as untyped).
+MYPY_STUBS = ("types-PyYAML", "types-tqdm", "scipy-stubs")
+
+
+def _tool(name: str, *args: str, needs: tuple[str, ...] = (), timeout: float = 900) -> subprocess.CompletedProcess[str]:
+    """Run ``python -m <name> args`` from the repository root with this interpreter (skip, or fail with
+    ``CI=true``, when it or one of the distributions ``needs`` is not installed)."""
+    absent = [name] if importlib.util.find_spec(name) is None else []
+    for dist in needs:
+        try:
+            importlib.metadata.distribution(dist)
+        except importlib.metadata.PackageNotFoundError:
+            absent.append(dist)
+    if absent:
+        missing(f"{', '.join(absent)} not installed (pip install -e '.[test]')")
     return subprocess.run([sys.executable, "-m", name, *args], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout, check=False)
 
 
 def test_ruff_clean() -> None:
-    r = _tool("ruff", "check", "--no-cache", "--output-format", "concise", PKG)
+    r = _tool("ruff", "check", "--output-format", "concise", PKG)
     assert r.returncode == 0, f"ruff check {PKG} is not clean:\n{r.stdout}{r.stderr}"
 
 
 def test_mypy_clean() -> None:
     # The settings (python_version, per-module ignore_missing_imports, packages) are [tool.mypy] in pyproject.
-    # No incremental cache: a stale one in the checkout must never hide or invent an error.
-    r = _tool("mypy", "--no-incremental", "--cache-dir", "/dev/null")
+    r = _tool("mypy", needs=MYPY_STUBS)
     assert r.returncode == 0, f"mypy {PKG} is not clean:\n{r.stdout}{r.stderr}"
 
 
@@ -140,6 +150,21 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     return None
 
 
+def all_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Cycles of ``graph`` until none is left, each found after cutting the closing edge of the one before
+    (every strongly connected tangle shows up at least once)."""
+    g = {k: set(v) for k, v in graph.items()}
+    out = []
+    while (c := find_cycle(g)) is not None:
+        out.append(c)
+        g[c[-2]].discard(c[-1])
+    return out
+
+
+def _say(cycles: list[list[str]]) -> str:
+    return "\n".join(" -> ".join(m.removeprefix(PKG + ".") for m in c) for c in cycles)
+
+
 def test_import_graph_reads_the_package() -> None:
     # The graph must see the package's real edges, or the cycle test below could pass on an empty graph.
     g = import_graph()
@@ -148,20 +173,22 @@ def test_import_graph_reads_the_package() -> None:
     assert "profusion_live.errors" in g["profusion_live"]
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
+    assert len(all_cycles({"a": {"b"}, "b": {"a", "c"}, "c": {"c2"}, "c2": {"c"}})) == 2
 
 
 def test_no_import_cycles_at_module_level() -> None:
-    cycle = find_cycle(import_graph())
-    assert cycle is None, "module-level import cycle: " + " -> ".join(cycle or [])
+    cycles = all_cycles(import_graph())
+    assert not cycles, f"module-level import cycles:\n{_say(cycles)}"
 
 
 def test_no_import_cycles_counting_deferred_imports() -> None:
-    """Imports inside functions (lazy heavy libraries) must not be a way around a cycle either."""
+    """Imports inside functions (heavy libraries imported lazily) must not be a way around a cycle either:
+    two modules that need each other are one idea in two homes."""
     g = import_graph()
     for mod, deps in import_graph(deferred=True).items():
         g[mod] |= deps
-    cycle = find_cycle(g)
-    assert cycle is None, "import cycle (counting imports inside functions): " + " -> ".join(cycle or [])
+    cycles = all_cycles(g)
+    assert not cycles, f"import cycles (counting the imports inside functions):\n{_say(cycles)}"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -52,7 +52,7 @@ def suite_dir(tmp_path_factory) -> Path:
     generate_sequence(d / "src_orbit", scene_seed=1, motion="smooth", n_frames=N, width=W, height=H)
     convert_dataset(d / "src_orbit", rec / "orbit.mcap")
     try:  # the same recording as a ROS 2 bag (rosbags is in the test extra), for the batch test
-        from profusion_live.capture.rosbag import convert_to_ros2
+        from profusion_live.capture.convert import convert_to_ros2
 
         convert_to_ros2(d / "src_orbit", d / "bags" / "orbit_bag")
     except ImportError:

@@ -1,14 +1,39 @@
-"""Dataset folder -> MCAP recording (frames, calibration and the whole ground-truth trajectory)."""
+"""Dataset folder -> MCAP recording or ROS 2 bag (frames, calibration and the whole ground-truth trajectory)."""
 from __future__ import annotations
 
 import logging
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from profusion_live.capture.mcap_io import McapFrameWriter, check_new_recording, publish_recording
+from profusion_live.capture.mcap_io import (
+    FRAME_COLOR,
+    FRAME_COLOR_GT,
+    FRAME_DEPTH,
+    FRAME_WORLD,
+    McapFrameWriter,
+    check_new_recording,
+    color_time_ns,
+    depth_to_raw,
+    publish_recording,
+)
 from profusion_live.capture.replay import DatasetSource
+from profusion_live.capture.rosbag import (
+    CAMERA_INFO,
+    IMAGE,
+    IMU,
+    ORBBEC_TOPICS,
+    TF,
+    _camera_info,
+    _image,
+    _imu,
+    _rosbags,
+    _tf,
+)
+from profusion_live.errors import RecordingError
 
 log = logging.getLogger(__name__)
 
@@ -87,3 +112,78 @@ def convert_dataset(path: str | Path, out: str | Path, *, color: str = "jpeg", j
             "dataset": ds.name,
             "intrinsics": meta.intrinsics,
             "gt_first_last": None if gt is None else (float(gt[0][0]), float(np.max(gt[0])))}
+
+
+def convert_to_ros2(path: str | Path, out: str | Path, *, depth_format: str = "mm", progress: bool = False,
+                    **open_kw: Any) -> dict[str, Any]:
+    """Write a dataset folder (or recording) as a rosbag2 folder ``out`` (MCAP storage, CDR, ROS 2 Humble types).
+
+    Depth is 16UC1 millimetres (``depth_format="mm"``) or 32FC1 metres (``"float"``, lossless). The bag is
+    written to ``out.partial`` and renamed when complete; an existing ``out`` is refused.
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from tqdm import tqdm
+
+    from profusion_live.util import progress_enabled
+
+    if depth_format not in ("mm", "float"):
+        raise RecordingError(f"depth format must be mm or float, got {depth_format!r}")
+    ts = _rosbags()
+    out = Path(out)
+    if out.exists():
+        raise RecordingError(f"{out} exists: a rosbag2 is a folder and is never overwritten (remove it first)")
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    src = DatasetSource(path, **open_kw)
+    src.open()
+    meta = src.metadata
+    ds = src.ds
+    gt = ds.groundtruth()
+    n = g = 0
+    try:
+        with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+            c = {k: w.add_connection(v, IMAGE if "image" in v else CAMERA_INFO, typestore=ts)
+                 for k, v in ORBBEC_TOPICS.items()}
+            tf_static = w.add_connection("/tf_static", TF, typestore=ts)
+            tf = w.add_connection("/tf", TF, typestore=ts)
+            gtc = w.add_connection("/groundtruth", TF, typestore=ts) if gt is not None else None
+            imuc = w.add_connection("/camera/imu", IMU, typestore=ts) if meta.has_imu else None
+            depth_frame = FRAME_COLOR if meta.registered else FRAME_DEPTH
+
+            def put(conn: Any, t: int, msg: Any) -> None:
+                w.write(conn, t, ts.serialize_cdr(msg, conn.msgtype))
+
+            with src:
+                for f in tqdm(src.frames(), total=len(ds), unit="frame", disable=not progress_enabled(progress)):
+                    t = int(f.meta["device_ts_ns"])
+                    if n == 0:
+                        put(tf_static, t, _tf(ts, t, FRAME_COLOR, FRAME_DEPTH, np.eye(4)))
+                    if depth_format == "mm":
+                        put(c["depth"], t, _image(ts, t, depth_frame, depth_to_raw(f.depth, 1000.0), "16UC1"))
+                    else:
+                        put(c["depth"], t, _image(ts, t, depth_frame, f.depth.astype(np.float32), "32FC1"))
+                    put(c["depth_info"], t, _camera_info(ts, f.intrinsics, t, depth_frame))
+                    if f.color is not None:
+                        tc = color_time_ns(f, t)
+                        put(c["color"], tc, _image(ts, tc, FRAME_COLOR, f.color, "rgb8"))
+                        put(c["color_info"], tc, _camera_info(ts, f.intrinsics, tc, FRAME_COLOR))
+                    if f.T_world_cam_gt is not None:
+                        put(tf, t, _tf(ts, t, FRAME_WORLD, FRAME_COLOR, f.T_world_cam_gt))
+                    for smp in (f.meta.get("imu") or []) if imuc is not None else []:
+                        put(imuc, smp.t_ns, _imu(ts, smp))
+                    n += 1
+            if gt is not None and gtc is not None:
+                stamps = [round(x * 1e6) * 1000 for x in ds.timestamps]
+                lo, hi = min(stamps) - 1_000_000_000, max(stamps) + 1_000_000_000
+                for t_s, T in zip(*gt):
+                    t = round(float(t_s) * 1e6) * 1000
+                    if lo <= t <= hi:
+                        put(gtc, t, _tf(ts, t, FRAME_WORLD, FRAME_COLOR_GT, T))
+                        g += 1
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    os.replace(tmp, out)
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    return {"output": str(out), "frames": n, "groundtruth_poses": g, "bytes": size, "depth_format": depth_format}

@@ -69,7 +69,7 @@ def _usb_backend() -> Any | None:
     if ctypes.util.find_library("usb-1.0"):
         return None
     try:
-        import libusb_package  # type: ignore[import-untyped]
+        import libusb_package
 
         return libusb_package.get_libusb1_backend()
     except Exception:  # noqa: BLE001 - no bundled library either: pyusb reports NoBackendError below
@@ -79,11 +79,12 @@ def _usb_backend() -> Any | None:
 def scan_usb(usb_core: Any | None = None) -> tuple[list[UsbCamera], list[str]]:
     """Orbbec cameras on the USB bus (pyusb); notes explain a missing library or permissions."""
     notes: list[str] = []
-    try:
-        if usb_core is None:
-            import usb.core as usb_core  # type: ignore[import-untyped,no-redef]
-    except ImportError:
-        return [], ["pyusb is not installed (`pip install pyusb`): USB devices were not listed"]
+    if usb_core is None:
+        try:
+            import usb.core
+        except ImportError:
+            return [], ["pyusb is not installed (`pip install pyusb`): USB devices were not listed"]
+        usb_core = usb.core
     kw: dict[str, Any] = {}
     backend = _usb_backend()
     if backend is not None:

@@ -236,7 +236,8 @@ class McapFrameWriter:
             sid[name] = self._w.register_schema(name, "protobuf", build_file_descriptor_set(cls).SerializeToString())
         self._pb = pb
         self._sid = sid
-        ch = self._ch = {}
+        ch: dict[str, int] = {}  # topic -> channel id
+        self._ch = ch
         cframe = FRAME_COLOR
         dframe = FRAME_COLOR if meta.registered else FRAME_DEPTH
         self.depth_frame_id = dframe

@@ -96,7 +96,7 @@ def _orbbec_device_class(binding: Any) -> Any:
         return cached
     c_api = binding.c_api
 
-    class OrbbecDevice(binding.Device):  # type: ignore[misc,name-defined]
+    class OrbbecDevice(binding.Device):
         def get_device_info(self) -> Any:
             if self._devinfo is None:  # type: ignore[has-type]
                 info = OrbbecOniDeviceInfo()
@@ -151,9 +151,10 @@ def import_openni2(redist: str | None = None, binding: Any | None = None) -> Any
     """The initialised ``openni.openni2`` module; DeviceError with an install hint when it can't load."""
     if binding is None:
         try:
-            from openni import openni2 as binding  # type: ignore[import-not-found,no-redef]
+            from openni import openni2
         except ImportError as e:
             raise DeviceError(f"OpenNI2 binding not installed ({e}): `pip install openni`") from None
+        binding = openni2
     if binding.is_initialized():
         return binding
     dirs = [d for d in lib_dirs(redist)
@@ -266,7 +267,10 @@ class OpenNI2Source(RGBDSource):
         self.uri, self.redist, self.size, self.fps_req = uri, redist, size, int(fps)
         self.want_color, self.want_register = color, register
         self._binding = binding
-        self._dev = self._ds = self._cs = None
+        # the binding's Device and its depth / colour VideoStreams while open
+        self._dev: Any = None
+        self._ds: Any = None
+        self._cs: Any = None
 
     def _open(self) -> SourceMetadata:
         n2 = self._n2 = import_openni2(self.redist, self._binding)

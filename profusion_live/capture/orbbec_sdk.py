@@ -44,7 +44,7 @@ def import_sdk() -> Any:
         return sys.modules["pyorbbecsdk"]
     try:
         with _fd1_to_log():
-            import pyorbbecsdk as ob  # type: ignore[import-not-found]
+            import pyorbbecsdk as ob
     except ImportError as e:
         raise DeviceError(f"Orbbec SDK not available ({e}); {INSTALL_HINT}") from None
     return ob

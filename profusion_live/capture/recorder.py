@@ -120,7 +120,7 @@ class Recorder:
                 try:
                     item = self._q.get(timeout=0.1)
                 except queue.Empty:
-                    item = False  # type: ignore[assignment]
+                    item = False
                 if item is None:
                     break
                 if isinstance(item, tuple):  # ("pose", t_ns, T)

@@ -31,16 +31,6 @@ from profusion_live.util import prefetch as prefetch_items
 log = logging.getLogger(__name__)
 
 
-def _select(n: int, stride: int, drop: float, seed: int, max_frames: int | None) -> list[int]:
-    from profusion_live.datasets.base import select_indices
-
-    if not isinstance(stride, int) or stride < 1:
-        raise DatasetError(f"stride must be an integer >= 1, got {stride!r}")
-    if max_frames is not None and max_frames < 1:
-        raise DatasetError(f"max_frames must be >= 1, got {max_frames!r}")
-    return select_indices(n, stride=stride, drop=drop or 0.0, seed=seed or 0, max_frames=max_frames)
-
-
 class McapDataset:
     """A profusion MCAP recording read as a dataset (two passes: index at open, decode while iterating)."""
 
@@ -88,7 +78,9 @@ class McapDataset:
             dev = self.device_metadata
             hts = str(dev.extra.get("has_timestamps", True)) if dev is not None else "True"
         self.has_timestamps = hts == "True"
-        pos = _select(len(self._frames), stride, drop, seed, max_frames)
+        from profusion_live.datasets.base import select_frames
+
+        pos = select_frames(len(self._frames), stride=stride, drop=drop or 0.0, seed=seed or 0, max_frames=max_frames)
         self._kept = [self._frames[p] for p in pos]
         self.indices = [f[0] for f in self._kept]
         if not self.walk.complete or self.walk.bad_chunks:

@@ -8,16 +8,15 @@ mono8 colour), ``sensor_msgs/CompressedImage`` colour, ``sensor_msgs/CameraInfo`
 are recognised on their own (aligned depth preferred); ``topics={"depth": ..., "color": ..., "info": ...}``
 (``--topics depth=/a,color=/b,info=/c``) overrides.
 
-Writing: :func:`convert_to_ros2` writes a dataset folder as a rosbag2 (MCAP storage) with
-OrbbecSDK_ROS2-style topics: images, camera_info, ``/tf_static`` (``camera_color`` -> ``camera_depth``),
-``/tf`` (``world`` -> ``camera_color``, the ground truth) and ``/groundtruth`` (``world`` -> ``camera_color_gt``).
+Writing: the messages for :func:`profusion_live.capture.convert.convert_to_ros2`, which writes a dataset
+folder as a rosbag2 (MCAP storage) with OrbbecSDK_ROS2-style topics: images, camera_info, ``/tf_static``
+(``camera_color`` -> ``camera_depth``), ``/tf`` (``world`` -> ``camera_color``, the ground truth) and
+``/groundtruth`` (``world`` -> ``camera_color_gt``).
 """
 from __future__ import annotations
 
 import contextlib
 import logging
-import os
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -107,7 +106,7 @@ class RosbagDataset:
                  intrinsics: str | Intrinsics | None = None, topics: dict[str, str] | str | None = None) -> None:
         from rosbags.highlevel import AnyReader
 
-        from profusion_live.capture.replay import _select
+        from profusion_live.datasets.base import select_frames
 
         self.path = Path(path)
         if not is_rosbag(self.path):
@@ -150,7 +149,7 @@ class RosbagDataset:
             raise RecordingError(f"{self.path}: no camera_info for {self.depth_topic} (sensor_msgs/CameraInfo); "
                                  f"camera_info topics: {infos or 'none'} (choose one with --topics info=/TOPIC)")
         self.info_topic = info
-        self._scan()
+        cam = self._scan()
         borrowed = info != _info_topic_for(self.depth_topic, infos) and "depth" not in info
         if borrowed and not aligned and self._color_frame_id != self._depth_frame_id:
             raise RecordingError(f"{self.path}: no camera_info for {self.depth_topic}, and the depth is not aligned to "
@@ -162,20 +161,21 @@ class RosbagDataset:
             else:
                 from profusion_live.calib import load_profile
 
-                self.intrinsics = load_profile(intrinsics, size=(self._info.width, self._info.height))[0]
+                self.intrinsics = load_profile(intrinsics, size=(cam.width, cam.height))[0]
         else:
-            self.intrinsics = self._info
+            self.intrinsics = cam
         self.registered = aligned or self.color_topic is None or self._color_frame_id == self._depth_frame_id
         if self.color_topic is not None and not self.registered:
             log.warning("%s: colour %s is not registered to depth %s (no aligned depth topic): colour is not used",
                         self.name, self.color_topic, self.depth_topic)
         self.has_timestamps = True
-        pos = _select(len(self._frames), stride, drop, seed, max_frames)
+        pos = select_frames(len(self._frames), stride=stride, drop=drop or 0.0, seed=seed or 0, max_frames=max_frames)
         self._kept = [self._frames[p] for p in pos]
         self.indices = [int(p) for p in pos]
 
     # -- pass 1: index depth frames, colour stamps, calibration and ground truth --------------------------
-    def _scan(self) -> None:
+    def _scan(self) -> Intrinsics:
+        """Index the bag; the depth camera's intrinsics from its first camera_info."""
         r = self._reader
         want = {self.depth_topic, self.info_topic} | ({self.color_topic} if self.color_topic else set())
         conns = [c for c in r.connections if c.topic in want or c.msgtype == TF]
@@ -186,6 +186,7 @@ class RosbagDataset:
         self._depth_frame_id = self._color_frame_id = ""
         self._depth_units = 1000.0
         for conn, t_log, raw in r.messages(connections=conns):
+            msg: Any  # a ROS message (rosbags' generated dataclasses)
             if conn.topic == self.depth_topic:
                 # only the header is needed here, but CDR must be decoded whole; images are big, so read once more
                 msg = r.deserialize(raw, conn.msgtype)
@@ -199,14 +200,14 @@ class RosbagDataset:
                 self._color_frame_id = msg.header.frame_id
                 colors.append(_stamp_ns(msg.header))
             elif conn.topic == self.info_topic and self._info is None:
-                m = r.deserialize(raw, conn.msgtype)
-                K = [float(x) for x in m.k]
-                d = tuple(float(x) for x in m.d)
-                self._info = Intrinsics(K[0], K[4], K[2], K[5], int(m.width), int(m.height),
+                msg = r.deserialize(raw, conn.msgtype)
+                K = [float(x) for x in msg.k]
+                d = tuple(float(x) for x in msg.d)
+                self._info = Intrinsics(K[0], K[4], K[2], K[5], int(msg.width), int(msg.height),
                                         d if any(d) else ())
             elif conn.msgtype == TF:
-                m = r.deserialize(raw, conn.msgtype)
-                for tr in m.transforms:
+                msg = r.deserialize(raw, conn.msgtype)
+                for tr in msg.transforms:
                     if tr.child_frame_id.endswith("_gt"):
                         T = np.eye(4)
                         q, p = tr.transform.rotation, tr.transform.translation
@@ -226,6 +227,7 @@ class RosbagDataset:
         if gt:
             gt.sort(key=lambda x: x[0])
             self._gt = (np.array([t for t, _ in gt], dtype=np.int64), np.stack([T for _, T in gt]))
+        return self._info
 
     # -- interface --------------------------------------------------------------------------------
     @property
@@ -334,6 +336,7 @@ class RosbagDataset:
 
         samples: dict[int, list[Any]] = {}
         for conn, _t, raw in r.messages(connections=conns):
+            m: Any  # a ROS message (rosbags' generated dataclasses)
             if conn.topic == self.imu_topic:
                 from profusion_live.frame import ImuSample
 
@@ -362,11 +365,11 @@ class RosbagDataset:
                 pending.append((index, t, depth, self._color_for(t) if use_color else None))
                 samples[t], imu = imu, []  # the IMU samples up to this frame (skipped frames pass theirs on)
             else:
-                msg = r.deserialize(raw, conn.msgtype)
-                tc = _stamp_ns(msg.header)
+                m = r.deserialize(raw, conn.msgtype)
+                tc = _stamp_ns(m.header)
                 if tc in refs and tc not in colors:
                     try:
-                        colors[tc] = self._decode_color(conn.msgtype, msg)
+                        colors[tc] = self._decode_color(conn.msgtype, m)
                     except RecordingError as e:
                         log.warning("%s: colour at %d ns unreadable: %s", self.name, tc, e)
                         colors[tc] = None
@@ -442,87 +445,3 @@ def _imu(ts: Any, s: Any) -> Any:
 
 ORBBEC_TOPICS = {"color": "/camera/color/image_raw", "depth": "/camera/depth/image_raw",
                  "color_info": "/camera/color/camera_info", "depth_info": "/camera/depth/camera_info"}
-
-
-def convert_to_ros2(path: str | Path, out: str | Path, *, depth_format: str = "mm", progress: bool = False,
-                    **open_kw: Any) -> dict[str, Any]:
-    """Write a dataset folder (or recording) as a rosbag2 folder ``out`` (MCAP storage, CDR, ROS 2 Humble types).
-
-    Depth is 16UC1 millimetres (``depth_format="mm"``) or 32FC1 metres (``"float"``, lossless). The bag is
-    written to ``out.partial`` and renamed when complete; an existing ``out`` is refused.
-    """
-    from rosbags.rosbag2 import StoragePlugin, Writer
-    from tqdm import tqdm
-
-    from profusion_live.capture.mcap_io import (
-        FRAME_COLOR,
-        FRAME_COLOR_GT,
-        FRAME_DEPTH,
-        FRAME_WORLD,
-        color_time_ns,
-        depth_to_raw,
-    )
-    from profusion_live.capture.replay import DatasetSource
-    from profusion_live.util import progress_enabled
-
-    if depth_format not in ("mm", "float"):
-        raise RecordingError(f"depth format must be mm or float, got {depth_format!r}")
-    ts = _rosbags()
-    out = Path(out)
-    if out.exists():
-        raise RecordingError(f"{out} exists: a rosbag2 is a folder and is never overwritten (remove it first)")
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    src = DatasetSource(path, **open_kw)
-    src.open()
-    meta = src.metadata
-    ds = src.ds
-    gt = ds.groundtruth()
-    n = g = 0
-    try:
-        with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-            c = {k: w.add_connection(v, IMAGE if "image" in v else CAMERA_INFO, typestore=ts)
-                 for k, v in ORBBEC_TOPICS.items()}
-            tf_static = w.add_connection("/tf_static", TF, typestore=ts)
-            tf = w.add_connection("/tf", TF, typestore=ts)
-            gtc = w.add_connection("/groundtruth", TF, typestore=ts) if gt is not None else None
-            imuc = w.add_connection("/camera/imu", IMU, typestore=ts) if meta.has_imu else None
-            depth_frame = FRAME_COLOR if meta.registered else FRAME_DEPTH
-
-            def put(conn: Any, t: int, msg: Any) -> None:
-                w.write(conn, t, ts.serialize_cdr(msg, conn.msgtype))
-
-            with src:
-                for f in tqdm(src.frames(), total=len(ds), unit="frame", disable=not progress_enabled(progress)):
-                    t = int(f.meta["device_ts_ns"])
-                    if n == 0:
-                        put(tf_static, t, _tf(ts, t, FRAME_COLOR, FRAME_DEPTH, np.eye(4)))
-                    if depth_format == "mm":
-                        put(c["depth"], t, _image(ts, t, depth_frame, depth_to_raw(f.depth, 1000.0), "16UC1"))
-                    else:
-                        put(c["depth"], t, _image(ts, t, depth_frame, f.depth.astype(np.float32), "32FC1"))
-                    put(c["depth_info"], t, _camera_info(ts, f.intrinsics, t, depth_frame))
-                    if f.color is not None:
-                        tc = color_time_ns(f, t)
-                        put(c["color"], tc, _image(ts, tc, FRAME_COLOR, f.color, "rgb8"))
-                        put(c["color_info"], tc, _camera_info(ts, f.intrinsics, tc, FRAME_COLOR))
-                    if f.T_world_cam_gt is not None:
-                        put(tf, t, _tf(ts, t, FRAME_WORLD, FRAME_COLOR, f.T_world_cam_gt))
-                    for smp in (f.meta.get("imu") or []) if imuc is not None else []:
-                        put(imuc, smp.t_ns, _imu(ts, smp))
-                    n += 1
-            if gt is not None and gtc is not None:
-                stamps = [round(x * 1e6) * 1000 for x in ds.timestamps]
-                lo, hi = min(stamps) - 1_000_000_000, max(stamps) + 1_000_000_000
-                for t_s, T in zip(*gt):
-                    t = round(float(t_s) * 1e6) * 1000
-                    if lo <= t <= hi:
-                        put(gtc, t, _tf(ts, t, FRAME_WORLD, FRAME_COLOR_GT, T))
-                        g += 1
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    os.replace(tmp, out)
-    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    return {"output": str(out), "frames": n, "groundtruth_poses": g, "bytes": size, "depth_format": depth_format}

@@ -50,14 +50,14 @@ class V4L2Source(RGBDSource):
             raise DeviceError(f"V4L2: pixel format must be one of {', '.join(FORMATS)}, got {fourcc!r}")
         self.device, self.size, self.fps_req, self._intr_arg = device, size, int(fps), intrinsics
         self.fourcc = fourcc
-        self._cv2 = cv2_module
-        self._cap = None
+        self._cv2: Any = cv2_module  # the cv2 module (a stand-in in tests), imported at open when None
+        self._cap: Any = None  # the cv2.VideoCapture while open
         self._seq = 0
 
     def _open(self) -> SourceMetadata:
         cv2 = self._cv2
         if cv2 is None:
-            import cv2  # type: ignore[no-redef]
+            import cv2
             self._cv2 = cv2
         dev = self.device
         if isinstance(dev, str) and dev.isdigit():

@@ -66,8 +66,8 @@ def cmd_record(a: argparse.Namespace) -> int:
     try:
         src.open()
         m = src.metadata
-        print(f"camera: {m.backend} {m.model} {m.serial} ({m.intrinsics.width}x{m.intrinsics.height}"
-              f" @ {m.fps:.0f} fps); writing {out}.partial", flush=True)
+        size = f"{m.intrinsics.width}x{m.intrinsics.height}" if m.intrinsics is not None else "no intrinsics"
+        print(f"camera: {m.backend} {m.model} {m.serial} ({size} @ {m.fps:.0f} fps); writing {out}.partial", flush=True)
         stats = record(src, out, duration=a.duration, max_frames=a.max_frames, progress=progress,
                        queue_size=a.queue, color=a.color, jpeg_quality=a.jpeg_quality,
                        chunk_size=int(a.chunk_mib * 2**20), compression=a.compression, config_yaml=_config_yaml(a),
@@ -154,7 +154,7 @@ def cmd_convert(a: argparse.Namespace) -> int:
                                 depth_scale=a.depth_scale, intrinsics=a.intrinsics,
                                 intrinsics_scale=a.intrinsics_scale).items() if v is not None}
     if getattr(a, "to", "mcap") == "ros2":
-        from profusion_live.capture.rosbag import convert_to_ros2
+        from profusion_live.capture.convert import convert_to_ros2
 
         r = convert_to_ros2(a.dataset, a.out, depth_format=a.depth_format, progress=not a.quiet, **kw)
         print(f"wrote {r['output']} (rosbag2, MCAP storage): {r['frames']} frames, {r['groundtruth_poses']} "

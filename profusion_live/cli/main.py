@@ -10,6 +10,7 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from profusion_live.errors import ProfusionError
 
@@ -274,7 +275,7 @@ def _add_verbosity(p: argparse.ArgumentParser, *, top: bool) -> None:
     On subcommands the default is SUPPRESS, so a flag given before the subcommand is not reset after it.
     """
     have = {o for a in p._actions for o in a.option_strings}
-    kw = {} if top else {"default": argparse.SUPPRESS}
+    kw: dict[str, Any] = {} if top else {"default": argparse.SUPPRESS}
     if "-v" not in have and "--verbose" not in have:
         p.add_argument("-v", "--verbose", action="store_true", help="log debug details", **kw)
     if "-q" not in have and "--quiet" not in have:

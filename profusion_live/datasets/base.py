@@ -131,6 +131,25 @@ def select_indices(n: int, *, stride: int = 1, drop: float = 0.0, seed: int = 0,
     return kept
 
 
+def check_selection(stride: int, drop: float, seed: int, max_frames: int | None) -> None:
+    """The frame-selection arguments of every reader (folders, recordings, bags): DatasetArgumentError if bad."""
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise DatasetArgumentError(f"stride must be an integer >= 1, got {stride!r}")
+    if isinstance(drop, bool) or not isinstance(drop, (int, float)) or not (math.isfinite(drop) and 0 <= drop < 1):
+        raise DatasetArgumentError(f"drop must be a fraction in [0, 1), got {drop!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise DatasetArgumentError(f"seed must be an integer, got {seed!r}")
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
+        raise DatasetArgumentError(f"max_frames must be None or an integer >= 1, got {max_frames!r}")
+
+
+def select_frames(n: int, *, stride: int = 1, drop: float = 0.0, seed: int = 0,
+                  max_frames: int | None = None) -> list[int]:
+    """:func:`check_selection`, then :func:`select_indices`: the kept positions out of ``n`` frames."""
+    check_selection(stride, drop, seed, max_frames)
+    return select_indices(n, stride=stride, drop=float(drop), seed=seed, max_frames=max_frames)
+
+
 class Dataset:
     """A lazily read RGB-D sequence; iterate it (or :meth:`iter_frames`) to get :class:`RGBDFrame` s.
 

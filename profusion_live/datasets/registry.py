@@ -1,7 +1,6 @@
 """Layout detection and :func:`open_dataset`, the one entry point the pipeline uses."""
 from __future__ import annotations
 
-import math
 import os
 import re
 from collections.abc import Callable
@@ -13,6 +12,7 @@ from profusion_live.datasets.base import (
     DatasetArgumentError,
     LayoutIndex,
     check_depth_scale,
+    check_selection,
     probe_depth_size,
     select_indices,
 )
@@ -107,17 +107,6 @@ def detect_layout(path: str | os.PathLike[str]) -> str:
     raise DatasetError(f"unknown dataset layout in {path}: looked for {_LOOKED_FOR}{hint}")
 
 
-def _check_args(stride: int, drop: float, seed: int, max_frames: int | None) -> None:
-    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        raise DatasetArgumentError(f"stride must be an integer >= 1, got {stride!r}")
-    if isinstance(drop, bool) or not isinstance(drop, (int, float)) or not (math.isfinite(drop) and 0 <= drop < 1):
-        raise DatasetArgumentError(f"drop must be a fraction in [0, 1), got {drop!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise DatasetArgumentError(f"seed must be an integer, got {seed!r}")
-    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
-        raise DatasetArgumentError(f"max_frames must be None or an integer >= 1, got {max_frames!r}")
-
-
 def open_dataset(path: str | os.PathLike[str], *, stride: int = 1, drop: float = 0.0, seed: int = 0,
                  max_frames: int | None = None, depth_scale: float | None = None,
                  intrinsics: Intrinsics | str | os.PathLike[str] | None = None,
@@ -132,7 +121,7 @@ def open_dataset(path: str | os.PathLike[str], *, stride: int = 1, drop: float =
     resized by that factor, e.g. 0.5 for 320x240 images with 640x480 intrinsics). ``layout`` skips detection.
     The intrinsics must fit the images (size, principal point inside, 10-170 degree field of view).
     """
-    _check_args(stride, drop, seed, max_frames)
+    check_selection(stride, drop, seed, max_frames)
     scale_override = check_depth_scale(depth_scale)
     if layout is not None and layout not in READERS:
         raise DatasetArgumentError(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}")

@@ -200,7 +200,7 @@ def render_mesh_png(path_png: str | os.PathLike[str], vertices: np.ndarray, face
         light /= np.linalg.norm(light, axis=1, keepdims=True)
         lam = np.abs(np.sum(nrm * light, axis=1))
         shade = (0.30 + 0.70 * lam)[:, None]
-        img_f = np.empty((H * W, 3), np.float32)
+        img_f: np.ndarray = np.empty((H * W, 3), np.float32)
         img_f[:] = bg / 255.0
         img_f[hit] = np.clip(col * shade, 0.0, 1.0)[:, ::-1]  # RGB -> BGR
         img_f = img_f.reshape(H, W, 3)

@@ -45,8 +45,8 @@ def reconstruction_metrics(rec_points: np.ndarray, ref_points: np.ndarray,
                    completeness={_threshold_key(t): 0.0 for t in thresholds},
                    precision={_threshold_key(t): 0.0 for t in thresholds})
         return out
-    d_rec_to_ref, _ = cKDTree(ref).query(rec, k=1)
-    d_ref_to_rec, _ = cKDTree(rec).query(ref, k=1)
+    d_rec_to_ref = np.asarray(cKDTree(ref).query(rec, k=1)[0])  # [N] distances (k=1 of an [N,3] query)
+    d_ref_to_rec = np.asarray(cKDTree(rec).query(ref, k=1)[0])
     out.update(
         accuracy_mean_m=float(d_rec_to_ref.mean()),
         accuracy_mean_cm=float(d_rec_to_ref.mean() * 100),

@@ -88,7 +88,7 @@ def write_tum(path: str | os.PathLike[str], timestamps: np.ndarray, poses: np.nd
     P = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     if len(t) != len(P):
         raise ValueError(f"write_tum: {len(t)} timestamps but {len(P)} poses")
-    lines = []
+    lines: list[str] = []
     if header:
         lines.extend(f"# {h}" for h in header.splitlines())
     for ti, Ti in zip(t, P):

@@ -46,11 +46,17 @@ def _demo(outs, cfg: Config, *, frames: int, width: int, height: int, motion: st
     out = outs.dir  # the staging folder; committed whole at the end
     seq_dir = out / "sequence"
     bar = tqdm(total=frames, unit="frame", desc="render", disable=not progress_enabled(progress), leave=False)
+
+    def rendered(k: int, n: int) -> None:
+        bar.update(1)
+
     info = generate_sequence(seq_dir, scene_seed=scene_seed, room_size=ROOM, motion=motion, n_frames=frames,
-                             width=width, height=height, progress=lambda k, n: bar.update(1))
+                             width=width, height=height, progress=rendered)
     bar.close()
     ds = open_dataset(seq_dir, intrinsics=cfg.data.intrinsics)  # a profile (`--intrinsics`) replaces the exact one
-    gt_t, gt_p = ds.groundtruth()
+    gt = ds.groundtruth()
+    assert gt is not None, "a synthetic sequence always has its ground truth"
+    gt_t, gt_p = gt
     room = np.asarray(info.get("room_size", ROOM), dtype=np.float64)
     voxel = cfg.volume.voxel_size or 0.02
     lo = -MARGIN * np.ones(3)

@@ -73,7 +73,7 @@ class MeshStreamer:
         todo = sorted(self._dirty)[: self.max_blocks]
         if not todo:
             return []
-        row = {tuple(int(v) for v in c): i for i, c in enumerate(coords)}
+        row = {(int(c[0]), int(c[1]), int(c[2])): i for i, c in enumerate(coords)}
         out = []
         for k in todo:
             self._dirty.discard(k)

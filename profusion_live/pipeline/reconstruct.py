@@ -59,8 +59,8 @@ class Reconstruction:
         self.cfg = cfg
         self.first_pose = first_pose
         self.vcfg = resolve_volume(cfg.volume, layout)
-        self.volume: TSDFVolume | None = None
-        self.tracker: Tracker | None = None
+        self.volume: TSDFVolume  # both set below, before __init__ returns
+        self.tracker: Tracker
         self.results: list[TrackResult] = []
         self.load_ms: list[float] = []
         self.frame_ms: list[float] = []
@@ -77,6 +77,7 @@ class Reconstruction:
         dev = resolve_device("cpu" if ref_cpu else self.vcfg.device)
         self.vcfg = v = dataclasses.replace(self.vcfg, device=str(dev))  # config.yaml records the device used
         pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
+        assert v.dims is not None and v.voxel_size is not None, "resolve_volume fills dims and voxel_size"
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
             depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev, weighting=v.weighting)
@@ -218,13 +219,14 @@ class Reconstruction:
             t, p = self.trajectory()
             try:
                 a = ate(t, p, gt_t, gt_p)
-                r = rpe(t, p, gt_t, gt_p)
+                rp = rpe(t, p, gt_t, gt_p)
                 # Orientation RMSE after a rotation fitted to the orientations: well defined even when
                 # the camera barely translates (there the position-based SE(3) fit leaves the rotation free).
                 rep["ate"] = {"rmse_cm": round(a.rmse_m * 100, 3), "rot_rmse_deg": round(a.rot_rmse_rotalign_deg, 3),
                               "rot_rmse_se3align_deg": round(a.rot_rmse_deg, 3), "n_matched": a.n_matched}
-                rep["rpe"] = {"trans_median_cm": round(r.trans_median_cm, 3), "trans_max_cm": round(r.trans_max_cm, 3),
-                              "rot_median_deg": round(r.rot_median_deg, 3), "rot_max_deg": round(r.rot_max_deg, 3)}
+                rep["rpe"] = {"trans_median_cm": round(rp.trans_median_cm, 3),
+                              "trans_max_cm": round(rp.trans_max_cm, 3),
+                              "rot_median_deg": round(rp.rot_median_deg, 3), "rot_max_deg": round(rp.rot_max_deg, 3)}
             except Exception as e:  # noqa: BLE001 - evaluation must never lose the reconstruction
                 log.warning("ATE could not be computed: %s", e)
                 rep["ate"] = {"error": str(e)}
@@ -290,6 +292,7 @@ def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, pro
     outs = out_dir
     rec = Reconstruction(cfg, ds.layout, first_pose=first_pose)
     v = rec.vcfg
+    assert v.dims is not None and v.voxel_size is not None, "resolve_volume fills dims and voxel_size"
     log.info("%s: %d frames (%s), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), volume memory %.0f MiB, kernels: %s",
              ds.name, len(ds), ds.layout, *v.dims, v.voxel_size * 100, *(np.asarray(v.dims) * v.voxel_size),
              volume_memory_bytes(v.dims) / 2**20, ops.backend())

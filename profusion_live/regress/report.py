@@ -298,8 +298,8 @@ def html(run: Any) -> str:
     for o in run.outcomes:
         c[o["status"]] += 1
     sw = run.software
-    parts = [(f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>profusion regress: {esc(run.suite.name)}</title>"
-              f"<style>{_CSS}</style></head><body>"),
+    parts = [(f"<!DOCTYPE html><html><head><meta charset='utf-8'>"
+              f"<title>profusion regress: {esc(run.suite.name)}</title><style>{_CSS}</style></head><body>"),
              f"<h1>Regression suite <code>{esc(run.suite.name)}</code></h1>",
              f"<div class='sub'>{len(run.outcomes)} recordings: <span class='pass'>{c['pass']} passed</span>, "
              f"<span class='fail'>{c['fail']} regressed</span>, <span class='error'>{c['error']} errored</span>"
@@ -334,7 +334,7 @@ def html(run: Any) -> str:
                               ("metrics with tolerance bands", metrics_png, (o,)),
                               ("map render", map_png, (o, res))):
             try:
-                png = fn(*args)  # type: ignore[operator]
+                png = fn(*args)
             except Exception as e:  # noqa: BLE001 - a picture must never lose the report
                 png = None
                 imgs.append(f"<div class='sub'>{alt}: not drawn ({esc(type(e).__name__)}: {esc(str(e))})</div>")

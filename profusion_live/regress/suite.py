@@ -32,7 +32,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 
@@ -63,7 +63,7 @@ class RecordingSpec:
     """Config sections (volume / tracking / data) applied over the defaults (and over ``config_file``)."""
     config_file: Path | None = None
     tolerances: dict[str, dict[str, Any]] = field(default_factory=dict)
-    groundtruth: Path | bool | None = None
+    groundtruth: Path | Literal[False] | None = None
     """None: the recording's own ground truth (if any); a path: a TUM file; False: ignore ground truth."""
     live: bool = False
 
