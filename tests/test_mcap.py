@@ -7,6 +7,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from profusion_live.capture import mcap_io
 from profusion_live.capture.convert import convert_dataset
 from profusion_live.capture.recorder import Recorder, record
 from profusion_live.capture.replay import DatasetSource, McapDataset
+from profusion_live.capture.source import make_frame
 from profusion_live.cli.main import main
 from profusion_live.datasets import open_dataset
 from profusion_live.errors import RecordingError
@@ -123,16 +125,32 @@ def test_recorder_drops_when_queue_full_and_never_blocks(tmp_path):
     seq = shared_seq(DESK)
     src = DatasetSource(seq, max_frames=1)
     src.open()
-    frame = next(src.frames())
+    f0 = next(src.frames())
+    frames = [make_frame(k, f0.depth, f0.color, f0.intrinsics, device_ts_ns=k * 33_000_000) for k in range(40)]
     rec = Recorder(tmp_path / "q.mcap", src.metadata, queue_size=1, color="raw", compression="zstd").start()
-    t0 = time.perf_counter()
-    for _ in range(40):
-        rec.submit(frame)
-    submit_s = time.perf_counter() - t0
+    # A disk that is slow on purpose: the writer holds its first frame until the test releases it.
+    entered, release = threading.Event(), threading.Event()
+    write = rec._writer.write_frame
+
+    def held_write(f):
+        entered.set()
+        release.wait(120)
+        write(f)
+
+    rec._writer.write_frame = held_write
+    assert rec.submit(frames[0])
+    assert entered.wait(60), "the writer never took the first frame"
+    accepted: list[bool] = []
+    t = threading.Thread(target=lambda: accepted.extend(rec.submit(f) for f in frames[1:]))
+    t.start()
+    t.join(60)  # a deadlock guard only: with the writer held, a blocking submit would never return
+    assert not t.is_alive(), "submit() waited for the writer"
+    # all 39 returned while the writer still held frame 1: one fits the queue (size 1), the rest are dropped
+    assert rec.stats.written == 0 and accepted.count(True) == 1 and rec.stats.dropped == 38
+    release.set()
     stats = rec.stop()
-    assert submit_s < 0.5  # 40 submits of 640x480 frames, each write ~10 ms: must not wait for the writer
-    assert stats.captured == 40 and stats.dropped > 0 and stats.written == 40 - stats.dropped
-    assert McapDataset(tmp_path / "q.mcap").frames_total == stats.written
+    assert stats.captured == 40 and stats.written == 2 and stats.dropped == 38
+    assert McapDataset(tmp_path / "q.mcap").indices == [0, 1]  # the held frame and the one queued behind it
 
 
 def test_sigkill_mid_recording_then_recover(tmp_path):
