@@ -4,6 +4,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import signal
 import struct
 import subprocess
@@ -253,11 +254,21 @@ def test_worker_exception_stops_pipeline_and_writes_outputs(tmp_path):
     seq = shared_seq(DESK)
     ds = open_dataset(seq, max_frames=4)
     cam = BrokenCamera(ds, period=0.0, hang_after=99, hang_s=0)
-    t0 = time.monotonic()
-    with pytest.raises(PipelineError, match="capture stage failed.*USB transfer error"):
-        run_live(cam, tmp_path, fast_cfg(), options=LiveOptions(mode="replay"), layout=ds.layout,
-                 progress=False, on_result=lambda r: setattr(cam, "tracked", cam.tracked + 1))
-    assert time.monotonic() - t0 < 30
+    raised: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            run_live(cam, tmp_path, fast_cfg(), options=LiveOptions(mode="replay"), layout=ds.layout,
+                     progress=False, on_result=lambda r: setattr(cam, "tracked", cam.tracked + 1))
+        except BaseException as e:  # noqa: BLE001 - checked below, in the test's thread
+            raised.append(e)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    th.join(300)  # a hang guard, not a speed check: the failed camera must end the run
+    assert not th.is_alive(), "the pipeline kept running after its capture stage failed"
+    assert len(raised) == 1 and isinstance(raised[0], PipelineError), raised
+    assert re.search("capture stage failed.*USB transfer error", str(raised[0])), raised[0]
     rep = json.loads((tmp_path / "report.json").read_text())
     assert "USB transfer error" in rep["live"]["error"]
     assert (tmp_path / "mesh.ply").is_file()
@@ -282,7 +293,9 @@ def _cli(args: list[str], out: Path) -> subprocess.Popen:
                             cwd=str(REPO), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _interrupt_when_mapping(proc: subprocess.Popen, out: Path, timeout: float = 60.0) -> str:
+def _interrupt_when_mapping(proc: subprocess.Popen, out: Path, timeout: float = 300.0) -> str:
+    # Both limits are hang guards, not speed checks: on one throttled core the start (torch, the volume) and the
+    # shutdown (final mesh, outputs, closing the recording) each take tens of seconds.
     t0 = time.monotonic()
     staged = out.with_name(out.name + ".partial")  # the set is written there until it is swapped in
     while not (staged / "live_mesh.ply").exists():  # the map exists: frames are being tracked
@@ -291,7 +304,7 @@ def _interrupt_when_mapping(proc: subprocess.Popen, out: Path, timeout: float = 
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
     try:
-        text, _ = proc.communicate(timeout=40)
+        text, _ = proc.communicate(timeout=300)
     except subprocess.TimeoutExpired:
         proc.kill()
         raise AssertionError("the process did not exit after SIGINT")
@@ -326,7 +339,10 @@ def test_sigint_scan_writes_outputs(tmp_path):
 def test_sigint_live_replay_writes_outputs(tmp_path):
     seq = shared_seq(DESK)
     out = tmp_path / "lr"
-    proc = _cli(["live-replay", str(seq), "--realtime", "--speed", "0.03", "--mesh-every", "0.3", "--iterations", "8", "-q"], out)
+    # slow on purpose: a frame every ~7 s of real time, so the stream cannot end before the interrupt, however
+    # long the start takes on a slow machine (the test interrupts as soon as the map exists)
+    proc = _cli(["live-replay", str(seq), "--realtime", "--speed", "0.005", "--mesh-every", "0.3", "--iterations", "8",
+                 "-q"], out)
     text = _interrupt_when_mapping(proc, out)
     assert proc.returncode == 130, text
     rep = _check_outputs(out)
