@@ -394,7 +394,7 @@ def test_viewer_client_receives_poses_and_points():
             assert await loop.run_in_executor(None, viewer.wait_subscribed, ["/scan/pose", "/scan/points"])
             th = threading.Thread(target=pipe.run, daemon=True)
             th.start()
-            deadline = time.monotonic() + 40
+            deadline = time.monotonic() + 120  # a hang guard (a throttled core takes ~15 s)
             while len(got["pose"]) < 3 or not got["points"]:
                 assert time.monotonic() < deadline, {k: len(v) for k, v in got.items()}
                 try:
