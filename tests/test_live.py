@@ -339,9 +339,9 @@ def test_sigint_scan_writes_outputs(tmp_path):
 def test_sigint_live_replay_writes_outputs(tmp_path):
     seq = shared_seq(DESK)
     out = tmp_path / "lr"
-    # slow on purpose: a frame every ~7 s of real time, so the stream cannot end before the interrupt, however
-    # long the start takes on a slow machine (the test interrupts as soon as the map exists)
-    proc = _cli(["live-replay", str(seq), "--realtime", "--speed", "0.005", "--mesh-every", "0.3", "--iterations", "8",
+    # slow on purpose: a frame about every minute of real time, so the stream cannot end before the interrupt
+    # however long the first live mesh takes on a slow machine (the test interrupts as soon as it exists)
+    proc = _cli(["live-replay", str(seq), "--realtime", "--speed", "0.0005", "--mesh-every", "0.3", "--iterations", "8",
                  "-q"], out)
     text = _interrupt_when_mapping(proc, out)
     assert proc.returncode == 130, text
