@@ -116,18 +116,19 @@ def bench_ops(dev: torch.device, frames, reps: int) -> list[dict]:
         row("ro_fitness", f"K={k} N={n}", ms, k * n)
     pts = ops.ro_sample_points(depth, 32, 5, it.fx, it.fy, it.cx, it.cy, 0.1, 8.0)
     n = int(pts.shape[0])
-    row("ro_iterate", f"K=10240 N={n}", time_op(lambda: ops.ro_iterate(
+    row("ro_step", f"K=10240 N={n}", time_op(lambda: ops.ro_step(
         pts, sets[10240][0], np.full(6, 0.02), f.T_world_cam_gt, ref_cw, intr, (it.width, it.height), vol.tsdf,
         vol.dims, vol.geom, 200), dev, reps), 10240 * n)
     tr = load_config().tracking
     out = {}
 
     def loop():
-        out["r"] = ops.ro_loop(depth, it, 0.1, 8.0, [sets[k] for k, _ in LEVELS], [s for _, s in LEVELS],
-                               f.T_world_cam_gt, np.full(6, 0.01), 0.3, True, ref_cw, intr, (it.width, it.height),
-                               vol.tsdf, vol.dims, vol.geom, tr.s0, tr.iterations, False, 0.0, 0.0, tr.max_advantage)
+        out["r"] = ops.ro_loop(depth, it, 0.1, 8.0, [sets[k] for k, _ in LEVELS], [s for _, s in LEVELS], start,
+                               ref_cw, intr, (it.width, it.height), vol.tsdf, vol.dims, vol.geom, params)
+    start = ops.RoStep(f.T_world_cam_gt, 0.3, True, np.full(6, 0.01), 0.3, 0, 0)
+    params = ops.RoLoopParams(tr.s0, tr.iterations, False, 0.0, 0.0, tr.max_advantage)
     ms = time_op(loop, dev, reps)
-    row("ro_loop", f"{tr.iterations} it, no early stop", ms, out["r"][4])
+    row("ro_loop", f"{tr.iterations} it, no early stop", ms, out["r"].lookups)
     tsdf, w, rgb = vol.tsdf.clone(), vol.weight.clone(), vol.rgb.clone()
     cw = torch.from_numpy(inv_se3(f.T_world_cam_gt).astype(np.float32)).to(dev)
     row("integrate", f"{it.width}x{it.height} colour", time_op(lambda: ops.integrate(

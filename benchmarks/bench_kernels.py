@@ -183,7 +183,7 @@ def main(argv=None):
             # single-threaded below 64k points (kernels/refine/refine_cpu.cpp): thread CPU time is robust to load
             ms, mn = timeit(lambda: ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv),
                             args.reps, clock=time.thread_time)
-            n_obs = int(ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv)[28])
+            n_obs = ops.refine_accumulate(pts, T64, fit_tsdf, fit_dims, fit_geom, 0.05, 0.01, lv).n
             cells[name] = f"{ms:.3f} ({mn:.3f}) ms"
             per_stride.setdefault(name, {})[stride] = mn
         if not args.no_reference:

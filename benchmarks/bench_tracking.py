@@ -8,7 +8,7 @@ baseline checkout and this one alternate ``--reps`` times, so both see the same 
     git worktree add /tmp/base <commit> && (cd /tmp/base && python setup.py build_ext --inplace)
     /work/venv/bin/python benchmarks/bench_tracking.py --baseline /tmp/base --reps 3
 
-Columns: FPS over the timed frames, ms per frame, RO kernel ms per frame (``ro_fitness`` / ``ro_iterate`` /
+Columns: FPS over the timed frames, ms per frame, RO kernel ms per frame (``ro_fitness`` / ``ro_step`` /
 ``ro_loop`` calls: fitness, update, and the C++ loop), RO iterations per frame, G point lookups/s inside those calls, the rest of the RO phase
 (Python glue, quality probe), the dense refinement after RO (``refine``: wall ms, ``cpu``: its thread CPU ms,
 ``acc.``: share of frames whose refined pose was accepted) and everything else (integration,
@@ -47,14 +47,14 @@ def wrap(fn):
         acc["t"] += time.perf_counter() - t0; acc["n"] += 1; acc["lk"] += int(a[0].shape[0]) * int(a[1].shape[0])
         return r
     return w
-for name in ("ro_fitness", "ro_iterate"):
+for name in ("ro_fitness", "ro_step"):
     if hasattr(ro.ops, name):
         setattr(ro.ops, name, wrap(getattr(ops, name)))
 if hasattr(ops, "ro_loop"):  # the C++ loop after the first sweep: its iterations and lookups
     _loop = ops.ro_loop
     def loop(*a, **k):
         t0 = time.perf_counter(); r = _loop(*a, **k)
-        acc["t"] += time.perf_counter() - t0; acc["n"] += r[3] - 1; acc["lk"] += r[4]
+        acc["t"] += time.perf_counter() - t0; acc["n"] += r.iterations - 1; acc["lk"] += r.lookups
         return r
     ro.ops.ro_loop = loop
 rec = Reconstruction(load_config(sys.argv[4] if len(sys.argv) > 4 else None), ds.layout)

@@ -8,6 +8,7 @@
 
 #include <sys/mman.h>
 
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <algorithm>
@@ -15,135 +16,59 @@
 #include <vector>
 
 #include "common/api.h"
+#include "common/op_args.h"
 #include "register/register_api.h"
+#include "ro/ro_step_impl.h"
 
 namespace {
 
 using at::Tensor;
+using pf_ops::check_t;
 
-void check_f32(const Tensor& t, const char* name, std::initializer_list<int64_t> shape, const char* what) {
-    bool ok = t.scalar_type() == at::kFloat && t.device().is_cpu() && t.dim() == (int64_t)shape.size();
-    if (ok) {
-        int i = 0;
-        for (int64_t s : shape) {
-            if (s >= 0 && t.size(i) != s) ok = false;
-            ++i;
-        }
-    }
-    TORCH_CHECK(ok, name, " must be ", what, " float32 on CPU, got ", t.scalar_type(), " ", t.sizes(), " on ",
-                t.device());
-}
+const at::Device kCPU(at::kCPU);
 
-void check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const Tensor& geom) {
-    TORCH_CHECK(dx > 0 && dy > 0 && dz > 0 && dx % 8 == 0 && dy % 8 == 0 && dz % 8 == 0,
-                "volume dims must be positive multiples of 8, got ", dx, "x", dy, "x", dz);
-    const int64_t nvox = dx * dy * dz;
-    TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "volume too large for int32 voxel indices: ", nvox);
-    TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && tsdf.size(0) == nvox + 16 &&
-                    tsdf.is_contiguous() && tsdf.device().is_cpu(),
-                "tsdf must be a contiguous 1-D float16 CPU tensor of length nvox + 16 = ", nvox + 16, ", got ",
-                tsdf.scalar_type(), " ", tsdf.sizes());
-    check_f32(geom, "geom", {4}, "[4] (origin xyz, voxel size)");
-}
-
+// The simd argument of the CPU ops: a known level this CPU supports.
 void check_simd(int64_t simd) {
-    TORCH_CHECK(simd >= -1 && simd <= 2, "simd must be -1 (auto), 0 (scalar), 1 (avx2) or 2 (avx512), got ", simd);
+    pf_ops::check_simd(simd);
     TORCH_CHECK(simd <= pf::cpu_simd_max(), "simd level ", simd, " is not supported by this CPU (max ",
                 pf::cpu_simd_max(), ")");
-}
-
-// The reference camera and volume of the RO ops: checked, made contiguous (kept alive in keep[]) and set in a.
-void set_ref_and_volume(pf::RoFitnessArgs& a, Tensor* keep, const Tensor& ref_cam_world, const Tensor& ref_intr,
-                        int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
-                        int64_t dim_z, const Tensor& geom) {
-    check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
-    check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
-    TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
-                ref_height);
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
-    keep[0] = ref_cam_world.contiguous();
-    keep[1] = ref_intr.contiguous();
-    keep[2] = geom.contiguous();
-    a.ref_cam_world = keep[0].data_ptr<float>();
-    a.ref_intr = keep[1].data_ptr<float>();
-    a.ref_width = (int)ref_width;
-    a.ref_height = (int)ref_height;
-    a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
-    a.dim[0] = (int)dim_x;
-    a.dim[1] = (int)dim_y;
-    a.dim[2] = (int)dim_z;
-    a.geom = keep[2].data_ptr<float>();
 }
 
 std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& particles, const Tensor& scale,
                                       const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
                                       int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
                                       int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd) {
-    check_f32(points, "points", {-1, 3}, "[N,3]");
-    check_f32(particles, "particles", {-1, 6}, "[K,6]");
-    check_f32(scale, "scale", {6}, "[6]");
-    check_f32(pose, "pose", {4, 4}, "[4,4]");
-    pf::RoFitnessArgs a;
-    Tensor keep[3];
-    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom);
+    pf_ops::RoFitnessOpArgs P;
+    pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kFloat, ref_cam_world, ref_intr, ref_width,
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU);
     check_simd(simd);
-    const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
-                 po = pose.contiguous();
-    const int64_t K = par.size(0);
+    const int64_t K = P.a.n_particles;
     Tensor sum = at::empty({K}, points.options());
     Tensor count = at::empty({K}, points.options().dtype(at::kInt));
-    a.points = pts.data_ptr<float>();
-    a.n_points = pts.size(0);
-    a.particles = par.data_ptr<float>();
-    a.n_particles = K;
-    a.scale = sc.data_ptr<float>();
-    a.pose = po.data_ptr<float>();
-    pf::ro_fitness_cpu(a, (int)simd, sum.data_ptr<float>(), count.data_ptr<int32_t>());
+    pf::ro_fitness_cpu(P.a, (int)simd, sum.data_ptr<float>(), count.data_ptr<int32_t>());
     return {sum, count};
 }
 
 // One RO iteration: fitness of every particle + the update (see kernels/ro/ro_step_cpu.cpp).
-// scale: float64 [6]; pose: float64 [4,4].
-// Returns float64 [27]: new pose (16, row-major), fit, ok, |delta| (6), fit0, count0, n_better.
-Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& scale,
-                  const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width,
-                  int64_t ref_height, const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z,
-                  const Tensor& geom, int64_t max_advantage, int64_t simd) {
-    check_f32(points, "points", {-1, 3}, "[N,3]");
-    check_f32(particles, "particles", {-1, 6}, "[K,6]");
-    TORCH_CHECK(scale.scalar_type() == at::kDouble && scale.dim() == 1 && scale.size(0) == 6 && scale.device().is_cpu(),
-                "scale must be [6] float64 on CPU, got ", scale.scalar_type(), " ", scale.sizes());
-    TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.dim() == 2 && pose.size(0) == 4 && pose.size(1) == 4 &&
-                    pose.device().is_cpu(),
-                "pose must be [4,4] float64 on CPU, got ", pose.scalar_type(), " ", pose.sizes());
-    pf::RoFitnessArgs a;
-    Tensor keep[3];
-    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom);
+// scale: float64 [6]; pose: float64 [4,4]. Returns float64 [kRoStepPacked] (ro_step_pack).
+Tensor ro_step(const Tensor& points, const Tensor& particles, const Tensor& scale, const Tensor& pose,
+               const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
+               const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
+               int64_t max_advantage, int64_t simd) {
+    pf_ops::RoFitnessOpArgs P;
+    pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kDouble, ref_cam_world, ref_intr, ref_width,
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU);
     TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
     check_simd(simd);
-    const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
-                 po = pose.contiguous();
-    a.points = pts.data_ptr<float>();
-    a.n_points = pts.size(0);
-    a.particles = par.data_ptr<float>();
-    a.n_particles = par.size(0);
-    const pf::RoStep r = pf::ro_iterate_cpu(a, sc.data_ptr<double>(), po.data_ptr<double>(), (int)max_advantage,
-                                            (int)simd);
-    Tensor out = at::empty({27}, scale.options());
-    double* o = out.data_ptr<double>();
-    std::copy(r.pose, r.pose + 16, o);
-    o[16] = r.fit;
-    o[17] = r.ok ? 1.0 : 0.0;
-    std::copy(r.delta, r.delta + 6, o + 18);
-    o[24] = r.fit0;
-    o[25] = (double)r.count0;
-    o[26] = (double)r.n_better;
+    const pf::RoStep r = pf::ro_step_cpu(P.a, P.scale64, P.pose64, (int)max_advantage, (int)simd);
+    Tensor out = at::empty({pf::kRoStepPacked}, scale.options());
+    pf::ro_step_pack(r, out.data_ptr<double>());
     return out;
 }
 
 Tensor ro_sample_points(const Tensor& depth, int64_t stride, int64_t v0, double fx, double fy, double cx, double cy,
                         double depth_min, double depth_max) {
-    check_f32(depth, "depth", {-1, -1}, "HxW");
+    check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", kCPU);
     TORCH_CHECK(stride >= 1 && v0 >= 1, "stride and v0 must be >= 1, got ", stride, ", ", v0);
     const Tensor d = depth.contiguous();
     std::vector<float> pts = pf::ro_sample_points_cpu(d.data_ptr<float>(), (int)d.size(0), (int)d.size(1), (int)stride,
@@ -155,76 +80,23 @@ Tensor ro_sample_points(const Tensor& depth, int64_t stride, int64_t v0, double 
 }
 
 // The RO loop after the first sweep (kernels/ro/ro_loop_cpu.cpp). sets[l]: float32 [n_sets, K_l, 6];
-// pose float64 [4,4], delta float64 [6]; budget_s > 0: stop after that many seconds (not before
-// budget_min_iterations). Returns float64 [21]: pose (16), fit, successes, iterations, lookups, budget stop.
+// pose float64 [4,4], delta float64 [6]; the schedule s0 .. budget_min_iterations = pf::RoLoopParams.
+// Returns float64 [kRoLoopPacked] (ro_loop_pack).
 Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, double depth_min, double depth_max,
                at::TensorList sets, at::IntArrayRef strides, const Tensor& pose, const Tensor& delta, double fit,
                bool ok, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
                int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations) {
-    check_f32(depth, "depth", {-1, -1}, "HxW");
-    TORCH_CHECK(!sets.empty() && sets.size() == strides.size(), "sets and strides must be non-empty and match");
-    const int64_t n_sets = sets[0].size(0);
-    std::vector<Tensor> sc;
-    std::vector<const float*> set_ptrs;
-    std::vector<int> ks, ss;
-    for (size_t l = 0; l < sets.size(); ++l) {
-        const Tensor& t = sets[l];
-        TORCH_CHECK(t.scalar_type() == at::kFloat && t.dim() == 3 && t.size(2) == 6 && t.size(0) == n_sets &&
-                        t.size(1) >= 1 && t.device().is_cpu(),
-                    "sets[", l, "] must be float32 [n_sets, K, 6] on CPU, got ", t.scalar_type(), " ", t.sizes());
-        TORCH_CHECK(strides[l] >= 1, "level strides must be >= 1, got ", strides[l]);
-        sc.push_back(t.contiguous());
-        set_ptrs.push_back(sc.back().data_ptr<float>());
-        ks.push_back((int)t.size(1));
-        ss.push_back((int)strides[l]);
-    }
-    TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.numel() == 16, "pose must be [4,4] float64");
-    TORCH_CHECK(delta.scalar_type() == at::kDouble && delta.numel() == 6, "delta must be [6] float64");
-    pf::RoLoopArgs L;
-    Tensor keep[3];
-    set_ref_and_volume(L.fitness, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z,
-                       geom);
-    TORCH_CHECK(max_advantage >= 1 && iterations >= 1, "max_advantage and iterations must be >= 1");
+    pf_ops::RoLoopOpArgs P;
+    pf_ops::pack_ro_loop(P, depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok,
+                         ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0,
+                         iterations, early_stop, early_trans, early_rot_deg, max_advantage, simd, budget_s,
+                         budget_min_iterations, kCPU, pf::kRoMaxLevels);
     check_simd(simd);
-    const Tensor d = depth.contiguous(), po = pose.contiguous(), de = delta.contiguous();
-    L.depth = d.data_ptr<float>();
-    L.height = (int)d.size(0);
-    L.width = (int)d.size(1);
-    L.intr[0] = (float)fx;
-    L.intr[1] = (float)fy;
-    L.intr[2] = (float)cx;
-    L.intr[3] = (float)cy;
-    L.depth_min = (float)depth_min;
-    L.depth_max = (float)depth_max;
-    L.n_levels = (int)sets.size();
-    L.level_k = ks.data();
-    L.level_stride = ss.data();
-    L.sets = set_ptrs.data();
-    L.n_sets = (int)n_sets;
-    L.pose = po.data_ptr<double>();
-    L.delta = de.data_ptr<double>();
-    L.fit = fit;
-    L.ok = ok;
-    L.s0 = s0;
-    L.iterations = (int)iterations;
-    L.early_stop = early_stop;
-    L.early_trans = early_trans;
-    L.early_rot_deg = early_rot_deg;
-    L.max_advantage = (int)max_advantage;
-    L.simd = (int)simd;
-    L.budget_s = budget_s;
-    L.budget_min_iterations = (int)budget_min_iterations;
-    const pf::RoLoopResult r = pf::ro_loop_cpu(L);
-    Tensor out = at::empty({21}, pose.options());
-    double* o = out.data_ptr<double>();
-    std::copy(r.pose, r.pose + 16, o);
-    o[16] = r.fit;
-    o[17] = (double)r.successes;
-    o[18] = (double)r.iterations;
-    o[19] = (double)r.lookups;
-    o[20] = r.budget_stop ? 1.0 : 0.0;
+    const pf::RoLoopResult r = pf::ro_loop_cpu(P.L);
+    Tensor out = at::empty({pf::kRoLoopPacked}, pose.options());
+    pf::ro_loop_pack(r, out.data_ptr<double>());
     return out;
 }
 
@@ -233,54 +105,16 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
                  int64_t carve_stride, const pf::IntegrateArgs* extra) {
-    check_f32(depth, "depth", {-1, -1}, "HxW");
-    const int64_t H = depth.size(0), W = depth.size(1);
-    const bool has_color = color.numel() > 0;
-    if (has_color)
-        TORCH_CHECK(color.scalar_type() == at::kByte && color.dim() == 3 && color.size(0) == H && color.size(1) == W &&
-                        color.size(2) == 3 && color.device().is_cpu(),
-                    "color must be HxWx3 uint8 matching depth ", H, "x", W, " (or empty), got ", color.scalar_type(),
-                    " ", color.sizes());
-    check_f32(intr, "intr", {4}, "[4] (fx, fy, cx, cy)");
-    check_f32(cam_world, "cam_world", {4, 4}, "[4,4]");
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
-    const int64_t nvox = dim_x * dim_y * dim_z;
-    TORCH_CHECK(weight.scalar_type() == at::kByte && weight.dim() == 1 && weight.size(0) == nvox &&
-                    weight.is_contiguous() && weight.device().is_cpu(),
-                "weight must be a contiguous uint8 CPU tensor [nvox=", nvox, "], got ", weight.scalar_type(), " ",
-                weight.sizes());
-    TORCH_CHECK(rgb.scalar_type() == at::kByte && rgb.dim() == 2 && rgb.size(0) == nvox && rgb.size(1) == 3 &&
-                    rgb.is_contiguous() && rgb.device().is_cpu(),
-                "rgb must be a contiguous uint8 CPU tensor [nvox, 3], got ", rgb.scalar_type(), " ", rgb.sizes());
-    TORCH_CHECK(trunc > 0, "trunc must be > 0, got ", trunc);
-    TORCH_CHECK(max_weight >= 1 && max_weight <= 255, "max_weight must be in [1, 255], got ", max_weight);
-    TORCH_CHECK(mark_stride >= 1, "mark_stride must be >= 1, got ", mark_stride);
+    pf_ops::IntegrateOpArgs P;
+    pf_ops::pack_integrate(P, depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
+                           max_weight, depth_max, mark_stride, kCPU);
     TORCH_CHECK(carve_stride >= 0, "carve_stride must be >= 0 (0 = no carving), got ", carve_stride);
-    const Tensor d = depth.contiguous(), in = intr.contiguous(), cw = cam_world.contiguous(), ge = geom.contiguous();
-    const Tensor col = has_color ? color.contiguous() : color;
-    pf::IntegrateArgs a;
+    pf::IntegrateArgs& a = P.a;
     if (extra != nullptr) {
         a.pix_weight = extra->pix_weight;
         a.weight_units = extra->weight_units;
         a.deintegrate = extra->deintegrate;
     }
-    a.depth = d.data_ptr<float>();
-    a.height = (int)H;
-    a.width = (int)W;
-    a.color = has_color ? col.data_ptr<uint8_t>() : nullptr;
-    a.intr = in.data_ptr<float>();
-    a.cam_world = cw.data_ptr<float>();
-    a.tsdf = reinterpret_cast<uint16_t*>(tsdf.data_ptr<at::Half>());
-    a.weight = weight.data_ptr<uint8_t>();
-    a.rgb = rgb.data_ptr<uint8_t>();
-    a.dim[0] = (int)dim_x;
-    a.dim[1] = (int)dim_y;
-    a.dim[2] = (int)dim_z;
-    a.geom = ge.data_ptr<float>();
-    a.trunc = (float)trunc;
-    a.max_weight = (int)max_weight;
-    a.depth_max = (float)depth_max;
-    a.mark_stride = (int)mark_stride;
     a.carve_stride = (int)carve_stride;
     std::vector<int64_t> touched = pf::integrate_cpu(a);
     Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
@@ -302,9 +136,10 @@ Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr
                     Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                     const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
                     const Tensor& pix_weight, int64_t weight_units, bool deintegrate) {
-    check_f32(depth, "depth", {-1, -1}, "HxW");
+    check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", kCPU);
     const bool has_pw = pix_weight.numel() > 0;
-    if (has_pw) check_f32(pix_weight, "pix_weight", {depth.size(0), depth.size(1)}, "HxW (matching depth)");
+    if (has_pw) check_t(pix_weight, "pix_weight", at::kFloat, {depth.size(0), depth.size(1)}, "HxW (matching depth)",
+                        kCPU);
     TORCH_CHECK(weight_units >= 1 && weight_units <= 255, "weight_units must be in [1, 255], got ", weight_units);
     const Tensor pw = has_pw ? pix_weight.contiguous() : pix_weight;
     pf::IntegrateArgs extra;
@@ -316,15 +151,15 @@ Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr
 }
 
 // Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
-// Returns float64 [29]: H upper triangle (21, row-major), g (6), Huber cost, point count.
+// Returns float64 [29]: H upper triangle (21, row-major), g (6), Huber cost, point count (decoded by
+// RefineTerms.unpack in profusion_live/ops/structs.py).
 Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
                          int64_t dim_z, const Tensor& geom, double trunc, double huber, int64_t simd) {
-    check_f32(points, "points", {-1, 3}, "[N,3]");
-    TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.dim() == 2 && pose.size(0) == 4 && pose.size(1) == 4 &&
-                    pose.device().is_cpu(),
-                "pose must be [4,4] float64 on CPU, got ", pose.scalar_type(), " ", pose.sizes());
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
-    TORCH_CHECK(trunc > 0 && huber > 0, "trunc and huber must be > 0, got ", trunc, ", ", huber);
+    check_t(points, "points", at::kFloat, {-1, 3}, "[N,3]", kCPU);
+    check_t(pose, "pose", at::kDouble, {4, 4}, "[4,4]", kCPU);
+    pf_ops::check_volume(tsdf, dim_x, dim_y, dim_z, geom, kCPU);
+    TORCH_CHECK(std::isfinite(trunc) && trunc > 0 && huber > 0, "trunc and huber must be > 0 (trunc finite), got ",
+                trunc, ", ", huber);
     check_simd(simd);
     const Tensor pts = points.contiguous(), po = pose.contiguous(), ge = geom.contiguous();
     pf::RefineArgs a;
@@ -332,9 +167,7 @@ Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor&
     a.n_points = pts.size(0);
     a.pose = po.data_ptr<double>();
     a.tsdf = reinterpret_cast<const uint16_t*>(tsdf.data_ptr<at::Half>());
-    a.dim[0] = (int)dim_x;
-    a.dim[1] = (int)dim_y;
-    a.dim[2] = (int)dim_z;
+    pf_ops::set_dims(dim_x, dim_y, dim_z, a.dim);
     a.geom = ge.data_ptr<float>();
     a.trunc = (float)trunc;
     a.huber = (float)huber;
@@ -377,29 +210,9 @@ bool advise_hugepage(const Tensor& t) {
 Tensor register_depth(const Tensor& depth, const Tensor& depth_intr, const Tensor& T_color_depth,
                       const Tensor& color_intr, int64_t color_width, int64_t color_height, double max_rel_jump,
                       int64_t max_extent) {
-    check_f32(depth, "depth", {-1, -1}, "HxW");
-    check_f32(depth_intr, "depth_intr", {4}, "[4] (fx, fy, cx, cy)");
-    check_f32(color_intr, "color_intr", {4}, "[4] (fx, fy, cx, cy)");
-    check_f32(T_color_depth, "T_color_depth", {4, 4}, "[4,4]");
-    TORCH_CHECK(color_width > 0 && color_height > 0, "color size must be positive, got ", color_width, "x",
-                color_height);
-    TORCH_CHECK(max_rel_jump > 0, "max_rel_jump must be > 0, got ", max_rel_jump);
-    TORCH_CHECK(max_extent >= 1, "max_extent must be >= 1, got ", max_extent);
-    const Tensor d = depth.contiguous(), di = depth_intr.contiguous(), ci = color_intr.contiguous(),
-                 T = T_color_depth.contiguous();
-    pf::RegisterParams p;
-    p.depth = d.data_ptr<float>();
-    p.hd = (int)d.size(0);
-    p.wd = (int)d.size(1);
-    const float* dv = di.data_ptr<float>();
-    const float* cv = ci.data_ptr<float>();
-    p.dfx = dv[0]; p.dfy = dv[1]; p.dcx = dv[2]; p.dcy = dv[3];
-    p.cfx = cv[0]; p.cfy = cv[1]; p.ccx = cv[2]; p.ccy = cv[3];
-    std::copy(T.data_ptr<float>(), T.data_ptr<float>() + 12, p.T);
-    p.hc = (int)color_height;
-    p.wc = (int)color_width;
-    p.max_rel_jump = (float)max_rel_jump;
-    p.max_extent = (int)max_extent;
+    Tensor keep[1];
+    const pf::RegisterParams p = pf_ops::pack_register(keep, depth, depth_intr, T_color_depth, color_intr,
+                                                       color_width, color_height, max_rel_jump, max_extent, kCPU);
     Tensor out = at::empty({color_height, color_width}, depth.options());
     pf::register_depth_cpu(p, out.data_ptr<float>());
     return out;
@@ -411,7 +224,7 @@ TORCH_LIBRARY(profusion, m) {
     m.def("ro_fitness(Tensor points, Tensor particles, Tensor scale, Tensor pose, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
           "Tensor geom, int simd) -> (Tensor, Tensor)");
-    m.def("ro_iterate(Tensor points, Tensor particles, Tensor scale, Tensor pose, "
+    m.def("ro_step(Tensor points, Tensor particles, Tensor scale, Tensor pose, "
           "Tensor ref_cam_world, Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, "
           "int dim_z, Tensor geom, int max_advantage, int simd) -> Tensor");
     m.def("ro_sample_points(Tensor depth, int stride, int v0, float fx, float fy, float cx, float cy, "
@@ -439,7 +252,7 @@ TORCH_LIBRARY(profusion, m) {
 
 TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_fitness", &ro_fitness);
-    m.impl("ro_iterate", &ro_iterate);
+    m.impl("ro_step", &ro_step);
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
@@ -451,7 +264,7 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
 #ifndef PF_WITH_CUDA
 TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
     for (const char* op :
-         {"ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "integrate", "register_depth", "integrate_ex",
+         {"ro_fitness", "ro_step", "ro_sample_points", "ro_loop", "integrate", "register_depth", "integrate_ex",
           "refine_accumulate"})
         m.impl(op, torch::CppFunction::makeFromBoxedFunction<&no_cuda>());
 }

@@ -101,7 +101,7 @@ int main(int argc, char**) {
         int dim[3] = {8, 8, 8};
         pf::ro_fitness_cuda(a, nullptr, nullptr, nullptr);
         pf::ro_sample_points_cuda(nullptr, 0, 0, 1, 1, 0, 0, 0, 0, 0, 0, nullptr, nullptr, nullptr);
-        pf::ro_iterate_cuda(a, nullptr, nullptr, 1, nullptr, nullptr, nullptr, nullptr);
+        pf::ro_step_cuda(a, nullptr, nullptr, 1, nullptr, nullptr, nullptr, nullptr);
         pf::ro_loop_cuda(L, nullptr, nullptr);
         pf::integrate_cuda(g, nullptr, nullptr, nullptr, nullptr);
         pf::RegisterParams rp{};

@@ -236,9 +236,9 @@ def test_kernels_on_real_frames():
 
 
 @needs_ext
-def test_ro_iterate_matches_fitness_plus_python_step():
+def test_ro_step_matches_fitness_plus_python_step():
     """The fused C++ iteration (fitness + advantage set + weighted mean delta) against ro_fitness followed by the
-    numpy step of ops._reference.ro_step, on fused TUM frames: successful and failed iterations."""
+    numpy step of ops._reference.ro_update, on fused TUM frames: successful and failed iterations."""
     frames = load_tum(4)
     dims, geom = tum_volume(frames[0][2])
     intr = f32(TUM_INTR)
@@ -255,17 +255,17 @@ def test_ro_iterate_matches_fitness_plus_python_step():
     for stride, s in ((16, [0.05] * 6), (8, [0.01, 0.02, 0.01, 0.005, 0.01, 0.02]), (16, [1e-6] * 6)):
         pts = backproject(depth, stride)
         scale = np.asarray(s, np.float64)
-        got = ops.ro_iterate(pts, parts, scale, pose0, ref_cw, intr, (640, 480), tsdf, dims, geom, 200)
+        got = ops.ro_step(pts, parts, scale, pose0, ref_cw, intr, (640, 480), tsdf, dims, geom, 200)
         sums, cnts = ops.ro_fitness(pts, parts, torch.from_numpy(scale).float(), torch.from_numpy(pose0).float(),
                                     ref_cw, intr, (640, 480), tsdf, dims, geom)
-        want = ref.ro_step(sums.numpy(), cnts.numpy(), parts.numpy(), scale, pose0, 200)
-        assert got[2] == want[2] and got[5] == want[5] and got[6] == want[6]  # ok, count0, advantage set size
-        np.testing.assert_allclose(got[0], want[0], rtol=0, atol=1e-12)
-        assert abs(got[1] - want[1]) < 1e-12 and abs(got[4] - want[4]) < 1e-15
-        np.testing.assert_allclose(got[3], want[3], rtol=0, atol=1e-12)
-        seen_ok.add(got[2])
-        if got[2]:
-            assert got[1] < got[4]  # the weighted fit of the advantage set beats the current pose
+        want = ref.ro_update(sums.numpy(), cnts.numpy(), parts.numpy(), scale, pose0, 200)
+        assert got.ok == want.ok and got.count0 == want.count0 and got.n_better == want.n_better
+        np.testing.assert_allclose(got.pose, want.pose, rtol=0, atol=1e-12)
+        assert abs(got.fit - want.fit) < 1e-12 and abs(got.fit0 - want.fit0) < 1e-15
+        np.testing.assert_allclose(got.delta, want.delta, rtol=0, atol=1e-12)
+        seen_ok.add(got.ok)
+        if got.ok:
+            assert got.fit < got.fit0  # the weighted fit of the advantage set beats the current pose
     assert seen_ok == {True, False}, "the cases should include a failed iteration (tiny search size)"
 
 
@@ -356,7 +356,7 @@ def test_force_reference_subprocess():
             "t = torch.ones(16**3 + 16, dtype=torch.float16); t[:16**3:3] = 0.25\n"
             "P = torch.rand(64, 6) - 0.5; P[0] = 0\n"
             "pts = torch.rand(50, 3) * 0.8 + torch.tensor([0.4, 0.4, 0.4])\n"
-            "r = o.ro_iterate(pts, P, np.full(6, 0.05), np.eye(4), torch.eye(4), torch.tensor([50., 50., 10., 10.]),"
+            "r = o.ro_step(pts, P, np.full(6, 0.05), np.eye(4), torch.eye(4), torch.tensor([50., 50., 10., 10.]),"
             " (100, 100), t, (16, 16, 16), torch.tensor([0., 0., 0., 0.1]), 200)\n"
             "print(r[0].shape, type(r[2]).__name__, 0 < r[5] <= 50)\n")
     env = dict(os.environ, PROFUSION_FORCE_REFERENCE="1")
@@ -364,4 +364,4 @@ def test_force_reference_subprocess():
     assert out.returncode == 0, out.stderr
     lines = out.stdout.split("\n")
     assert lines[0] == "torch reference" and lines[1] == "1" and lines[2] == "[]"
-    assert lines[3] == "(4, 4) bool True", lines[3]  # ro_iterate through the reference
+    assert lines[3] == "(4, 4) bool True", lines[3]  # ro_step through the reference

@@ -52,7 +52,7 @@ class Case:
         pose = torch.from_numpy(self.T.astype(np.float32)).to(self.dev)
         return (pts, self.particles, s, pose, self.ref_cw, self.intr, 640, 480, self.tsdf, *self.dims, self.geom, simd)
 
-    def iterate_args(self, pts, scale=0.03, simd=0):
+    def step_args(self, pts, scale=0.03, simd=0):
         s = torch.full((6,), scale, dtype=torch.float64, device=self.dev)
         pose = torch.from_numpy(self.T).to(self.dev)
         return (pts, self.particles, s, pose, self.ref_cw, self.intr, 640, 480, self.tsdf, *self.dims, self.geom, 200,
@@ -89,13 +89,13 @@ def cuda_case():
 
 
 # --------------------------------------------------------------------------------------------------- CPU (here)
-OPS = ["ro_sample_points", "ro_fitness", "ro_iterate", "ro_loop", "integrate", "register_depth"]
+OPS = ["ro_sample_points", "ro_fitness", "ro_step", "ro_loop", "integrate", "register_depth"]
 
 
 def _args(case: Case, name: str):
     pts = case.points()
     return {"ro_sample_points": (case.depth, 8, 5, *TUM_INTR, 0.1, 5.0), "ro_fitness": case.fitness_args(pts),
-            "ro_iterate": case.iterate_args(pts), "ro_loop": case.loop_args(iterations=6),
+            "ro_step": case.step_args(pts), "ro_loop": case.loop_args(iterations=6),
             "integrate": case.integrate_args(), "register_depth": case.register_args()}[name]
 
 
@@ -119,7 +119,7 @@ def _args_stub(name: str):
     z = torch.zeros(1)
     return {"ro_sample_points": (torch.zeros(4, 4), 1, 1, 1.0, 1.0, 1.0, 1.0, 0.1, 8.0),
             "ro_fitness": (z, z, z, z, z, z, 1, 1, z, 8, 8, 8, z, -1),
-            "ro_iterate": (z, z, z, z, z, z, 1, 1, z, 8, 8, 8, z, 1, -1),
+            "ro_step": (z, z, z, z, z, z, 1, 1, z, 8, 8, 8, z, 1, -1),
             "ro_loop": (z, 1.0, 1.0, 1.0, 1.0, 0.1, 8.0, [z], [1], z, z, 0.5, True, z, z, 1, 1, z, 8, 8, 8, z, 0.09,
                         2, True, 0.003, 0.3, 1, -1, 0.0, 4),
             "integrate": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2),
@@ -212,10 +212,10 @@ def test_cuda_fitness_random_volume():
 
 
 @_cuda
-def test_cuda_iterate_matches_cpu(cpu_case, cuda_case):
+def test_cuda_step_matches_cpu(cpu_case, cuda_case):
     pts = cpu_case.points(8, 5)
-    o_c = P.ro_iterate(*cpu_case.iterate_args(pts, simd=0))
-    o_g = P.ro_iterate(*cuda_case.iterate_args(pts.cuda())).cpu()
+    o_c = P.ro_step(*cpu_case.step_args(pts, simd=0))
+    o_g = P.ro_step(*cuda_case.step_args(pts.cuda())).cpu()
     assert o_g[17] == o_c[17] and o_g[25] == o_c[25]  # ok, count0
     assert abs(float(o_g[26] - o_c[26])) <= 1  # n_better (a fit within float rounding of fit0 may flip)
     torch.testing.assert_close(o_g[:17], o_c[:17], rtol=1e-5, atol=1e-6)

@@ -131,23 +131,23 @@ def test_zero_only_smooths_the_first_success_with_s0(monkeypatch):
         tr = ReferenceTracker(v, TrackingConfig(method="reference", start=start), VolumeConfig(), regressor=net)
         tr.process(_frame(0, _plane(0.5)))
         calls = []
-        real = refmod.ops.ro_iterate
+        real = refmod.ops.ro_step
 
         def spy(pts, parts, s, pose, *a, real=real, calls=calls, **kw):
             out = real(pts, parts, s, pose, *a, **kw)
             calls.append((np.array(s, dtype=np.float64), out))
             return out
 
-        monkeypatch.setattr(refmod.ops, "ro_iterate", spy)
+        monkeypatch.setattr(refmod.ops, "ro_step", spy)
         r = tr.process(_frame(1, _plane(0.51)))
         monkeypatch.undo()
         n_first = 1 if start == "zero" else 2
         assert len(calls) == refmod.ITERATIONS + n_first - 1  # 20 iterations, no early stop
         assert all(np.allclose(calls[i][0], 0.09) for i in range(n_first))
         win = calls[r.ro.start_index][1]
-        assert win[2], "the first sweep should succeed here"
-        a = np.asarray(win[3], np.float64) + 1e-3
-        s_new = 0.09 * win[1] * a / np.linalg.norm(a) + 1e-3
+        assert win.ok, "the first sweep should succeed here"
+        a = np.asarray(win.delta, np.float64) + 1e-3
+        s_new = 0.09 * win.fit * a / np.linalg.norm(a) + 1e-3
         want = 0.9 * s_new + 0.1 * 0.09 if start == "zero" else s_new
         np.testing.assert_allclose(calls[n_first][0], want, rtol=1e-12)
 

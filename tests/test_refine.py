@@ -91,13 +91,14 @@ def err(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
 
 
 # ------------------------------------------------------------------ kernel vs reference
-def _compare(k: np.ndarray, r: np.ndarray, simd: int) -> None:
-    assert k[28] == r[28], f"simd {simd}: point count {k[28]} vs reference {r[28]}"
-    assert r[28] > 100
-    scale = np.abs(r[:27]).max()
+def _compare(k: ops.RefineTerms, r: ops.RefineTerms, simd: int) -> None:
+    assert k.n == r.n, f"simd {simd}: point count {k.n} vs reference {r.n}"
+    assert r.n > 100
+    scale = max(np.abs(r.H).max(), np.abs(r.g).max())
     tol = 2e-6 if simd == 0 else 1e-4  # SIMD paths use FMA and float lanes per tile
-    np.testing.assert_allclose(k[:27], r[:27], rtol=tol, atol=tol * scale)
-    np.testing.assert_allclose(k[27], r[27], rtol=tol)
+    np.testing.assert_allclose(k.H, r.H, rtol=tol, atol=tol * scale)
+    np.testing.assert_allclose(k.g, r.g, rtol=tol, atol=tol * scale)
+    np.testing.assert_allclose(k.cost, r.cost, rtol=tol)
 
 
 @needs_ext
@@ -111,7 +112,7 @@ def test_kernel_matches_reference_on_synthetic_room(room, simd):
         k = ops.refine_accumulate(pts, pose, vol.tsdf, vol.dims, vol.geom, vol.trunc, 0.01, simd=simd)
         _compare(k, r, simd)
         # points outside the volume or beside unobserved voxels are rejected, not counted
-        assert r[28] < len(pts)
+        assert r.n < len(pts)
 
 
 @needs_ext
@@ -129,7 +130,7 @@ def test_kernel_matches_reference_on_real_frames(simd):
     r = ref.refine_accumulate(pts, gt[5], vol.tsdf, vol.dims, vol.geom, vol.trunc, 0.01)
     k = ops.refine_accumulate(pts, gt[5], vol.tsdf, vol.dims, vol.geom, vol.trunc, 0.01, simd=simd)
     _compare(k, r, simd)
-    assert r[27] / r[28] < 0.5 * 0.01 ** 2  # at the true pose most residuals are inside the Huber threshold
+    assert r.cost / r.n < 0.5 * 0.01 ** 2  # at the true pose most residuals are inside the Huber threshold
 
 
 def test_reference_jacobian_matches_finite_differences(room):
@@ -156,13 +157,13 @@ def test_reference_jacobian_matches_finite_differences(room):
     w, _ = ref.huber(r[valid], 0.01)
     sub = pts[valid]
     acc = ref.refine_accumulate(sub, pose, *args, 0.01)
-    np.testing.assert_allclose(acc[21:27], (w[:, None] * J[valid] * r[valid][:, None]).double().sum(0).numpy(),
+    np.testing.assert_allclose(acc.g, (w[:, None] * J[valid] * r[valid][:, None]).double().sum(0).numpy(),
                                rtol=1e-5, atol=1e-9)
 
 
-def test_unpack_refine_is_symmetric():
+def test_refine_terms_unpack_the_packed_layout():
     acc = np.arange(29, dtype=np.float64)
-    H, g, c, n = ops.unpack_refine(acc)
+    H, g, c, n = ops.RefineTerms.unpack(acc)
     assert np.array_equal(H, H.T) and H[0, 5] == 5 and H[1, 1] == 6 and H[5, 5] == 20
     assert list(g) == list(range(21, 27)) and c == 27 and n == 28
 

@@ -30,7 +30,8 @@ struct RoFitnessArgs {
 void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum, int32_t* count);
 
 // One RO iteration (METHOD.md section 3): fitness of every particle, advantage set, weighted mean delta,
-// new pose. The kernel sees a.pose / a.scale (float32 copies); the update uses the double ones.
+// new pose (profusion_live.ops.RoStep). The kernel sees a.pose / a.scale (float32 copies); the update uses the
+// double ones.
 struct RoStep {
     double pose[16];   // new T_world_cam (row-major); the input pose when the iteration failed
     double fit;        // weighted fitness of the advantage set, or fitness of particle 0 when it failed
@@ -40,11 +41,24 @@ struct RoStep {
     int32_t count0;    // points kept by particle 0
     int32_t n_better;  // size of the advantage set
 };
-RoStep ro_iterate_cpu(const RoFitnessArgs& a, const double* scale, const double* pose, int max_advantage, int simd);
+RoStep ro_step_cpu(const RoFitnessArgs& a, const double* scale, const double* pose, int max_advantage, int simd);
 
 // Usable pixels of one RO sub-grid (rows and columns v0, v0 + stride, ...; v0 >= 1) back-projected: [N*3].
 std::vector<float> ro_sample_points_cpu(const float* depth, int height, int width, int stride, int v0, float fx,
                                         float fy, float cx, float cy, float depth_min, float depth_max);
+
+// The schedule of the RO loop: the fields of profusion_live.ops.RoLoopParams, and the ro_loop op's arguments of
+// the same names.
+struct RoLoopParams {
+    double s0;          // initial search size
+    int iterations;     // iterations in all, the first sweep included (>= 1)
+    bool early_stop;    // stop once a full level cycle moved less than early_trans / early_rot_deg
+    double early_trans, early_rot_deg;
+    int max_advantage;  // largest advantage set (>= 1)
+    int simd;
+    double budget_s = 0.0;          // > 0: stop once this many seconds have passed (live frame budget) ...
+    int budget_min_iterations = 4;  // ... but not before this many iterations (first sweep + one level cycle)
+};
 
 // RO loop after the first sweep (see kernels/ro/ro_loop_cpu.cpp). fitness: reference camera, volume and
 // grid fields (points / particles are set per iteration); sets[l]: [n_sets, level_k[l], 6] particles of level l.
@@ -58,20 +72,14 @@ struct RoLoopArgs {
     const int* level_k;
     const int* level_stride;
     const float* const* sets;
-    int n_sets;
+    int n_sets;  // >= 1
     const double* pose;   // [16] pose after the first sweep
     const double* delta;  // [6] its |delta|
     double fit;
     bool ok;
-    double s0;
-    int iterations;
-    bool early_stop;
-    double early_trans, early_rot_deg;
-    int max_advantage;
-    int simd;
-    double budget_s = 0.0;       // > 0: stop once this many seconds have passed (live frame budget) ...
-    int budget_min_iterations = 4;  // ... but not before this many iterations (first sweep + one level cycle)
+    RoLoopParams params;
 };
+// The result of the RO loop (profusion_live.ops.RoLoopResult).
 struct RoLoopResult {
     double pose[16];
     double fit;

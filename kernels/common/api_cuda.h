@@ -23,9 +23,9 @@ cudaError_t ro_sample_points_cuda(const float* depth, int height, int width, int
                                   float cx, float cy, float depth_min, float depth_max, float* out, int32_t* n_out,
                                   cudaStream_t stream);
 
-// One RO iteration (fitness + update, as ro_iterate_cpu): a.scale / a.pose are ignored; scale [6] and pose [16]
+// One RO iteration (fitness + update, as ro_step_cpu): a.scale / a.pose are ignored; scale [6] and pose [16]
 // are device float64. scratch_f: K + 22 floats, scratch_i: K int32. out: device float64 [27] laid out as the op's.
-cudaError_t ro_iterate_cuda(const RoFitnessArgs& a, const double* scale, const double* pose, int max_advantage,
+cudaError_t ro_step_cuda(const RoFitnessArgs& a, const double* scale, const double* pose, int max_advantage,
                             float* scratch_f, int32_t* scratch_i, double* out, cudaStream_t stream);
 
 // The RO loop after the first sweep (as ro_loop_cpu), entirely on the device: L's pointers (depth, sets, the

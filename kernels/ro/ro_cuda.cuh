@@ -130,7 +130,7 @@ __device__ __forceinline__ double warp_sum(double v) {
     return v;
 }
 
-// The RO update by one block (as ro_iterate_cpu after the fitness): advantage set = the first max_advantage
+// The RO update by one block (as ro_step_cpu after the fitness): advantage set = the first max_advantage
 // improving particles in set order (block scan), weighted sums in double. *r (shared memory) is valid in every
 // thread on return. Summation order differs from the CPU's sequential sums only in the last bits.
 __device__ void step_block(const float* sums, const int32_t* counts, int64_t K, const float* particles,
@@ -186,16 +186,6 @@ __device__ void step_block(const float* sums, const int32_t* counts, int64_t K, 
         *r = st;
     }
     __syncthreads();
-}
-
-__device__ __forceinline__ void write_step(const RoStep& st, double* o) {
-    for (int i = 0; i < 16; ++i) o[i] = st.pose[i];
-    o[16] = st.fit;
-    o[17] = st.ok ? 1.0 : 0.0;
-    for (int i = 0; i < 6; ++i) o[18 + i] = st.delta[i];
-    o[24] = st.fit0;
-    o[25] = (double)st.count0;
-    o[26] = (double)st.n_better;
 }
 
 }  // namespace

@@ -20,7 +20,7 @@ __global__ void __launch_bounds__(kBlockThreads) ro_sample_kernel(const float* d
     if (threadIdx.x == 0) *n_out = n;
 }
 
-// The kernel scores candidates with float32 copies of scale and pose (as ro_iterate_cpu).
+// The kernel scores candidates with float32 copies of scale and pose (as ro_step_cpu).
 __global__ void to_float_kernel(const double* scale, const double* pose, float* f) {
     const int i = threadIdx.x;
     if (i < 6) f[i] = (float)scale[i];
@@ -31,7 +31,7 @@ __global__ void __launch_bounds__(kStepThreads) ro_update_kernel(const float* su
                                  const double* scale, const double* pose, int max_advantage, double* out) {
     __shared__ RoStep st;
     step_block(sums, counts, K, particles, scale, pose, max_advantage, &st);
-    if (threadIdx.x == 0) write_step(st, out);
+    if (threadIdx.x == 0) ro_step_pack(st, out);
 }
 
 }  // namespace
@@ -55,7 +55,7 @@ cudaError_t ro_sample_points_cuda(const float* depth, int height, int width, int
     return cudaGetLastError();
 }
 
-cudaError_t ro_iterate_cuda(const RoFitnessArgs& a0, const double* scale, const double* pose, int max_advantage,
+cudaError_t ro_step_cuda(const RoFitnessArgs& a0, const double* scale, const double* pose, int max_advantage,
                             float* scratch_f, int32_t* scratch_i, double* out, cudaStream_t stream) {
     const int64_t K = a0.n_particles;
     float* sums = scratch_f;

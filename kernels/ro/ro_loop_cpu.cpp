@@ -1,7 +1,7 @@
 // The RO iteration loop after the first ("mix") sweep (METHOD.md section 3): level schedule, rotating pixel
 // offsets, search-size rule with beta smoothing, early stop on a converged level cycle, failure resets.
 // It mirrors RandomizedOptimizer._loop in profusion_live/tracking/ro.py step for step (that
-// loop is the fallback and the test oracle); each iteration is one ro_iterate_cpu call on points sampled by
+// loop is the fallback and the test oracle); each iteration is one ro_step_cpu call on points sampled by
 // ro_sample_points_cpu. Running the loop here keeps ~12 Python round trips per frame (and the GIL) out of it.
 // The schedule itself (ro_loop_advance / ro_loop_grid / ro_loop_record) is shared with CUDA (ro_step_impl.h).
 #include <algorithm>
@@ -19,12 +19,13 @@ namespace pf {
 RoLoopResult ro_loop_cpu(const RoLoopArgs& L) {
     RoLoopResult res{};
     RoLoopState S;
-    ro_loop_init(&S, L.pose, L.delta, L.fit, L.ok, L.s0);
+    const RoLoopParams& P = L.params;
+    ro_loop_init(&S, L.pose, L.delta, L.fit, L.ok, P.s0);
     std::map<std::pair<int, int>, std::vector<float>> samples;  // (stride, v0) -> points, as FramePoints caches
     const auto t_start = std::chrono::steady_clock::now();
-    while (ro_loop_advance(&S, L.n_levels, L.iterations, L.s0, L.early_stop, L.early_trans, L.early_rot_deg)) {
-        if (L.budget_s > 0.0 && S.it >= L.budget_min_iterations &&
-            std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start).count() >= L.budget_s) {
+    while (ro_loop_advance(&S, L.n_levels, P.iterations, P.s0, P.early_stop, P.early_trans, P.early_rot_deg)) {
+        if (P.budget_s > 0.0 && S.it >= P.budget_min_iterations &&
+            std::chrono::duration<double>(std::chrono::steady_clock::now() - t_start).count() >= P.budget_s) {
             res.budget_stop = true;
             break;
         }
@@ -47,7 +48,7 @@ RoLoopResult ro_loop_cpu(const RoLoopArgs& L) {
             fa.n_points = n;
             fa.particles = L.sets[S.level] + (int64_t)(S.it % L.n_sets) * k_level * 6;
             fa.n_particles = k_level;
-            st = ro_iterate_cpu(fa, S.s, S.pose, L.max_advantage, L.simd);
+            st = ro_step_cpu(fa, S.s, S.pose, P.max_advantage, P.simd);
         }
         ro_loop_record(&S, &st, k_level, n);
     }

@@ -145,12 +145,14 @@ __global__ void __launch_bounds__(kStepThreads) loop_update_kernel(LoopDev d) {
 
 __global__ void loop_result_kernel(LoopDev d, double* out) {
     const LoopCtl* C = d.ctl;
-    for (int i = 0; i < 16; ++i) out[i] = C->S.pose[i];
-    out[16] = C->S.fit;
-    out[17] = (double)C->S.successes;
-    out[18] = (double)C->S.it;
-    out[19] = (double)C->S.lookups;
-    out[20] = C->budget_stop ? 1.0 : 0.0;
+    RoLoopResult r;
+    for (int i = 0; i < 16; ++i) r.pose[i] = C->S.pose[i];
+    r.fit = C->S.fit;
+    r.successes = C->S.successes;
+    r.iterations = C->S.it;
+    r.lookups = C->S.lookups;
+    r.budget_stop = C->budget_stop != 0;
+    ro_loop_pack(r, out);
 }
 
 void enqueue_iterations(const LoopDev& d, cudaStream_t s) {
@@ -266,13 +268,14 @@ cudaError_t ro_loop_cuda(const RoLoopArgs& L, double* out, cudaStream_t stream) 
         c.level_stride[l] = L.level_stride[l];
         c.k_max = L.level_k[l] > c.k_max ? L.level_k[l] : c.k_max;
     }
-    c.iterations = L.iterations;
-    c.early_stop = L.early_stop ? 1 : 0;
-    c.max_advantage = L.max_advantage;
-    c.budget_min_iterations = L.budget_min_iterations;
-    c.early_trans = L.early_trans;
-    c.early_rot_deg = L.early_rot_deg;
-    c.s0 = L.s0;
+    const RoLoopParams& P = L.params;
+    c.iterations = P.iterations;
+    c.early_stop = P.early_stop ? 1 : 0;
+    c.max_advantage = P.max_advantage;
+    c.budget_min_iterations = P.budget_min_iterations;
+    c.early_trans = P.early_trans;
+    c.early_rot_deg = P.early_rot_deg;
+    c.s0 = P.s0;
 
     std::lock_guard<std::mutex> lock(g_mutex);
     Workspace* w = nullptr;
@@ -284,10 +287,10 @@ cudaError_t ro_loop_cuda(const RoLoopArgs& L, double* out, cudaStream_t stream) 
     cudaMemcpyAsync(ref, f.ref_cam_world, sizeof(float) * 16, cudaMemcpyDeviceToDevice, stream);
     cudaMemcpyAsync(ref + 16, f.ref_intr, sizeof(float) * 4, cudaMemcpyDeviceToDevice, stream);
     cudaMemcpyAsync(ref + 20, f.geom, sizeof(float) * 4, cudaMemcpyDeviceToDevice, stream);
-    loop_init_kernel<<<1, 1, 0, stream>>>(d, L.pose, L.delta, L.fit, L.ok ? 1 : 0, L.budget_s);
+    loop_init_kernel<<<1, 1, 0, stream>>>(d, L.pose, L.delta, L.fit, L.ok ? 1 : 0, P.budget_s);
     if ((e = cudaGetLastError()) != cudaSuccess) return e;
     bool launched = false;
-    if (graphs_enabled() && !w->graph_failed && L.iterations > 1) {
+    if (graphs_enabled() && !w->graph_failed && P.iterations > 1) {
         if (w->exec == nullptr) {
             cudaGraph_t g = nullptr;
             e = cudaStreamBeginCapture(w->capture, cudaStreamCaptureModeThreadLocal);

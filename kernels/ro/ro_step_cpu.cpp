@@ -1,5 +1,5 @@
 // One RO iteration on the CPU (METHOD.md section 3): the fitness kernel, then the advantage set and the
-// weighted mean delta in double precision, exactly as ro_step in
+// weighted mean delta in double precision, exactly as ro_update in
 // profusion_live/ops/_reference.py (the Python step is the test oracle; results agree to ~1e-15, the
 // difference being numpy's pairwise summation). Fusing both saves ~20 small numpy calls per iteration.
 #include <algorithm>
@@ -12,7 +12,7 @@
 
 namespace pf {
 
-RoStep ro_iterate_cpu(const RoFitnessArgs& a0, const double* scale, const double* pose, int max_advantage,
+RoStep ro_step_cpu(const RoFitnessArgs& a0, const double* scale, const double* pose, int max_advantage,
                       int simd) {
     RoFitnessArgs a = a0;
     float scale_f[6], pose_f[16];

@@ -1,5 +1,5 @@
 // RO update and loop schedule bodies (METHOD.md section 3), written once for the CPU (ro_step_cpu.cpp,
-// ro_loop_cpu.cpp) and CUDA (ro_cuda.cuh). They mirror ro_step in profusion_live/ops/_reference.py and
+// ro_loop_cpu.cpp) and CUDA (ro_cuda.cuh). They mirror ro_update in profusion_live/ops/_reference.py and
 // RandomizedOptimizer._loop in profusion_live/tracking/ro.py (the Python code is the oracle). All in double precision.
 #pragma once
 #include "common/api.h"
@@ -8,6 +8,30 @@
 namespace pf {
 
 constexpr int kRoMaxLevels = 8;
+
+// The packed float64 outputs of the ro_step and ro_loop ops, written here only (CPU bindings and CUDA kernels)
+// and decoded by RoStep.unpack / RoLoopResult.unpack in profusion_live/ops/structs.py.
+constexpr int kRoStepPacked = 27;  // pose (16, row-major), fit, ok, |delta| (6), fit0, count0, n_better
+constexpr int kRoLoopPacked = 21;  // pose (16, row-major), fit, successes, iterations, lookups, budget stop
+
+PF_HOST_DEVICE inline void ro_step_pack(const RoStep& st, double* o) {
+    for (int i = 0; i < 16; ++i) o[i] = st.pose[i];
+    o[16] = st.fit;
+    o[17] = st.ok ? 1.0 : 0.0;
+    for (int i = 0; i < 6; ++i) o[18 + i] = st.delta[i];
+    o[24] = st.fit0;
+    o[25] = (double)st.count0;
+    o[26] = (double)st.n_better;
+}
+
+PF_HOST_DEVICE inline void ro_loop_pack(const RoLoopResult& r, double* o) {
+    for (int i = 0; i < 16; ++i) o[i] = r.pose[i];
+    o[16] = r.fit;
+    o[17] = (double)r.successes;
+    o[18] = (double)r.iterations;
+    o[19] = (double)r.lookups;
+    o[20] = r.budget_stop ? 1.0 : 0.0;
+}
 
 // Mean |tsdf| of one particle (1.0 when it keeps no point).
 PF_HOST_DEVICE PF_INLINE double ro_fit_value(float sum, int32_t count) {

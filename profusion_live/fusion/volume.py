@@ -139,7 +139,7 @@ class TSDFVolume:
         self.tsdf.fill_(1.0)
         self.weight = torch.zeros(nvox, dtype=torch.uint8, device=dev)
         self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8, device=dev)
-        self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32, device=dev)
+        self.geom = ops.volume_geom(self.origin, self.voxel_size, dev)
         self.upload = Uploader(dev)
         """Pinned host-to-device copies of the frames (plain ``torch.from_numpy`` on the CPU)."""
         self.touched = np.zeros(self.n_bricks, dtype=bool)

@@ -14,17 +14,39 @@ from __future__ import annotations
 import functools
 import glob
 import logging
+import math
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from profusion_live.errors import ConfigError
 from profusion_live.ops import _reference
+from profusion_live.ops.structs import RefineTerms, RoLoopParams, RoLoopResult, RoStep
 
-__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES",
-           "cuda_built", "refine_accumulate", "unpack_refine", "integrate_ex"]
+__all__ = [
+    "SIMD_NAMES",
+    "RefineTerms",
+    "RoLoopParams",
+    "RoLoopResult",
+    "RoStep",
+    "advise_hugepage",
+    "backend",
+    "cuda_built",
+    "has_kernel",
+    "integrate",
+    "integrate_ex",
+    "refine_accumulate",
+    "ro_fitness",
+    "ro_loop",
+    "ro_sample_points",
+    "ro_step",
+    "simd_levels",
+    "volume_geom",
+]
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +80,7 @@ def _select_backend() -> tuple[bool, str]:
         return False, "PROFUSION_FORCE_REFERENCE=1"
     err: Exception | None = None
     try:
-        import profusion_live._C  # noqa: F401  (registers torch.ops.profusion.*)
+        import profusion_live._C  # type: ignore[import-not-found]  # noqa: F401  (registers torch.ops.profusion.*)
         return True, ""
     except ImportError as e:
         err = e
@@ -66,7 +88,7 @@ def _select_backend() -> tuple[bool, str]:
         try:
             _jit_load()
             return True, ""
-        except Exception as e:  # compiler missing, build error, ...
+        except Exception as e:  # noqa: BLE001  (compiler missing, build error, ...: any failure means the fallback)
             err = e
     warnings.warn(f"profusion_live.ops: fast C++ kernels unavailable ({err}); using the slow pure-torch reference. "
                   f"To get them, {_BUILD_HINT}.", RuntimeWarning, stacklevel=3)
@@ -103,7 +125,7 @@ def simd_levels() -> list[int]:
     return list(range(_SIMD_MAX + 1)) if _HAVE_EXT else []
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def has_kernel(name: str) -> bool:
     """Whether the C++ extension provides ``torch.ops.profusion.<name>`` (False on the reference backend)."""
     if not _HAVE_EXT:
@@ -125,28 +147,46 @@ def ro_sample_points(depth: torch.Tensor, stride: int, v0: int, fx: float, fy: f
                                                 float(cy), float(depth_min), float(depth_max))
 
 
-def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets: list[torch.Tensor],
-            strides: list[int], pose: np.ndarray, delta: np.ndarray, fit: float, ok: bool, ref_cam_world: torch.Tensor,
-            ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor, dims: tuple[int, int, int],
-            geom: torch.Tensor, s0: float, iterations: int, early_stop: bool, early_trans: float,
-            early_rot_deg: float, max_advantage: int, simd: int = -1, budget_s: float = 0.0,
-            budget_min_iterations: int = 4) -> tuple[np.ndarray, float, int, int, int, bool]:
+def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets: Sequence[torch.Tensor],
+            strides: Sequence[int], start: RoStep, ref_cam_world: torch.Tensor, ref_intr: torch.Tensor,
+            ref_size: tuple[int, int], tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor,
+            params: RoLoopParams) -> RoLoopResult:
     """RO iterations after the first sweep, in C++ (mirrors ``RandomizedOptimizer._loop``, the oracle; C++ only).
 
-    ``sets[l]`` float32 [n_sets, K_l, 6] with pixel stride ``strides[l]``; ``pose``/``delta``/``fit``/``ok``:
-    the state after the first sweep; ``budget_s`` > 0: stop once that many seconds have passed, but not before
-    ``budget_min_iterations`` iterations. Returns (pose, fit, successes after the first sweep, iterations in
-    all, point lookups after the first sweep, stopped by the budget)."""
+    ``depth`` [H,W] float32 and ``intr`` (fx, fy, cx, cy attributes) of the frame, sampled in (depth_min,
+    depth_max]; ``sets[l]`` float32 [n_sets, K_l, 6] (n_sets >= 1) with pixel stride ``strides[l]``; ``start``:
+    the first sweep's :class:`RoStep` (pose, delta, fit, ok); the reference camera and volume as
+    :func:`ro_fitness`; ``params``: the schedule."""
     dims = _dims3(dims)
     _check_device(depth, "ro_loop")
+    if not sets or len(sets) != len(strides):
+        raise ConfigError(f"ops.ro_loop: one particle set tensor per level is needed, got {len(sets)} for "
+                          f"{len(strides)} strides")
+    if any(s.dim() != 3 or s.shape[0] < 1 for s in sets):
+        raise ConfigError(f"ops.ro_loop: sets[l] must be [n_sets >= 1, K, 6], got "
+                          f"{[tuple(s.shape) for s in sets]}")
     dev = depth.device
+    p = params
     o = torch.ops.profusion.ro_loop(
         depth, float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), float(depth_min), float(depth_max),
-        list(sets), [int(x) for x in strides], _f64(pose, dev), _f64(delta, dev), float(fit), bool(ok),
-        ref_cam_world, ref_intr, int(ref_size[0]), int(ref_size[1]), tsdf, dims[0], dims[1], dims[2], geom,
-        float(s0), int(iterations), bool(early_stop), float(early_trans), float(early_rot_deg), int(max_advantage),
-        int(simd), float(budget_s), int(budget_min_iterations)).cpu().numpy()
-    return o[:16].reshape(4, 4).copy(), float(o[16]), int(o[17]), int(o[18]), int(o[19]), bool(o[20])
+        list(sets), [int(x) for x in strides], _f64(start.pose, dev), _f64(start.delta, dev), float(start.fit),
+        bool(start.ok), ref_cam_world, ref_intr, int(ref_size[0]), int(ref_size[1]), tsdf, dims[0], dims[1], dims[2],
+        geom, s0=float(p.s0), iterations=int(p.iterations), early_stop=bool(p.early_stop),
+        early_trans=float(p.early_trans), early_rot_deg=float(p.early_rot_deg), max_advantage=int(p.max_advantage),
+        simd=int(p.simd), budget_s=float(p.budget_s), budget_min_iterations=int(p.budget_min_iterations))
+    return RoLoopResult.unpack(o.cpu().numpy())
+
+
+def volume_geom(origin, voxel_size: float, device: str | torch.device = "cpu") -> torch.Tensor:
+    """The ``geom`` argument of the volume ops: float32 (origin_x, origin_y, origin_z, voxel_size) on ``device``.
+    A voxel size that is not a finite number > 0 raises :class:`ConfigError` (the kernels divide by it)."""
+    vs = float(voxel_size)
+    if not (math.isfinite(vs) and vs > 0):
+        raise ConfigError(f"voxel size must be a finite number > 0, got {voxel_size!r}")
+    o = [float(x) for x in np.asarray(origin, dtype=np.float64).reshape(3)]
+    if not all(math.isfinite(x) for x in o):
+        raise ConfigError(f"volume origin must be finite, got {o}")
+    return torch.tensor([*o, vs], dtype=torch.float32, device=device)
 
 
 def _f64(a: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -195,29 +235,28 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
     return _reference.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, (W, H), tsdf, dims, geom)
 
 
-def ro_iterate(points: torch.Tensor, particles: torch.Tensor, scale: np.ndarray,
+def ro_step(points: torch.Tensor, particles: torch.Tensor, scale: np.ndarray,
                pose: np.ndarray, ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int],
                tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor, max_advantage: int,
-               simd: int = -1) -> tuple[np.ndarray, float, bool, np.ndarray, float, int, int]:
+               simd: int = -1) -> RoStep:
     """One RO iteration: :func:`ro_fitness` of every particle, then the update of METHOD.md section 3.
 
     ``scale`` (6) and ``pose`` (4x4 T_world_cam) are float64 numpy; the kernel scores candidates with their
-    float32 copies, the update is computed in double. Returns (new pose, fit, ok, |delta| 6-vector, fit0, count0, n_better), as
-    :func:`profusion_live.ops._reference.ro_step`.
+    float32 copies, the update is computed in double (the reference: :func:`ro_fitness` +
+    :func:`profusion_live.ops._reference.ro_update`).
     """
     dims = _dims3(dims)
     W, H = int(ref_size[0]), int(ref_size[1])
-    _check_device(points, "ro_iterate")
+    _check_device(points, "ro_step")
     s64, p64 = _f64(scale, points.device), _f64(pose, points.device)
     if _HAVE_EXT:
-        o = torch.ops.profusion.ro_iterate(points, particles, s64, p64,
+        o = torch.ops.profusion.ro_step(points, particles, s64, p64,
                                            ref_cam_world, ref_intr, W, H, tsdf, dims[0], dims[1], dims[2], geom,
                                            int(max_advantage), int(simd)).cpu().numpy()
-        return (o[:16].reshape(4, 4).copy(), float(o[16]), bool(o[17]), o[18:24].copy(), float(o[24]), int(o[25]),
-                int(o[26]))
+        return RoStep.unpack(o)
     sums, counts = ro_fitness(points, particles, s64.float(), p64.float(), ref_cam_world, ref_intr, (W, H), tsdf,
                               dims, geom, simd)
-    return _reference.ro_step(sums.numpy(), counts.numpy(), particles.numpy(), scale, pose, max_advantage)
+    return _reference.ro_update(sums.numpy(), counts.numpy(), particles.numpy(), scale, pose, max_advantage)
 
 
 _EMPTY_U8 = torch.empty(0, dtype=torch.uint8)
@@ -254,41 +293,23 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
 
 
 def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor, dims: tuple[int, int, int],
-                      geom: torch.Tensor, trunc: float, huber: float = 0.01, simd: int = -1) -> np.ndarray:
+                      geom: torch.Tensor, trunc: float, huber: float = 0.01, simd: int = -1) -> RefineTerms:
     """Gauss-Newton terms of the dense point-to-TSDF refinement of ``pose`` (4x4 float64 T_world_cam).
 
     ``points`` [N,3] float32 camera frame. A point counts where all 8 trilinear corners are observed inside the
     truncation band (|tsdf| < 1); residual = trunc * trilinear tsdf (metres), Huber threshold ``huber`` (metres).
-    Returns float64 [29]: H upper triangle (21, row-major), g (6), Huber cost, point count (see
-    :func:`unpack_refine`). ``simd``: -1 auto, 0 scalar, 1 avx2, 2 avx512.
+    ``simd``: -1 auto, 0 scalar, 1 avx2, 2 avx512.
     """
     dims = _dims3(dims)
     p64 = np.ascontiguousarray(pose, dtype=np.float64)
     if has_kernel("refine_accumulate"):
-        return torch.ops.profusion.refine_accumulate(points, torch.from_numpy(p64), tsdf, dims[0], dims[1], dims[2],
-                                                     geom, float(trunc), float(huber), int(simd)).numpy()
+        return RefineTerms.unpack(torch.ops.profusion.refine_accumulate(
+            points, torch.from_numpy(p64), tsdf, dims[0], dims[1], dims[2], geom, float(trunc), float(huber),
+            int(simd)).numpy())
     if simd not in (-1, 0):
         raise RuntimeError(f"simd level {simd} requested but the C++ kernels are unavailable ({_WHY})")
     _check_ref_args(tsdf, dims, geom)
     return _reference.refine_accumulate(points, p64, tsdf, dims, geom, trunc, huber)
-
-
-def _sym_index() -> np.ndarray:
-    idx = np.zeros((6, 6), dtype=np.int64)
-    q = 0
-    for a in range(6):
-        for b in range(a, 6):
-            idx[a, b] = idx[b, a] = q
-            q += 1
-    return idx
-
-
-_SYM = _sym_index()
-
-
-def unpack_refine(acc: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """(H 6x6 symmetric, g 6, Huber cost, point count) from the [29] output of :func:`refine_accumulate`."""
-    return acc[_SYM], np.asarray(acc[21:27], dtype=np.float64), float(acc[27]), int(round(float(acc[28])))
 
 
 def integrate_ex(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tensor, cam_world: torch.Tensor,
@@ -321,6 +342,6 @@ def advise_hugepage(t: torch.Tensor) -> bool:
     """Ask for transparent huge pages on a large CPU tensor (madvise). Call on ``torch.empty`` storage before
     filling it (e.g. ``tsdf = torch.empty(n, dtype=torch.float16); advise_hugepage(tsdf); tsdf.fill_(1)``).
     Returns False (and does nothing) without the C++ extension or where the kernel refuses."""
-    if not _HAVE_EXT or not t.device.type == "cpu":
+    if not _HAVE_EXT or t.device.type != "cpu":
         return False
     return bool(torch.ops.profusion.advise_hugepage(t))

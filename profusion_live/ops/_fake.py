@@ -15,8 +15,8 @@ def _ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, ref_wid
     return points.new_empty((K,)), points.new_empty((K,), dtype=torch.int32)
 
 
-@torch.library.register_fake(_lib + "ro_iterate")
-def _ro_iterate(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
+@torch.library.register_fake(_lib + "ro_step")
+def _ro_step(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
                 dim_z, geom, max_advantage, simd):
     return scale.new_empty((27,))
 

@@ -12,9 +12,19 @@ import numpy as np
 import torch
 
 from profusion_live.geometry import quat_to_rot
+from profusion_live.ops.structs import RefineTerms, RoStep
 
-__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate", "refine_residuals", "huber",
-           "refine_accumulate", "register_depth"]
+__all__ = [
+    "brick_voxel_index",
+    "huber",
+    "integrate",
+    "particle_maps",
+    "refine_accumulate",
+    "refine_residuals",
+    "register_depth",
+    "ro_fitness",
+    "ro_update",
+]
 
 _F32 = torch.float32
 
@@ -94,16 +104,16 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
     return sums.to(_F32), counts
 
 
-def ro_step(sums: np.ndarray, counts: np.ndarray, particles: np.ndarray, scale: np.ndarray, pose: np.ndarray,
-            max_advantage: int) -> tuple[np.ndarray, float, bool, np.ndarray, float, int, int]:
-    """One RO update from scored particles (METHOD.md section 3), in float64 numpy: the oracle of
-    ``ro_iterate``'s C++ step. Returns (new pose, fit, ok, |delta| 6-vector, fit0, count0, n_better)."""
+def ro_update(sums: np.ndarray, counts: np.ndarray, particles: np.ndarray, scale: np.ndarray, pose: np.ndarray,
+              max_advantage: int) -> RoStep:
+    """One RO update from scored particles (METHOD.md section 3), in float64 numpy: the oracle of the update in
+    ``ro_step`` (the C++ op = the fitness kernel + this update)."""
     cnt = np.asarray(counts).astype(np.int64)
     fit = np.where(cnt > 0, np.asarray(sums).astype(np.float64) / np.maximum(cnt, 1), 1.0)
     f0, c0 = float(fit[0]), int(cnt[0])
     better = np.flatnonzero((fit[1:] < f0) & (cnt[1:] > c0 / 2))[:max_advantage] + 1
     if better.size == 0:
-        return np.array(pose, dtype=np.float64), f0, False, np.zeros(6), f0, c0, 0
+        return RoStep(np.array(pose, dtype=np.float64), f0, False, np.zeros(6), f0, c0, 0)
     w = f0 - fit[better]
     wsum = w.sum()
     P = np.asarray(particles)[better].astype(np.float64)
@@ -124,7 +134,7 @@ def ro_step(sums: np.ndarray, counts: np.ndarray, particles: np.ndarray, scale: 
     out[:3, :3] = quat_to_rot(q) @ T[:3, :3]
     out[:3, 3] = T[:3, 3] + dt_m
     new_fit = float((w * fit[better]).sum() / wsum)
-    return out, new_fit, True, np.abs(np.concatenate([dt_m, q[:3]])), f0, c0, int(better.size)
+    return RoStep(out, new_fit, True, np.abs(np.concatenate([dt_m, q[:3]])), f0, c0, int(better.size))
 
 
 def _rigid_inverse_rows(cw: torch.Tensor) -> list[list[float]]:
@@ -150,7 +160,7 @@ def _free_space_bricks(depth: torch.Tensor, dmax: torch.Tensor, tr: torch.Tensor
     ok = (d > 0) & (d <= dmax)
     d, u, v = d[ok], uu[ok].to(_F32), vv[ok].to(_F32)
     x0, y0 = (u - cx) / fx, (v - cy) / fy
-    f = lambda x: torch.tensor(x, dtype=_F32)  # noqa: E731
+    f = lambda x: torch.tensor(x, dtype=_F32)
     o = [f(wc[r][3]) for r in range(3)]
     dirs = [(wc[r][0] * x0 + wc[r][1] * y0) + f(wc[r][2]) for r in range(3)]
     t0 = torch.zeros_like(d)
@@ -207,7 +217,7 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     nb = [d // 8 for d in dims]
     tr = torch.tensor(trunc, dtype=_F32)
     dmax = torch.tensor(depth_max, dtype=_F32)
-    n = int(math.ceil(2.0 * float(tr) / (4.0 * vs))) + 1
+    n = math.ceil(2.0 * float(tr) / (4.0 * vs)) + 1
     wc = _rigid_inverse_rows(cam_world)
     cw = [[float(v) for v in row] for row in cam_world.detach().to(_F32).tolist()]
 
@@ -258,9 +268,9 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     dd = depth.reshape(-1)[pix]
     sel = (dd > 0) & (dd <= dmax)
     cxx, cyy, czz, idx, uf, vf, pix, dd = (t[sel] for t in (cxx, cyy, czz, idx, uf, vf, pix, dd))
-    a = (uf - cx) / fx
-    b = (vf - cy) / fy
-    ray = torch.sqrt((a * a + b * b) + 1.0)
+    ra = (uf - cx) / fx
+    rb = (vf - cy) / fy
+    ray = torch.sqrt((ra * ra + rb * rb) + 1.0)
     dist = torch.sqrt((cxx * cxx + cyy * cyy) + czz * czz)
     sdf = dd - dist / ray
     sel = sdf >= -tr
@@ -405,15 +415,16 @@ def huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
 
 @torch.no_grad()
 def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor, dims: tuple[int, int, int],
-                      geom: torch.Tensor, trunc: float, huber_delta: float) -> np.ndarray:
+                      geom: torch.Tensor, trunc: float, huber_delta: float) -> RefineTerms:
     """Gauss-Newton terms of the dense point-to-TSDF refinement (``kernels/refine/refine_impl.h``) from
-    :func:`refine_residuals` with Huber weights. Returns float64 [29]: H = sum w J J^T upper triangle (21,
-    row-major), g = sum w J r (6), Huber cost, count. Float32 per point (as the scalar kernel), float64 sums."""
+    :func:`refine_residuals` with Huber weights: H = sum w J J^T, g = sum w J r, Huber cost, count, summed in the
+    kernel's packed layout (H upper triangle row-major, g, cost, count). Float32 per point (as the scalar kernel),
+    float64 sums."""
     out = np.zeros(29)
     valid, r, J = refine_residuals(points, pose, tsdf, dims, geom, trunc)
     r, J = r[valid], J[valid]
     if r.numel() == 0:
-        return out
+        return RefineTerms.unpack(out)
     wt, cost = huber(r, huber_delta)
     q = 0
     for a in range(6):
@@ -424,7 +435,7 @@ def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor
         out[21 + a] = float((wj * r).double().sum())
     out[27] = float(cost.double().sum())
     out[28] = float(r.numel())
-    return out
+    return RefineTerms.unpack(out)
 
 
 def register_depth(depth: np.ndarray, depth_intr: tuple[float, float, float, float], T_color_depth: np.ndarray,

@@ -105,11 +105,9 @@ class ReferenceTracker:
             pts = fp._cache[key] = fp.sample_grid(stride, v0)
         return torch.from_numpy(pts)
 
-    def _iterate(self, pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size):
-        new, fit, ok, delta, fit0, count0, _ = ops.ro_iterate(
-            pts, self.sets[k][set_idx], s, pose, ref_cw, ref_i, ref_size, self.vol.tsdf, self.vol.dims,
-            self.vol.geom, MAX_ADVANTAGE)
-        return new, float(fit), bool(ok), np.asarray(delta, np.float64), float(fit0), int(count0)
+    def _step(self, pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size) -> ops.RoStep:
+        return ops.ro_step(pts, self.sets[k][set_idx], s, pose, ref_cw, ref_i, ref_size, self.vol.tsdf,
+                           self.vol.dims, self.vol.geom, MAX_ADVANTAGE)
 
     def optimize(self, fp: FramePoints, cands: list[tuple[str, np.ndarray]]) -> ROResult:
         """RO from the candidates (one first sweep each, the lowest fit continues; ties to the network)."""
@@ -124,10 +122,10 @@ class ReferenceTracker:
         n0 = int(pts.shape[0])
         if n0 == 0:
             return ROResult(cands[0][1], 1.0, 1.0, False, 0, 0, 0, [1.0] * len(cands), 0, 0, 0)
-        trials = [self._iterate(pts, k, 0, s, p, ref_cw, ref_i, ref_size) for _, p in cands]
-        fits = [t[1] for t in trials]
+        trials = [self._step(pts, k, 0, s, p, ref_cw, ref_i, ref_size) for _, p in cands]
+        fits = [t.fit for t in trials]
         best = min(range(len(cands)), key=lambda i: (fits[i], 0 if cands[i][0] == "regressor" else 1))
-        pose, fit, ok, delta, fit0, count0 = trials[best]
+        pose, fit, ok, delta, fit0, count0, _ = trials[best]
         lookups = k * n0 * len(cands)
         if single and not ok:  # ROSEFusion: re-derive the initial search size, carried to later frames
             s0 = self.s0_seq = 0.18 * fit0
@@ -157,10 +155,11 @@ class ReferenceTracker:
             if pts.shape[0] == 0:
                 ok, delta = False, np.zeros(6)
                 continue
-            pose, fit, ok, delta, _, _ = self._iterate(pts, k, (it - 1) % N_SETS, s, pose, ref_cw, ref_i, ref_size)
+            st = self._step(pts, k, (it - 1) % N_SETS, s, pose, ref_cw, ref_i, ref_size)
+            pose, fit, ok, delta = st.pose, st.fit, st.ok, st.delta
             lookups += k * int(pts.shape[0])
             successes += int(ok)
-        return ROResult(pose=orthonormalize(pose), fit=fit, start_fit=trials[best][4], ok=successes > 0,
+        return ROResult(pose=orthonormalize(pose), fit=fit, start_fit=trials[best].fit0, ok=successes > 0,
                         successes=successes, iterations=it, start_index=best, start_fits=fits, coverage=count0,
                         n_points=n0, lookups=lookups)
 

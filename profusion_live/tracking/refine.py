@@ -100,16 +100,15 @@ class DenseRefiner:
         self.degenerate = float(cfg.refine_degenerate)
         self.simd = simd
 
-    def _terms(self, pts: torch.Tensor, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
+    def _terms(self, pts: torch.Tensor, pose: np.ndarray) -> ops.RefineTerms:
         v = self.vol
-        return ops.unpack_refine(ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber,
-                                                       self.simd))
+        return ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd)
 
     def _cost(self, pts: torch.Tensor, pose: np.ndarray) -> tuple[float, int]:
         """Mean robust cost over all sampled points (a point without valid interpolation: residual = trunc)."""
         v = self.vol
         acc = ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd)
-        c, n, m = float(acc[27]), int(acc[28]), len(pts)
+        c, n, m = acc.cost, acc.n, len(pts)
         d, tr = self.huber, self.vol.trunc
         worst = d * (tr - 0.5 * d) if tr > d else 0.5 * tr * tr
         return (c + worst * (m - n)) / max(m, 1), n

@@ -187,13 +187,11 @@ class RandomizedOptimizer:
         self.use_kernel_loop = True
         """Run the iterations after the first sweep in C++ (``ops.ro_loop``) when built; False: the Python loop."""
 
-    def _iterate(self, pts: torch.Tensor, k: int, set_idx: int, s: np.ndarray, pose: np.ndarray,
-                 ref_cw: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int]):
-        """One RO iteration: (new pose, fit, success, |delta| 6-vector, fit of the pose, points it keeps)."""
-        new, fit, ok, delta, fit0, count0, _ = ops.ro_iterate(
-            pts, self.sets_t[k][set_idx], s, pose, ref_cw, ref_intr, ref_size,
-            self.vol.tsdf, self.vol.dims, self.vol.geom, self.cfg.max_advantage)
-        return new, fit, ok, delta, fit0, count0
+    def _step(self, pts: torch.Tensor, k: int, set_idx: int, s: np.ndarray, pose: np.ndarray,
+              ref_cw: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int]) -> ops.RoStep:
+        """One RO iteration (``ops.ro_step``) with particle set ``set_idx`` of level size ``k``."""
+        return ops.ro_step(pts, self.sets_t[k][set_idx], s, pose, ref_cw, ref_intr, ref_size,
+                           self.vol.tsdf, self.vol.dims, self.vol.geom, self.cfg.max_advantage)
 
     def optimize(self, fp: FramePoints, starts: list[np.ndarray], ref_pose: np.ndarray,
                  ref_intr: Intrinsics, deadline: float | None = None) -> ROResult:
@@ -224,62 +222,61 @@ class RandomizedOptimizer:
             tkey = ("trial", ref_key, st.tobytes())
             t = fp.ro_cache.get(tkey)
             if t is None:
-                t = fp.ro_cache[tkey] = self._iterate(pts, k, 0, s, st, ref_cw, ref_i, ref_size)
+                t = fp.ro_cache[tkey] = self._step(pts, k, 0, s, st, ref_cw, ref_i, ref_size)
                 lookups += k * n0
             trials.append(t)
-        best = int(np.argmin([t[1] for t in trials]))
-        start_fits = [float(t[1]) for t in trials]
+        best = int(np.argmin([t.fit for t in trials]))
+        start_fits = [float(t.fit) for t in trials]
         rkey = ("run", ref_key, starts[best].tobytes())
         done = fp.ro_cache.get(rkey)
         if done is not None:
             return dataclasses.replace(done, start_index=best, start_fits=start_fits, lookups=lookups)
-        pose, fit_it, ok, delta, start_fit, coverage = trials[best]
+        start = trials[best]
         budget = 0.0 if deadline is None else max(1e-6, deadline - time.perf_counter())
         min_it = 1 + len(self.levels)  # the first sweep and one full level cycle before a budget stop
+        params = ops.RoLoopParams(cfg.s0, cfg.iterations, cfg.early_stop, cfg.early_stop_trans, cfg.early_stop_rot_deg,
+                                  cfg.max_advantage, budget_s=budget, budget_min_iterations=min_it)
         if ops.has_kernel("ro_loop") and self.use_kernel_loop:
             loop = ops.ro_loop(
                 fp.depth_tensor, fp.intr, fp.depth_min, fp.depth_max, [self.sets_t[kl] for kl, _ in self.levels],
-                [st for _, st in self.levels], pose, delta, fit_it, ok, ref_cw, ref_i, ref_size, self.vol.tsdf,
-                self.vol.dims, self.vol.geom, cfg.s0, cfg.iterations, cfg.early_stop, cfg.early_stop_trans,
-                cfg.early_stop_rot_deg, cfg.max_advantage, budget_s=budget, budget_min_iterations=min_it)
-            pose, fit_it, succ, it, lk, bstop = loop
-            successes = int(ok) + succ
+                [st for _, st in self.levels], start, ref_cw, ref_i, ref_size, self.vol.tsdf, self.vol.dims,
+                self.vol.geom, params)
         else:
-            pose, fit_it, successes, it, lk, bstop = self._loop(fp, pose, fit_it, ok, delta, ref_cw, ref_i, ref_size,
-                                                                budget, min_it)
-        res = ROResult(pose=orthonormalize(pose), fit=float(fit_it), start_fit=float(start_fit), ok=successes > 0,
-                       successes=successes, iterations=it, start_index=best, start_fits=start_fits,
-                       coverage=int(coverage), n_points=n0, lookups=lookups + lk, budget_stop=bstop)
-        if not bstop:  # a budget-stopped run is not the run the same start would give again
+            loop = self._loop(fp, start, ref_cw, ref_i, ref_size, params)
+        successes = int(start.ok) + loop.successes
+        res = ROResult(pose=orthonormalize(loop.pose), fit=float(loop.fit), start_fit=float(start.fit0),
+                       ok=successes > 0, successes=successes, iterations=loop.iterations, start_index=best,
+                       start_fits=start_fits, coverage=int(start.count0), n_points=n0, lookups=lookups + loop.lookups,
+                       budget_stop=loop.budget_stop)
+        if not loop.budget_stop:  # a budget-stopped run is not the run the same start would give again
             fp.ro_cache[rkey] = res
         return res
 
-    def _loop(self, fp: FramePoints, pose: np.ndarray, fit_it: float, ok: bool, delta: np.ndarray,
-              ref_cw: torch.Tensor, ref_i: torch.Tensor, ref_size: tuple[int, int], budget: float = 0.0,
-              min_it: int = 4):
-        """The iterations after the first sweep, in Python (the C++ ``ro_loop`` mirrors it; fallback and
-        oracle). Returns (pose, fit, successes incl. the first sweep's, iterations, lookups after the first,
-        stopped by the time budget)."""
-        cfg = self.cfg
+    def _loop(self, fp: FramePoints, start: ops.RoStep, ref_cw: torch.Tensor, ref_i: torch.Tensor,
+              ref_size: tuple[int, int], params: ops.RoLoopParams) -> ops.RoLoopResult:
+        """The iterations after the first sweep, in Python (the C++ ``ops.ro_loop`` mirrors it, same arguments
+        and result; fallback and oracle)."""
+        p = params
         t_start = time.perf_counter()
         bstop = False
-        s = np.full(6, cfg.s0)
+        s = np.full(6, p.s0)
         level, offset, lookups = 0, 5, 0
-        successes = int(ok)
+        pose, fit_it, ok, delta = start.pose, start.fit, start.ok, start.delta
+        successes = 0
         prev_ok, s_prev = False, s
         it = 1
         cycle_start = pose.copy()
         while True:
             # Search-size rule and level schedule after every iteration.
             a = delta + 1e-3
-            s_new = cfg.s0 * fit_it * a / np.linalg.norm(a) + 1e-3
+            s_new = p.s0 * fit_it * a / np.linalg.norm(a) + 1e-3
             s = 0.9 * s_new + 0.1 * s_prev if (ok and prev_ok) else s_new
             prev_ok, s_prev = ok, s
             if ok:
-                if cfg.early_stop and level == len(self.levels) - 1:
+                if p.early_stop and level == len(self.levels) - 1:
                     moved_t = np.linalg.norm(pose[:3, 3] - cycle_start[:3, 3])
                     moved_r = np.degrees(rotation_angle(pose[:3, :3] @ cycle_start[:3, :3].T))
-                    if moved_t < cfg.early_stop_trans and moved_r < cfg.early_stop_rot_deg:
+                    if moved_t < p.early_trans and moved_r < p.early_rot_deg:
                         break
                 level = (level + 1) % len(self.levels)
                 if level == 0:
@@ -287,9 +284,9 @@ class RandomizedOptimizer:
             else:
                 level = 0
                 cycle_start = pose.copy()
-            if it >= cfg.iterations:
+            if it >= p.iterations:
                 break
-            if budget > 0 and it >= min_it and time.perf_counter() - t_start >= budget:
+            if p.budget_s > 0 and it >= p.budget_min_iterations and time.perf_counter() - t_start >= p.budget_s:
                 bstop = True
                 break
             offset = (offset + 5) % self.levels[level][1] if self.levels[level][1] > 0 else 0
@@ -300,8 +297,9 @@ class RandomizedOptimizer:
                 it += 1
                 continue
             set_idx = it % N_SETS
-            pose, fit_it, ok, delta, _, _ = self._iterate(pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size)
+            st = self._step(pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size)
+            pose, fit_it, ok, delta = st.pose, st.fit, st.ok, st.delta
             lookups += k * int(pts.shape[0])
             successes += int(ok)
             it += 1
-        return pose, fit_it, successes, it, lookups, bstop
+        return ops.RoLoopResult(pose, float(fit_it), successes, it, lookups, bstop)
