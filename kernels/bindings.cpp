@@ -151,7 +151,7 @@ Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr
 }
 
 // Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
-// Returns float64 [29]: H upper triangle (21, row-major), g (6), Huber cost, point count (decoded by
+// Returns float64 [kRefinePacked]: H upper triangle (21, row-major), g (6), Huber cost, point count (decoded by
 // RefineTerms.unpack in profusion_live/ops/structs.py).
 Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
                          int64_t dim_z, const Tensor& geom, double trunc, double huber, int64_t simd) {
@@ -171,7 +171,7 @@ Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor&
     a.geom = ge.data_ptr<float>();
     a.trunc = (float)trunc;
     a.huber = (float)huber;
-    Tensor out = at::empty({29}, pose.options());
+    Tensor out = at::empty({pf::kRefinePacked}, pose.options());
     pf::refine_accumulate_cpu(a, (int)simd, out.data_ptr<double>());
     return out;
 }

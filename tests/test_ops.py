@@ -152,7 +152,7 @@ def test_ro_fitness_points_at_the_bounds(level):
     gen = torch.Generator().manual_seed(7)
     dims = (64, 64, 64)
     nvox = dims[0] * dims[1] * dims[2]
-    tsdf = ((torch.rand(nvox + 16, generator=gen) * 2 - 1)).half()
+    tsdf = (torch.rand(nvox + 16, generator=gen) * 2 - 1).half()
     geom = f32([-1.6, -1.6, 0.0, 0.05])  # volume x, y in [-1.6, 1.6), z in [0, 3.2)
     W, H, fx, cx = 64, 48, 60.0, 31.5
     intr = f32([fx, fx, cx, 23.5])
@@ -358,10 +358,98 @@ def test_force_reference_subprocess():
             "pts = torch.rand(50, 3) * 0.8 + torch.tensor([0.4, 0.4, 0.4])\n"
             "r = o.ro_step(pts, P, np.full(6, 0.05), np.eye(4), torch.eye(4), torch.tensor([50., 50., 10., 10.]),"
             " (100, 100), t, (16, 16, 16), torch.tensor([0., 0., 0., 0.1]), 200)\n"
-            "print(r[0].shape, type(r[2]).__name__, 0 < r[5] <= 50)\n")
+            "print(r.pose.shape, type(r.ok).__name__, 0 < r.count0 <= 50, type(r).__name__)\n")
     env = dict(os.environ, PROFUSION_FORCE_REFERENCE="1")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
+                         check=False)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.split("\n")
     assert lines[0] == "torch reference" and lines[1] == "1" and lines[2] == "[]"
-    assert lines[3] == "(4, 4) bool True", lines[3]  # ro_step through the reference
+    assert lines[3] == "(4, 4) bool True RoStep", lines[3]  # ro_step through the reference
+
+
+# ----------------------------------------------------------------------------------------------- guards
+@pytest.mark.parametrize("vs", [0.0, -0.01, math.inf, math.nan])
+def test_voxel_size_must_be_finite_and_positive(vs):
+    """The kernels divide by the voxel size (integrate converts 2 trunc / (4 vs) to int): 0 / inf / NaN never
+    reach them. ops.volume_geom (the one maker of geom) and the volume raise ConfigError; the C++ ops refuse a
+    geom with such a voxel size themselves (TORCH_CHECK)."""
+    from profusion_live.errors import ConfigError
+    from profusion_live.fusion.volume import TSDFVolume
+
+    with pytest.raises(ConfigError, match="voxel size must be a finite number > 0"):
+        ops.volume_geom((0.0, 0.0, 0.0), vs)
+    with pytest.raises(ConfigError, match="voxel size must be a finite number > 0"):
+        TSDFVolume((16, 16, 16), vs, np.zeros(3), trunc=0.04)
+    assert ops.volume_geom((0.5, -1.0, 2.0), 0.02).tolist() == f32([0.5, -1.0, 2.0, 0.02]).tolist()
+
+
+@needs_ext
+@pytest.mark.parametrize("vs", [0.0, math.inf])
+def test_kernels_refuse_a_bad_voxel_size(vs):
+    dims = (16, 16, 16)
+    tsdf, w, rgb = new_volume(dims)
+    geom = f32([0, 0, 0, vs])
+    eye = f32(np.eye(4))
+    with pytest.raises(RuntimeError, match=r"voxel size \(geom\[3\]\) must be a finite number > 0"):
+        torch.ops.profusion.integrate(torch.ones(8, 8), torch.empty(0, dtype=torch.uint8), f32([8, 8, 4, 4]), eye,
+                                      tsdf, w, rgb, *dims, geom, 0.04, 40, 8.0, 2)
+    with pytest.raises(RuntimeError, match="voxel size"):
+        ops.ro_fitness(f32([[0.1, 0.1, 0.5]]), torch.zeros(2, 6), torch.ones(6), eye, eye, f32([8, 8, 4, 4]), (8, 8),
+                       tsdf, dims, geom)
+    with pytest.raises(RuntimeError, match="voxel size"):
+        ops.refine_accumulate(f32([[0.1, 0.1, 0.5]]), np.eye(4), tsdf, dims, geom, 0.04)
+    with pytest.raises(RuntimeError, match="trunc must be a finite number > 0"):
+        torch.ops.profusion.integrate(torch.ones(8, 8), torch.empty(0, dtype=torch.uint8), f32([8, 8, 4, 4]), eye,
+                                      tsdf, w, rgb, *dims, f32([0, 0, 0, 0.01]), math.inf, 40, 8.0, 2)
+    assert bool((w == 0).all()), "a refused call writes nothing"
+
+
+@pytest.mark.parametrize("vs", ["0", "inf"])
+def test_cli_refuses_a_bad_voxel_size(tmp_path, vs):
+    """--voxel-size 0 / inf: one clear line and exit 1, no traceback."""
+    r = subprocess.run([sys.executable, "-m", "profusion_live.cli.main", "reconstruct", str(TUM), "--out",
+                        str(tmp_path / "o"), "--voxel-size", vs, "--no-mesh", "-q"],
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(Path(
+                           __file__).resolve().parents[1])}, check=False)
+    assert r.returncode == 1, r.stderr[-2000:]
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "voxel_size" in lines[0], r.stderr[-2000:]
+
+
+def _loop_case(n_sets: int):
+    dims = (16, 16, 16)
+    tsdf, _, _ = new_volume(dims)
+    geom = f32([-0.08, -0.08, 0.2, 0.01])
+    sets = [torch.zeros(n_sets, 4, 6)]
+    depth = torch.full((24, 32), 0.3)
+    from profusion_live.frame import Intrinsics
+    intr = Intrinsics(20.0, 20.0, 16.0, 12.0, 32, 24)
+    start = ops.RoStep(np.eye(4), 0.5, True, np.full(6, 0.01), 0.5, 10, 1)
+    params = ops.RoLoopParams(0.09, 6, True, 0.003, 0.3, 200, simd=0)
+    return (depth, intr, 0.1, 8.0, sets, [4], start, f32(np.eye(4)), f32([20.0, 20.0, 16.0, 12.0]), (32, 24), tsdf,
+            dims, geom, params)
+
+
+def test_ro_loop_needs_a_particle_set():
+    """n_sets = 0 would be `it % 0` in the loop: ops.ro_loop raises ConfigError, the op itself refuses
+    (TORCH_CHECK), and RoLoopParams refuses no iterations / no advantage set."""
+    from profusion_live.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"sets\[l\] must be \[n_sets >= 1, K, 6\]"):
+        ops.ro_loop(*_loop_case(0))
+    with pytest.raises(ConfigError, match="must be >= 1"):
+        ops.RoLoopParams(0.09, 0, True, 0.003, 0.3, 200)
+    with pytest.raises(ConfigError, match="must be >= 1"):
+        ops.RoLoopParams(0.09, 20, True, 0.003, 0.3, 0)
+    if not ops.has_kernel("ro_loop"):
+        return
+    depth, intr, dmin, dmax, sets, strides, start, cw, ri, size, tsdf, dims, geom, p = _loop_case(0)
+    args = (depth, intr.fx, intr.fy, intr.cx, intr.cy, dmin, dmax, sets, strides, torch.from_numpy(start.pose),
+            torch.from_numpy(start.delta), start.fit, start.ok, cw, ri, *size, tsdf, *dims, geom, p.s0, p.iterations,
+            p.early_stop, p.early_trans, p.early_rot_deg, p.max_advantage, p.simd, p.budget_s,
+            p.budget_min_iterations)
+    with pytest.raises(RuntimeError, match=r"n_sets >= 1"):
+        torch.ops.profusion.ro_loop(*args)
+    r = ops.ro_loop(*_loop_case(2))  # with sets it runs: a RoLoopResult
+    assert isinstance(r, ops.RoLoopResult) and r.iterations >= 1 and r.pose.shape == (4, 4)

@@ -4,6 +4,8 @@ build without CUDA, and the --device resolution."""
 from __future__ import annotations
 
 import os
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,6 +77,14 @@ class Case:
         return (self.depth, self.color, self.intr, cw, self.tsdf.clone(), self.weight.clone(), self.rgb.clone(),
                 *self.dims, self.geom, 0.08, 40, 5.0, 2)
 
+    def integrate_ex_args(self, deintegrate=False):
+        pw = torch.rand(self.depth.shape, generator=torch.Generator().manual_seed(5)).clamp_(0.05, 1.0).to(self.dev)
+        return (*self.integrate_args(), pw, 4, deintegrate)
+
+    def refine_args(self, pts, simd=0):
+        pose = torch.from_numpy(self.T).to(self.dev)
+        return (pts, pose, self.tsdf, *self.dims, self.geom, 0.08, 0.01, simd)
+
 
 @pytest.fixture(scope="module")
 def cpu_case():
@@ -90,19 +100,30 @@ def cuda_case():
 
 # --------------------------------------------------------------------------------------------------- CPU (here)
 OPS = ["ro_sample_points", "ro_fitness", "ro_step", "ro_loop", "integrate", "register_depth"]
+CPU_ONLY_OPS = ["integrate_ex", "refine_accumulate"]  # no CUDA body yet (bindings_cuda.cpp: cpu_only)
 
 
 def _args(case: Case, name: str):
     pts = case.points()
     return {"ro_sample_points": (case.depth, 8, 5, *TUM_INTR, 0.1, 5.0), "ro_fitness": case.fitness_args(pts),
             "ro_step": case.step_args(pts), "ro_loop": case.loop_args(iterations=6),
-            "integrate": case.integrate_args(), "register_depth": case.register_args()}[name]
+            "integrate": case.integrate_args(), "register_depth": case.register_args(),
+            "integrate_ex": case.integrate_ex_args(), "refine_accumulate": case.refine_args(pts)}[name]
 
 
 @needs_ext
-@pytest.mark.parametrize("name", OPS)
+@pytest.mark.parametrize("name", OPS + CPU_ONLY_OPS)
 def test_opcheck_cpu(cpu_case, name):
     torch.library.opcheck(getattr(P, name), _args(cpu_case, name))
+
+
+@needs_ext
+def test_opcheck_covers_every_kernel_op():
+    """Every op of the library is opcheck-ed above, but the host utilities (cpu_simd_level, cuda_built,
+    advise_hugepage: no tensor result, nothing to trace)."""
+    text = (Path(__file__).resolve().parents[1] / "kernels" / "bindings.cpp").read_text()
+    defined = set(re.findall(r'm\.def\("(\w+)\(', text))
+    assert defined - {"cpu_simd_level", "cuda_built", "advise_hugepage"} == set(OPS + CPU_ONLY_OPS)
 
 
 @needs_ext
@@ -110,7 +131,7 @@ def test_build_without_cuda_gives_one_clear_line():
     if ops.cuda_built():
         pytest.skip("this build has the CUDA kernels")
     ks = torch._C.DispatchKeySet(torch._C.DispatchKey.CUDA)
-    for name in OPS:  # the CUDA slot of every op holds the stub of bindings.cpp
+    for name in OPS + CPU_ONLY_OPS:  # the CUDA slot of every op holds the stub of bindings.cpp
         with pytest.raises(RuntimeError, match=f"profusion::{name}: profusion_live._C was built without CUDA"):
             getattr(P, name).default.redispatch(ks, *(_args_stub(name)))
 
@@ -123,6 +144,8 @@ def _args_stub(name: str):
             "ro_loop": (z, 1.0, 1.0, 1.0, 1.0, 0.1, 8.0, [z], [1], z, z, 0.5, True, z, z, 1, 1, z, 8, 8, 8, z, 0.09,
                         2, True, 0.003, 0.3, 1, -1, 0.0, 4),
             "integrate": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2),
+            "integrate_ex": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2, z, 1, False),
+            "refine_accumulate": (z, z, z, 8, 8, 8, z, 0.04, 0.01, -1),
             "register_depth": (z, z, z, z, 1, 1, 0.05, 8)}[name]
 
 

@@ -126,7 +126,8 @@ struct RefineArgs {
 };
 
 // Gauss-Newton terms of the dense point-to-TSDF refinement (kernels/refine/refine_impl.h):
-// out[29] = H upper triangle (21, row-major), g (6), Huber cost, point count.
+// out[kRefinePacked] = H upper triangle (21, row-major), g (6), Huber cost, point count.
+constexpr int kRefinePacked = 29;
 void refine_accumulate_cpu(const RefineArgs& a, int simd, double* out);
 
 }  // namespace pf

@@ -37,6 +37,11 @@ struct RoCtx {
     float W, H;
 };
 
+// The vpmaddwd index paths pack grid coordinates (ix, iy) as 16-bit lanes and multiply by nby*nbz in 16 bits:
+// they need dx, dy < 2^15 and nby*nbz < 2^15 (every real volume); otherwise the 32-bit multiply path runs.
+// Both paths compute the same indices.
+inline bool small_bricks(const RoCtx& c) { return (int64_t)c.nby * c.nbz < 32768 && c.dx < 32768 && c.dy < 32768; }
+
 template <bool kFrustum>
 void tile_scalar(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum, int32_t* cnt) {
     float s = 0.f;
@@ -79,7 +84,7 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
     const __m512 Wv = _mm512_set1_ps(c.W), Hv = _mm512_set1_ps(c.H);
     const __m512i nbyv = _mm512_set1_epi32(c.nby), nbzv = _mm512_set1_epi32(c.nbz), seven = _mm512_set1_epi32(7);
     const __m512i dxi = _mm512_set1_epi32(c.dx), dyi = _mm512_set1_epi32(c.dy), dzi = _mm512_set1_epi32(c.dz);
-    const bool small_bricks = (int64_t)c.nby * c.nbz < 32768 && c.dx / 8 < 32768 && c.nby < 32768;
+    const bool packed16 = small_bricks(c);
     const __m512i mulv = _mm512_set1_epi32((int32_t)(((uint32_t)c.nbz << 16) | (uint32_t)(c.nby * c.nbz & 0xffff)));
     __m512 acc = _mm512_setzero_ps();
     __m512i cntv = _mm512_setzero_si512();
@@ -110,7 +115,7 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
         m = _mm512_mask_cmplt_epu32_mask(m, iy, dyi);
         m = _mm512_mask_cmplt_epu32_mask(m, iz, dzi);
         __m512i b;
-        if (small_bricks) {  // bx*(nby*nbz) + by*nbz in one vpmaddwd on packed 16-bit (bx, by)
+        if (packed16) {  // bx*(nby*nbz) + by*nbz in one vpmaddwd on packed 16-bit (bx, by)
             const __m512i packed = _mm512_or_si512(_mm512_srli_epi32(ix, 3), _mm512_slli_epi32(_mm512_srli_epi32(iy, 3), 16));
             b = _mm512_add_epi32(_mm512_madd_epi16(packed, mulv), _mm512_srli_epi32(iz, 3));
         } else {
@@ -458,10 +463,10 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     }
     RoCtx c{px, py, pz, a.tsdf, a.dim[0], a.dim[1], a.dim[2], a.dim[1] / 8, a.dim[2] / 8,
             (float)a.ref_width, (float)a.ref_height};
-    const bool small_bricks = (int64_t)c.nby * c.nbz < 32768 && c.dx < 32768 && c.dy < 32768;
-    const TileFn fn_in = simd == 2 ? (small_bricks ? tile_avx512_inner : tile_avx512<false>)
+    const bool packed16 = small_bricks(c);
+    const TileFn fn_in = simd == 2 ? (packed16 ? tile_avx512_inner : tile_avx512<false>)
                                    : simd == 1 ? tile_avx2<false> : tile_scalar<false>;
-    const bool pairs = simd == 2 && small_bricks;
+    const bool pairs = simd == 2 && packed16;
     const TileFn fn_edge = simd == 2 ? tile_avx512<true> : simd == 1 ? tile_avx2<true> : tile_scalar<true>;
     thread_local std::vector<float> maps;
     thread_local std::vector<double> sums;

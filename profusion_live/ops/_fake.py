@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import torch
 
+from profusion_live.ops.structs import REFINE_PACKED, RO_LOOP_PACKED, RO_STEP_PACKED
+
 _lib = "profusion::"
 
 
@@ -18,7 +20,7 @@ def _ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, ref_wid
 @torch.library.register_fake(_lib + "ro_step")
 def _ro_step(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
                 dim_z, geom, max_advantage, simd):
-    return scale.new_empty((27,))
+    return scale.new_empty((RO_STEP_PACKED,))
 
 
 @torch.library.register_fake(_lib + "ro_sample_points")
@@ -31,7 +33,7 @@ def _ro_sample_points(depth, stride, v0, fx, fy, cx, cy, depth_min, depth_max):
 def _ro_loop(depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok, ref_cam_world,
              ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0, iterations, early_stop,
              early_trans, early_rot_deg, max_advantage, simd, budget_s, budget_min_iterations):
-    return pose.new_empty((21,))
+    return pose.new_empty((RO_LOOP_PACKED,))
 
 
 @torch.library.register_fake(_lib + "integrate")
@@ -39,6 +41,18 @@ def _integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, d
                depth_max, mark_stride, carve_stride=0):
     n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
     return depth.new_empty((n,), dtype=torch.int64)
+
+
+@torch.library.register_fake(_lib + "integrate_ex")
+def _integrate_ex(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc, max_weight,
+                  depth_max, mark_stride, pix_weight, weight_units, deintegrate):
+    n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
+    return depth.new_empty((n,), dtype=torch.int64)
+
+
+@torch.library.register_fake(_lib + "refine_accumulate")
+def _refine_accumulate(points, pose, tsdf, dim_x, dim_y, dim_z, geom, trunc, huber, simd):
+    return pose.new_empty((REFINE_PACKED,))
 
 
 @torch.library.register_fake(_lib + "register_depth")

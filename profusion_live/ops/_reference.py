@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from profusion_live.geometry import quat_to_rot
-from profusion_live.ops.structs import RefineTerms, RoStep
+from profusion_live.ops.structs import REFINE_PACKED, RefineTerms, RoStep
 
 __all__ = [
     "brick_voxel_index",
@@ -420,7 +420,7 @@ def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor
     :func:`refine_residuals` with Huber weights: H = sum w J J^T, g = sum w J r, Huber cost, count, summed in the
     kernel's packed layout (H upper triangle row-major, g, cost, count). Float32 per point (as the scalar kernel),
     float64 sums."""
-    out = np.zeros(29)
+    out = np.zeros(REFINE_PACKED)
     valid, r, J = refine_residuals(points, pose, tsdf, dims, geom, trunc)
     r, J = r[valid], J[valid]
     if r.numel() == 0:

@@ -14,7 +14,12 @@ import numpy as np
 
 from profusion_live.errors import ConfigError
 
-__all__ = ["RefineTerms", "RoLoopParams", "RoLoopResult", "RoStep"]
+__all__ = ["REFINE_PACKED", "RO_LOOP_PACKED", "RO_STEP_PACKED", "RefineTerms", "RoLoopParams", "RoLoopResult",
+           "RoStep"]
+
+RO_STEP_PACKED = 27  # = kRoStepPacked (kernels/ro/ro_step_impl.h)
+RO_LOOP_PACKED = 21  # = kRoLoopPacked
+REFINE_PACKED = 29   # refine_accumulate's output (kernels/refine/refine_cpu.cpp)
 
 
 class RoStep(NamedTuple):
