@@ -237,11 +237,12 @@ def test_cuda_fitness_random_volume():
 @_cuda
 def test_cuda_step_matches_cpu(cpu_case, cuda_case):
     pts = cpu_case.points(8, 5)
-    o_c = P.ro_step(*cpu_case.step_args(pts, simd=0))
-    o_g = P.ro_step(*cuda_case.step_args(pts.cuda())).cpu()
-    assert o_g[17] == o_c[17] and o_g[25] == o_c[25]  # ok, count0
-    assert abs(float(o_g[26] - o_c[26])) <= 1  # n_better (a fit within float rounding of fit0 may flip)
-    torch.testing.assert_close(o_g[:17], o_c[:17], rtol=1e-5, atol=1e-6)
+    c = ops.RoStep.unpack(P.ro_step(*cpu_case.step_args(pts, simd=0)).numpy())
+    g = ops.RoStep.unpack(P.ro_step(*cuda_case.step_args(pts.cuda())).cpu().numpy())
+    assert g.ok == c.ok and g.count0 == c.count0
+    assert abs(g.n_better - c.n_better) <= 1  # a fit within float rounding of fit0 may flip
+    np.testing.assert_allclose(g.pose, c.pose, rtol=1e-5, atol=1e-6)
+    assert abs(g.fit - c.fit) <= 1e-6 + 1e-5 * abs(c.fit)
 
 
 @_cuda
@@ -252,10 +253,9 @@ def test_cuda_loop_matches_cpu_and_graph_replay_is_exact(cpu_case, cuda_case, mo
         monkeypatch.setenv("PROFUSION_CUDA_GRAPH", graph)
         outs.append(P.ro_loop(*cuda_case.loop_args()).cpu())
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])  # deterministic kernels
-    o_g = outs[0]
-    T_c, T_g = o_c[:16].reshape(4, 4).numpy(), o_g[:16].reshape(4, 4).numpy()
-    assert np.linalg.norm(T_c[:3, 3] - T_g[:3, 3]) < 5e-4
-    assert abs(float(o_c[16] - o_g[16])) < 1e-3
+    c, g = ops.RoLoopResult.unpack(o_c.numpy()), ops.RoLoopResult.unpack(outs[0].numpy())
+    assert np.linalg.norm(c.pose[:3, 3] - g.pose[:3, 3]) < 5e-4
+    assert abs(c.fit - g.fit) < 1e-3
 
 
 @_cuda
