@@ -133,8 +133,8 @@ __device__ __forceinline__ double warp_sum(double v) {
 // The RO update by one block (as ro_step_cpu after the fitness): advantage set = the first max_advantage
 // improving particles in set order (block scan), weighted sums in double. *r (shared memory) is valid in every
 // thread on return. Summation order differs from the CPU's sequential sums only in the last bits.
-__device__ void step_block(const float* sums, const int32_t* counts, int64_t K, const float* particles,
-                           const double* scale, const double* pose, int max_advantage, RoStep* r) {
+__device__ void update_block(const float* sums, const int32_t* counts, int64_t K, const float* particles,
+                             const double* scale, const double* pose, int max_advantage, RoStep* r) {
     __shared__ int s_scan[kBlockThreads];
     __shared__ double s_red[9][kBlockThreads / 32];
     const double f0 = K > 0 ? ro_fit_value(sums[0], counts[0]) : 1.0;

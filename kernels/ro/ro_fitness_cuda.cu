@@ -30,7 +30,7 @@ __global__ void to_float_kernel(const double* scale, const double* pose, float* 
 __global__ void __launch_bounds__(kStepThreads) ro_update_kernel(const float* sums, const int32_t* counts, int64_t K, const float* particles,
                                  const double* scale, const double* pose, int max_advantage, double* out) {
     __shared__ RoStep st;
-    step_block(sums, counts, K, particles, scale, pose, max_advantage, &st);
+    update_block(sums, counts, K, particles, scale, pose, max_advantage, &st);
     if (threadIdx.x == 0) ro_step_pack(st, out);
 }
 

@@ -139,7 +139,7 @@ __global__ void __launch_bounds__(kStepThreads) loop_update_kernel(LoopDev d) {
     if (C->done) return;
     const int n = C->n_points, k = C->k;
     __shared__ RoStep st;
-    if (n > 0) step_block(d.sums, d.counts, k, loop_particles(d, C), C->S.s, C->S.pose, d.c.max_advantage, &st);
+    if (n > 0) update_block(d.sums, d.counts, k, loop_particles(d, C), C->S.s, C->S.pose, d.c.max_advantage, &st);
     if (threadIdx.x == 0) ro_loop_record(&C->S, &st, k, n);
 }
 
