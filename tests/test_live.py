@@ -287,10 +287,17 @@ def test_source_that_never_comes_back_gives_up_after_max_stall(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------- SIGINT
+def _restore_sigint() -> None:
+    # A test run started in the background by a shell (`pytest ... &`) inherits SIGINT ignored, and so would the
+    # child: then Python installs no KeyboardInterrupt handler and the SIGINT these tests send does nothing.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _cli(args: list[str], out: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen([sys.executable, "-m", "profusion_live.cli.main", *args, "--out", str(out)],
-                            cwd=str(REPO), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            cwd=str(REPO), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=_restore_sigint)
 
 
 def _interrupt_when_mapping(proc: subprocess.Popen, out: Path, timeout: float = 300.0) -> str:
