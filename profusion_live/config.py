@@ -77,6 +77,9 @@ class TrackingConfig:
     """Depth gate: below this share of valid depth pixels a frame is not tracked nor fused."""
     particle_seed: int = 2026
     """Seed of the generated particle sets (20 sets per size, cached on disk)."""
+    imu_max_samples: int = 20000
+    """IMU samples kept for the 'imu' start between two tracked frames (the oldest dropped beyond): bounds the
+    memory while frames are gated or lost for long (20 s of a 1 kHz gyro)."""
     features: Literal["orb", "sift"] = "orb"
     """Image features for the 'features' start and relocalisation: 'orb' or 'sift'."""
     feature_policy: Literal["on_demand", "always"] = "on_demand"
@@ -86,6 +89,12 @@ class TrackingConfig:
     """'on_demand' also matches features when RO moved the pose more than this from its start (metres)..."""
     feature_trigger_deg: float = 3.0
     """... or more than this many degrees."""
+    feature_dedup_m: float = 0.01
+    """In 'mix', a feature start pose within this distance (metres) of a cheaper start (zero motion, constant
+    velocity) ..."""
+    feature_dedup_deg: float = 1.0
+    """... and within this angle (degrees) is dropped: inside a feature pose's own noise it adds nothing but noise to
+    the first sweep."""
     feature_count: int = 1000
     """Keypoints detected per frame."""
     feature_scale: float = 1.0
@@ -101,11 +110,25 @@ class TrackingConfig:
     good_overlap: float = 0.5
     """GOOD needs at least this share of the frame's points in observed voxels at the refined pose."""
     good_inlier: float = 0.75
-    """GOOD needs at least this share of those observed points near the surface (|tsdf| < 0.5)."""
+    """GOOD needs at least this share of those observed points near the surface (|tsdf| < ``inlier_band``)."""
+    inlier_band: float = 0.5
+    """An observed point is near the surface when its |tsdf| is below this (in truncation units: within half the
+    truncation distance of the surface)."""
+    min_in_volume: float = 0.1
+    """Share of the frame's points that must lie inside the volume for the map to judge the view: below it overlap
+    and inlier read 0, and a confident feature pose becomes the frame's pose (start mode 'features_only')."""
     max_disagreement_m: float = 0.05
     """POOR when a confident feature pose and the RO result differ by more than this (metres) ..."""
     max_disagreement_deg: float = 5.0
     """... or by more than this (degrees)."""
+    feature_min_confidence: float = 0.3
+    """A feature pose takes part in the quality test (the disagreement bound above, 'features_only') only with at
+    least this confidence (``RelPose.confidence`` in [0, 1]: inlier ratio times a saturation on the inlier count):
+    weaker RANSAC fits are too often wrong to overrule RO."""
+    agree_divisor: float = 3.0
+    """Two poses agree when they differ by less than ``max_disagreement_m`` / this and ``max_disagreement_deg`` /
+    this (dimensionless; a third of the POOR bound): a POOR frame whose confident feature pose agrees with RO does
+    not count towards LOST, and weight-free starts that all agree spare the regressor ('auto' on the CPU)."""
     lost_after: int = 3
     """Consecutive non-GOOD frames (POOR, failed, gated) after which tracking is LOST (relocalisation)."""
     keyframe_every: int = 5
@@ -198,12 +221,13 @@ _AT_LEAST_1 = {
     "volume": ("max_weight", "mark_stride"),
     "tracking": ("iterations", "max_advantage", "feature_count", "feature_min_inliers", "feature_ransac_iters",
                  "lost_after", "keyframe_every", "keyframe_max", "reloc_candidates", "reloc_confirm",
-                 "refine_min_points"),
+                 "refine_min_points", "imu_max_samples"),
     "data": ("stride", "max_frames"),
 }
 _POSITIVE = {
     "volume": ("voxel_size", "trunc", "depth_max"),
-    "tracking": ("s0", "feature_scale", "feature_inlier_m", "refine_huber", "refine_max_trans", "refine_max_rot_deg"),
+    "tracking": ("s0", "feature_scale", "feature_inlier_m", "refine_huber", "refine_max_trans", "refine_max_rot_deg",
+                 "inlier_band", "agree_divisor"),
     "data": ("depth_scale", "intrinsics_scale"),
 }
 

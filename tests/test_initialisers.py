@@ -128,7 +128,7 @@ def test_on_demand_features_only_when_cheap_starts_fail():
         r = tr.process(f)
         assert r.state in ("first", "tracked")
         assert "features_match" not in r.ms
-    assert tr.policy.get("feature_retries", 0) == 0
+    assert tr.counters.feature_retries == 0
     # fr1_rpy at stride 3, then a jump of 6 more steps (~15 deg of rotation): cheap starts fall short (zero
     # motion alone ends 17 deg off); the retry with the feature pose recovers the orientation.
     fr = _rpy(10)
@@ -137,10 +137,10 @@ def test_on_demand_features_only_when_cheap_starts_fail():
     G0 = inv_se3(fr[0].T_world_cam_gt)
     for f in fr[:4]:
         tr.process(f)
-    retries = tr.policy.get("feature_retries", 0)
+    retries = tr.counters.feature_retries
     r = tr.process(fr[9])
     et, er = _err(r.pose, G0 @ fr[9].T_world_cam_gt)
-    assert tr.policy.get("feature_retries", 0) == retries + 1 and r.start_mode == "features", (r.start_mode, tr.policy)
+    assert tr.counters.feature_retries == retries + 1 and r.start_mode == "features", (r.start_mode, tr.counters)
     assert et < 0.06 and er < 3.0, (et, er, r.stats)
 
 

@@ -71,7 +71,7 @@ def test_failure_rule_network_won_keeps_its_pose_unfused_zero_won_fuses_previous
         else:
             assert r.start_mode == "zero" and r.fused and r.state == "tracked" and np.allclose(r.pose, np.eye(4))
             # zero-only (ROSEFusion) path: a failed first iteration re-derives s0 = 0.18 * fitness_0, carried on
-            assert tr.s0_seq == pytest.approx(0.18 * 1.0) and tr.policy["s0_rederived"] == 1
+            assert tr.s0_seq == pytest.approx(0.18 * 1.0) and tr.counters.s0_rederived == 1
             r2 = tr.process(_frame(2, _plane(0.5)))
             assert r2.ro.ok and tr.s0_seq == pytest.approx(0.18)
 

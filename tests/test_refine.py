@@ -264,4 +264,4 @@ def test_live_frame_budget_skips_the_refinement(room):
         out.append(tr.process(fr, first_pose=T if i == 0 else None,
                               deadline=None if i < 2 else time.perf_counter() - 1.0))
     assert "refine" in out[1].ms and "refine" not in out[2].ms
-    assert tr.policy.get("budget_skipped_refine") == 1
+    assert tr.counters.budget_skipped_refine == 1

@@ -217,3 +217,61 @@ def test_ro_deadline_stops_after_one_level_cycle_in_both_loops():
         # a budget-stopped run is not memoised as the frame's result
         again = tr.ro.optimize(fp, [tr.poses[-1]], tr.ref_pose, tr.ref_intr)
         assert not again.budget_stop and again.iterations == full.iterations
+
+
+def test_track_states_are_the_strings_of_the_reports():
+    """States and qualities are enums whose values are what report.json and the live status line show."""
+    import json
+
+    from profusion_live.tracking.result import Quality, TrackResult, TrackState
+
+    assert [s.value for s in TrackState] == ["first", "tracked", "poor", "failed", "gated", "lost", "relocalising"]
+    assert [q.value for q in Quality] == ["GOOD", "POOR", "LOST"]
+    assert json.dumps({TrackState.TRACKED: [Quality.GOOD]}) == '{"tracked": ["GOOD"]}'
+    assert f"{TrackState.GATED}|{Quality.POOR:>5}" == "gated| POOR" and str(TrackState.LOST) == "lost"
+    assert ["tracked", "gated", "tracked"].count(TrackState.TRACKED) == 2 and {"GOOD": 1}[Quality.GOOD] == 1
+    with pytest.raises(TypeError):  # keyword-only: no result built by position
+        TrackResult(0, 0.0, np.eye(4), TrackState.FIRST, True)
+
+
+def test_quality_thresholds_come_from_the_config():
+    """The quality test's thresholds are TrackingConfig fields: the same frames change verdict when they do."""
+    import dataclasses
+
+    frames = list(_desk())[:3]
+
+    def run(**kw):
+        vol = TSDFVolume.around_camera((256, 256, 256), 0.01, (0.5, 0.5, 0.1), np.eye(4), trunc=0.04, depth_max=4.0)
+        tr = Tracker(vol, dataclasses.replace(TrackingConfig(start="features", feature_policy="always"), **kw),
+                     VolumeConfig(depth_max=4.0))
+        return [tr.process(f) for f in frames][1:]
+
+    base = run()
+    assert all(r.quality == "GOOD" and r.fused and "feature_disagreement" in r.stats for r in base), base
+    # No feature pose is confident enough to judge RO: no disagreement test at all.
+    assert all("feature_disagreement" not in r.stats for r in run(feature_min_confidence=1.01))
+    # A surface band of a millionth of the truncation: no point is an inlier, nothing is GOOD.
+    tight = run(inlier_band=1e-6)
+    assert all(r.quality != "GOOD" and not r.fused and r.stats["inlier"] < 0.1 for r in tight), tight
+    # Feature poses can only agree within zero distance: none agrees.
+    assert all(not r.stats["feature_agrees"] for r in run(agree_divisor=1e9))
+    assert any(r.stats["feature_agrees"] for r in base)
+
+
+def test_tracking_functions_stay_short():
+    """Every function in tracking/ reads in one screen (under 60 lines): the orchestrator is a list of named steps."""
+    import ast
+    from pathlib import Path
+
+    import profusion_live.tracking
+
+    root = Path(profusion_live.tracking.__file__).parent
+    sizes = {}
+    for p in sorted(root.rglob("*.py")):
+        for n in ast.walk(ast.parse(p.read_text(), str(p))):
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                sizes[f"{p.relative_to(root)}:{n.lineno} {n.name}"] = n.end_lineno - n.lineno + 1
+    assert len(sizes) > 100 and "tracker.py" in " ".join(sizes)  # the walk sees the package
+    long = {k: v for k, v in sizes.items() if v >= 60}
+    assert not long, f"functions of 60 lines or more in tracking/: {long}"
+    assert sizes[next(k for k in sizes if k.startswith("tracker.py") and k.endswith(" process"))] < 40

@@ -202,7 +202,7 @@ class Reconstruction:
             "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform()},
         }
         if self.tracker is not None:
-            pol = dict(self.tracker.policy)
+            pol = self.tracker.counters.as_dict()
             pol["regressor_ms"] = round(pol["regressor_ms"], 1)
             pol["regressor_frames"] = sum(1 for r in res if getattr(r, "regressor_used", False))
             pol["keyframes"] = len(self.tracker.keyframes)

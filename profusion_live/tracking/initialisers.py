@@ -13,11 +13,10 @@ with a warning, when a source gives none). Frame times for the integration windo
 """
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass
 from typing import Any
-
-import logging
 
 import cv2
 import numpy as np
@@ -27,8 +26,8 @@ from profusion_live.geometry import make_se3, umeyama
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FeatureFrame", "RelPose", "extract_features", "match_features", "estimate_relative_pose",
-           "feature_relative_pose", "integrate_gyro", "imu_relative_rotation"]
+__all__ = ["FeatureFrame", "RelPose", "estimate_relative_pose", "extract_features", "feature_relative_pose",
+           "imu_relative_rotation", "integrate_gyro", "match_features"]
 
 
 @dataclass
@@ -45,7 +44,7 @@ class FeatureFrame:
     ms: float = 0.0
 
     def __len__(self) -> int:
-        return int(len(self.pts))
+        return len(self.pts)
 
 
 @dataclass
@@ -64,9 +63,9 @@ class RelPose:
 
 def _detector(kind: str, n: int):
     if kind == "sift":
-        return cv2.SIFT_create(nfeatures=n)
+        return cv2.SIFT.create(nfeatures=n)
     if kind == "orb":
-        return cv2.ORB_create(nfeatures=n, scaleFactor=1.2, nlevels=8, fastThreshold=10)
+        return cv2.ORB.create(nfeatures=n, scaleFactor=1.2, nlevels=8, fastThreshold=10)
     raise ValueError(f"feature type must be 'orb' or 'sift', got {kind!r}")
 
 
@@ -103,7 +102,7 @@ def extract_features(frame: RGBDFrame, kind: str = "orb", n_features: int = 1000
     if desc is None or len(kps) == 0:
         return FeatureFrame(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8), np.zeros((0, 3)), kind,
                             (time.perf_counter() - t0) * 1e3)
-    uv = np.array([k.pt for k in kps], dtype=np.float32)
+    uv: np.ndarray = np.array([k.pt for k in kps], dtype=np.float32)
     if scale != 1.0:
         uv = (uv + 0.5) / scale - 0.5
     d = frame.depth
@@ -257,7 +256,7 @@ def integrate_gyro(samples, t0_ns: int, t1_ns: int, R_cam_imu: np.ndarray | None
 def frame_time_ns(frame: RGBDFrame) -> int:
     """The frame's device time in ns (``meta['t_ns']``, ``meta['device_ts_ns']`` or the timestamp)."""
     t = frame.meta.get("t_ns", frame.meta.get("device_ts_ns"))
-    return int(t) if t is not None else int(round(frame.timestamp * 1e9))
+    return int(t) if t is not None else round(frame.timestamp * 1e9)
 
 
 _warned_no_extrinsics = False

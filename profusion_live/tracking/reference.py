@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -38,13 +39,13 @@ from profusion_live.frame import Intrinsics, RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
 from profusion_live.geometry import inv_se3, orthonormalize
 from profusion_live.tracking.particles import N_SETS, particle_sets
+from profusion_live.tracking.result import PoseModel, Quality, TrackCounters, TrackResult, TrackState
 from profusion_live.tracking.ro import FramePoints, ROResult
-from profusion_live.tracking.tracker import TrackResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["GATE", "ITERATIONS", "LEVELS", "MAX_ADVANTAGE", "S0", "TRACK_DEPTH_MAX", "ReferenceTracker",
-           "tracking_valid_ratio"]
+__all__ = ["GATE", "ITERATIONS", "LEVELS", "MAX_ADVANTAGE", "S0", "TRACK_DEPTH_MAX", "ReferenceCounters",
+           "ReferenceTracker", "tracking_valid_ratio"]
 
 LEVELS = ((10240, 32), (3072, 16), (1024, 8))
 ITERATIONS = 20
@@ -53,6 +54,14 @@ MAX_ADVANTAGE = 200
 GATE = 0.5
 TRACK_DEPTH_MAX = 8.0
 FIRST_OFFSET = 5
+
+
+@dataclass(kw_only=True)
+class ReferenceCounters(TrackCounters):
+    """:class:`TrackCounters` and what only the reference counts."""
+
+    s0_rederived: int = 0
+    """Frames whose failed first iteration (single-start path) re-derived the initial search size."""
 
 
 def tracking_valid_ratio(depth: np.ndarray) -> float:
@@ -64,8 +73,8 @@ def tracking_valid_ratio(depth: np.ndarray) -> float:
 class ReferenceTracker:
     """The paper's tracking loop (module docstring); same ``process`` interface as :class:`Tracker`."""
 
-    def __init__(self, volume: TSDFVolume, tcfg: TrackingConfig, vcfg: VolumeConfig, regressor=None,
-                 extra_starts=None) -> None:
+    def __init__(self, volume: TSDFVolume, tcfg: TrackingConfig, vcfg: VolumeConfig,
+                 regressor: PoseModel | None = None, extra_starts: object | None = None) -> None:
         if tcfg.start not in ("zero", "mix"):
             raise ConfigError(f"tracking.method 'reference' knows the starts 'mix' (previous pose and network) and "
                               f"'zero' (previous pose only), got tracking.start {tcfg.start!r}")
@@ -81,7 +90,7 @@ class ReferenceTracker:
             from profusion_live.tracking.regressor import load_regressor
 
             self.regressor = load_regressor(tcfg.regressor_weights, tcfg.regressor_arch,
-                                            ignore_keys=tuple(getattr(tcfg, "regressor_ignore_keys", ())))
+                                            ignore_keys=tuple(tcfg.regressor_ignore_keys))
         if tcfg.start == "zero":
             self.regressor = None
         self.poses: list[np.ndarray] = []
@@ -90,19 +99,18 @@ class ReferenceTracker:
         self.ref_intr: Intrinsics | None = None
         self.s0_seq = S0
         """Initial search size of the single-start path (re-derived after a failed first iteration)."""
-        self.keyframes: tuple = ()  # no relocalisation in the reference
-        self.policy = {"regressor_runs": 0, "regressor_wins": 0, "regressor_ms": 0.0, "relocalisations": 0,
-                       "reloc_attempts": 0, "s0_rederived": 0}
+        self.keyframes: tuple[()] = ()  # no relocalisation in the reference
+        self.counters = ReferenceCounters()
 
     # ------------------------------------------------------------------ RO
     def _sample(self, fp: FramePoints, stride: int, offset: int) -> torch.Tensor:
         """Usable pixels (valid 4-neighbour normal) of the sub-grid, stride as given at every image size."""
         o = offset % stride
         key = ("reference", stride, o)
-        pts = fp._cache.get(key)
+        pts = fp.ro_cache.get(key)
         if pts is None:
             v0 = max(o, 1) if o >= 1 else o + stride  # row/column 0 has no upper/left neighbour
-            pts = fp._cache[key] = fp.sample_grid(stride, v0)
+            pts = fp.ro_cache[key] = fp.sample_grid(stride, v0)
         return torch.from_numpy(pts)
 
     def _iterate(self, pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size):
@@ -113,6 +121,7 @@ class ReferenceTracker:
 
     def optimize(self, fp: FramePoints, cands: list[tuple[str, np.ndarray]]) -> ROResult:
         """RO from the candidates (one first sweep each, the lowest fit continues; ties to the network)."""
+        assert self.ref_pose is not None and self.ref_intr is not None  # set by the first frame
         single = len(cands) == 1
         ref_cw = torch.from_numpy(inv_se3(self.ref_pose).astype(np.float32))
         ref_i = torch.tensor(self.ref_intr.as_tuple(), dtype=torch.float32)
@@ -123,7 +132,8 @@ class ReferenceTracker:
         pts = self._sample(fp, stride, FIRST_OFFSET)
         n0 = int(pts.shape[0])
         if n0 == 0:
-            return ROResult(cands[0][1], 1.0, 1.0, False, 0, 0, 0, [1.0] * len(cands), 0, 0, 0)
+            return ROResult(pose=cands[0][1], fit=1.0, start_fit=1.0, ok=False, successes=0, iterations=0,
+                            start_index=0, start_fits=[1.0] * len(cands))
         trials = [self._iterate(pts, k, 0, s, p, ref_cw, ref_i, ref_size) for _, p in cands]
         fits = [t[1] for t in trials]
         best = min(range(len(cands)), key=lambda i: (fits[i], 0 if cands[i][0] == "regressor" else 1))
@@ -131,7 +141,7 @@ class ReferenceTracker:
         lookups = k * n0 * len(cands)
         if single and not ok:  # ROSEFusion: re-derive the initial search size, carried to later frames
             s0 = self.s0_seq = 0.18 * fit0
-            self.policy["s0_rederived"] += 1
+            self.counters.s0_rederived += 1
         successes = int(ok)
         smooth_first = single
         prev_ok, s_prev = False, s
@@ -181,7 +191,8 @@ class ReferenceTracker:
             ms = {"integrate": self._fuse(frame, pose)}
             self.poses.append(pose)
             self.prev_frame = frame
-            return TrackResult(frame.index, frame.timestamp, pose, "first", True, 0.0, 0.0, "", vr, ms)
+            return TrackResult(index=frame.index, timestamp=frame.timestamp, pose=pose, state=TrackState.FIRST,
+                               fused=True, fit=0.0, start_fit=0.0, valid_ratio=vr, ms=ms)
         prev = self.poses[-1]
         t0 = time.perf_counter()
         fp = FramePoints(frame.depth, frame.intrinsics, 0.0, TRACK_DEPTH_MAX)
@@ -189,10 +200,10 @@ class ReferenceTracker:
         if self.regressor is not None and self.prev_frame is not None:
             T = self.regressor.relative_pose(self.prev_frame, frame)
             net_pose = orthonormalize(prev @ np.asarray(T, np.float64))
-            self.policy["regressor_runs"] += 1
+            self.counters.regressor_runs += 1
         t1 = time.perf_counter()
         ms = {"candidates": (t1 - t0) * 1e3}
-        self.policy["regressor_ms"] += ms["candidates"] if net_pose is not None else 0.0
+        self.counters.regressor_ms += ms["candidates"] if net_pose is not None else 0.0
         gated = vr < GATE
         cands = [("zero", prev)]
         if net_pose is not None and not gated:
@@ -204,21 +215,23 @@ class ReferenceTracker:
         fused = False
         if gated:
             pose = res.pose if res.ok else (net_pose if net_pose is not None else prev)
-            state = "gated"
+            state = TrackState.GATED
             log.info("frame %d: only %.0f%% of the pixels at 0 < d <= 8 m: refined, not fused", frame.index, 100 * vr)
         elif res.ok:
-            pose, state, fused = res.pose, "tracked", True
+            pose, state, fused = res.pose, TrackState.TRACKED, True
         elif won == "zero":  # nothing improved the previous pose: tracked there, fused
-            pose, state, fused = prev, "tracked", True
+            pose, state, fused = prev, TrackState.TRACKED, True
         else:  # the network start won and nothing improved it: keep it (applied once), not fused
-            pose, state = cands[res.start_index][1], "failed"
+            pose, state = cands[res.start_index][1], TrackState.FAILED
         if won == "regressor":
-            self.policy["regressor_wins"] += 1
+            self.counters.regressor_wins += 1
         if fused:
             ms["integrate"] = self._fuse(frame, pose)
         self.poses.append(pose)
         self.prev_frame = frame
         st = {"fit": round(res.fit, 4), "successes": res.successes, "candidates": [n for n, _ in cands],
               "s0": round(self.s0_seq, 5)}
-        return TrackResult(frame.index, frame.timestamp, pose, state, fused, res.fit, res.start_fit, won, vr, ms, res,
-                           "GOOD" if fused else "POOR", st, False, net_pose is not None)
+        return TrackResult(index=frame.index, timestamp=frame.timestamp, pose=pose, state=state, fused=fused,
+                           fit=res.fit, start_fit=res.start_fit, start_mode=won, valid_ratio=vr, ms=ms, ro=res,
+                           quality=Quality.GOOD if fused else Quality.POOR, stats=st,
+                           regressor_used=net_pose is not None)

@@ -92,7 +92,7 @@ class FramePoints:
         """(stride, first row/column v0, cache key) of a sub-grid given for 640-pixel-wide images."""
         w_img = self.depth.shape[1]
         if w_img != 640:
-            s_eff = max(1, int(round(stride * w_img / 640.0)))
+            s_eff = max(1, round(stride * w_img / 640.0))
             offset, stride = (offset % stride) * s_eff // stride, s_eff
         o = offset % stride
         v0 = max(o, 1) if o >= 1 else o + stride  # first row/column (row 0 has no upper neighbour)
@@ -145,7 +145,7 @@ def prepare_points(depth: np.ndarray, intr: Intrinsics, depth_min: float = 0.1, 
     return FramePoints(depth, intr, depth_min, depth_max, device, upload)
 
 
-@dataclass
+@dataclass(kw_only=True)
 class ROResult:
     pose: np.ndarray
     """Refined T_world_cam (or the start pose when no iteration succeeded)."""
@@ -214,7 +214,8 @@ class RandomizedOptimizer:
         pts = fp.sample_tensor(stride, 5)  # the first sweep's offset (then +5 per iteration)
         n0 = int(pts.shape[0])
         if n0 == 0:
-            return ROResult(starts[0], 1.0, 1.0, False, 0, 0, 0, [1.0] * len(starts), 0, 0, 0)
+            return ROResult(pose=starts[0], fit=1.0, start_fit=1.0, ok=False, successes=0, iterations=0,
+                            start_index=0, start_fits=[1.0] * len(starts))
         # Iteration 1 from every start pose ("mix"); the lowest fit continues. Within one frame the trials and
         # whole runs are memoised on ``fp`` (same volume, same points): re-scoring a candidate set with one more
         # start (the tracker's on-demand feature retry) costs one sweep, and nothing more when it does not win.

@@ -230,7 +230,7 @@ class DecoderBlock(nn.Module):
 class PlainDecoderBlock(EncoderBlock):
     """Reference-stack block without cross-attention weights (``ref_cross_params=False``)."""
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor, mem: torch.Tensor | None = None,  # type: ignore[override]
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, mem: torch.Tensor | None = None,
                 mem_pos: torch.Tensor | None = None) -> torch.Tensor:
         return super().forward(x, pos)
 
@@ -295,7 +295,7 @@ class PoseHead(nn.Module):
         self.fc_t = nn.Linear(width, 3)
         self.fc_rot = nn.Linear(width, 9)
 
-    def _apply(self, fn, recurse: bool = True):  # type: ignore[override]
+    def _apply(self, fn, recurse: bool = True):
         def keep_fp32(t: torch.Tensor) -> torch.Tensor:  # casts move the head's tensors, never its precision
             out = fn(t)
             if t.is_floating_point() and t.dtype == torch.float32 and out.dtype != torch.float32:

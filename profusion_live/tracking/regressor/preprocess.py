@@ -56,7 +56,7 @@ def crop_box(intr: Intrinsics) -> tuple[int, int, int, int]:
 def resize_size(w: int, h: int, size: int = 224) -> tuple[float, int, int]:
     """``(scale, w', h')``: the one scale factor and the floored output size (step 2)."""
     s = max(size / w, size / h) + 1e-8
-    return s, int(math.floor(w * s)), int(math.floor(h * s))
+    return s, math.floor(w * s), math.floor(h * s)
 
 
 def resized_intrinsics(fx: float, fy: float, cx: float, cy: float, w: int, h: int, s: float) -> tuple[float, ...]:

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -199,7 +199,8 @@ class PairSet:
 
 def split_pairs(seqs: list[Sequence], cfg: TrainConfig) -> tuple[PairSet, PairSet]:
     """Training pairs from the first ``1 - val_split`` of each sequence, validation pairs from the rest."""
-    tr, va = [], []
+    tr: list[np.ndarray] = []
+    va: list[np.ndarray] = []
     for s, q in enumerate(seqs):
         n = len(q)
         n_val = round(n * cfg.val_split) if cfg.val_split > 0 else 0
@@ -300,34 +301,12 @@ def train(cfg: TrainConfig, data: list[str | os.PathLike[str]] | list[Sequence],
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    seqs = data if data and isinstance(data[0], Sequence) else load_sequences(
-        list(data), stride=cfg.stride, max_frames=cfg.max_frames, progress=say)  # type: ignore[arg-type]
-    train_set, val_set = split_pairs(seqs, cfg)  # type: ignore[arg-type]
-    if len(train_set) == 0:
-        raise DatasetError(f"no training pair within {cfg.max_angle_deg:g} deg / {cfg.max_dist_m:g} m "
-                           f"(max gap {cfg.max_gap}); raise --max-angle-deg / --max-dist-m")
-    say(f"{len(train_set)} training pairs, {len(val_set)} validation pairs from {len(seqs)} sequence(s)")
-
+    train_set, val_set = _pair_sets(data, cfg, say)
     torch.manual_seed(cfg.seed)
     mcfg: RegressorConfig = CONFIGS[cfg.arch]
     model = PoseNet(mcfg).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step = 0
-    losses: list[float] = []
-    history: list[dict[str, float]] = []
-    if resume is not None:
-        rp = Path(resume)
-        if not rp.is_file():
-            raise ConfigError(f"--resume: checkpoint {rp} not found")
-        ck = torch.load(rp, map_location=dev, weights_only=True)
-        if RegressorConfig.from_dict(ck.get("config", {})) != mcfg:
-            raise ConfigError(f"--resume: {rp} was trained with a different architecture than --arch {cfg.arch}")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        step = int(ck["step"])
-        losses = list(ck.get("losses", []))
-        history = list(ck.get("val", []))
-        say(f"resumed from {rp} at step {step}")
+    step, losses, history = (0, [], []) if resume is None else _resume(Path(resume), model, opt, cfg, dev, say)
     (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
 
     rng = np.random.default_rng(cfg.seed + step)
@@ -337,40 +316,18 @@ def train(cfg: TrainConfig, data: list[str | os.PathLike[str]] | list[Sequence],
         save_checkpoint(ckpt, {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
                                "config": mcfg.to_dict(), "train": asdict(cfg), "losses": losses, "val": history})
 
-    def validate() -> None:
-        if len(val_set):
-            v = evaluate(model, val_set, batch=cfg.batch, device=dev, bf16=cfg.bf16)
-            v["step"] = float(step)
-            history.append(v)
-            say(f"step {step}: val RPE median {v['rot_deg_median']:.2f} deg / {v['trans_cm_median']:.2f} cm "
-                f"(zero motion {v['zero_motion_rot_deg_median']:.2f} deg / {v['zero_motion_trans_cm_median']:.2f} cm, "
-                f"{int(v['pairs'])} pairs)")
-
     model.train()
     use_bf16 = cfg.bf16 and dev.type == "cpu"
     t0 = time.perf_counter()
     while step < cfg.steps:
-        for g in opt.param_groups:
-            g["lr"] = _lr_at(step, cfg)
-        b = train_set.batch(rng.integers(0, len(train_set), cfg.batch), dev)
-        with torch.autocast("cpu", torch.bfloat16, enabled=use_bf16):
-            R, t = model(b["img1"], b["xyz1"], b["img2"], b["xyz2"])
-        loss, ang, terr = pose_loss(R, t, b["R"], b["t"], rot_weight=cfg.rot_weight,
-                                    trans_weight=cfg.trans_weight)
-        if not torch.isfinite(loss):
-            raise ConfigError(f"loss became {loss.item()} at step {step}; lower --lr")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
+        info = _train_step(model, opt, train_set.batch(rng.integers(0, len(train_set), cfg.batch), dev), cfg, step,
+                           use_bf16)
         step += 1
-        lv = float(loss.detach())
-        losses.append(lv)
+        losses.append(info["loss"])
         if progress:
-            progress(step, {"loss": lv, "rot_deg": float(np.degrees(ang.mean().item())),
-                            "trans_cm": 100 * float(terr.mean()), "lr": opt.param_groups[0]["lr"]})
-        if step % cfg.val_every == 0 or step == cfg.steps:
-            validate()
+            progress(step, info)
+        if (step % cfg.val_every == 0 or step == cfg.steps) and len(val_set):
+            history.append(_validate(model, val_set, cfg, dev, step, say))
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             checkpoint()
     if not ckpt.exists():  # resumed at or beyond cfg.steps
@@ -380,6 +337,66 @@ def train(cfg: TrainConfig, data: list[str | os.PathLike[str]] | list[Sequence],
     say(f"{step} steps in {time.perf_counter() - t0:.1f} s; weights for tracking.regressor_weights: {final}")
     return {"losses": losses, "val": history, "step": step, "checkpoint": str(ckpt), "weights": str(final),
             "train_pairs": len(train_set), "val_pairs": len(val_set)}
+
+
+def _pair_sets(data: list[str | os.PathLike[str]] | list[Sequence], cfg: TrainConfig,
+               say: Callable[[str], None]) -> tuple[PairSet, PairSet]:
+    """(training, validation) pairs of ``data`` (folders, or loaded sequences); DatasetError without a training pair."""
+    if data and isinstance(data[0], Sequence):
+        seqs = data
+    else:
+        seqs = load_sequences(cast("list[str | os.PathLike[str]]", list(data)), stride=cfg.stride,
+                              max_frames=cfg.max_frames, progress=say)
+    train_set, val_set = split_pairs(seqs, cfg)
+    if len(train_set) == 0:
+        raise DatasetError(f"no training pair within {cfg.max_angle_deg:g} deg / {cfg.max_dist_m:g} m "
+                           f"(max gap {cfg.max_gap}); raise --max-angle-deg / --max-dist-m")
+    say(f"{len(train_set)} training pairs, {len(val_set)} validation pairs from {len(seqs)} sequence(s)")
+    return train_set, val_set
+
+
+def _resume(rp: Path, model: PoseNet, opt: torch.optim.Optimizer, cfg: TrainConfig, dev: torch.device,
+            say: Callable[[str], None]) -> tuple[int, list[float], list[dict[str, float]]]:
+    """Load a checkpoint of :func:`train` into ``model`` and ``opt``: (step, losses, validation history)."""
+    if not rp.is_file():
+        raise ConfigError(f"--resume: checkpoint {rp} not found")
+    ck = torch.load(rp, map_location=dev, weights_only=True)
+    if RegressorConfig.from_dict(ck.get("config", {})) != CONFIGS[cfg.arch]:
+        raise ConfigError(f"--resume: {rp} was trained with a different architecture than --arch {cfg.arch}")
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    step = int(ck["step"])
+    say(f"resumed from {rp} at step {step}")
+    return step, list(ck.get("losses", [])), list(ck.get("val", []))
+
+
+def _validate(model: PoseNet, val_set: PairSet, cfg: TrainConfig, dev: torch.device, step: int,
+              say: Callable[[str], None]) -> dict[str, float]:
+    """:func:`evaluate` on the validation pairs at ``step``, said in one line."""
+    v = evaluate(model, val_set, batch=cfg.batch, device=dev, bf16=cfg.bf16)
+    v["step"] = float(step)
+    say(f"step {step}: val RPE median {v['rot_deg_median']:.2f} deg / {v['trans_cm_median']:.2f} cm "
+        f"(zero motion {v['zero_motion_rot_deg_median']:.2f} deg / {v['zero_motion_trans_cm_median']:.2f} cm, "
+        f"{int(v['pairs'])} pairs)")
+    return v
+
+
+def _train_step(model: PoseNet, opt: torch.optim.Optimizer, b: dict[str, torch.Tensor], cfg: TrainConfig, step: int,
+                use_bf16: bool) -> dict[str, float]:
+    """One optimiser step on batch ``b`` at learning rate ``_lr_at(step)``: {"loss", "rot_deg", "trans_cm", "lr"}."""
+    for g in opt.param_groups:
+        g["lr"] = _lr_at(step, cfg)
+    with torch.autocast("cpu", torch.bfloat16, enabled=use_bf16):
+        R, t = model(b["img1"], b["xyz1"], b["img2"], b["xyz2"])
+    loss, ang, terr = pose_loss(R, t, b["R"], b["t"], rot_weight=cfg.rot_weight, trans_weight=cfg.trans_weight)
+    if not torch.isfinite(loss):
+        raise ConfigError(f"loss became {loss.item()} at step {step}; lower --lr")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    return {"loss": float(loss.detach()), "rot_deg": float(np.degrees(ang.mean().item())),
+            "trans_cm": 100 * float(terr.mean()), "lr": opt.param_groups[0]["lr"]}
 
 
 def with_overrides(cfg: TrainConfig, **kw: Any) -> TrainConfig:
