@@ -139,6 +139,9 @@ class TrackingConfig:
     """... or turned this much (degrees)."""
     keyframe_max: int = 200
     """Keyframes kept (oldest thinned out beyond this)."""
+    keyframe_min_features: int = 20
+    """A keyframe needs at least this many features with valid depth (a frame with fewer is not stored): RANSAC
+    on fewer matches rarely reaches ``feature_min_inliers``, so such a keyframe could only cost query time."""
     keyframe_background: bool = True
     """Extract keyframe features in a worker thread instead of on the tracking thread (same results)."""
     reloc_candidates: int = 3
@@ -221,7 +224,7 @@ _AT_LEAST_1 = {
     "volume": ("max_weight", "mark_stride"),
     "tracking": ("iterations", "max_advantage", "feature_count", "feature_min_inliers", "feature_ransac_iters",
                  "lost_after", "keyframe_every", "keyframe_max", "reloc_candidates", "reloc_confirm",
-                 "refine_min_points", "imu_max_samples"),
+                 "refine_min_points", "imu_max_samples", "keyframe_min_features"),
     "data": ("stride", "max_frames"),
 }
 _POSITIVE = {

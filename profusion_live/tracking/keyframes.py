@@ -35,11 +35,6 @@ class Keyframe:
             self.source = self.source()
         return self.source
 
-    @property
-    def usable(self) -> bool:
-        f = self.feats
-        return f is not None and len(f) >= 20
-
 
 @dataclass
 class RelocHypothesis:
@@ -51,11 +46,13 @@ class RelocHypothesis:
 
 class KeyframeStore:
     """Keyframes of trusted frames. With ``background`` the features of a new keyframe are extracted in one
-    worker thread (ORB: 10-25 ms per frame), off the tracking thread; :meth:`query` waits for them."""
+    worker thread (ORB: 10-25 ms per frame), off the tracking thread; :meth:`query` waits for them. A keyframe
+    with fewer than ``min_features`` features is never stored (or, extracted in the background, never used)."""
 
     def __init__(self, every: int = 5, trans: float = 0.10, rot_deg: float = 10.0, max_size: int = 200,
-                 background: bool = False) -> None:
+                 background: bool = False, min_features: int = 20) -> None:
         self.every, self.trans, self.rot_deg, self.max_size = int(every), float(trans), float(rot_deg), int(max_size)
+        self.min_features = int(min_features)
         self.frames: list[Keyframe] = []
         self._since = 0
         self.background = bool(background)
@@ -84,7 +81,7 @@ class KeyframeStore:
 
         ``feats`` is a FeatureFrame, None, or a callable returning one (features are then extracted
         only when the frame is actually stored: at once, or in the worker thread with ``background``;
-        a keyframe whose extraction finds fewer than 20 features is never used).
+        a keyframe whose extraction finds fewer than ``min_features`` features is never used).
         """
         self._since += 1
         if self.frames:
@@ -98,7 +95,7 @@ class KeyframeStore:
                 self._submit(feats)
             else:
                 feats = feats()
-        if not callable(feats) and (feats is None or len(feats) < 20):
+        if not callable(feats) and (feats is None or len(feats) < self.min_features):
             return False
         self.frames.append(Keyframe(index, pose.copy(), intr, feats))
         self._since = 0
@@ -113,9 +110,10 @@ class KeyframeStore:
             return []
         hyps = []
         for kf in self.frames:
-            if not kf.usable:
+            kf_feats = kf.feats
+            if kf_feats is None or len(kf_feats) < self.min_features:
                 continue
-            rp = feature_relative_pose(kf.feats, feats, **kw)
+            rp = feature_relative_pose(kf_feats, feats, **kw)
             if rp is not None and rp.ok:
                 hyps.append(RelocHypothesis(kf, rp, orthonormalize(kf.pose @ rp.T)))
         hyps.sort(key=lambda h: -h.rel.inliers)

@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 __all__ = ["DenseRefiner", "RefineResult", "refine_enabled", "refine_pose", "se3_exp"]
 
 
-@dataclass
+@dataclass(kw_only=True)
 class RefineResult:
     pose: np.ndarray
     """The refined T_world_cam when accepted, else the input (RO) pose, unchanged."""
@@ -134,7 +134,7 @@ class DenseRefiner:
         samples = {s: torch.from_numpy(fp.sample(s, 0)) for s, _ in self.levels}
         fine = samples[self.levels[-1][0]]
         cost0, n0 = self._cost(fine, pose)
-        res = RefineResult(pose, False, "few_points", pose, cost0, math.nan, n0, 0, 0)
+        res = RefineResult(pose=pose, accepted=False, reason="few_points", raw_pose=pose, cost0=cost0, n0=n0)
         if n0 < self.min_points:
             res.ms, res.cpu_ms = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
             return res

@@ -145,7 +145,8 @@ class Tracker:
         """The camera whose frustum RO restricts the map to (the last fused frame, or a keyframe)."""
         self.ref_intr: Intrinsics | None = None
         self.keyframes = KeyframeStore(tcfg.keyframe_every, tcfg.keyframe_trans, tcfg.keyframe_rot_deg,
-                                       tcfg.keyframe_max, background=tcfg.keyframe_background)
+                                       tcfg.keyframe_max, background=tcfg.keyframe_background,
+                                       min_features=tcfg.keyframe_min_features)
         self.prev_feats: _LazyFeatures | None = None
         self.prev_feat_pose: np.ndarray | None = None
         """Pose of the frame ``prev_feats`` belong to (the previous tracked frame)."""
