@@ -6,15 +6,15 @@ fuses the frames it trusts into the volume it owns a reference to.
 Per frame (:meth:`Tracker.process`, one step per method):
 1. Candidates (:meth:`~Tracker.candidates`, ``tracking.start``): zero motion, constant velocity, feature pose
    (ORB/SIFT + depth + RANSAC), IMU gyro rotation, the learned regressor (when weights are given, by policy).
-2. First sweep and RO (:meth:`~Tracker.score`): one (10240, 32) RO sweep scores them all, the best continues
+2. First sweep and RO (:meth:`~Tracker._score`): one (10240, 32) RO sweep scores them all, the best continues
    (METHOD §3 "mix"). When the cheap starts fall short, the feature pose and then the regressor are tried
-   (:meth:`~Tracker.retry_features`, :meth:`~Tracker.retry_regressor`).
+   (:meth:`~Tracker._retry_features`, :meth:`~Tracker._retry_regressor`).
 3. Quality (:meth:`~Tracker.assess`) from RO statistics and a probe of the refined pose against the map:
    ``GOOD`` (fused), ``POOR`` (not fused) or ``LOST`` (after ``lost_after`` consecutive non-GOOD frames). Then
    (``tracking.refine``) a dense point-to-TSDF Gauss-Newton polish of RO's pose below the voxel size;
    RO's pose is kept when the polish is rejected (see :mod:`profusion_live.tracking.refine`) and, in live
    mode, when the frame budget is already spent.
-4. Fuse (:meth:`~Tracker.settle`) a GOOD frame; or, while LOST, relocalise (:meth:`~Tracker.relocalise`): match
+4. Fuse (:meth:`~Tracker._settle`) a GOOD frame; or, while LOST, relocalise (:meth:`~Tracker._relocalise`): match
    the frame against stored keyframes (features + RANSAC), verify each hypothesis with RO against the TSDF seen
    from that keyframe; fusion resumes only after ``reloc_confirm`` consecutive GOOD frames. No frame is fused
    while LOST or confirming.
@@ -178,15 +178,15 @@ class Tracker:
         w = _Frame(frame=frame, valid_ratio=vr, fp=fp, feats=_LazyFeatures(self._features, frame), deadline=deadline,
                    ms={"prepare": (time.perf_counter() - t0) * 1e3})
         if self.lost:
-            return self.relocalise(w)
+            return self._relocalise(w)
         t1 = time.perf_counter()
         cands = self._start_candidates(w)
         t2 = time.perf_counter()
         w.ms["candidates"] = (t2 - t1) * 1e3
-        sc = self.score(w, cands)
+        sc = self._score(w, cands)
         late = deadline is not None and time.perf_counter() >= deadline
-        sc = self.retry_features(w, sc, late)
-        sc = self.retry_regressor(w, sc, late)
+        sc = self._retry_features(w, sc, late)
+        sc = self._retry_regressor(w, sc, late)
         w.ms["ro"] = (time.perf_counter() - t2) * 1e3
         return self._conclude(w, sc)
 
@@ -227,7 +227,7 @@ class Tracker:
         pose = res.pose if res.ok else sc.cands[res.start_index][1]
         if st["in_volume"] < self.cfg.min_in_volume and sc.feat_pose is not None:
             pose, mode = orthonormalize(sc.feat_pose), "features_only"  # the map cannot judge this view
-        state, fused = self.settle(w, pose, sc.quality, res.ok, bool(st.get("feature_agrees")))
+        state, fused = self._settle(w, pose, sc.quality, res.ok, bool(st.get("feature_agrees")))
         self._remember(w.frame, pose, sc.quality == Quality.GOOD, w.feats)
         return TrackResult(index=w.frame.index, timestamp=w.frame.timestamp, pose=pose, state=state, fused=fused,
                            fit=res.fit, start_fit=res.start_fit, start_mode=mode, valid_ratio=w.valid_ratio,
@@ -240,7 +240,7 @@ class Tracker:
 
     def _eager_features(self) -> bool:
         """Features matched up front: in 'features' mode, or with feature_policy 'always'. In 'mix' with the
-        'on_demand' policy only when the cheap candidates do not give a GOOD frame (:meth:`retry_features`)."""
+        'on_demand' policy only when the cheap candidates do not give a GOOD frame (:meth:`_retry_features`)."""
         return self.cfg.start == "features" or (self._uses("features") and self.cfg.feature_policy == "always")
 
     def _start_candidates(self, w: _Frame) -> list[Candidate]:
@@ -290,7 +290,7 @@ class Tracker:
             return None
         fpose = orthonormalize(self.prev_feat_pose @ feat.T)
         c = self.cfg
-        if self.cfg.start != "features":
+        if c.start != "features":
             for _, p in cheaper:
                 dt, dr = pose_distance(fpose, p)
                 if not (dt > c.feature_dedup_m or dr > c.feature_dedup_deg):
@@ -301,21 +301,21 @@ class Tracker:
         """The pose of ``prev_frame``, which relative-pose candidates (IMU, regressor) start from."""
         return self.poses[-1] if self.prev_feat_pose is None else self.prev_feat_pose
 
-    def _agree(self, dt: float, dr: float) -> bool:
-        """Two poses ``dt`` metres / ``dr`` degrees apart agree (``agree_divisor``)."""
+    def _agree_bounds(self) -> tuple[float, float]:
+        """(metres, degrees) within which two poses agree: the POOR bounds over ``agree_divisor``."""
         c = self.cfg
-        return dt < c.max_disagreement_m / c.agree_divisor and dr < c.max_disagreement_deg / c.agree_divisor
+        return c.max_disagreement_m / c.agree_divisor, c.max_disagreement_deg / c.agree_divisor
 
     def _cheap_disagree(self, cands: list[Candidate], feat: RelPose | None) -> bool:
         """Weight-free candidates disagree (or the feature pose is missing): worth a network run."""
         if feat is None or not feat.ok:
             return True
-        c = self.cfg
+        agree_m, agree_deg = self._agree_bounds()
         poses = [p for n, p in cands if n != "zero"]
         for i in range(len(poses)):
             for j in range(i + 1, len(poses)):
                 dt, dr = pose_distance(poses[i], poses[j])
-                if dt > c.max_disagreement_m / c.agree_divisor or dr > c.max_disagreement_deg / c.agree_divisor:
+                if dt > agree_m or dr > agree_deg:
                     return True
         return False
 
@@ -329,7 +329,7 @@ class Tracker:
         return ("regressor", orthonormalize(self._prev_base() @ np.asarray(T, np.float64)))
 
     # ------------------------------------------------------------------ first sweep + RO
-    def score(self, w: _Frame, cands: list[Candidate]) -> _Scored:
+    def _score(self, w: _Frame, cands: list[Candidate]) -> _Scored:
         """RO from ``cands`` (one first sweep scores them all, the best continues), and the result's quality."""
         assert self.ref_pose is not None and self.ref_intr is not None  # set by the first frame
         res = self.ro.optimize(w.fp, [p for _, p in cands], self.ref_pose, self.ref_intr, w.deadline)
@@ -344,7 +344,7 @@ class Tracker:
             return None
         return self.prev_feat_pose @ feat.T
 
-    def retry_features(self, w: _Frame, sc: _Scored, late: bool) -> _Scored:
+    def _retry_features(self, w: _Frame, sc: _Scored, late: bool) -> _Scored:
         """'on_demand' features: after a non-GOOD frame, or a large correction from the winning start (fast motion,
         dropped frames: exactly where RO from a cheap start may settle in a wrong minimum), add the feature pose
         and score all candidates again; the new result wins when it is better. Skipped past the deadline."""
@@ -361,12 +361,12 @@ class Tracker:
         if fc is None:
             return sc
         self.counters.feature_retries += 1
-        sc2 = self.score(w, [*sc.cands, fc])
+        sc2 = self._score(w, [*sc.cands, fc])
         r1, r2 = sc.res, sc2.res
         better = sc2.quality == Quality.GOOD or (r2.ok and not r1.ok) or (r2.ok and r2.fit < r1.fit)
         return sc2 if better else sc
 
-    def retry_regressor(self, w: _Frame, sc: _Scored, late: bool) -> _Scored:
+    def _retry_regressor(self, w: _Frame, sc: _Scored, late: bool) -> _Scored:
         """'auto' policy: the cheap candidates scored badly and the network has not run: RO from its pose alone,
         taken when GOOD. Skipped past the deadline."""
         if sc.quality == Quality.GOOD or self.regressor is None or w.regressor_used \
@@ -470,11 +470,12 @@ class Tracker:
             if dt > c.max_disagreement_m or dr > c.max_disagreement_deg:
                 good = False
             else:
-                st["feature_agrees"] = self._agree(dt, dr)
+                agree_m, agree_deg = self._agree_bounds()
+                st["feature_agrees"] = bool(dt < agree_m and dr < agree_deg)
         return (Quality.GOOD if good else Quality.POOR), st
 
     # ------------------------------------------------------------------ fuse / LOST
-    def settle(self, w: _Frame, pose: np.ndarray, quality: Quality, ro_ok: bool,
+    def _settle(self, w: _Frame, pose: np.ndarray, quality: Quality, ro_ok: bool,
                feature_agrees: bool) -> tuple[TrackState, bool]:
         """(state, fused) of a tracked frame at ``pose``; fuses it when GOOD and no relocalisation awaits
         confirmation.
@@ -510,7 +511,7 @@ class Tracker:
             log.info("tracking LOST after %d non-GOOD frames: relocalising against %d keyframes",
                      self.bad_run, len(self.keyframes))
 
-    def relocalise(self, w: _Frame) -> TrackResult:
+    def _relocalise(self, w: _Frame) -> TrackResult:
         """LOST: hypotheses from keyframes (and the last fused pose), each verified by RO against the map."""
         frame, ms = w.frame, w.ms
         t0 = time.perf_counter()
