@@ -7,7 +7,9 @@ Backend selection on import:
   * else warn once and use the reference.
 
 Volume layout (shared with ``profusion_live.fusion``): 8^3 bricks, ``tsdf`` float16 [nvox + 16] (initial 1.0),
-``weight`` uint8 [nvox], ``rgb`` uint8 [nvox, 3]; ``geom`` = float32 (origin_x, origin_y, origin_z, voxel_size).
+``weight`` uint8 [nvox], ``rgb`` uint8 [nvox, 3]; ``geom`` = float32 (origin_x, origin_y, origin_z, voxel_size),
+made by :func:`volume_geom`. Parameters and results with several fields are named (:mod:`profusion_live.ops.structs`:
+``RoStep``, ``RoLoopParams``, ``RoLoopResult``, ``RefineTerms``).
 """
 from __future__ import annotations
 
