@@ -15,7 +15,7 @@ import platform
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
@@ -29,6 +29,9 @@ from profusion_live.ops.device import resolve_device
 from profusion_live.outputs import OutputSet
 from profusion_live.tracking.tracker import Tracker, TrackResult, make_tracker
 from profusion_live.util import atomic_write
+
+if TYPE_CHECKING:
+    from profusion_live.tracking.reference import ReferenceTracker
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +63,7 @@ class Reconstruction:
         self.first_pose = first_pose
         self.vcfg = resolve_volume(cfg.volume, layout)
         self.volume: TSDFVolume  # both set below, before __init__ returns
-        self.tracker: Tracker
+        self.tracker: Tracker | ReferenceTracker
         self.results: list[TrackResult] = []
         self.load_ms: list[float] = []
         self.frame_ms: list[float] = []
@@ -166,7 +169,7 @@ class Reconstruction:
 
     def report(self, groundtruth=None, skipped: list | None = None, source: str = "") -> dict[str, Any]:
         res = self.results
-        states = [r.state for r in res]
+        states: list[str] = [r.state for r in res]  # TrackState is a str enum
         stage: dict[str, list[float]] = {"load": self.load_ms}
         for r in res:
             for k, v in r.ms.items():
