@@ -11,7 +11,8 @@ runs our tracker with ``volume.carve_free_space``.
                                                    # strides 1 and 3, shared sequences + the synthetic demo sequence
 
 Prints a markdown table (ATE-RMSE cm after SE(3) alignment, orientation RMSE deg, the same at the best clock
-offset within +-50 ms (ms: offset), RPE median, untracked frames, FPS, median ms of the refinement step).
+offset within +-50 ms (ms: offset), RPE median, untracked frames, FPS, median ms of the refinement step, seconds
+of the offline global pass after the first pass — the FPS are the first pass's).
 FPS is for this machine at the time of the run; compare ratios only. The synthetic demo sequence (90 frames,
 640x480, fast motion, raw sensor, exact ground truth; rendered once into out/bench/) is reconstructed as ``profusion demo`` does: the first camera at
 its ground-truth pose in a grid holding the room.
@@ -35,6 +36,10 @@ VARIANTS = {
     "RO only": dict(tracking=dict(refine=False)),
     "+ refinement": dict(tracking=dict(refine=True)),
     "+ refinement + weighting": dict(tracking=dict(refine=True), volume=dict(weighting="depth_angle")),
+    # offline global pass (pipeline/refuse.py): pose graph of dense ICP edges, re-fusion; + re-track: the refinement
+    # of every pose against the re-fused volume, fused once more
+    "+ refinement + global pass": dict(tracking=dict(refine=True, global_pass=True)),
+    "+ refinement + global pass + re-track": dict(tracking=dict(refine=True, global_pass=True, global_retrack=True)),
 }
 
 
@@ -75,11 +80,13 @@ def _row(name: str, stride: int, label: str, r: dict) -> str:
     nan = float("nan")
     rm = r.get("stage_ms", {}).get("refine")
     ref_ms = f"{rm['median']:.1f}" if rm else "-"
+    gp = r.get("global_pass")
+    gp_s = f"{gp['ms']['total'] / 1e3:.1f}" if gp and "ms" in gp else "-"
     best = (f"{bo['offset_ms']:+.0f}: {bo['rmse_cm']:.2f} / {bo['rot_rmse_deg']:.2f}" if bo
             else "- (no clock)")
     return (f"| {name} | {stride} | {label} | {r['frames']} | {at.get('rmse_cm', nan):.2f} | "
             f"{at.get('rot_rmse_deg', nan):.2f} | {best} | {rp.get('trans_median_cm', nan):.2f} / "
-            f"{rp.get('rot_median_deg', nan):.2f} | {r['failed'] + r['gated']} | {r['fps']:.1f} | {ref_ms} |")
+            f"{rp.get('rot_median_deg', nan):.2f} | {r['failed'] + r['gated']} | {r['fps']:.1f} | {ref_ms} | {gp_s} |")
 
 
 def main() -> int:
@@ -106,8 +113,8 @@ def main() -> int:
         raise SystemExit(f"unknown variant(s) {bad}; known: {list(VARIANTS)}")
     print(f"kernels: {ops.backend()}")
     print("| sequence | stride | " + ("variant (start)" if a.ablation else "start") + " | frames | ATE cm | rot deg | "
-          "best offset ms: ATE cm / rot deg | RPE median cm / deg | untracked | FPS | refine ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "best offset ms: ATE cm / rot deg | RPE median cm / deg | untracked | FPS | refine ms | global pass s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     out = []
     for name in seqs:
         synthetic = name == SYNTH
@@ -135,7 +142,7 @@ def main() -> int:
                 print(_row(name, stride, label, r), flush=True)
                 out.append({"sequence": name, "stride": stride, "start": mode, "variant": variant,
                             **{k: r.get(k) for k in ("frames", "failed", "gated", "fps", "ate", "ate_best_offset",
-                                                     "rpe", "stage_ms")}})
+                                                     "rpe", "stage_ms", "global_pass")}})
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(out, indent=2, default=str))

@@ -146,6 +146,29 @@ class TrackingConfig:
     refine_degenerate: float = 1e-3
     """Degeneracy: eigen-directions of the Gauss-Newton matrix (rotation scaled by the mean depth) weaker than this
     share of the strongest are not refined (RO's estimate kept there, e.g. along a single wall)."""
+    # --- offline global pass (issue #12; profusion_live/pipeline/refuse.py) ---
+    global_pass: bool = False
+    """Offline runs (reconstruct, replay): after the first pass, solve a pose graph of dense ICP edges between frames
+    (consecutive frames + overlapping keyframe pairs) and fuse the sequence again at the new poses; never in
+    method 'reference' and never in the live pipeline."""
+    global_keyframe_every: int = 3
+    """Global pass: every Nth processed frame is a keyframe; all overlapping keyframe pairs get an edge."""
+    global_pair_max_m: float = 0.5
+    """Global pass: keyframe pairs further apart than this (metres, first-pass poses) get no edge ..."""
+    global_pair_max_deg: float = 30.0
+    """... nor pairs rotated more than this (degrees)."""
+    global_min_overlap: float = 0.3
+    """Global pass: an ICP edge needs this share of the source frame's points matched."""
+    global_max_correction_m: float = 0.05
+    """Global pass: an ICP edge that moves the first pass's relative pose by more than this (metres) ..."""
+    global_max_correction_deg: float = 5.0
+    """... or this (degrees) is dropped (left the basin)."""
+    global_depth_max: float = 4.0
+    """Global pass: depth beyond this (metres) is not used by the ICP edges (noise grows with z^2)."""
+    global_iterations: int = 20
+    """Global pass: Gauss-Newton iterations of the pose graph."""
+    global_retrack: bool = False
+    """Global pass: after re-fusion, polish every pose by the dense refinement against the new volume, fuse again."""
 
 
 @dataclass(frozen=True)

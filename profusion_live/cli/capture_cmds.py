@@ -169,7 +169,7 @@ def cmd_convert(a: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    from profusion_live.cli.main import _add_data_args, _add_engine_args
+    from profusion_live.cli.main import _add_data_args, _add_engine_args, _add_offline_args
 
     d = sub.add_parser("devices", help="list attached depth cameras and what each backend sees")
     d.add_argument("--json", action="store_true", help="print JSON")
@@ -212,6 +212,7 @@ def register(sub: Any) -> None:
     p.add_argument("-q", "--quiet", action="store_true")
     _add_data_args(p)
     _add_engine_args(p)
+    _add_offline_args(p)  # --global-pass (ignored with --live)
     p.add_argument("--live", action="store_true",
                    help="run the recording through the threaded live pipeline (the regression test of `scan`)")
     try:

@@ -64,6 +64,13 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML config file (sections volume/tracking/data) applied over the defaults")
 
 
+def _add_offline_args(p: argparse.ArgumentParser) -> None:
+    """Options of the offline runs only (reconstruct, replay)."""
+    p.add_argument("--global-pass", action="store_true",
+                   help="after tracking: pose graph of dense ICP edges between frames, then fuse the sequence again "
+                        "at the new poses (tracking.global_pass; offline only)")
+
+
 def _config_from_args(a: argparse.Namespace):
     from profusion_live.config import load_config
 
@@ -78,7 +85,8 @@ def _config_from_args(a: argparse.Namespace):
                     device=getattr(a, "device", None)),
         tracking=dict(method=getattr(a, "method", None), start=getattr(a, "start", None),
                       iterations=getattr(a, "iterations", None),
-                      early_stop=False if getattr(a, "no_early_stop", False) else None),
+                      early_stop=False if getattr(a, "no_early_stop", False) else None,
+                      global_pass=True if getattr(a, "global_pass", False) else None),
     )
 
 
@@ -198,6 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _add_data_args(r)
     _add_engine_args(r)
+    _add_offline_args(r)
     r.set_defaults(func=cmd_reconstruct)
 
     e = sub.add_parser("eval", help="ATE / RPE of a TUM trajectory against ground truth (REF EST, as evo_ape)",

@@ -297,9 +297,16 @@ def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, pro
         if rec.no_depth_error is not None:
             raise rec.no_depth_error
         raise DatasetError(f"no frame of {ds.name} could be processed ({len(ds.skipped)} unreadable)")
+    gp = None
+    if cfg.tracking.global_pass and cfg.tracking.method != "reference" and not rec.interrupted:
+        from profusion_live.pipeline.refuse import global_pass  # offline only: pose graph + re-fusion
+
+        gp = global_pass(rec, lambda: ds.iter_frames(prefetch=4))
     with outs.finishing():
         gt = ds.groundtruth()
         report = rec.report(groundtruth=gt, skipped=ds.skipped, source=str(getattr(ds, "path", ds.name)))
+        if gp is not None:
+            report["global_pass"] = gp
         d = cfg.data
         report["dataset"] = {"name": ds.name, "layout": ds.layout, "frames_in_selection": len(ds),
                              "stride": d.stride, "drop": d.drop}
