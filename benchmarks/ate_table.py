@@ -28,7 +28,9 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
+# the shared data beside the checkout (../shared/data), or beside its parent for a worktree in a subfolder
+SHARED = next((p for p in (ROOT.parent / "shared" / "data", ROOT.parents[1] / "shared" / "data") if p.is_dir()),
+              ROOT.parent / "shared" / "data")
 SEQS = ["tum_fr1_rpy_first40", "tum_fr1_desk_first9", "7scenes_redkitchen_0000-0199", "tum_fr3_cabinet_keyframes58"]
 SYNTH = "synthetic_demo_fast"
 # Ablation variants: name -> config overrides (each adds one component to the previous row).

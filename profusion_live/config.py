@@ -148,15 +148,21 @@ class TrackingConfig:
     share of the strongest are not refined (RO's estimate kept there, e.g. along a single wall)."""
     # --- offline global pass (issue #12; profusion_live/pipeline/refuse.py) ---
     global_pass: bool = False
-    """Offline runs (reconstruct, replay): after the first pass, solve a pose graph of dense ICP edges between frames
-    (consecutive frames + overlapping keyframe pairs) and fuse the sequence again at the new poses; never in
-    method 'reference' and never in the live pipeline."""
+    """Offline runs (reconstruct, replay): after the first pass, track the first frames again backwards (and optionally
+    solve a pose graph), then fuse the sequence again at the new poses; never in method 'reference' nor live."""
+    global_reverse_frames: int = 90
+    """Global pass: the processed frames among the first N frames of the source (3 s at 30 FPS, whatever the stride)
+    are tracked again in reverse order, each against the map of the frames after it, and take those poses; 0: none."""
+    global_pose_graph: bool = False
+    """Global pass: also solve a pose graph of dense ICP edges (consecutive frames + overlapping keyframe pairs)."""
     global_keyframe_every: int = 3
     """Global pass: every Nth processed frame is a keyframe; all overlapping keyframe pairs get an edge."""
     global_pair_max_m: float = 0.5
     """Global pass: keyframe pairs further apart than this (metres, first-pass poses) get no edge ..."""
     global_pair_max_deg: float = 30.0
     """... nor pairs rotated more than this (degrees)."""
+    global_loops_per_keyframe: int = 8
+    """Global pass: each keyframe gets edges to at most this many later keyframes (the nearest in pose)."""
     global_min_overlap: float = 0.3
     """Global pass: an ICP edge needs this share of the source frame's points matched."""
     global_max_correction_m: float = 0.05
@@ -168,7 +174,8 @@ class TrackingConfig:
     global_iterations: int = 20
     """Global pass: Gauss-Newton iterations of the pose graph."""
     global_retrack: bool = False
-    """Global pass: after re-fusion, polish every pose by the dense refinement against the new volume, fuse again."""
+    """Global pass: after re-fusion, de-integrate each frame, register it again (RO + refinement) against the map of
+    all the others and integrate it at its new pose (re-integration)."""
 
 
 @dataclass(frozen=True)

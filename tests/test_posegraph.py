@@ -76,3 +76,55 @@ def test_pose_graph_rejects_bad_edges():
         g.add(0, 0, np.eye(4), np.eye(6))
     with pytest.raises(ValueError):
         g.add(0, 2, np.eye(4), np.eye(6))
+
+
+def test_dense_icp_recovers_the_relative_pose_of_two_exact_views():
+    """Two exact depth maps of the analytic room of test_refine (5 cm, 4 deg apart), start 2 cm / 2 deg off."""
+    from test_refine import K, look, render
+
+    from profusion_live.tracking.posegraph import dense_icp, depth_level
+
+    Ta, Tb = look([1.6, 1.2, 0.6], 10.0, 5.0), look([1.63, 1.18, 0.64], 14.0, 3.0)
+    pa = {f: depth_level(render(Ta), K, f) for f in (2, 4)}
+    pb = {f: depth_level(render(Tb), K, f) for f in (2, 4)}
+    Z = inv_se3(Ta) @ Tb
+    start = Z @ se3_exp(np.r_[0.012, -0.01, 0.012, 0.02, -0.015, 0.02])
+    assert pose_distance(start, Z)[0] > 0.015 and pose_distance(start, Z)[1] > 1.5
+    r = dense_icp(pb, pa, start)
+    dt, dr = pose_distance(r.T, Z)
+    assert r.ok and r.overlap > 0.6
+    assert dt < 1e-3 and dr < 0.05
+    assert np.all(np.linalg.eigvalsh(r.info) > 0)
+
+
+def test_global_pass_does_not_make_ate_worse_on_real_data(tmp_path):
+    """tests/data/tum_fr1_rpy_first20 (fast rotation, real Kinect data), stride 2, `reconstruct --global-pass`: the
+    reverse pass re-tracks every frame, the poses move, the volume is fused again, and the ATE after it is no worse
+    than the first pass's. With the optional pose graph, ICP links every consecutive pair of these frames."""
+    import json
+    from pathlib import Path
+
+    from profusion_live.cli.main import main
+    from profusion_live.config import load_config
+    from profusion_live.pipeline.reconstruct import reconstruct
+
+    seq = Path(__file__).parent / "data" / "tum_fr1_rpy_first20"
+    off = reconstruct(seq, tmp_path / "off", load_config().with_overrides(data={"stride": 2}), progress=False,
+                      mesh=False)
+    assert main(["reconstruct", str(seq), "--out", str(tmp_path / "on"), "--stride", "2", "--global-pass", "-q"]) == 0
+    on = json.loads((tmp_path / "on" / "report.json").read_text())
+    gp = on["global_pass"]
+    assert gp["reverse"]["frames"] == on["frames"] == 10
+    assert gp["reverse"]["tracked"] == 9 and gp["fused"] == 10
+    assert gp["max_move_cm"] > 0.05
+    assert on["mesh"]["vertices"] > 1000  # the re-fused volume
+    assert on["tracked"] == off["tracked"]
+    assert on["ate"]["rmse_cm"] <= off["ate"]["rmse_cm"] + 0.01
+    assert "global_pass" not in off
+
+    cfg = load_config().with_overrides(data={"stride": 2}, tracking={"global_pass": True, "global_pose_graph": True,
+                                                                      "global_reverse_frames": 0})
+    pg = reconstruct(seq, tmp_path / "pg", cfg, progress=False, mesh=False)["global_pass"]
+    assert "reverse" not in pg
+    assert pg["pose_graph"]["edges"]["odometry"] == 9 and pg["pose_graph"]["edges"]["loop"] >= 1
+    assert pg["pose_graph"]["cost"] < pg["pose_graph"]["cost0"]

@@ -1,18 +1,21 @@
-"""Offline global pass: pose graph over the first pass's poses, then re-fusion of the whole sequence.
+"""Offline global pass: the first seconds tracked again backwards, optionally a pose graph, then re-fusion.
 
-After the frame-to-model first pass (:class:`profusion_live.pipeline.reconstruct.Reconstruction`), for offline
-runs (``reconstruct``, ``replay``; ``tracking.global_pass``):
+Under fast motion the first frames of a scan are registered against a map of one or two views, and the first
+pass (:class:`profusion_live.pipeline.reconstruct.Reconstruction`) cannot undo that: re-tracking them against its
+finished map fails (their ghosts are in it, their poses outside the basin). For offline runs (``reconstruct``,
+``replay``; ``tracking.global_pass``) this pass, after the first one:
 
-1. every processed frame becomes a node at its first-pass pose; edges come from point-to-plane ICP between the
-   depth maps (:func:`profusion_live.tracking.posegraph.dense_icp`, started from the first-pass relative pose):
-   consecutive frames, and every pair of *keyframes* (one every ``global_keyframe_every`` frames) whose views
-   overlap, so that the first frames of a scan — tracked against a map of one or two views — are held by the
-   later views of the same surfaces;
-2. the pose graph is solved (:class:`profusion_live.tracking.posegraph.PoseGraph`, Huber kernel, first frame fixed);
-3. the frames fused in the first pass are fused again at their new poses into a fresh volume (the first pass's
-   map holds the ghosts of its early poses), optionally (``global_retrack``) each pose is then polished by the
-   dense refinement against that volume and the volume is fused once more.
-Nothing here imports Open3D.
+1. **reverse pass**: the frames among the first ``global_reverse_frames`` of the source are tracked again by a fresh tracker
+   (the same method, RO + refinement) in reverse order into the emptied volume, starting from the first pass's pose of
+   the last of them: each early frame is then registered against the map of all the frames after it. Those
+   frames take the reverse pass's poses (the last of them keeps its first-pass pose, so the trajectory joins);
+2. optionally (``global_pose_graph``) a pose graph over all frames: point-to-plane ICP edges between consecutive
+   frames and between overlapping keyframes (:mod:`profusion_live.tracking.posegraph`), Cauchy kernel, first node
+   fixed;
+3. the frames are fused again at their new poses into the emptied volume; optionally (``global_retrack``) each
+   frame is then de-integrated, registered again (RO + refinement) against the map of all the others and
+   integrated at its new pose (re-integration, as BundleFusion does).
+Each step's wall time is in the summary (``report.json`` ``global_pass.ms``). Nothing here imports Open3D.
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ from profusion_live.tracking.posegraph import ICP_LEVELS, DepthLevel, PoseGraph,
 
 log = logging.getLogger(__name__)
 
-__all__ = ["global_pass"]
+__all__ = ["global_pass", "pose_graph_pass", "reverse_pass"]
 
 
 def _pyramid(frame: RGBDFrame, depth_min: float, depth_max: float) -> dict[int, DepthLevel]:
@@ -40,11 +43,15 @@ def _pyramid(frame: RGBDFrame, depth_min: float, depth_max: float) -> dict[int, 
             for f in sorted({lv[0] for lv in ICP_LEVELS})}
 
 
-def _fresh_volume(vol: TSDFVolume) -> TSDFVolume:
-    v = TSDFVolume(vol.dims, vol.voxel_size, vol.origin, vol.trunc, max_weight=vol.max_weight,
-                   depth_max=vol.depth_max, mark_stride=vol.mark_stride, device=vol.device, weighting=vol.weighting)
-    v.carve_free_space = vol.carve_free_space
-    return v
+def _clear(vol: TSDFVolume) -> TSDFVolume:
+    """Empty ``vol`` in place (every voxel unobserved again): the passes reuse the first pass's volume, so that
+    no second grid is allocated (a 512³ TUM grid is 768 MiB)."""
+    vol.tsdf.fill_(1.0)
+    vol.weight.zero_()
+    vol.rgb.zero_()
+    vol.touched[:] = False
+    vol.frames_integrated = 0
+    return vol
 
 
 def _fuse_all(vol: TSDFVolume, frames: Iterable[RGBDFrame], poses: dict[int, np.ndarray], depth_min: float) -> int:
@@ -61,37 +68,51 @@ def _fuse_all(vol: TSDFVolume, frames: Iterable[RGBDFrame], poses: dict[int, np.
     return n
 
 
-def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str, Any]:
-    """Run the global pass on a finished :class:`Reconstruction` ``rec`` (its results and volume are replaced).
+def reverse_pass(rec: Any, frames: list[RGBDFrame]) -> tuple[list[Any], dict[str, Any]]:
+    """Track ``frames`` (in their order; the caller passes them reversed) with a fresh tracker into ``rec``'s volume,
+    emptied first, the first of them at its pose in ``rec``. Returns the results in the order processed."""
+    from profusion_live.tracking.tracker import make_tracker
 
-    ``frames``: a callable returning a fresh iterator over the same frames the first pass saw (undistorted
-    frames are matched by ``frame.index``). Returns a JSON-able summary (edges, costs, ms per step)."""
-    from profusion_live.calib.undistort import undistort_frame
+    vol = _clear(rec.volume)
+    tr = make_tracker(vol, rec.cfg.tracking, rec.vcfg)
+    pose0 = {r.index: r.pose for r in rec.results}[frames[0].index]
+    out = []
+    try:
+        for fr in frames:
+            out.append(tr.process(fr, pose0))
+    finally:
+        kf = getattr(tr, "keyframes", None)
+        if kf is not None and hasattr(kf, "close"):
+            kf.close()
+    states = [r.state for r in out]
+    return out, {"frames": len(out), "tracked": states.count("tracked"), "unfused": sum(not r.fused for r in out)}
 
-    tc = rec.cfg.tracking
-    v = rec.vcfg
-    res = rec.results
-    idx = {r.index: k for k, r in enumerate(res)}
+
+def pose_graph_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]], poses: list[np.ndarray],
+                    nodes: list[int]) -> tuple[list[np.ndarray], dict[str, Any]]:
+    """Pose graph over ``nodes`` (frame indices) at ``poses``: ICP edges between consecutive nodes and overlapping
+    keyframes, solved with the first node fixed. Returns the new poses and a summary."""
+    tc, v = rec.cfg.tracking, rec.vcfg
     t0 = time.perf_counter()
+    pos = {fi: k for k, fi in enumerate(nodes)}
     pyr: dict[int, dict[int, DepthLevel]] = {}
     for fr in frames():
-        if fr.index in idx:
-            pyr[fr.index] = _pyramid(undistort_frame(fr), v.depth_min, min(v.depth_max, tc.global_depth_max))
-    t1 = time.perf_counter()
-    nodes = [r.index for r in res if r.index in pyr]
-    pos = {fi: k for k, fi in enumerate(nodes)}
-    P0 = [np.asarray(res[idx[fi]].pose, np.float64) for fi in nodes]
+        if fr.index in pos:
+            pyr[fr.index] = _pyramid(fr, v.depth_min, min(v.depth_max, tc.global_depth_max))
+    P0 = [np.asarray(p, np.float64) for p in poses]
     g = PoseGraph(list(P0))
     every = max(1, int(tc.global_keyframe_every))
     kfs = [k for k in range(len(nodes)) if k % every == 0 or k == len(nodes) - 1]
     pairs = [(k, k + 1, "odometry") for k in range(len(nodes) - 1)]
     for a_i, a in enumerate(kfs):
+        near = []
         for b in kfs[a_i + 1:]:
             if b == a + 1:
                 continue
             dt, dr = pose_distance(P0[a], P0[b])
             if dt <= tc.global_pair_max_m and dr <= tc.global_pair_max_deg:
-                pairs.append((a, b, "loop"))
+                near.append((dt / tc.global_pair_max_m + dr / tc.global_pair_max_deg, b))
+        pairs.extend((a, b, "loop") for _, b in sorted(near)[: max(0, tc.global_loops_per_keyframe)])
     n_ok = {"odometry": 0, "loop": 0}
     n_try = {"odometry": 0, "loop": 0}
     for a, b, kind in pairs:
@@ -105,60 +126,107 @@ def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str
             continue  # ICP left the first pass's basin: not trusted
         g.add(a, b, ic.T, ic.info, kind)
         n_ok[kind] += 1
-    t2 = time.perf_counter()
+    t1 = time.perf_counter()
     summary: dict[str, Any] = {"nodes": len(nodes), "keyframes": len(kfs), "edges_tried": n_try, "edges": n_ok}
-    if n_ok["odometry"] + n_ok["loop"] == 0:
+    if not g.edges:
         summary["skipped"] = "no edge"
-        return summary
+        return P0, summary
     opt = g.optimize(iterations=tc.global_iterations)
-    t3 = time.perf_counter()
-    # Frames with no edge at all keep their first-pass pose relative to the previous node.
     linked = {e.i for e in g.edges} | {e.j for e in g.edges}
     new = list(g.poses)
-    for k in range(len(nodes)):
-        if k not in linked and k > 0:
+    for k in range(1, len(nodes)):  # a frame with no edge keeps its pose relative to the previous node
+        if k not in linked:
             new[k] = new[k - 1] @ inv_se3(P0[k - 1]) @ P0[k]
-    moves = [pose_distance(a, b) for a, b in zip(P0, new)]
     summary.update(cost0=round(opt["cost0"], 3), cost=round(opt["cost"], 3), iterations=opt["iterations"],
-                   max_move_cm=round(100 * max(m[0] for m in moves), 2),
-                   max_move_deg=round(max(m[1] for m in moves), 2))
-    fused = {r.index for r in res if r.fused}
-    poses = {fi: new[pos[fi]] for fi in nodes if fi in fused}
+                   edges_ms=round((t1 - t0) * 1e3, 1), optimize_ms=round((time.perf_counter() - t1) * 1e3, 1))
+    return new, summary
+
+
+def _retrack(rec: Any, vol: TSDFVolume, frames: Iterable[RGBDFrame], results: list[Any]) -> dict[str, Any]:
+    """Re-integration (BundleFusion's): per fused frame, in order, de-integrate it from ``vol``, register it again by
+    RO + refinement against the map of all the other frames from its current pose, integrate it at the new pose
+    (``results`` updated in place). De-integration is exact while no voxel weight hit the cap."""
+    from profusion_live.tracking.refine import DenseRefiner, refine_enabled
+    from profusion_live.tracking.ro import RandomizedOptimizer, prepare_points
+
+    tc, v = rec.cfg.tracking, rec.vcfg
+    ro = RandomizedOptimizer(vol, tc)
+    ref = DenseRefiner(vol, tc) if refine_enabled(tc) and vol.device.type == "cpu" else None
+    pos = {r.index: k for k, r in enumerate(results)}
+    moved = 0
+    for fr in frames:
+        k = pos[fr.index]
+        r = results[k]
+        if not r.fused:
+            continue
+        d = fr.depth
+        if v.depth_min > 0:
+            d = np.where(d >= np.float32(v.depth_min), d, np.float32(0))
+        vol.deintegrate(d, fr.color, fr.intrinsics, r.pose)
+        fp = prepare_points(fr.depth, fr.intrinsics, v.depth_min, v.depth_max, vol.device, vol.upload)
+        res = ro.optimize(fp, [r.pose], r.pose, fr.intrinsics)
+        pose = res.pose if res.ok else r.pose
+        if ref is not None:
+            pose = ref.refine(fp, pose).pose
+        vol.integrate(d, fr.color, fr.intrinsics, pose)
+        if pose is not r.pose:
+            moved += 1
+            results[k] = dataclasses.replace(r, pose=pose)
+    return {"moved": moved}
+
+
+def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str, Any]:
+    """Run the global pass on a finished :class:`Reconstruction` ``rec``: its results (poses) are replaced and its
+    volume is fused again. ``frames``: a callable returning a fresh iterator over the frames the first pass saw (matched by
+    ``frame.index``; undistorted here as in the first pass). Returns a JSON-able summary."""
+    from profusion_live.calib.undistort import undistort_frame
+
+    tc, v = rec.cfg.tracking, rec.vcfg
+    seen = {r.index for r in rec.results}
 
     def und() -> Iterable[RGBDFrame]:
-        return (undistort_frame(f) for f in frames())
+        return (undistort_frame(f) for f in frames() if f.index in seen)
 
-    vol = _fresh_volume(rec.volume)
-    _fuse_all(vol, und(), poses, v.depth_min)
+    t0 = time.perf_counter()
+    summary: dict[str, Any] = {"ms": {}}
+    results = list(rec.results)
+    # the frames of the first global_reverse_frames of the source (frame.index counts the source's frames,
+    # whatever the stride): the first seconds, where the map is thin
+    n_rev = sum(1 for r in results if r.index - results[0].index < tc.global_reverse_frames)
+    if n_rev >= 2:
+        head = {r.index for r in results[:n_rev]}
+        early = [f for f in und() if f.index in head]
+        rev, summary["reverse"] = reverse_pass(rec, early[::-1])
+        by_index = {r.index: r for r in rev}
+        first = results[n_rev - 1]
+        for k in range(n_rev):
+            r = by_index.get(results[k].index)
+            if r is not None and k != n_rev - 1:
+                results[k] = r
+        results[n_rev - 1] = first  # the joint: its first-pass result (the reverse pass started there)
+        del early
+    t1 = time.perf_counter()
+    summary["ms"]["reverse"] = round((t1 - t0) * 1e3, 1)
+    if tc.global_pose_graph:
+        nodes = [r.index for r in results]
+        new, summary["pose_graph"] = pose_graph_pass(rec, und, [r.pose for r in results], nodes)
+        results = [dataclasses.replace(r, pose=p) for r, p in zip(results, new)]
+    t2 = time.perf_counter()
+    summary["ms"]["pose_graph"] = round((t2 - t1) * 1e3, 1)
+    moves = [pose_distance(a.pose, b.pose) for a, b in zip(rec.results, results)]
+    summary["max_move_cm"] = round(100 * max((m[0] for m in moves), default=0.0), 2)
+    summary["max_move_deg"] = round(max((m[1] for m in moves), default=0.0), 2)
+    poses = {r.index: r.pose for r in results if r.fused}
+    vol = _clear(rec.volume)
+    summary["fused"] = _fuse_all(vol, und(), poses, v.depth_min)
+    t3 = time.perf_counter()
+    summary["ms"]["refuse"] = round((t3 - t2) * 1e3, 1)
+    if tc.global_retrack:
+        summary["retrack"] = _retrack(rec, vol, und(), results)
     t4 = time.perf_counter()
-    ms_retrack = 0.0
-    if tc.global_retrack and rec.tracker is not None and getattr(rec.tracker, "refiner", None) is not None:
-        from profusion_live.tracking.refine import DenseRefiner
-        from profusion_live.tracking.ro import prepare_points
-
-        ref = DenseRefiner(vol, tc)
-        acc = 0
-        for fr in und():
-            k = pos.get(fr.index)
-            if k is None:
-                continue
-            fp = prepare_points(fr.depth, fr.intrinsics, v.depth_min, v.depth_max, vol.device, vol.upload)
-            rf = ref.refine(fp, new[k])
-            if rf.accepted:
-                new[k] = rf.pose
-                acc += 1
-        poses = {fi: new[pos[fi]] for fi in nodes if fi in fused}
-        vol = _fresh_volume(rec.volume)
-        _fuse_all(vol, und(), poses, v.depth_min)
-        summary["retrack_accepted"] = acc
-        ms_retrack = (time.perf_counter() - t4) * 1e3
-    t5 = time.perf_counter()
-    rec.results = [dataclasses.replace(r, pose=new[pos[r.index]]) if r.index in pos else r for r in res]
-    rec.volume = vol
-    summary["ms"] = {"pyramids": round((t1 - t0) * 1e3, 1), "edges": round((t2 - t1) * 1e3, 1),
-                     "optimize": round((t3 - t2) * 1e3, 1), "refuse": round((t4 - t3) * 1e3, 1),
-                     "retrack": round(ms_retrack, 1), "total": round((t5 - t0) * 1e3, 1)}
-    log.info("global pass: %d nodes, %d odometry + %d loop edges, max move %.1f cm / %.2f deg, %.1f s",
-             len(nodes), n_ok["odometry"], n_ok["loop"], summary["max_move_cm"], summary["max_move_deg"],
-             (t5 - t0))
+    summary["ms"]["retrack"] = round((t4 - t3) * 1e3, 1)
+    summary["ms"]["total"] = round((t4 - t0) * 1e3, 1)
+    rec.results = results
+    log.info("global pass: %d frames re-tracked backwards, poses moved up to %.1f cm / %.2f deg, %.1f s", n_rev,
+             summary["max_move_cm"], summary["max_move_deg"], t4 - t0)
     return summary
