@@ -38,10 +38,14 @@ VARIANTS = {
     "RO only": dict(tracking=dict(refine=False)),
     "+ refinement": dict(tracking=dict(refine=True)),
     "+ refinement + weighting": dict(tracking=dict(refine=True), volume=dict(weighting="depth_angle")),
-    # offline global pass (pipeline/refuse.py): pose graph of dense ICP edges, re-fusion; + re-track: the refinement
-    # of every pose against the re-fused volume, fused once more
+    # the offline global pass (pipeline/refuse.py): the first 3 s tracked again backwards, the sequence fused again;
+    # + pose graph: dense ICP edges between frames solved after it; + re-integration: each frame de-integrated,
+    # registered again against all the others and integrated at its new pose
     "+ refinement + global pass": dict(tracking=dict(refine=True, global_pass=True)),
-    "+ refinement + global pass + re-track": dict(tracking=dict(refine=True, global_pass=True, global_retrack=True)),
+    "+ refinement + global pass + pose graph": dict(tracking=dict(refine=True, global_pass=True,
+                                                                  global_pose_graph=True)),
+    "+ refinement + global pass + re-integration": dict(tracking=dict(refine=True, global_pass=True,
+                                                                      global_retrack=True)),
 }
 
 

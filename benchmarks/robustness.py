@@ -219,6 +219,10 @@ def run_ours(seq: Sequence_, frames: list, mode: str, voxel: float, depth_max: f
                                                   tracking={"start": mode, "method": method})
     rec = Reconstruction(cfg, seq.layout, first_pose=_first_gt_pose(seq, frames))
     rec.run(frames, total=len(frames), progress=False)
+    if cfg.tracking.global_pass and method != "reference":  # the offline global pass (issue #12); FPS: first pass
+        from profusion_live.pipeline.refuse import global_pass
+
+        global_pass(rec, lambda: iter(frames))
     t, p = rec.trajectory()
     tracked = sum(1 for r in rec.results if r.fused)
     fps = len(frames) / rec.wall_s if rec.wall_s > 0 else float("nan")
