@@ -8,7 +8,8 @@ finished map fails (their ghosts are in it, their poses outside the basin). For 
 1. **reverse pass**: the frames among the first ``global_reverse_frames`` of the source are tracked again by a fresh tracker
    (the same method, RO + refinement) in reverse order into the emptied volume, starting from the first pass's pose of
    the last of them: each early frame is then registered against the map of all the frames after it. Those
-   frames take the reverse pass's poses (the last of them keeps its first-pass pose, so the trajectory joins);
+   frames take the reverse pass's poses (the last of them keeps its first-pass pose, so the trajectory joins), and
+   the whole trajectory is moved so that the first frame, which defines the world, keeps its pose;
 2. optionally (``global_pose_graph``) a pose graph over all frames: point-to-plane ICP edges between consecutive
    frames and between overlapping keyframes (:mod:`profusion_live.tracking.posegraph`), Cauchy kernel, first node
    fixed;
@@ -29,7 +30,7 @@ import numpy as np
 
 from profusion_live.frame import RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
-from profusion_live.geometry import inv_se3
+from profusion_live.geometry import inv_se3, orthonormalize
 from profusion_live.tracking.keyframes import pose_distance
 from profusion_live.tracking.posegraph import ICP_LEVELS, DepthLevel, PoseGraph, dense_icp, depth_level
 
@@ -205,6 +206,10 @@ def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str
                 results[k] = r
         results[n_rev - 1] = first  # the joint: its first-pass result (the reverse pass started there)
         del early
+        # The first camera defines the world: move the trajectory so that frame 0 is back at its first-pass pose.
+        G = rec.results[0].pose @ inv_se3(results[0].pose)
+        results = [dataclasses.replace(r, pose=orthonormalize(G @ r.pose)) for r in results]
+        results[0] = rec.results[0]
     t1 = time.perf_counter()
     summary["ms"]["reverse"] = round((t1 - t0) * 1e3, 1)
     if tc.global_pose_graph:
