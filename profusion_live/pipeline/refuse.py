@@ -176,6 +176,27 @@ def _retrack(rec: Any, vol: TSDFVolume, frames: Iterable[RGBDFrame], results: li
     return {"moved": moved}
 
 
+SPIKE_M, SPIKE_DEG = 0.015, 1.5
+"""A reverse-pass pose whose motion to both neighbours disagrees with the first pass's by more than this is a spike."""
+
+
+def _fix_spikes(first: list[Any], results: list[Any], n: int) -> int:
+    """A single frame mis-registered by the reverse pass shows as a spike: its relative motion to both neighbours
+    disagrees with the first pass's by more than SPIKE_M / SPIKE_DEG. Such a frame takes its next neighbour's pose
+    (registered before it in reverse) times the first pass's motion between them. Returns the number fixed."""
+    fixed = 0
+    for k in range(n - 2, 0, -1):
+        def off(a: int, b: int) -> bool:
+            dt, dr = pose_distance(inv_se3(results[a].pose) @ results[b].pose,
+                                   inv_se3(first[a].pose) @ first[b].pose)
+            return dt > SPIKE_M or dr > SPIKE_DEG
+        if off(k - 1, k) and off(k, k + 1):
+            P = results[k + 1].pose @ inv_se3(first[k + 1].pose) @ first[k].pose
+            results[k] = dataclasses.replace(results[k], pose=orthonormalize(P))
+            fixed += 1
+    return fixed
+
+
 def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str, Any]:
     """Run the global pass on a finished :class:`Reconstruction` ``rec``: its results (poses) are replaced and its
     volume is fused again. ``frames``: a callable returning a fresh iterator over the frames the first pass saw (matched by
@@ -206,6 +227,7 @@ def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str
                 results[k] = r
         results[n_rev - 1] = first  # the joint: its first-pass result (the reverse pass started there)
         del early
+        summary["reverse"]["spikes"] = _fix_spikes(rec.results, results, n_rev)
         # The first camera defines the world: move the trajectory so that frame 0 is back at its first-pass pose.
         G = rec.results[0].pose @ inv_se3(results[0].pose)
         results = [dataclasses.replace(r, pose=orthonormalize(G @ r.pose)) for r in results]
