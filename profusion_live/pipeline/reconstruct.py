@@ -299,7 +299,7 @@ def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, pro
         raise DatasetError(f"no frame of {ds.name} could be processed ({len(ds.skipped)} unreadable)")
     gp = None
     if cfg.tracking.global_pass and cfg.tracking.method != "reference" and not rec.interrupted:
-        from profusion_live.pipeline.refuse import global_pass  # offline only: pose graph + re-fusion
+        from profusion_live.pipeline.refuse import global_pass  # offline only: reverse pass, re-fusion
 
         gp = global_pass(rec, lambda: ds.iter_frames(prefetch=4))
     with outs.finishing():
