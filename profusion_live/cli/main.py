@@ -67,8 +67,9 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
 def _add_offline_args(p: argparse.ArgumentParser) -> None:
     """Options of the offline runs only (reconstruct, replay)."""
     p.add_argument("--global-pass", action="store_true",
-                   help="after tracking: pose graph of dense ICP edges between frames, then fuse the sequence again "
-                        "at the new poses (tracking.global_pass; offline only)")
+                   help="after tracking: track the first 3 s again backwards (each early frame against the map of "
+                        "the frames after it), then fuse the sequence again at the new poses (tracking.global_pass; "
+                        "for fast-motion scans; ignored with --live)")
 
 
 def _config_from_args(a: argparse.Namespace):
