@@ -301,7 +301,13 @@ def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, pro
     if cfg.tracking.global_pass and cfg.tracking.method != "reference" and not rec.interrupted:
         from profusion_live.pipeline.refuse import global_pass  # offline only: reverse pass, re-fusion
 
-        gp = global_pass(rec, lambda: ds.iter_frames(prefetch=4))
+        try:
+            gp = global_pass(rec, lambda: ds.iter_frames(prefetch=4))
+        except KeyboardInterrupt:  # the first pass's trajectory is kept; the volume may be partly re-fused
+            rec.interrupted = True
+            gp = {"interrupted": True}
+            log.warning("interrupted during the global pass: writing the first pass's trajectory (the mesh may be "
+                        "incomplete)")
     with outs.finishing():
         gt = ds.groundtruth()
         report = rec.report(groundtruth=gt, skipped=ds.skipped, source=str(getattr(ds, "path", ds.name)))

@@ -198,9 +198,9 @@ def _fix_spikes(first: list[Any], results: list[Any], n: int) -> int:
 
 
 def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str, Any]:
-    """Run the global pass on a finished :class:`Reconstruction` ``rec``: its results (poses) are replaced and its
-    volume is fused again. ``frames``: a callable returning a fresh iterator over the frames the first pass saw (matched by
-    ``frame.index``; undistorted here as in the first pass). Returns a JSON-able summary."""
+    """Run the global pass on a finished :class:`Reconstruction` ``rec``: its results (poses) are replaced at the end
+    and its volume is fused again. ``frames``: a callable returning a fresh iterator over the frames the first pass
+    saw (matched by ``frame.index``; undistorted here as in the first pass). Returns a JSON-able summary."""
     from profusion_live.calib.undistort import undistort_frame
 
     tc, v = rec.cfg.tracking, rec.vcfg
