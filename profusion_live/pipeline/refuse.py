@@ -1,0 +1,259 @@
+"""Offline global pass: the first seconds tracked again backwards, optionally a pose graph, then re-fusion.
+
+Under fast motion the first frames of a scan are registered against a map of one or two views, and the first
+pass (:class:`profusion_live.pipeline.reconstruct.Reconstruction`) cannot undo that: re-tracking them against its
+finished map fails (their ghosts are in it, their poses outside the basin). For offline runs (``reconstruct``,
+``replay``; ``tracking.global_pass``) this pass, after the first one:
+
+1. **reverse pass**: the frames among the first ``global_reverse_frames`` of the source are tracked again by a fresh tracker
+   (the same method, RO + refinement) in reverse order into the emptied volume, starting from the first pass's pose of
+   the last of them: each early frame is then registered against the map of all the frames after it. Those
+   frames take the reverse pass's poses (the last of them keeps its first-pass pose, so the trajectory joins), and
+   the whole trajectory is moved so that the first frame, which defines the world, keeps its pose;
+2. optionally (``global_pose_graph``) a pose graph over all frames: point-to-plane ICP edges between consecutive
+   frames and between overlapping keyframes (:mod:`profusion_live.tracking.posegraph`), Cauchy kernel, first node
+   fixed;
+3. the frames are fused again at their new poses into the emptied volume; optionally (``global_retrack``) each
+   frame is then de-integrated, registered again (RO + refinement) against the map of all the others and
+   integrated at its new pose (re-integration, as BundleFusion does).
+Each step's wall time is in the summary (``report.json`` ``global_pass.ms``). Nothing here imports Open3D.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import numpy as np
+
+from profusion_live.frame import RGBDFrame
+from profusion_live.fusion.volume import TSDFVolume
+from profusion_live.geometry import inv_se3, orthonormalize
+from profusion_live.tracking.keyframes import pose_distance
+from profusion_live.tracking.posegraph import ICP_LEVELS, DepthLevel, PoseGraph, dense_icp, depth_level
+
+log = logging.getLogger(__name__)
+
+__all__ = ["global_pass", "pose_graph_pass", "reverse_pass"]
+
+
+def _pyramid(frame: RGBDFrame, depth_min: float, depth_max: float) -> dict[int, DepthLevel]:
+    return {f: depth_level(frame.depth, frame.intrinsics, f, depth_min, depth_max)
+            for f in sorted({lv[0] for lv in ICP_LEVELS})}
+
+
+def _clear(vol: TSDFVolume) -> TSDFVolume:
+    """Empty ``vol`` in place (every voxel unobserved again): the passes reuse the first pass's volume, so that
+    no second grid is allocated (a 512³ TUM grid is 768 MiB)."""
+    vol.tsdf.fill_(1.0)
+    vol.weight.zero_()
+    vol.rgb.zero_()
+    vol.touched[:] = False
+    vol.frames_integrated = 0
+    return vol
+
+
+def _fuse_all(vol: TSDFVolume, frames: Iterable[RGBDFrame], poses: dict[int, np.ndarray], depth_min: float) -> int:
+    n = 0
+    for fr in frames:
+        P = poses.get(fr.index)
+        if P is None:
+            continue
+        d = fr.depth
+        if depth_min > 0:
+            d = np.where(d >= np.float32(depth_min), d, np.float32(0))
+        vol.integrate(d, fr.color, fr.intrinsics, P)
+        n += 1
+    return n
+
+
+def reverse_pass(rec: Any, frames: list[RGBDFrame]) -> tuple[list[Any], dict[str, Any]]:
+    """Track ``frames`` (in their order; the caller passes them reversed) with a fresh tracker into ``rec``'s volume,
+    emptied first, the first of them at its pose in ``rec``. Returns the results in the order processed."""
+    from profusion_live.tracking.tracker import make_tracker
+
+    vol = _clear(rec.volume)
+    tr = make_tracker(vol, rec.cfg.tracking, rec.vcfg)
+    pose0 = {r.index: r.pose for r in rec.results}[frames[0].index]
+    out = []
+    try:
+        for fr in frames:
+            out.append(tr.process(fr, pose0))
+    finally:
+        kf = getattr(tr, "keyframes", None)
+        if kf is not None and hasattr(kf, "close"):
+            kf.close()
+    states = [r.state for r in out]
+    return out, {"frames": len(out), "tracked": states.count("tracked"), "unfused": sum(not r.fused for r in out)}
+
+
+def pose_graph_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]], poses: list[np.ndarray],
+                    nodes: list[int]) -> tuple[list[np.ndarray], dict[str, Any]]:
+    """Pose graph over ``nodes`` (frame indices) at ``poses``: ICP edges between consecutive nodes and overlapping
+    keyframes, solved with the first node fixed. Returns the new poses and a summary."""
+    tc, v = rec.cfg.tracking, rec.vcfg
+    t0 = time.perf_counter()
+    pos = {fi: k for k, fi in enumerate(nodes)}
+    pyr: dict[int, dict[int, DepthLevel]] = {}
+    for fr in frames():
+        if fr.index in pos:
+            pyr[fr.index] = _pyramid(fr, v.depth_min, min(v.depth_max, tc.global_depth_max))
+    P0 = [np.asarray(p, np.float64) for p in poses]
+    g = PoseGraph(list(P0))
+    every = max(1, int(tc.global_keyframe_every))
+    kfs = [k for k in range(len(nodes)) if k % every == 0 or k == len(nodes) - 1]
+    pairs = [(k, k + 1, "odometry") for k in range(len(nodes) - 1)]
+    for a_i, a in enumerate(kfs):
+        near = []
+        for b in kfs[a_i + 1:]:
+            if b == a + 1:
+                continue
+            dt, dr = pose_distance(P0[a], P0[b])
+            if dt <= tc.global_pair_max_m and dr <= tc.global_pair_max_deg:
+                near.append((dt / tc.global_pair_max_m + dr / tc.global_pair_max_deg, b))
+        pairs.extend((a, b, "loop") for _, b in sorted(near)[: max(0, tc.global_loops_per_keyframe)])
+    n_ok = {"odometry": 0, "loop": 0}
+    n_try = {"odometry": 0, "loop": 0}
+    for a, b, kind in pairs:
+        n_try[kind] += 1
+        Z0 = inv_se3(P0[a]) @ P0[b]
+        ic = dense_icp(pyr[nodes[b]], pyr[nodes[a]], Z0, min_overlap=tc.global_min_overlap)
+        if not ic.ok:
+            continue
+        dt, dr = pose_distance(ic.T, Z0)
+        if dt > tc.global_max_correction_m or dr > tc.global_max_correction_deg:
+            continue  # ICP left the first pass's basin: not trusted
+        g.add(a, b, ic.T, ic.info, kind)
+        n_ok[kind] += 1
+    t1 = time.perf_counter()
+    summary: dict[str, Any] = {"nodes": len(nodes), "keyframes": len(kfs), "edges_tried": n_try, "edges": n_ok}
+    if not g.edges:
+        summary["skipped"] = "no edge"
+        return P0, summary
+    opt = g.optimize(iterations=tc.global_iterations)
+    linked = {e.i for e in g.edges} | {e.j for e in g.edges}
+    new = list(g.poses)
+    for k in range(1, len(nodes)):  # a frame with no edge keeps its pose relative to the previous node
+        if k not in linked:
+            new[k] = new[k - 1] @ inv_se3(P0[k - 1]) @ P0[k]
+    summary.update(cost0=round(opt["cost0"], 3), cost=round(opt["cost"], 3), iterations=opt["iterations"],
+                   edges_ms=round((t1 - t0) * 1e3, 1), optimize_ms=round((time.perf_counter() - t1) * 1e3, 1))
+    return new, summary
+
+
+def _retrack(rec: Any, vol: TSDFVolume, frames: Iterable[RGBDFrame], results: list[Any]) -> dict[str, Any]:
+    """Re-integration (BundleFusion's): per fused frame, in order, de-integrate it from ``vol``, register it again by
+    RO + refinement against the map of all the other frames from its current pose, integrate it at the new pose
+    (``results`` updated in place). De-integration is exact while no voxel weight hit the cap."""
+    from profusion_live.tracking.refine import DenseRefiner, refine_enabled
+    from profusion_live.tracking.ro import RandomizedOptimizer, prepare_points
+
+    tc, v = rec.cfg.tracking, rec.vcfg
+    ro = RandomizedOptimizer(vol, tc)
+    ref = DenseRefiner(vol, tc) if refine_enabled(tc) and vol.device.type == "cpu" else None
+    pos = {r.index: k for k, r in enumerate(results)}
+    moved = 0
+    for fr in frames:
+        k = pos[fr.index]
+        r = results[k]
+        if not r.fused:
+            continue
+        d = fr.depth
+        if v.depth_min > 0:
+            d = np.where(d >= np.float32(v.depth_min), d, np.float32(0))
+        vol.deintegrate(d, fr.color, fr.intrinsics, r.pose)
+        fp = prepare_points(fr.depth, fr.intrinsics, v.depth_min, v.depth_max, vol.device, vol.upload)
+        res = ro.optimize(fp, [r.pose], r.pose, fr.intrinsics)
+        pose = res.pose if res.ok else r.pose
+        if ref is not None:
+            pose = ref.refine(fp, pose).pose
+        vol.integrate(d, fr.color, fr.intrinsics, pose)
+        if pose is not r.pose:
+            moved += 1
+            results[k] = dataclasses.replace(r, pose=pose)
+    return {"moved": moved}
+
+
+SPIKE_M, SPIKE_DEG = 0.015, 1.5
+"""A reverse-pass pose whose motion to both neighbours disagrees with the first pass's by more than this is a spike."""
+
+
+def _fix_spikes(first: list[Any], results: list[Any], n: int) -> int:
+    """A single frame mis-registered by the reverse pass shows as a spike: its relative motion to both neighbours
+    disagrees with the first pass's by more than SPIKE_M / SPIKE_DEG. Such a frame takes its next neighbour's pose
+    (registered before it in reverse) times the first pass's motion between them. Returns the number fixed."""
+    fixed = 0
+    for k in range(n - 2, 0, -1):
+        def off(a: int, b: int) -> bool:
+            dt, dr = pose_distance(inv_se3(results[a].pose) @ results[b].pose,
+                                   inv_se3(first[a].pose) @ first[b].pose)
+            return dt > SPIKE_M or dr > SPIKE_DEG
+        if off(k - 1, k) and off(k, k + 1):
+            P = results[k + 1].pose @ inv_se3(first[k + 1].pose) @ first[k].pose
+            results[k] = dataclasses.replace(results[k], pose=orthonormalize(P))
+            fixed += 1
+    return fixed
+
+
+def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str, Any]:
+    """Run the global pass on a finished :class:`Reconstruction` ``rec``: its results (poses) are replaced at the end
+    and its volume is fused again. ``frames``: a callable returning a fresh iterator over the frames the first pass
+    saw (matched by ``frame.index``; undistorted here as in the first pass). Returns a JSON-able summary."""
+    from profusion_live.calib.undistort import undistort_frame
+
+    tc, v = rec.cfg.tracking, rec.vcfg
+    seen = {r.index for r in rec.results}
+
+    def und() -> Iterable[RGBDFrame]:
+        return (undistort_frame(f) for f in frames() if f.index in seen)
+
+    t0 = time.perf_counter()
+    summary: dict[str, Any] = {"ms": {}}
+    results = list(rec.results)
+    # the frames of the first global_reverse_frames of the source (frame.index counts the source's frames,
+    # whatever the stride): the first seconds, where the map is thin
+    n_rev = sum(1 for r in results if r.index - results[0].index < tc.global_reverse_frames)
+    if n_rev >= 2:
+        head = {r.index for r in results[:n_rev]}
+        early = [f for f in und() if f.index in head]
+        rev, summary["reverse"] = reverse_pass(rec, early[::-1])
+        by_index = {r.index: r for r in rev}
+        first = results[n_rev - 1]
+        for k in range(n_rev):
+            r = by_index.get(results[k].index)
+            if r is not None and k != n_rev - 1:
+                results[k] = r
+        results[n_rev - 1] = first  # the joint: its first-pass result (the reverse pass started there)
+        del early
+        summary["reverse"]["spikes"] = _fix_spikes(rec.results, results, n_rev)
+        # The first camera defines the world: move the trajectory so that frame 0 is back at its first-pass pose.
+        G = rec.results[0].pose @ inv_se3(results[0].pose)
+        results = [dataclasses.replace(r, pose=orthonormalize(G @ r.pose)) for r in results]
+        results[0] = rec.results[0]
+    t1 = time.perf_counter()
+    summary["ms"]["reverse"] = round((t1 - t0) * 1e3, 1)
+    if tc.global_pose_graph:
+        nodes = [r.index for r in results]
+        new, summary["pose_graph"] = pose_graph_pass(rec, und, [r.pose for r in results], nodes)
+        results = [dataclasses.replace(r, pose=p) for r, p in zip(results, new)]
+    t2 = time.perf_counter()
+    summary["ms"]["pose_graph"] = round((t2 - t1) * 1e3, 1)
+    moves = [pose_distance(a.pose, b.pose) for a, b in zip(rec.results, results)]
+    summary["max_move_cm"] = round(100 * max((m[0] for m in moves), default=0.0), 2)
+    summary["max_move_deg"] = round(max((m[1] for m in moves), default=0.0), 2)
+    poses = {r.index: r.pose for r in results if r.fused}
+    vol = _clear(rec.volume)
+    summary["fused"] = _fuse_all(vol, und(), poses, v.depth_min)
+    t3 = time.perf_counter()
+    summary["ms"]["refuse"] = round((t3 - t2) * 1e3, 1)
+    if tc.global_retrack:
+        summary["retrack"] = _retrack(rec, vol, und(), results)
+    t4 = time.perf_counter()
+    summary["ms"]["retrack"] = round((t4 - t3) * 1e3, 1)
+    summary["ms"]["total"] = round((t4 - t0) * 1e3, 1)
+    rec.results = results
+    log.info("global pass: %d frames re-tracked backwards, poses moved up to %.1f cm / %.2f deg, %.1f s", n_rev,
+             summary["max_move_cm"], summary["max_move_deg"], t4 - t0)
+    return summary
