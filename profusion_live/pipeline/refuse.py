@@ -85,7 +85,7 @@ def reverse_pass(rec: Any, frames: list[RGBDFrame]) -> tuple[list[Any], dict[str
         kf = getattr(tr, "keyframes", None)
         if kf is not None and hasattr(kf, "close"):
             kf.close()
-    states = [r.state for r in out]
+    states: list[str] = [r.state for r in out]  # TrackState is a str enum
     return out, {"frames": len(out), "tracked": states.count("tracked"), "unfused": sum(not r.fused for r in out)}
 
 
