@@ -34,16 +34,43 @@ void check_f32(const Tensor& t, const char* name, std::initializer_list<int64_t>
                 t.device());
 }
 
-void check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const Tensor& geom) {
+using OptTensor = c10::optional<Tensor>;
+
+// Checks the volume tensors; returns the brick table of a sparse volume (nullptr: dense) and the number of
+// voxels the tsdf stores in *nvox_out (dense: the grid's; sparse: the pool's, slots * 512).
+// Dense: tsdf [dx*dy*dz + 16]. Sparse: table int32 [dx*dy*dz / 512] (the window's bricks -> pool slots),
+// tsdf [slots * 512 + 16], slot 0 the empty brick; the table's entries must be valid slots (the volume's
+// invariant, not checked per call).
+const int32_t* check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const Tensor& geom,
+                            const OptTensor& table = c10::nullopt, int64_t* nvox_out = nullptr) {
     TORCH_CHECK(dx > 0 && dy > 0 && dz > 0 && dx % 8 == 0 && dy % 8 == 0 && dz % 8 == 0,
                 "volume dims must be positive multiples of 8, got ", dx, "x", dy, "x", dz);
     const int64_t nvox = dx * dy * dz;
-    TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "volume too large for int32 voxel indices: ", nvox);
-    TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && tsdf.size(0) == nvox + 16 &&
-                    tsdf.is_contiguous() && tsdf.device().is_cpu(),
-                "tsdf must be a contiguous 1-D float16 CPU tensor of length nvox + 16 = ", nvox + 16, ", got ",
-                tsdf.scalar_type(), " ", tsdf.sizes());
     check_f32(geom, "geom", {4}, "[4] (origin xyz, voxel size)");
+    if (!table.has_value()) {
+        TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "volume too large for int32 voxel indices: ", nvox);
+        TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && tsdf.size(0) == nvox + 16 &&
+                        tsdf.is_contiguous() && tsdf.device().is_cpu(),
+                    "tsdf must be a contiguous 1-D float16 CPU tensor of length nvox + 16 = ", nvox + 16, ", got ",
+                    tsdf.scalar_type(), " ", tsdf.sizes());
+        if (nvox_out) *nvox_out = nvox;
+        return nullptr;
+    }
+    const Tensor& tb = *table;
+    const int64_t nb = nvox / 512;
+    TORCH_CHECK(dx < 32768 * 8 && dy < 32768 * 8 && dz < 32768 * 8 && nb < (int64_t(1) << 31) - 64,
+                "sparse volume window too large: ", dx, "x", dy, "x", dz);
+    TORCH_CHECK(tb.scalar_type() == at::kInt && tb.dim() == 1 && tb.size(0) == nb && tb.is_contiguous() &&
+                    tb.device().is_cpu(),
+                "table must be a contiguous 1-D int32 CPU tensor of length ", nb, " (bricks of the window), got ",
+                tb.scalar_type(), " ", tb.sizes());
+    const int64_t pool = tsdf.size(0) - 16;
+    TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && pool >= 512 && pool % 512 == 0 &&
+                    pool < (int64_t(1) << 31) - 64 && tsdf.is_contiguous() && tsdf.device().is_cpu(),
+                "tsdf of a sparse volume must be a contiguous 1-D float16 CPU tensor of slots * 512 + 16 "
+                "(< 2^31) values, got ", tsdf.scalar_type(), " ", tsdf.sizes());
+    if (nvox_out) *nvox_out = pool;
+    return tb.data_ptr<int32_t>();
 }
 
 void check_simd(int64_t simd) {
@@ -55,12 +82,12 @@ void check_simd(int64_t simd) {
 // The reference camera and volume of the RO ops: checked, made contiguous (kept alive in keep[]) and set in a.
 void set_ref_and_volume(pf::RoFitnessArgs& a, Tensor* keep, const Tensor& ref_cam_world, const Tensor& ref_intr,
                         int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
-                        int64_t dim_z, const Tensor& geom) {
+                        int64_t dim_z, const Tensor& geom, const OptTensor& table) {
     check_f32(ref_cam_world, "ref_cam_world", {4, 4}, "[4,4]");
     check_f32(ref_intr, "ref_intr", {4}, "[4] (fx, fy, cx, cy)");
     TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
                 ref_height);
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    a.table = check_volume(tsdf, dim_x, dim_y, dim_z, geom, table);
     keep[0] = ref_cam_world.contiguous();
     keep[1] = ref_intr.contiguous();
     keep[2] = geom.contiguous();
@@ -78,14 +105,16 @@ void set_ref_and_volume(pf::RoFitnessArgs& a, Tensor* keep, const Tensor& ref_ca
 std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& particles, const Tensor& scale,
                                       const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
                                       int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
-                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd) {
+                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd,
+                                      const OptTensor& table) {
     check_f32(points, "points", {-1, 3}, "[N,3]");
     check_f32(particles, "particles", {-1, 6}, "[K,6]");
     check_f32(scale, "scale", {6}, "[6]");
     check_f32(pose, "pose", {4, 4}, "[4,4]");
     pf::RoFitnessArgs a;
     Tensor keep[3];
-    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom);
+    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom,
+                       table);
     check_simd(simd);
     const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
                  po = pose.contiguous();
@@ -108,7 +137,7 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
 Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& scale,
                   const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width,
                   int64_t ref_height, const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z,
-                  const Tensor& geom, int64_t max_advantage, int64_t simd) {
+                  const Tensor& geom, int64_t max_advantage, int64_t simd, const OptTensor& table) {
     check_f32(points, "points", {-1, 3}, "[N,3]");
     check_f32(particles, "particles", {-1, 6}, "[K,6]");
     TORCH_CHECK(scale.scalar_type() == at::kDouble && scale.dim() == 1 && scale.size(0) == 6 && scale.device().is_cpu(),
@@ -118,7 +147,8 @@ Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& s
                 "pose must be [4,4] float64 on CPU, got ", pose.scalar_type(), " ", pose.sizes());
     pf::RoFitnessArgs a;
     Tensor keep[3];
-    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom);
+    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom,
+                       table);
     TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
     check_simd(simd);
     const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
@@ -162,7 +192,8 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
                bool ok, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
-               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations) {
+               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations,
+               const OptTensor& table) {
     check_f32(depth, "depth", {-1, -1}, "HxW");
     TORCH_CHECK(!sets.empty() && sets.size() == strides.size(), "sets and strides must be non-empty and match");
     const int64_t n_sets = sets[0].size(0);
@@ -185,7 +216,7 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
     pf::RoLoopArgs L;
     Tensor keep[3];
     set_ref_and_volume(L.fitness, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z,
-                       geom);
+                       geom, table);
     TORCH_CHECK(max_advantage >= 1 && iterations >= 1, "max_advantage and iterations must be >= 1");
     check_simd(simd);
     const Tensor d = depth.contiguous(), po = pose.contiguous(), de = delta.contiguous();
@@ -232,7 +263,8 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
 Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                 int64_t carve_stride, const pf::IntegrateArgs* extra) {
+                 int64_t carve_stride, const pf::IntegrateArgs* extra, const OptTensor& table,
+                 const OptTensor& bricks) {
     check_f32(depth, "depth", {-1, -1}, "HxW");
     const int64_t H = depth.size(0), W = depth.size(1);
     const bool has_color = color.numel() > 0;
@@ -243,8 +275,8 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
                     " ", color.sizes());
     check_f32(intr, "intr", {4}, "[4] (fx, fy, cx, cy)");
     check_f32(cam_world, "cam_world", {4, 4}, "[4,4]");
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
-    const int64_t nvox = dim_x * dim_y * dim_z;
+    int64_t nvox = 0;
+    const int32_t* tb = check_volume(tsdf, dim_x, dim_y, dim_z, geom, table, &nvox);
     TORCH_CHECK(weight.scalar_type() == at::kByte && weight.dim() == 1 && weight.size(0) == nvox &&
                     weight.is_contiguous() && weight.device().is_cpu(),
                 "weight must be a contiguous uint8 CPU tensor [nvox=", nvox, "], got ", weight.scalar_type(), " ",
@@ -282,6 +314,20 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
     a.depth_max = (float)depth_max;
     a.mark_stride = (int)mark_stride;
     a.carve_stride = (int)carve_stride;
+    a.table = tb;
+    Tensor br;
+    if (bricks.has_value()) {
+        const int64_t nb = dim_x * dim_y * dim_z / 512;
+        br = bricks->contiguous();
+        TORCH_CHECK(br.scalar_type() == at::kLong && br.dim() == 1 && br.device().is_cpu(),
+                    "bricks must be a 1-D int64 CPU tensor, got ", br.scalar_type(), " ", br.sizes());
+        const int64_t* bp = br.data_ptr<int64_t>();
+        for (int64_t q = 0; q < br.numel(); ++q)
+            TORCH_CHECK(bp[q] >= 0 && bp[q] < nb, "bricks[", q, "] = ", bp[q], " is outside the grid of ", nb,
+                        " bricks");
+        a.bricks = bp;
+        a.n_bricks = br.numel();
+    }
     std::vector<int64_t> touched = pf::integrate_cpu(a);
     Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
     if (!touched.empty()) memcpy(out.data_ptr<int64_t>(), touched.data(), touched.size() * sizeof(int64_t));
@@ -291,9 +337,50 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                 int64_t carve_stride) {
+                 int64_t carve_stride, const OptTensor& table, const OptTensor& bricks) {
     return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                          max_weight, depth_max, mark_stride, carve_stride, nullptr);
+                          max_weight, depth_max, mark_stride, carve_stride, nullptr, table, bricks);
+}
+
+// The bricks integrate would update for this frame (ascending), without touching any volume: a sparse
+// volume allocates their pool slots, then integrates them (integrate(..., table, bricks)).
+Tensor integrate_mark(const Tensor& depth, const Tensor& intr, const Tensor& cam_world, int64_t dim_x, int64_t dim_y,
+                      int64_t dim_z, const Tensor& geom, double trunc, double depth_max, int64_t mark_stride,
+                      int64_t carve_stride) {
+    check_f32(depth, "depth", {-1, -1}, "HxW");
+    check_f32(intr, "intr", {4}, "[4] (fx, fy, cx, cy)");
+    check_f32(cam_world, "cam_world", {4, 4}, "[4,4]");
+    check_f32(geom, "geom", {4}, "[4] (origin xyz, voxel size)");
+    TORCH_CHECK(dim_x > 0 && dim_y > 0 && dim_z > 0 && dim_x % 8 == 0 && dim_y % 8 == 0 && dim_z % 8 == 0 &&
+                    dim_x * dim_y * dim_z / 512 < (int64_t(1) << 31) - 64,
+                "volume dims must be positive multiples of 8 (< 2^31 bricks), got ", dim_x, "x", dim_y, "x", dim_z);
+    TORCH_CHECK(trunc > 0, "trunc must be > 0, got ", trunc);
+    TORCH_CHECK(mark_stride >= 1, "mark_stride must be >= 1, got ", mark_stride);
+    TORCH_CHECK(carve_stride >= 0, "carve_stride must be >= 0 (0 = no carving), got ", carve_stride);
+    const Tensor d = depth.contiguous(), in = intr.contiguous(), cw = cam_world.contiguous(), ge = geom.contiguous();
+    pf::IntegrateArgs a;
+    a.depth = d.data_ptr<float>();
+    a.height = (int)d.size(0);
+    a.width = (int)d.size(1);
+    a.color = nullptr;
+    a.intr = in.data_ptr<float>();
+    a.cam_world = cw.data_ptr<float>();
+    a.tsdf = nullptr;
+    a.weight = nullptr;
+    a.rgb = nullptr;
+    a.dim[0] = (int)dim_x;
+    a.dim[1] = (int)dim_y;
+    a.dim[2] = (int)dim_z;
+    a.geom = ge.data_ptr<float>();
+    a.trunc = (float)trunc;
+    a.max_weight = 1;
+    a.depth_max = (float)depth_max;
+    a.mark_stride = (int)mark_stride;
+    a.carve_stride = (int)carve_stride;
+    std::vector<int64_t> touched = pf::integrate_mark_cpu(a);
+    Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
+    if (!touched.empty()) memcpy(out.data_ptr<int64_t>(), touched.data(), touched.size() * sizeof(int64_t));
+    return out;
 }
 
 // integrate with per-pixel weights (pix_weight [H,W] float32, or empty: all 1) and/or de-integration
@@ -301,7 +388,8 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
 Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                     Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                     const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                    const Tensor& pix_weight, int64_t weight_units, bool deintegrate) {
+                    const Tensor& pix_weight, int64_t weight_units, bool deintegrate, const OptTensor& table,
+                    const OptTensor& bricks) {
     check_f32(depth, "depth", {-1, -1}, "HxW");
     const bool has_pw = pix_weight.numel() > 0;
     if (has_pw) check_f32(pix_weight, "pix_weight", {depth.size(0), depth.size(1)}, "HxW (matching depth)");
@@ -312,18 +400,19 @@ Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr
     extra.weight_units = (int)weight_units;
     extra.deintegrate = deintegrate;
     return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                          max_weight, depth_max, mark_stride, 0, &extra);
+                          max_weight, depth_max, mark_stride, 0, &extra, table, bricks);
 }
 
 // Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
 // Returns float64 [29]: H upper triangle (21, row-major), g (6), Huber cost, point count.
 Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
-                         int64_t dim_z, const Tensor& geom, double trunc, double huber, int64_t simd) {
+                         int64_t dim_z, const Tensor& geom, double trunc, double huber, int64_t simd,
+                         const OptTensor& table) {
     check_f32(points, "points", {-1, 3}, "[N,3]");
     TORCH_CHECK(pose.scalar_type() == at::kDouble && pose.dim() == 2 && pose.size(0) == 4 && pose.size(1) == 4 &&
                     pose.device().is_cpu(),
                 "pose must be [4,4] float64 on CPU, got ", pose.scalar_type(), " ", pose.sizes());
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom);
+    const int32_t* tb = check_volume(tsdf, dim_x, dim_y, dim_z, geom, table);
     TORCH_CHECK(trunc > 0 && huber > 0, "trunc and huber must be > 0, got ", trunc, ", ", huber);
     check_simd(simd);
     const Tensor pts = points.contiguous(), po = pose.contiguous(), ge = geom.contiguous();
@@ -338,6 +427,7 @@ Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor&
     a.geom = ge.data_ptr<float>();
     a.trunc = (float)trunc;
     a.huber = (float)huber;
+    a.table = tb;
     Tensor out = at::empty({29}, pose.options());
     pf::refine_accumulate_cpu(a, (int)simd, out.data_ptr<double>());
     return out;
@@ -410,26 +500,29 @@ Tensor register_depth(const Tensor& depth, const Tensor& depth_intr, const Tenso
 TORCH_LIBRARY(profusion, m) {
     m.def("ro_fitness(Tensor points, Tensor particles, Tensor scale, Tensor pose, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
-          "Tensor geom, int simd) -> (Tensor, Tensor)");
+          "Tensor geom, int simd, Tensor? table=None) -> (Tensor, Tensor)");
     m.def("ro_iterate(Tensor points, Tensor particles, Tensor scale, Tensor pose, "
           "Tensor ref_cam_world, Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, "
-          "int dim_z, Tensor geom, int max_advantage, int simd) -> Tensor");
+          "int dim_z, Tensor geom, int max_advantage, int simd, Tensor? table=None) -> Tensor");
     m.def("ro_sample_points(Tensor depth, int stride, int v0, float fx, float fy, float cx, float cy, "
           "float depth_min, float depth_max) -> Tensor");
     m.def("ro_loop(Tensor depth, float fx, float fy, float cx, float cy, float depth_min, float depth_max, "
           "Tensor[] sets, int[] strides, Tensor pose, Tensor delta, float fit, bool ok, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
           "Tensor geom, float s0, int iterations, bool early_stop, float early_trans, float early_rot_deg, "
-          "int max_advantage, int simd, float budget_s, int budget_min_iterations) -> Tensor");
+          "int max_advantage, int simd, float budget_s, int budget_min_iterations, Tensor? table=None) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
-          "int max_weight, float depth_max, int mark_stride, int carve_stride=0) -> Tensor");
+          "int max_weight, float depth_max, int mark_stride, int carve_stride=0, Tensor? table=None, "
+          "Tensor? bricks=None) -> Tensor");
+    m.def("integrate_mark(Tensor depth, Tensor intr, Tensor cam_world, int dim_x, int dim_y, int dim_z, Tensor geom, "
+          "float trunc, float depth_max, int mark_stride, int carve_stride=0) -> Tensor");
     m.def("integrate_ex(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride, Tensor pix_weight, int weight_units, "
-          "bool deintegrate) -> Tensor");
+          "bool deintegrate, Tensor? table=None, Tensor? bricks=None) -> Tensor");
     m.def("refine_accumulate(Tensor points, Tensor pose, Tensor tsdf, int dim_x, int dim_y, int dim_z, Tensor geom, "
-          "float trunc, float huber, int simd) -> Tensor");
+          "float trunc, float huber, int simd, Tensor? table=None) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
     m.def("advise_hugepage(Tensor t) -> bool", &advise_hugepage);
     m.def("register_depth(Tensor depth, Tensor depth_intr, Tensor T_color_depth, Tensor color_intr, "
@@ -443,6 +536,7 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
+    m.impl("integrate_mark", &integrate_mark);
     m.impl("refine_accumulate", &refine_accumulate);
     m.impl("integrate_ex", &integrate_ex);
     m.impl("register_depth", &register_depth);
@@ -451,8 +545,8 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
 #ifndef PF_WITH_CUDA
 TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
     for (const char* op :
-         {"ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "integrate", "register_depth", "integrate_ex",
-          "refine_accumulate"})
+         {"ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "integrate", "integrate_mark", "register_depth",
+          "integrate_ex", "refine_accumulate"})
         m.impl(op, torch::CppFunction::makeFromBoxedFunction<&no_cuda>());
 }
 #endif

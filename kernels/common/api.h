@@ -21,9 +21,10 @@ struct RoFitnessArgs {
     const float* ref_cam_world;  // [16] row-major T_cam_world of the reference camera
     const float* ref_intr;   // fx fy cx cy
     int ref_width, ref_height;
-    const uint16_t* tsdf;    // float16 bits, bricked, nvox + 16 padding
+    const uint16_t* tsdf;    // float16 bits, bricked, nvox + 16 padding (sparse: pool of slots * 512 + 16)
     int dim[3];
     const float* geom;       // origin xyz, voxel size
+    const int32_t* table = nullptr;  // sparse volume: pool slot of every brick of the window (common.h); nullptr: dense
 };
 
 // Writes sum[K] (float32) and count[K] (int32). simd must be <= cpu_simd_max().
@@ -101,10 +102,15 @@ struct IntegrateArgs {
     const float* pix_weight = nullptr;  // [H,W] per-pixel weights in (0, 1] (integrate_voxel_ex); nullptr: 1
     int weight_units = 1;               // with pix_weight: stored weight units per full-weight observation
     bool deintegrate = false;           // subtract the frame's contribution (integrate_voxel_ex)
+    const int32_t* table = nullptr;     // sparse volume: brick table (bricks mapped to slot 0 are not written)
+    const int64_t* bricks = nullptr;    // the bricks to update (ascending, from integrate_mark_cpu); nullptr: mark here
+    int64_t n_bricks = 0;
 };
 
 // Updates tsdf/weight/rgb in place; returns the touched bricks (ascending).
 std::vector<int64_t> integrate_cpu(const IntegrateArgs& a);
+// The bricks integrate_cpu would update (marking only: tsdf / weight / rgb / color are not read).
+std::vector<int64_t> integrate_mark_cpu(const IntegrateArgs& a);
 
 struct RefineArgs {
     const float* points;  // [N,3] camera frame
@@ -115,6 +121,7 @@ struct RefineArgs {
     const float* geom;    // origin xyz, voxel size
     float trunc;          // metres per tsdf unit
     float huber;          // Huber threshold (metres)
+    const int32_t* table = nullptr;  // sparse volume: brick table (common.h); nullptr: dense
 };
 
 // Gauss-Newton terms of the dense point-to-TSDF refinement (kernels/refine/refine_impl.h):

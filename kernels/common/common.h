@@ -97,4 +97,16 @@ PF_HD PF_INLINE int64_t brick_voxel_index(int i, int j, int k, int nby, int nbz)
     return b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7));
 }
 
+// Sparse volumes (brick pool): the voxels live in a pool of 8^3 bricks; table[b] (int32, one entry per brick
+// b of the grid window) is the pool slot of brick b. Slot 0 is a permanent empty brick (tsdf 1, weight 0,
+// rgb 0) that every unallocated brick maps to, so a read needs no branch and unobserved space reads exactly
+// as in a dense grid; writes only go to allocated slots (>= 1). table == nullptr: the dense grid (slot = b).
+PF_HD PF_INLINE int64_t brick_slot(int64_t b, const int32_t* table) { return table != nullptr ? (int64_t)table[b] : b; }
+
+// brick_voxel_index through the brick table (pool index of voxel (i, j, k) of the window).
+PF_HD PF_INLINE int64_t pool_voxel_index(int i, int j, int k, int nby, int nbz, const int32_t* table) {
+    const int64_t b = ((int64_t)(i >> 3) * nby + (j >> 3)) * nbz + (k >> 3);
+    return brick_slot(b, table) * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7));
+}
+
 }  // namespace pf

@@ -1,5 +1,8 @@
 // Block-sparse TSDF integration on the CPU: mark the bricks crossed by the truncation band of every
 // mark_stride-th pixel in a byte map, collect them in ascending order, update their voxels in parallel.
+// Sparse volumes (a.table): the caller marks first (integrate_mark_cpu), allocates pool slots for the new
+// bricks, then passes them back in a.bricks; the voxels of brick b live at table[b] * 512 (slot 0, the
+// permanent empty brick, is never written).
 #include <immintrin.h>
 #include <omp.h>
 
@@ -176,15 +179,19 @@ void mark_row_avx512(const IntegrateParams& p, int v, int st, uint8_t* mk) {
 
 }  // namespace
 
-std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
+namespace {
+
+IntegrateParams make_params(const IntegrateArgs& a) {
     IntegrateParams p;
     integrate_make_params(a.depth, a.height, a.width, a.color, a.intr, a.cam_world, a.dim, a.geom, a.trunc,
                           a.max_weight, a.depth_max, a.mark_stride, &p);
     p.pix_weight = a.pix_weight;
     p.weight_units = a.weight_units < 1 ? 1 : a.weight_units;
     p.deintegrate = a.deintegrate;
-    const bool ex = p.pix_weight != nullptr || p.deintegrate;  // weighted / de-integration: scalar voxel update
+    return p;
+}
 
+std::vector<int64_t> mark_bricks(IntegrateParams& p, const IntegrateArgs& a) {
     const int64_t nbricks = (int64_t)p.nb[0] * p.nb[1] * p.nb[2];
     std::vector<uint8_t> marks((size_t)nbricks, 0);
     uint8_t* mk = marks.data();
@@ -226,7 +233,22 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
     }
     for (; b < nbricks; ++b)
         if (mk[b]) touched.push_back(b);
+    return touched;
+}
 
+}  // namespace
+
+std::vector<int64_t> integrate_mark_cpu(const IntegrateArgs& a) {
+    IntegrateParams p = make_params(a);
+    return mark_bricks(p, a);
+}
+
+std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
+    IntegrateParams p = make_params(a);
+    const bool ex = p.pix_weight != nullptr || p.deintegrate;  // weighted / de-integration: scalar voxel update
+    std::vector<int64_t> touched = a.bricks != nullptr ? std::vector<int64_t>(a.bricks, a.bricks + a.n_bricks)
+                                                       : mark_bricks(p, a);
+    const int32_t* table = a.table;
     const int64_t M = (int64_t)touched.size();
     const int nbz = p.nb[2], nby = p.nb[1];
     const bool use_simd = cpu_simd_default() >= 2 && a.width * (int64_t)a.height < (int64_t(1) << 31);
@@ -236,7 +258,9 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
         const int bz = (int)(br % nbz);
         const int by = (int)((br / nbz) % nby);
         const int bx = (int)(br / ((int64_t)nbz * nby));
-        const int64_t base = br * 512;
+        const int64_t slot = brick_slot(br, table);
+        if (table != nullptr && slot == 0) continue;  // not allocated: the caller allocates before integrating
+        const int64_t base = slot * 512;
         if (ex) {
             for (int l = 0; l < 512; ++l)
                 integrate_voxel_ex(p, bx * 8 + (l >> 6), by * 8 + ((l >> 3) & 7), bz * 8 + (l & 7), base + l, a.tsdf,

@@ -33,10 +33,11 @@ void range_scalar(const RefineParams& p, const float* pts, const uint16_t* tsdf,
     }
 }
 
-// Index pieces of one axis: (i >> 3) * brick_stride + (i & 7) * local_stride.
-PF_AVX512 inline __m512i axis512(__m512i i, __m512i bs, int ls_shift) {
-    return _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srli_epi32(i, 3), bs),
-                            _mm512_slli_epi32(_mm512_and_si512(i, _mm512_set1_epi32(7)), ls_shift));
+// Index pieces of one axis: brick part (i >> 3) * brick_stride, local part (i & 7) << local_shift. The voxel's
+// index is (brick << 9) + local, the brick through the brick table for a sparse volume.
+PF_AVX512 inline __m512i axisb512(__m512i i, __m512i bs) { return _mm512_mullo_epi32(_mm512_srli_epi32(i, 3), bs); }
+PF_AVX512 inline __m512i axisl512(__m512i i, int ls_shift) {
+    return _mm512_slli_epi32(_mm512_and_si512(i, _mm512_set1_epi32(7)), ls_shift);
 }
 
 PF_AVX512 inline __m512 lerp512(__m512 a, __m512 b, __m512 t) { return _mm512_fmadd_ps(t, _mm512_sub_ps(b, a), a); }
@@ -48,8 +49,8 @@ PF_AVX512 void range_avx512(const RefineParams& p, const float* pts, const uint1
     for (int q = 0; q < 9; ++q) R[q] = _mm512_set1_ps(p.R[q]);
     const __m512i lim0 = _mm512_set1_epi32(p.dim[0] - 1), lim1 = _mm512_set1_epi32(p.dim[1] - 1),
                   lim2 = _mm512_set1_epi32(p.dim[2] - 1);
-    const __m512i bsx = _mm512_set1_epi32(p.nb[1] * p.nb[2] * 512), bsy = _mm512_set1_epi32(p.nb[2] * 512),
-                  bsz = _mm512_set1_epi32(512);
+    const __m512i bsx = _mm512_set1_epi32(p.nb[1] * p.nb[2]), bsy = _mm512_set1_epi32(p.nb[2]),
+                  bsz = _mm512_set1_epi32(1);
     const __m512i one_i = _mm512_set1_epi32(1);
     const __m512 one = _mm512_set1_ps(1.f), half = _mm512_set1_ps(0.5f);
     const __m512 gs = _mm512_set1_ps(p.grad_scale), tr = _mm512_set1_ps(p.trunc), delta = _mm512_set1_ps(p.huber);
@@ -79,14 +80,18 @@ PF_AVX512 void range_avx512(const RefineParams& p, const float* pts, const uint1
             m = _mm512_mask_cmplt_epu32_mask(m, iy, lim1);
             m = _mm512_mask_cmplt_epu32_mask(m, iz, lim2);
             if (!m) continue;
-            const __m512i ax0 = axis512(ix, bsx, 6), ax1 = axis512(_mm512_add_epi32(ix, one_i), bsx, 6);
-            const __m512i ay0 = axis512(iy, bsy, 3), ay1 = axis512(_mm512_add_epi32(iy, one_i), bsy, 3);
-            const __m512i az0 = axis512(iz, bsz, 0), az1 = axis512(_mm512_add_epi32(iz, one_i), bsz, 0);
-            const __m512i axy[4] = {_mm512_add_epi32(ax0, ay0), _mm512_add_epi32(ax0, ay1), _mm512_add_epi32(ax1, ay0),
-                                    _mm512_add_epi32(ax1, ay1)};
+            const __m512i ix1 = _mm512_add_epi32(ix, one_i), iy1 = _mm512_add_epi32(iy, one_i),
+                          iz1 = _mm512_add_epi32(iz, one_i);
+            const __m512i bx[2] = {axisb512(ix, bsx), axisb512(ix1, bsx)}, lx[2] = {axisl512(ix, 6), axisl512(ix1, 6)};
+            const __m512i by[2] = {axisb512(iy, bsy), axisb512(iy1, bsy)}, ly[2] = {axisl512(iy, 3), axisl512(iy1, 3)};
+            const __m512i bz[2] = {axisb512(iz, bsz), axisb512(iz1, bsz)}, lz[2] = {axisl512(iz, 0), axisl512(iz1, 0)};
             __m512 c[8];
             for (int q = 0; q < 8; ++q) {
-                const __m512i idx = _mm512_add_epi32(axy[q >> 1], (q & 1) ? az1 : az0);
+                const int qx = q >> 2, qy = (q >> 1) & 1, qz = q & 1;
+                __m512i b = _mm512_add_epi32(_mm512_add_epi32(bx[qx], by[qy]), bz[qz]);
+                if (p.table != nullptr) b = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, b, p.table, 4);
+                const __m512i idx =
+                    _mm512_add_epi32(_mm512_slli_epi32(b, 9), _mm512_add_epi32(_mm512_add_epi32(lx[qx], ly[qy]), lz[qz]));
                 const __m512i raw = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, idx, tsdf, 2);
                 c[q] = _mm512_cvtph_ps(_mm512_cvtepi32_epi16(raw));
                 m = _mm512_mask_cmp_ps_mask(m, _mm512_abs_ps(c[q]), one, _CMP_LT_OQ);
@@ -131,9 +136,9 @@ PF_AVX512 void range_avx512(const RefineParams& p, const float* pts, const uint1
     }
 }
 
-PF_AVX2 inline __m256i axis256(__m256i i, __m256i bs, int ls_shift) {
-    return _mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(i, 3), bs),
-                            _mm256_slli_epi32(_mm256_and_si256(i, _mm256_set1_epi32(7)), ls_shift));
+PF_AVX2 inline __m256i axisb256(__m256i i, __m256i bs) { return _mm256_mullo_epi32(_mm256_srli_epi32(i, 3), bs); }
+PF_AVX2 inline __m256i axisl256(__m256i i, int ls_shift) {
+    return _mm256_slli_epi32(_mm256_and_si256(i, _mm256_set1_epi32(7)), ls_shift);
 }
 
 PF_AVX2 inline __m256 lerp256(__m256 a, __m256 b, __m256 t) { return _mm256_fmadd_ps(t, _mm256_sub_ps(b, a), a); }
@@ -153,8 +158,8 @@ PF_AVX2 void range_avx2(const RefineParams& p, const float* pts, const uint16_t*
     const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.f), half = _mm256_set1_ps(0.5f);
     const __m256 lim0 = _mm256_set1_ps((float)(p.dim[0] - 1)), lim1 = _mm256_set1_ps((float)(p.dim[1] - 1)),
                  lim2 = _mm256_set1_ps((float)(p.dim[2] - 1));
-    const __m256i bsx = _mm256_set1_epi32(p.nb[1] * p.nb[2] * 512), bsy = _mm256_set1_epi32(p.nb[2] * 512),
-                  bsz = _mm256_set1_epi32(512);
+    const __m256i bsx = _mm256_set1_epi32(p.nb[1] * p.nb[2]), bsy = _mm256_set1_epi32(p.nb[2]),
+                  bsz = _mm256_set1_epi32(1);
     const __m256i one_i = _mm256_set1_epi32(1);
     const __m256 gs = _mm256_set1_ps(p.grad_scale), tr = _mm256_set1_ps(p.trunc), delta = _mm256_set1_ps(p.huber);
     const __m256 half_delta = _mm256_set1_ps(0.5f * p.huber);
@@ -191,14 +196,19 @@ PF_AVX2 void range_avx2(const RefineParams& p, const float* pts, const uint16_t*
             const __m256i ix = _mm256_and_si256(_mm256_cvttps_epi32(fx0), mi);
             const __m256i iy = _mm256_and_si256(_mm256_cvttps_epi32(fy0), mi);
             const __m256i iz = _mm256_and_si256(_mm256_cvttps_epi32(fz0), mi);
-            const __m256i ax0 = axis256(ix, bsx, 6), ax1 = axis256(_mm256_add_epi32(ix, one_i), bsx, 6);
-            const __m256i ay0 = axis256(iy, bsy, 3), ay1 = axis256(_mm256_add_epi32(iy, one_i), bsy, 3);
-            const __m256i az0 = axis256(iz, bsz, 0), az1 = axis256(_mm256_add_epi32(iz, one_i), bsz, 0);
-            const __m256i axy[4] = {_mm256_add_epi32(ax0, ay0), _mm256_add_epi32(ax0, ay1), _mm256_add_epi32(ax1, ay0),
-                                    _mm256_add_epi32(ax1, ay1)};
+            const __m256i ix1 = _mm256_add_epi32(ix, one_i), iy1 = _mm256_add_epi32(iy, one_i),
+                          iz1 = _mm256_add_epi32(iz, one_i);
+            const __m256i bx[2] = {axisb256(ix, bsx), axisb256(ix1, bsx)}, lx[2] = {axisl256(ix, 6), axisl256(ix1, 6)};
+            const __m256i by[2] = {axisb256(iy, bsy), axisb256(iy1, bsy)}, ly[2] = {axisl256(iy, 3), axisl256(iy1, 3)};
+            const __m256i bz[2] = {axisb256(iz, bsz), axisb256(iz1, bsz)}, lz[2] = {axisl256(iz, 0), axisl256(iz1, 0)};
             __m256 c[8];
             for (int q = 0; q < 8; ++q) {
-                const __m256i idx = _mm256_add_epi32(axy[q >> 1], (q & 1) ? az1 : az0);
+                const int qx = q >> 2, qy = (q >> 1) & 1, qz = q & 1;
+                __m256i b = _mm256_add_epi32(_mm256_add_epi32(bx[qx], by[qy]), bz[qz]);
+                if (p.table != nullptr)
+                    b = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), p.table, b, _mm256_castps_si256(m), 4);
+                const __m256i idx =
+                    _mm256_add_epi32(_mm256_slli_epi32(b, 9), _mm256_add_epi32(_mm256_add_epi32(lx[qx], ly[qy]), lz[qz]));
                 const __m256i raw = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), (const int*)tsdf, idx,
                                                                 _mm256_castps_si256(m), 2);
                 const __m256i packed = _mm256_permute4x64_epi64(_mm256_shuffle_epi8(raw, shuf), 0x08);
@@ -263,6 +273,7 @@ void refine_accumulate_cpu(const RefineArgs& a, int simd, double* out) {
     p.grad_scale = (float)((double)a.trunc * inv_vs);
     p.trunc = a.trunc;
     p.huber = a.huber;
+    p.table = a.table;
     for (int q = 0; q < kRefineAcc; ++q) out[q] = 0.0;
     const int64_t N = a.n_points;
     if (N == 0) return;

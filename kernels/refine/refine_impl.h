@@ -24,6 +24,7 @@ struct RefineParams {
     float grad_scale;  // trunc / vs: tsdf units per voxel -> metres per metre
     float trunc;
     float huber;
+    const int32_t* table = nullptr;  // sparse volume: brick -> pool slot (common.h); nullptr: dense
 };
 
 // Residual and Jacobian of one point; false if it is rejected (outside, or a corner not observed).
@@ -41,8 +42,8 @@ PF_HD PF_INLINE bool refine_point(const RefineParams& p, const uint16_t* tsdf, f
     const float u = gx - fx0, v = gy - fy0, w = gz - fz0;
     float c[8];  // c[(dx << 2) | (dy << 1) | dz]
     for (int q = 0; q < 8; ++q) {
-        const float val = half_to_float(tsdf[brick_voxel_index(i + (q >> 2), j + ((q >> 1) & 1), k + (q & 1),
-                                                               p.nb[1], p.nb[2])]);
+        const float val = half_to_float(tsdf[pool_voxel_index(i + (q >> 2), j + ((q >> 1) & 1), k + (q & 1),
+                                                              p.nb[1], p.nb[2], p.table)]);
         if (!(fabsf(val) < 1.f)) return false;
         c[q] = val;
     }

@@ -10,6 +10,10 @@
 // is inside all 5 frustum half-spaces and the volume box. Inner points skip every bounds test and are
 // always kept (~94 % of the points once the search size has shrunk); edge points get the full test.
 // Counts are identical to testing every point; sums differ only by float summation order.
+//
+// Sparse volumes (a.table != nullptr, see common/common.h): every lookup first gathers the brick's pool slot
+// from the brick table (one extra dword gather per 16 lookups), then the voxel; unallocated bricks map to the
+// empty slot 0 and read 1.0, exactly as the unobserved voxels of a dense grid.
 #include <immintrin.h>
 #include <omp.h>
 
@@ -35,6 +39,7 @@ struct RoCtx {
     const uint16_t* tsdf;
     int dx, dy, dz, nby, nbz;
     float W, H;
+    const int32_t* table;  // sparse volume: brick -> pool slot; nullptr: dense
 };
 
 template <bool kFrustum>
@@ -45,8 +50,9 @@ void tile_scalar(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t
     for (int64_t i = i0; i < i1; ++i) {
         float v;
         const bool kept =
-            kFrustum ? ro_point_lookup(M, c.px[i], c.py[i], c.pz[i], c.tsdf, c.dx, c.dy, c.dz, c.nby, c.nbz, c.W, c.H, &v)
-                     : ro_grid_lookup(M, c.px[i], c.py[i], c.pz[i], c.tsdf, c.dx, c.dy, c.dz, c.nby, c.nbz, &v);
+            kFrustum ? ro_point_lookup(M, c.px[i], c.py[i], c.pz[i], c.tsdf, c.dx, c.dy, c.dz, c.nby, c.nbz, c.W, c.H, &v,
+                                       c.table)
+                     : ro_grid_lookup(M, c.px[i], c.py[i], c.pz[i], c.tsdf, c.dx, c.dy, c.dz, c.nby, c.nbz, &v, c.table);
         if (kept) {
             s += v;
             ++n;
@@ -60,7 +66,8 @@ void tile_scalar(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t
 #define PF_AVX2 __attribute__((target("avx2,fma,f16c,popcnt")))
 
 // kFrustum: also test the reference frustum (edge points); the volume bounds are always tested.
-template <bool kFrustum>
+// kTable: sparse volume (brick slot from c.table).
+template <bool kFrustum, bool kTable>
 PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
                            int32_t* cnt) {
     const __m512 g00 = _mm512_set1_ps(M[0]), g01 = _mm512_set1_ps(M[1]), g02 = _mm512_set1_ps(M[2]),
@@ -117,6 +124,7 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
             b = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srli_epi32(ix, 3), nbyv), _mm512_srli_epi32(iy, 3));
             b = _mm512_add_epi32(_mm512_mullo_epi32(b, nbzv), _mm512_srli_epi32(iz, 3));
         }
+        if (kTable) b = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, b, c.table, 4);
         const __m512i l = _mm512_or_si512(
             _mm512_or_si512(_mm512_slli_epi32(_mm512_and_si512(ix, seven), 6),
                             _mm512_slli_epi32(_mm512_and_si512(iy, seven), 3)),
@@ -143,8 +151,10 @@ PF_AVX512 inline GridMap512 grid_map512(const float* M) {
 }
 
 // Bricked index of the nearest voxel of 16 points under one grid map (no bounds test: inner points).
+// kTable: through the brick table (lanes outside mask m, the zero padding, read no table entry).
+template <bool kTable>
 PF_AVX512 inline __m512i inner_index512(const GridMap512& G, __m512 x, __m512 y, __m512 z, __m512i mulb, __m512i mull,
-                                        __m512i seven2, __m512i seven) {
+                                        __m512i seven2, __m512i seven, __mmask16 m, const int32_t* table) {
     const __m512 gx = _mm512_fmadd_ps(G.m[2], z, _mm512_fmadd_ps(G.m[1], y, _mm512_fmadd_ps(G.m[0], x, G.m[3])));
     const __m512 gy = _mm512_fmadd_ps(G.m[6], z, _mm512_fmadd_ps(G.m[5], y, _mm512_fmadd_ps(G.m[4], x, G.m[7])));
     const __m512 gz = _mm512_fmadd_ps(G.m[10], z, _mm512_fmadd_ps(G.m[9], y, _mm512_fmadd_ps(G.m[8], x, G.m[11])));
@@ -152,7 +162,8 @@ PF_AVX512 inline __m512i inner_index512(const GridMap512& G, __m512 x, __m512 y,
     const __m512i iy = _mm512_cvt_roundps_epi32(gy, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
     const __m512i iz = _mm512_cvt_roundps_epi32(gz, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
     const __m512i p = _mm512_or_si512(ix, _mm512_slli_epi32(iy, 16));
-    const __m512i b = _mm512_add_epi32(_mm512_madd_epi16(_mm512_srli_epi16(p, 3), mulb), _mm512_srli_epi32(iz, 3));
+    __m512i b = _mm512_add_epi32(_mm512_madd_epi16(_mm512_srli_epi16(p, 3), mulb), _mm512_srli_epi32(iz, 3));
+    if (kTable) b = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, b, table, 4);
     const __m512i l = _mm512_madd_epi16(_mm512_and_si512(p, seven2), mull);
     return _mm512_ternarylogic_epi32(_mm512_slli_epi32(b, 9), l, _mm512_and_si512(iz, seven), 0xfe);
 }
@@ -162,7 +173,7 @@ PF_AVX512 inline __m512i inner_index512(const GridMap512& G, __m512 x, __m512 y,
 // one vpmaddwd give bx*(nby*nbz) + by*nbz, one vpand and one vpmaddwd give lx*64 + ly*8.
 // NP particles per step: the point loads, the tail mask and the f16 unpacking are shared, and NP independent
 // gathers are in flight at once.
-template <int NP>
+template <int NP, bool kTable>
 PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64_t i0, int64_t i1, int64_t end,
                                    double* const* sums, int32_t* const* cnts) {
     GridMap512 G[NP];
@@ -182,7 +193,8 @@ PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64
         __m512i raw[NP];
         for (int q = 0; q < NP; ++q)
             raw[q] = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m,
-                                                 inner_index512(G[q], x, y, z, mulb, mull, seven2, seven), c.tsdf, 2);
+                                                 inner_index512<kTable>(G[q], x, y, z, mulb, mull, seven2, seven, m, c.table),
+                                                 c.tsdf, 2);
         for (int q = 0; q + 1 < NP; q += 2) {  // the low words (f16 bits) of two gathers in one vector
             const __m512i h = _mm512_and_si512(_mm512_permutex2var_epi16(raw[q], pairwords, raw[q + 1]), absmask);
             acc[q] = _mm512_add_ps(acc[q], _mm512_cvtph_ps(_mm512_castsi512_si256(h)));
@@ -200,12 +212,13 @@ PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64
     }
 }
 
+template <bool kTable>
 PF_AVX512 void tile_avx512_inner(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
                                  int32_t* cnt) {
-    tile_avx512_inner_n<1>(c, &M, i0, i1, end, &sum, &cnt);
+    tile_avx512_inner_n<1, kTable>(c, &M, i0, i1, end, &sum, &cnt);
 }
 
-template <bool kFrustum>
+template <bool kFrustum, bool kTable>
 PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
                        int32_t* cnt) {
     const __m256 g00 = _mm256_set1_ps(M[0]), g01 = _mm256_set1_ps(M[1]), g02 = _mm256_set1_ps(M[2]),
@@ -261,6 +274,7 @@ PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, i
         const __m256i ix = _mm256_cvttps_epi32(gx), iy = _mm256_cvttps_epi32(gy), iz = _mm256_cvttps_epi32(gz);
         __m256i b = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(ix, 3), nbyv), _mm256_srli_epi32(iy, 3));
         b = _mm256_add_epi32(_mm256_mullo_epi32(b, nbzv), _mm256_srli_epi32(iz, 3));
+        if (kTable) b = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), c.table, b, _mm256_castps_si256(m), 4);
         const __m256i l = _mm256_or_si256(
             _mm256_or_si256(_mm256_slli_epi32(_mm256_and_si256(ix, seven), 6),
                             _mm256_slli_epi32(_mm256_and_si256(iy, seven), 3)),
@@ -457,12 +471,20 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
         }
     }
     RoCtx c{px, py, pz, a.tsdf, a.dim[0], a.dim[1], a.dim[2], a.dim[1] / 8, a.dim[2] / 8,
-            (float)a.ref_width, (float)a.ref_height};
+            (float)a.ref_width, (float)a.ref_height, a.table};
     const bool small_bricks = (int64_t)c.nby * c.nbz < 32768 && c.dx < 32768 && c.dy < 32768;
-    const TileFn fn_in = simd == 2 ? (small_bricks ? tile_avx512_inner : tile_avx512<false>)
-                                   : simd == 1 ? tile_avx2<false> : tile_scalar<false>;
+    const bool sparse = a.table != nullptr;
+    TileFn fn_in, fn_edge;
+    if (sparse) {
+        fn_in = simd == 2 ? (small_bricks ? tile_avx512_inner<true> : tile_avx512<false, true>)
+                          : simd == 1 ? tile_avx2<false, true> : tile_scalar<false>;
+        fn_edge = simd == 2 ? tile_avx512<true, true> : simd == 1 ? tile_avx2<true, true> : tile_scalar<true>;
+    } else {
+        fn_in = simd == 2 ? (small_bricks ? tile_avx512_inner<false> : tile_avx512<false, false>)
+                          : simd == 1 ? tile_avx2<false, false> : tile_scalar<false>;
+        fn_edge = simd == 2 ? tile_avx512<true, false> : simd == 1 ? tile_avx2<true, false> : tile_scalar<true>;
+    }
     const bool pairs = simd == 2 && small_bricks;
-    const TileFn fn_edge = simd == 2 ? tile_avx512<true> : simd == 1 ? tile_avx2<true> : tile_scalar<true>;
     thread_local std::vector<float> maps;
     thread_local std::vector<double> sums;
     maps.resize((size_t)K * kMapFloats);
@@ -494,7 +516,10 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
                     const float* Ms[2] = {maps_p + kMapFloats * k, maps_p + kMapFloats * (k + 1)};
                     double* ss[2] = {&sums_p[k], &sums_p[k + 1]};
                     int32_t* cs[2] = {&count_out[k], &count_out[k + 1]};
-                    tile_avx512_inner_n<2>(c, Ms, i0, i1, n_inner, ss, cs);
+                    if (sparse)
+                        tile_avx512_inner_n<2, true>(c, Ms, i0, i1, n_inner, ss, cs);
+                    else
+                        tile_avx512_inner_n<2, false>(c, Ms, i0, i1, n_inner, ss, cs);
                 }
             for (; k < k1; ++k) fn_in(c, maps_p + kMapFloats * k, i0, i1, n_inner, &sums_p[k], &count_out[k]);
         }

@@ -58,16 +58,16 @@ PF_HD inline void ro_particle_maps(const float* particle, const float* scale, co
 }
 
 // Grid part of one lookup (the point is known to be inside the reference frustum): true and |tsdf| in *val if
-// its nearest voxel is inside the volume.
+// its nearest voxel is inside the volume (grid window). table: brick table of a sparse volume (nullptr: dense).
 PF_HD PF_INLINE bool ro_grid_lookup(const float* M, float x, float y, float z, const uint16_t* tsdf, int dx, int dy,
-                                    int dz, int nby, int nbz, float* val) {
+                                    int dz, int nby, int nbz, float* val, const int32_t* table = nullptr) {
     const float gx = ((M[0] * x + M[1] * y) + M[2] * z) + M[3];
     const float gy = ((M[4] * x + M[5] * y) + M[6] * z) + M[7];
     const float gz = ((M[8] * x + M[9] * y) + M[10] * z) + M[11];
     if (!(gx >= 0.f) || !(gx < (float)dx) || !(gy >= 0.f) || !(gy < (float)dy) || !(gz >= 0.f) ||
         !(gz < (float)dz))
         return false;
-    const int64_t idx = brick_voxel_index((int)gx, (int)gy, (int)gz, nby, nbz);
+    const int64_t idx = pool_voxel_index((int)gx, (int)gy, (int)gz, nby, nbz, table);
     *val = fabsf(half_to_float(tsdf[idx]));
     return true;
 }
@@ -75,12 +75,13 @@ PF_HD PF_INLINE bool ro_grid_lookup(const float* M, float x, float y, float z, c
 // One point against one particle's maps: returns true and |tsdf| in *val if the point is kept.
 // Float order: ((m0*x + m1*y) + m2*z) + m3 (no FMA on the scalar CPU build; the reference uses the same).
 PF_HD PF_INLINE bool ro_point_lookup(const float* M, float x, float y, float z, const uint16_t* tsdf,
-                                     int dx, int dy, int dz, int nby, int nbz, float W, float H, float* val) {
+                                     int dx, int dy, int dz, int nby, int nbz, float W, float H, float* val,
+                                     const int32_t* table = nullptr) {
     const float pu = ((M[12] * x + M[13] * y) + M[14] * z) + M[15];
     const float pv = ((M[16] * x + M[17] * y) + M[18] * z) + M[19];
     const float pz = ((M[20] * x + M[21] * y) + M[22] * z) + M[23];
     if (!(pz > 0.f) || !(pu >= 0.f) || !(pu < W * pz) || !(pv >= 0.f) || !(pv < H * pz)) return false;
-    return ro_grid_lookup(M, x, y, z, tsdf, dx, dy, dz, nby, nbz, val);
+    return ro_grid_lookup(M, x, y, z, tsdf, dx, dy, dz, nby, nbz, val, table);
 }
 
 }  // namespace pf

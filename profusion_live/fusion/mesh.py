@@ -19,7 +19,7 @@ from profusion_live.util import atomic_write
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Mesh", "extract_mesh", "write_ply"]
+__all__ = ["Mesh", "extract_mesh", "extract_mesh_bricks", "mesh_brick_block", "merge_meshes", "write_ply"]
 
 
 @dataclass
@@ -166,6 +166,72 @@ def extract_mesh(tsdf: np.ndarray, weight: np.ndarray, color: np.ndarray | None,
         cols = np.full((len(verts), 3), 180, np.uint8)
     world = origin + (verts.astype(np.float64) + lo + 0.5) * float(voxel_size)
     return Mesh(world.astype(np.float32), faces.astype(np.int32), cols)
+
+
+def mesh_brick_block(key: tuple[int, int, int], block: int, row: dict[tuple[int, int, int], int], tsdf: np.ndarray,
+                     weight: np.ndarray, rgb: np.ndarray, anchor: np.ndarray, voxel_size: float,
+                     min_weight: int = 1) -> Mesh:
+    """Mesh of one block of ``block``^3 bricks (8^3 voxels each) of a brick store: the cubes whose lower corner
+    lies in the block, i.e. its voxels plus the first voxel layer of its upper neighbours, so that adjacent
+    blocks meet without gaps or duplicate faces. ``row`` maps brick coordinates to rows of ``tsdf`` [n,512],
+    ``weight`` [n,512], ``rgb`` [n,512,3]; bricks not in it are unobserved. Brick (0,0,0)'s corner is at
+    ``anchor``."""
+    B = block
+    n = B * 8 + 1
+    t = np.ones((B + 1, B + 1, B + 1, 8, 8, 8), dtype=np.float32)
+    w = np.zeros((B + 1, B + 1, B + 1, 8, 8, 8), dtype=np.uint8)
+    c = np.zeros((B + 1, B + 1, B + 1, 8, 8, 8, 3), dtype=np.uint8)
+    any_brick = False
+    for i in range(B + 1):
+        for j in range(B + 1):
+            for l in range(B + 1):  # noqa: E741
+                r = row.get((key[0] * B + i, key[1] * B + j, key[2] * B + l))
+                if r is None:
+                    continue
+                any_brick = True
+                t[i, j, l] = tsdf[r].reshape(8, 8, 8)
+                w[i, j, l] = weight[r].reshape(8, 8, 8)
+                c[i, j, l] = rgb[r].reshape(8, 8, 8, 3)
+    if not any_brick:
+        return Mesh.empty()
+    s = (B + 1) * 8
+
+    def dense(a: np.ndarray) -> np.ndarray:
+        perm = (0, 3, 1, 4, 2, 5) + tuple(range(6, a.ndim))
+        return a.transpose(perm).reshape((s, s, s) + a.shape[6:])[:n, :n, :n]
+
+    origin = np.asarray(anchor, dtype=np.float64) + np.array(key, dtype=np.float64) * B * 8 * voxel_size
+    return extract_mesh(dense(t), dense(w), dense(c), origin, float(voxel_size), min_weight=min_weight)
+
+
+def merge_meshes(meshes: list[Mesh], decimals: int = 5) -> Mesh:
+    """One mesh from several, with the vertices they share (equal to ``decimals`` places, metres) merged."""
+    meshes = [m for m in meshes if not m.is_empty]
+    if not meshes:
+        return Mesh.empty()
+    v = np.concatenate([m.vertices for m in meshes])
+    c = np.concatenate([m.colors for m in meshes])
+    offs = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
+    f = np.concatenate([m.faces.astype(np.int64) + o for m, o in zip(meshes, offs)])
+    _, first, inv = np.unique(np.round(v.astype(np.float64), decimals), axis=0, return_index=True,
+                              return_inverse=True)
+    return Mesh(v[first], inv.reshape(-1)[f].astype(np.int32), c[first])
+
+
+def extract_mesh_bricks(coords: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, rgb: np.ndarray,
+                        anchor: np.ndarray, voxel_size: float, block: int = 8, min_weight: int = 1) -> Mesh:
+    """Marching-cubes mesh of a sparse brick store (brick coordinates ``coords`` [n,3] from ``anchor``, voxels
+    [n,512] ...), block by block over the allocated bricks only: memory per block, never the scene's box.
+    The same surface as :func:`extract_mesh` of the dense crop (shared block-border vertices merged)."""
+    coords = np.asarray(coords, dtype=np.int64).reshape(-1, 3)
+    if len(coords) == 0:
+        return Mesh.empty()
+    row = {(int(a), int(b), int(c)): r for r, (a, b, c) in enumerate(coords)}
+    keys = np.unique(coords // block, axis=0)
+    # a block also meshes the cubes reaching into its upper neighbours: blocks just below allocated ones count
+    meshes = [mesh_brick_block(tuple(int(x) for x in k), block, row, tsdf, weight, rgb, anchor, voxel_size,
+                               min_weight) for k in keys]
+    return merge_meshes(meshes)
 
 
 def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> None:

@@ -98,24 +98,58 @@ def _gpu_free_bytes(device: torch.device) -> int:
     return int(free)
 
 
+SLOT_CHUNK = 4096
+"""Smallest growth of a sparse volume's brick pool (slots of 8^3 voxels: 12 MiB)."""
+WINDOW_MARGIN_BRICKS = 16
+"""A sparse volume's window grows to keep this many bricks (1.28 m at 1 cm) around everything a frame touches."""
+
+
+class VolumeFullError(ConfigError):
+    """A sparse volume reached its memory cap (``volume.max_memory``)."""
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.2f} GiB"
+
+
 class TSDFVolume:
-    """A dense bricked TSDF grid placed in the world by ``origin`` (corner of voxel 0,0,0)."""
+    """A bricked TSDF grid placed in the world by ``origin`` (corner of voxel 0,0,0).
+
+    Dense (``sparse=False``): every brick of ``dims`` is allocated up front; brick ``b`` is stored at ``b*512``.
+    Sparse: ``dims`` is a *window* of the world whose bricks map through ``table`` (int32 per brick) to slots
+    of a pool that grows in chunks; bricks are allocated when a frame first touches them, slot 0 is the
+    permanent empty brick of unallocated space (reads tsdf 1 / weight 0, as unobserved voxels of a dense grid).
+    With ``grow`` (default for sparse) the window re-centres/grows, by whole bricks, whenever a frame reaches
+    near its border: the pool does not move, only the table is rebuilt and ``origin`` / ``dims`` change.
+    ``max_memory`` (bytes; default half the memory available at start) caps the pool and the table.
+    ``tsdf`` / ``weight`` / ``rgb`` are the stores the kernels read (the grid, or the pool); index them with
+    :meth:`voxel_index` or :meth:`bricks`, never with a dense formula.
+    """
 
     def __init__(self, dims: tuple[int, int, int], voxel_size: float, origin: np.ndarray, trunc: float,
                  max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2,
                  device: str | torch.device = "cpu",
-                 weighting: str = "none") -> None:
+                 weighting: str = "none", sparse: bool = False, grow: bool | None = None,
+                 max_memory: float | None = None) -> None:
         dims = tuple(int(d) for d in dims)
         if len(dims) != 3 or any(d <= 0 or d % 8 for d in dims):
             raise ConfigError(f"volume dims must be positive multiples of 8, got {dims}")
         self.device = torch.device(device)
         """Where the volume lives; RO and fusion run there (``ops`` dispatch on the tensors' device)."""
-        need = volume_memory_bytes(dims)
+        self.sparse = bool(sparse)
+        self.grow = self.sparse if grow is None else bool(grow)
+        if self.grow and not self.sparse:
+            raise ConfigError("only a sparse volume can grow (volume.storage: sparse)")
         avail = available_memory_bytes() if self.device.type == "cpu" else _gpu_free_bytes(self.device)
-        if need > 0.8 * avail:
-            raise ConfigError(
-                f"the configured volume {dims[0]}x{dims[1]}x{dims[2]} voxels needs {need / 2**30:.2f} GiB "
-                f"but only {avail / 2**30:.2f} GiB are available; use a larger --voxel-size or smaller --dims")
+        self.max_memory = int(max_memory) if max_memory is not None else int(avail // 2)
+        """Cap of a sparse volume's pool + table (bytes); dense grids are checked against the available memory."""
+        if not self.sparse:
+            need = volume_memory_bytes(dims)
+            if need > 0.8 * avail:
+                raise ConfigError(
+                    f"the configured volume {dims[0]}x{dims[1]}x{dims[2]} voxels needs {need / 2**30:.2f} GiB "
+                    f"but only {avail / 2**30:.2f} GiB are available; use a larger --voxel-size or smaller --dims "
+                    f"(or volume.storage: sparse)")
         if not (0 < max_weight <= 255):
             raise ConfigError(f"max_weight must be in 1..255, got {max_weight}")
         if weighting not in WEIGHTINGS:
@@ -123,29 +157,208 @@ class TSDFVolume:
         self.weighting = weighting
         # Per-pixel weights are stored in units of 1/weight_units (the cap max_weight * units must fit uint8).
         self.weight_units = 1 if weighting == "none" else max(1, min(8, 255 // int(max_weight)))
-        self.dims = dims
         self.voxel_size = float(voxel_size)
-        self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
         self.trunc = float(trunc)
         self.max_weight = int(max_weight)
         self.depth_max = float(depth_max)
         self.mark_stride = int(mark_stride)
-        self.brick_dims = (dims[0] // 8, dims[1] // 8, dims[2] // 8)
-        self.n_bricks = int(np.prod(self.brick_dims))
-        nvox = self.n_bricks * 512
-        dev = self.device
-        self.tsdf = torch.empty(nvox + 16, dtype=torch.float16, device=dev)
-        ops.advise_hugepage(self.tsdf)  # RO lookups are random within bricks: huge pages cut TLB misses
-        self.tsdf.fill_(1.0)
-        self.weight = torch.zeros(nvox, dtype=torch.uint8, device=dev)
-        self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8, device=dev)
-        self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32, device=dev)
-        self.upload = Uploader(dev)
+        self.anchor = np.asarray(origin, dtype=np.float64).reshape(3).copy()
+        """World position of brick (0, 0, 0)'s corner of the first window: brick coordinates (:meth:`brick_coords`)
+        are counted from here and never change when the window grows."""
+        self.brick_offset = np.zeros(3, dtype=np.int64)
+        """Brick coordinates of the window's corner (brick (0,0,0) of ``dims``)."""
+        self.upload = Uploader(self.device)
         """Pinned host-to-device copies of the frames (plain ``torch.from_numpy`` on the CPU)."""
-        self.touched = np.zeros(self.n_bricks, dtype=bool)
         self.frames_integrated = 0
         self.carve_free_space = False
         """Free-space carving on every :meth:`integrate` (``volume.carve_free_space``)."""
+        self.table: torch.Tensor | None = None
+        """Sparse: int32 [n_bricks] pool slot of every brick of the window (0 = not allocated); dense: None."""
+        self._set_window(dims, self.brick_offset)
+        self.touched = np.zeros(self.n_bricks, dtype=bool)
+        """Bricks of the window that hold data (integrated; for a sparse volume: allocated)."""
+        if self.sparse:
+            self.table = torch.zeros(self.n_bricks, dtype=torch.int32, device=self.device)
+            self.n_slots = 1  # slot 0: the empty brick
+            self.slot_coords = np.zeros((0, 3), dtype=np.int64)
+            """Sparse: brick coordinates (:meth:`brick_coords`) of every pool slot (slot 0: unused)."""
+            self.capacity = 0
+            self._alloc_pool(SLOT_CHUNK)
+        else:
+            nvox = self.n_bricks * 512
+            dev = self.device
+            self.tsdf = torch.empty(nvox + 16, dtype=torch.float16, device=dev)
+            ops.advise_hugepage(self.tsdf)  # RO lookups are random within bricks: huge pages cut TLB misses
+            self.tsdf.fill_(1.0)
+            self.weight = torch.zeros(nvox, dtype=torch.uint8, device=dev)
+            self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8, device=dev)
+
+    # ------------------------------------------------------------------ sparse storage
+    def _set_window(self, dims: tuple[int, int, int], brick_offset: np.ndarray) -> None:
+        self.dims = tuple(int(d) for d in dims)
+        self.brick_dims = (self.dims[0] // 8, self.dims[1] // 8, self.dims[2] // 8)
+        self.n_bricks = int(np.prod(self.brick_dims))
+        self.brick_offset = np.asarray(brick_offset, dtype=np.int64).copy()
+        self.origin = self.anchor + self.brick_offset * 8 * self.voxel_size
+        self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32, device=self.device)
+
+    def _pool_bytes(self, slots: int) -> int:
+        return slots * 512 * BYTES_PER_VOXEL
+
+    def _alloc_pool(self, capacity: int) -> None:
+        """(Re)allocate the brick pool with ``capacity`` slots, keeping the used ones (slot 0 = the empty brick)."""
+        dev, old = self.device, self.capacity
+        tsdf = torch.empty(capacity * 512 + 16, dtype=torch.float16, device=dev)
+        ops.advise_hugepage(tsdf)
+        weight = torch.empty(capacity * 512, dtype=torch.uint8, device=dev)
+        rgb = torch.empty(capacity * 512, 3, dtype=torch.uint8, device=dev)
+        n = self.n_slots * 512 if old else 0
+        if n:
+            tsdf[:n].copy_(self.tsdf[:n])
+            weight[:n].copy_(self.weight[:n])
+            rgb[:n].copy_(self.rgb[:n])
+        tsdf[n:].fill_(1.0)
+        weight[n:].zero_()
+        rgb[n:].zero_()
+        self.tsdf, self.weight, self.rgb = tsdf, weight, rgb
+        sc = np.zeros((capacity, 3), dtype=np.int64)
+        sc[: len(self.slot_coords)] = self.slot_coords[:capacity]
+        self.slot_coords = sc
+        self.capacity = capacity
+
+    def _ensure_slots(self, n_new: int) -> None:
+        need = self.n_slots + n_new
+        if need <= self.capacity:
+            return
+        cap = max(need, self.capacity + max(SLOT_CHUNK, self.capacity // 2))  # amortised: grow by half
+        table_b = self.n_bricks * 4
+        if self._pool_bytes(cap) + table_b > self.max_memory:
+            cap = need
+            if self._pool_bytes(cap) + table_b > self.max_memory:
+                raise VolumeFullError(
+                    f"the volume reached its memory cap: {need - 1} bricks need "
+                    f"{_gib(self._pool_bytes(cap) + table_b)} > volume.max_memory {_gib(self.max_memory)}; "
+                    f"raise volume.max_memory or use a larger --voxel-size")
+        self._alloc_pool(cap)
+
+    def allocate(self, ids: torch.Tensor) -> int:
+        """Give the bricks ``ids`` (int64 window ids, any device) a pool slot where they have none; returns how
+        many were new. Dense volumes: marks them touched."""
+        ids_np = ids.cpu().numpy() if isinstance(ids, torch.Tensor) else np.asarray(ids, dtype=np.int64)
+        if not self.sparse:
+            self.touched[ids_np] = True
+            return 0
+        new = ids_np[~self.touched[ids_np]]
+        n = int(new.size)
+        if n == 0:
+            return 0
+        self._ensure_slots(n)
+        s0 = self.n_slots
+        slots = torch.arange(s0, s0 + n, dtype=torch.int32)
+        self.table[torch.from_numpy(new).to(self.device)] = slots.to(self.device)
+        self.slot_coords[s0:s0 + n] = self._ids_to_coords(new)
+        self.n_slots += n
+        self.touched[new] = True
+        return n
+
+    def _ids_to_coords(self, ids: np.ndarray) -> np.ndarray:
+        _nbx, nby, nbz = self.brick_dims
+        bx, rem = np.divmod(np.asarray(ids, dtype=np.int64), nby * nbz)
+        by, bz = np.divmod(rem, nbz)
+        return np.stack([bx, by, bz], axis=1) + self.brick_offset
+
+    def brick_coords(self, ids: np.ndarray) -> np.ndarray:
+        """[n,3] brick coordinates (counted from :attr:`anchor`, stable under window growth) of window bricks."""
+        return self._ids_to_coords(ids)
+
+    def slots(self, ids: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Storage slots (int64, on the volume's device) of window bricks ``ids``: ``ids`` for a dense grid."""
+        t = ids if isinstance(ids, torch.Tensor) else torch.from_numpy(np.asarray(ids, dtype=np.int64))
+        t = t.to(self.device)
+        return t if self.table is None else self.table[t].long()
+
+    def voxel_index(self, i, j, k):
+        """Storage index of window voxels (i, j, k) (int64 numpy arrays or tensors on the volume's device) in
+        ``tsdf`` / ``weight`` / ``rgb``: through the brick table for a sparse volume."""
+        nby, nbz = self.brick_dims[1], self.brick_dims[2]
+        b = ((i >> 3) * nby + (j >> 3)) * nbz + (k >> 3)
+        if self.table is not None:
+            b = self.table[b].long() if isinstance(b, torch.Tensor) else self.table.cpu().numpy()[b].astype(np.int64)
+        return b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
+
+    def bricks(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies (numpy, on the host) of bricks ``ids`` of the window: tsdf [n,512] float16, weight [n,512]
+        uint8, rgb [n,512,3] uint8 (unallocated bricks of a sparse volume read as the empty brick)."""
+        sel = self.slots(ids)
+        n = self.tsdf.numel() // 512  # whole bricks stored (the 16 padding values excluded)
+        t = self.tsdf[: n * 512].view(n, 512)
+        w = self.weight.view(n, 512)
+        c = self.rgb.view(n, 512, 3)
+        if self.device.type == "cpu":
+            s = sel.numpy()
+            return t.numpy()[s], w.numpy()[s], c.numpy()[s]  # fancy indexing copies
+        return t[sel].cpu().numpy(), w[sel].cpu().numpy(), c[sel].cpu().numpy()
+
+    def table_args(self) -> dict:
+        """``table=`` for the ``ops`` calls that read this volume (None for a dense grid)."""
+        return {"table": self.table}
+
+    # ------------------------------------------------------------------ window growth
+    def fit_window(self, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """Grow the window (sparse, ``grow``) so that it holds the bricks [lo, hi) (window brick coordinates,
+        may be negative) plus :data:`WINDOW_MARGIN_BRICKS`; returns whether it changed. The table is rebuilt,
+        the pool stays."""
+        nb = np.asarray(self.brick_dims, dtype=np.int64)
+        lo, hi = np.asarray(lo, dtype=np.int64), np.asarray(hi, dtype=np.int64)
+        if np.all(lo >= 0) and np.all(hi <= nb):
+            return False
+        if not self.grow:
+            return False
+        m = WINDOW_MARGIN_BRICKS
+        # grow by at least a quarter of the extent on the side that is short (amortised table rebuilds)
+        step = np.maximum(m, nb // 4)
+        new_lo = np.where(lo < 0, np.minimum(lo - m, -step), 0)
+        new_hi = np.where(hi > nb, np.maximum(hi + m, nb + step), nb)
+        new_nb = new_hi - new_lo
+        table_b = int(np.prod(new_nb)) * 4
+        if self._pool_bytes(self.capacity) + table_b > self.max_memory:
+            raise VolumeFullError(
+                f"the volume reached its memory cap: a window of {new_nb[0]}x{new_nb[1]}x{new_nb[2]} bricks needs a "
+                f"{_gib(table_b)} table beside the {_gib(self._pool_bytes(self.capacity))} pool > volume.max_memory "
+                f"{_gib(self.max_memory)}; raise volume.max_memory or use a larger --voxel-size")
+        off = -new_lo
+        table = torch.zeros(int(np.prod(new_nb)), dtype=torch.int32, device=self.device)
+        table.view(*new_nb.tolist())[off[0]:off[0] + nb[0], off[1]:off[1] + nb[1], off[2]:off[2] + nb[2]] = \
+            self.table.view(*nb.tolist())
+        touched = np.zeros(tuple(new_nb.tolist()), dtype=bool)
+        touched[off[0]:off[0] + nb[0], off[1]:off[1] + nb[1], off[2]:off[2] + nb[2]] = self.touched.reshape(nb)
+        self.table = table
+        self.touched = touched.reshape(-1)
+        self._set_window(tuple(int(x) * 8 for x in new_nb), self.brick_offset + new_lo)
+        log.debug("volume window grown to %s bricks (offset %s)", new_nb.tolist(), self.brick_offset.tolist())
+        return True
+
+    def _fit_frame(self, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, dmax: float,
+                   carve: bool) -> None:
+        """:meth:`fit_window` around what a frame can touch: its depth points (every 4th pixel) within the
+        truncation band, and the camera itself when carving."""
+        d = np.asarray(depth, dtype=np.float32)[::4, ::4]
+        v, u = np.mgrid[0:depth.shape[0]:4, 0:depth.shape[1]:4]
+        ok = (d > 0) & (d <= dmax)
+        if not ok.any():
+            return
+        z = d[ok].astype(np.float64)
+        x = (u[ok] - intr.cx) / intr.fx * z
+        y = (v[ok] - intr.cy) / intr.fy * z
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        p = np.stack([x, y, z], 1) @ T[:3, :3].T + T[:3, 3]
+        lo, hi = p.min(0), p.max(0)
+        if carve:
+            lo, hi = np.minimum(lo, T[:3, 3]), np.maximum(hi, T[:3, 3])
+        pad = self.trunc + 4 * self.voxel_size * 8  # the band, and the pixels between the subsampled ones
+        b = 8 * self.voxel_size
+        self.fit_window(np.floor((lo - pad - self.origin) / b).astype(np.int64),
+                        np.floor((hi + pad - self.origin) / b).astype(np.int64) + 1)
 
     # ------------------------------------------------------------------ placement
     @classmethod
@@ -159,7 +372,15 @@ class TSDFVolume:
 
     @property
     def memory_bytes(self) -> int:
-        return volume_memory_bytes(self.dims)
+        """Bytes of the voxel storage: the grid (dense), or the pool and the brick table (sparse)."""
+        if not self.sparse:
+            return volume_memory_bytes(self.dims)
+        return self._pool_bytes(self.capacity) + self.n_bricks * 4
+
+    @property
+    def n_allocated(self) -> int:
+        """Bricks holding data: allocated (sparse) or touched (dense)."""
+        return self.n_slots - 1 if self.sparse else int(self.touched.sum())
 
     @property
     def extent(self) -> np.ndarray:
@@ -172,26 +393,35 @@ class TSDFVolume:
 
         ``depth_max`` (default the volume's) caps the depth fused (``inf``: every depth > 0); ``carve`` (default
         ``carve_free_space``) also updates the voxels between the camera and the surface (free-space carving).
+        A sparse volume first grows its window around the frame (``grow``), marks the bricks the frame touches,
+        allocates the new ones, then integrates them.
         """
         up = self.upload
+        dmax = self.depth_max if depth_max is None else float(depth_max)
+        carve = self.carve_free_space if carve is None else bool(carve)
+        if self.grow:
+            self._fit_frame(depth, intr, T_world_cam, dmax, carve)
         d = up("depth", np.asarray(depth, dtype=np.float32))
         c = up("color", np.asarray(color, dtype=np.uint8)) if color is not None else torch.empty(0, dtype=torch.uint8)
         intr_t = torch.tensor(intr.as_tuple(), dtype=torch.float32, device=self.device)
         cw = up("cam_world", inv_se3(T_world_cam).astype(np.float32))
-        dmax = self.depth_max if depth_max is None else float(depth_max)
-        carve = self.carve_free_space if carve is None else bool(carve)
+        if self.weighting != "none" and carve:
+            raise ConfigError("volume.carve_free_space needs volume.weighting: none (weighted fusion does not "
+                              "carve yet)")
+        cs = self.mark_stride if carve else 0
+        bricks = None
+        if self.sparse:
+            bricks = ops.integrate_mark(d, intr_t, cw, self.dims, self.geom, self.trunc, dmax, self.mark_stride, cs)
+            self.allocate(bricks)
         if self.weighting == "none":
             touched = ops.integrate(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
-                                    self.trunc, self.max_weight, dmax, self.mark_stride,
-                                    self.mark_stride if carve else 0)
+                                    self.trunc, self.max_weight, dmax, self.mark_stride, cs, table=self.table,
+                                    bricks=bricks)
         else:  # weighted fusion: CPU volumes (integrate_ex has no CUDA body yet)
-            if carve:
-                raise ConfigError("volume.carve_free_space needs volume.weighting: none (weighted fusion does not "
-                                  "carve yet)")
             pw = torch.from_numpy(fusion_weights(depth, intr, self.weighting))
             touched = ops.integrate_ex(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
                                        self.trunc, self.max_weight, dmax, self.mark_stride, pw,
-                                       self.weight_units)
+                                       self.weight_units, table=self.table, bricks=bricks)
         idx = touched.cpu().numpy()
         self.touched[idx] = True
         self.frames_integrated += 1
@@ -212,7 +442,7 @@ class TSDFVolume:
         pw = None if w is None else torch.from_numpy(w)
         touched = ops.integrate_ex(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
                                    self.trunc, self.max_weight, self.depth_max, self.mark_stride, pw,
-                                   self.weight_units, deintegrate=True)
+                                   self.weight_units, deintegrate=True, table=self.table)
         self.frames_integrated -= 1
         return int(touched.numel())
 
@@ -234,65 +464,113 @@ class TSDFVolume:
         if bb is None:
             return None
         lo, hi = bb
-        nbx, nby, nbz = self.brick_dims
-        nvox = self.n_bricks * 512
-        t = self.tsdf[:nvox].view(nbx, nby, nbz, 8, 8, 8)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        w = self.weight.view(nbx, nby, nbz, 8, 8, 8)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        c = self.rgb.view(nbx, nby, nbz, 8, 8, 8, 3)[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        sx, sy, sz = (hi - lo) * 8
-        t, w, c = t.cpu(), w.cpu(), c.cpu()  # mesh extraction runs on the CPU: copy the touched bricks' box
-        t = t.permute(0, 3, 1, 4, 2, 5).reshape(sx, sy, sz).float().numpy()
-        w = w.permute(0, 3, 1, 4, 2, 5).reshape(sx, sy, sz).numpy()
-        c = c.permute(0, 3, 1, 4, 2, 5, 6).reshape(sx, sy, sz, 3).numpy()
-        origin = self.origin + lo * 8 * self.voxel_size
-        return t, w, c, origin
+        return dense_from_bricks(np.flatnonzero(self.touched), *self.bricks(np.flatnonzero(self.touched)),
+                                 self.brick_dims, self.origin, self.voxel_size, lo, hi)
 
-    def extract_mesh(self):
-        """Marching cubes over observed voxels (see ``fusion.mesh``)."""
-        from profusion_live.fusion.mesh import Mesh, extract_mesh
-        crop = self.dense_crop()
-        if crop is None:
+    def extract_mesh(self, max_crop_voxels: int = 1 << 27):
+        """Marching cubes over observed voxels (see ``fusion.mesh``): one dense crop of the touched bricks' box
+        while it holds at most ``max_crop_voxels`` voxels, else block by block over the allocated bricks only
+        (:func:`profusion_live.fusion.mesh.extract_mesh_bricks`, the same mesh)."""
+        from profusion_live.fusion.mesh import Mesh, extract_mesh, extract_mesh_bricks
+        bb = self._brick_bbox()
+        if bb is None:
             return Mesh.empty()
-        t, w, c, origin = crop
-        return extract_mesh(t, w, c, origin, self.voxel_size)
+        lo, hi = bb
+        if int(np.prod(hi - lo)) * 512 <= max_crop_voxels:
+            t, w, c, origin = self.dense_crop()
+            return extract_mesh(t, w, c, origin, self.voxel_size)
+        ids = np.flatnonzero(self.touched)
+        t, w, c = self.bricks(ids)
+        return extract_mesh_bricks(self.brick_coords(ids), t, w, c, self.anchor, self.voxel_size)
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> None:
-        """Save the touched bricks (compressed npz), written atomically."""
+        """Save the touched bricks (compressed npz: brick coordinates + their voxels), written atomically.
+
+        Format ``profusion-tsdf-v2``: ``coords`` [n,3] brick coordinates from ``anchor`` (the world position of
+        brick (0,0,0)'s corner), ``tsdf`` [n,512] float16, ``weight`` [n,512], ``rgb`` [n,512,3]; ``dims`` /
+        ``origin`` give the window at save time. ``load`` also reads v1 files (dense brick ids)."""
         path = Path(path)
         ids = np.flatnonzero(self.touched)
-        nvox = self.n_bricks * 512
-        sel = torch.from_numpy(ids).to(self.device)
-        t = self.tsdf[:nvox].view(self.n_bricks, 512)[sel].cpu().numpy()
-        w = self.weight.view(self.n_bricks, 512)[sel].cpu().numpy()
-        c = self.rgb.view(self.n_bricks, 512, 3)[sel].cpu().numpy()
+        t, w, c = self.bricks(ids)
         buf = io.BytesIO()
-        np.savez_compressed(buf, format="profusion-tsdf-v1", dims=np.array(self.dims), voxel_size=self.voxel_size,
-                            origin=self.origin, trunc=self.trunc, max_weight=self.max_weight,
-                            depth_max=self.depth_max, bricks=ids, tsdf=t, weight=w, rgb=c)
+        np.savez_compressed(buf, format="profusion-tsdf-v2", dims=np.array(self.dims), voxel_size=self.voxel_size,
+                            origin=self.origin, anchor=self.anchor, trunc=self.trunc, max_weight=self.max_weight,
+                            depth_max=self.depth_max, sparse=self.sparse, coords=self.brick_coords(ids),
+                            tsdf=t, weight=w, rgb=c)
         from profusion_live.util import atomic_write
 
         atomic_write(path, buf.getvalue())
 
     @classmethod
-    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> "TSDFVolume":
+    def load(cls, path: str | Path, device: str | torch.device = "cpu",
+             sparse: bool | None = None) -> "TSDFVolume":
+        """Read :meth:`save`'s file (v2, or v1 with dense brick ids). ``sparse``: the storage of the loaded
+        volume (None: as saved; v1 files were dense)."""
         path = Path(path)
         if not path.is_file():
             raise ProfusionError(f"volume file not found: {path}")
         try:
             z = np.load(path, allow_pickle=False)
-            if str(z["format"]) != "profusion-tsdf-v1":
+            fmt = str(z["format"])
+            if fmt not in ("profusion-tsdf-v1", "profusion-tsdf-v2"):
                 raise ValueError("not a profusion volume")
-            vol = cls(tuple(int(x) for x in z["dims"]), float(z["voxel_size"]), z["origin"], float(z["trunc"]),
-                      int(z["max_weight"]), float(z["depth_max"]), device=device)
-            ids = z["bricks"]
-            sel, dev = torch.from_numpy(ids).to(vol.device), vol.device
-            vol.tsdf[: vol.n_bricks * 512].view(vol.n_bricks, 512)[sel] = torch.from_numpy(z["tsdf"]).to(dev)
-            vol.weight.view(vol.n_bricks, 512)[sel] = torch.from_numpy(z["weight"]).to(dev)
-            vol.rgb.view(vol.n_bricks, 512, 3)[sel] = torch.from_numpy(z["rgb"]).to(dev)
+            dims = tuple(int(x) for x in z["dims"])
+            origin = np.asarray(z["origin"], dtype=np.float64)
+            vs = float(z["voxel_size"])
+            if fmt == "profusion-tsdf-v1":
+                nbx, nby, nbz = (d // 8 for d in dims)
+                ids = np.asarray(z["bricks"], dtype=np.int64)
+                bx, rem = np.divmod(ids, nby * nbz)
+                by, bz = np.divmod(rem, nbz)
+                coords, anchor, saved_sparse = np.stack([bx, by, bz], 1), origin, False
+            else:
+                coords, anchor = np.asarray(z["coords"], dtype=np.int64).reshape(-1, 3), np.asarray(z["anchor"])
+                saved_sparse = bool(z["sparse"])
+            sp = saved_sparse if sparse is None else bool(sparse)
+            offset = np.rint((origin - anchor) / (8 * vs)).astype(np.int64)
+            vol = cls(dims, vs, anchor, float(z["trunc"]), int(z["max_weight"]), float(z["depth_max"]),
+                      device=device, sparse=sp)
+            if np.any(offset != 0):  # the saved window started away from the anchor
+                vol._set_window(dims, offset)
+            rel = coords - vol.brick_offset
+            nb = np.asarray(vol.brick_dims)
+            if np.any(rel < 0) or np.any(rel >= nb):
+                raise ValueError("brick coordinates outside the saved window")
+            ids = (rel[:, 0] * nb[1] + rel[:, 1]) * nb[2] + rel[:, 2]
+            vol.allocate(ids)
+            sel, dev = vol.slots(ids), vol.device
+            n = vol.tsdf.numel() // 512
+            vol.tsdf[: n * 512].view(n, 512)[sel] = torch.from_numpy(z["tsdf"]).to(dev)
+            vol.weight.view(n, 512)[sel] = torch.from_numpy(z["weight"]).to(dev)
+            vol.rgb.view(n, 512, 3)[sel] = torch.from_numpy(z["rgb"]).to(dev)
             vol.touched[ids] = True
         except (KeyError, ValueError, OSError, EOFError, IndexError, RuntimeError, zipfile.BadZipFile,
                 zlib.error) as e:  # truncated / corrupt archives raise any of these
             raise ProfusionError(f"{path} is not a readable profusion volume (truncated or corrupt? "
                                  f"{type(e).__name__}: {e})") from None
         return vol
+
+
+def dense_from_bricks(ids: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, rgb: np.ndarray,
+                      brick_dims: tuple[int, int, int], origin: np.ndarray, voxel_size: float,
+                      lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Dense (tsdf float32, weight, rgb, origin of the crop) over bricks [lo, hi) of a grid of ``brick_dims``
+    from the bricks ``ids`` and their voxels ([n,512], [n,512], [n,512,3]); other bricks read unobserved."""
+    _nbx, nby, nbz = brick_dims
+    ids = np.asarray(ids, dtype=np.int64)
+    bc = np.stack([ids // (nby * nbz), (ids // nbz) % nby, ids % nbz], axis=1)
+    lo, hi = np.asarray(lo), np.asarray(hi)
+    n = hi - lo
+    t = np.ones((*n, 8, 8, 8), np.float32)
+    w = np.zeros((*n, 8, 8, 8), np.uint8)
+    c = np.zeros((*n, 8, 8, 8, 3), np.uint8)
+    rel = bc - lo
+    t[rel[:, 0], rel[:, 1], rel[:, 2]] = tsdf.reshape(-1, 8, 8, 8)
+    w[rel[:, 0], rel[:, 1], rel[:, 2]] = weight.reshape(-1, 8, 8, 8)
+    c[rel[:, 0], rel[:, 1], rel[:, 2]] = rgb.reshape(-1, 8, 8, 8, 3)
+    sx, sy, sz = n * 8
+    t = t.transpose(0, 3, 1, 4, 2, 5).reshape(sx, sy, sz)
+    w = w.transpose(0, 3, 1, 4, 2, 5).reshape(sx, sy, sz)
+    c = c.transpose(0, 3, 1, 4, 2, 5, 6).reshape(sx, sy, sz, 3)
+    return t, w, c, np.asarray(origin, dtype=np.float64) + lo * 8 * voxel_size

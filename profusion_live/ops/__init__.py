@@ -8,6 +8,11 @@ Backend selection on import:
 
 Volume layout (shared with ``profusion_live.fusion``): 8^3 bricks, ``tsdf`` float16 [nvox + 16] (initial 1.0),
 ``weight`` uint8 [nvox], ``rgb`` uint8 [nvox, 3]; ``geom`` = float32 (origin_x, origin_y, origin_z, voxel_size).
+Sparse volumes (``table``, every op that reads or writes the volume takes one): the voxels live in a pool of
+bricks (``tsdf`` [slots*512 + 16], ``weight`` [slots*512], ``rgb`` [slots*512, 3]) and ``table`` int32
+[nbx*nby*nbz] maps each brick of the grid window (``dims``) to its pool slot; slot 0 is the permanent empty
+brick (tsdf 1, weight 0, rgb 0) of every unallocated brick, so unobserved space reads exactly as in a dense grid.
+Integration writes allocated bricks only: :func:`integrate_mark`, allocate, then :func:`integrate` with ``bricks``.
 """
 from __future__ import annotations
 
@@ -24,7 +29,7 @@ import torch
 from profusion_live.ops import _reference
 
 __all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES",
-           "cuda_built", "refine_accumulate", "unpack_refine", "integrate_ex"]
+           "cuda_built", "refine_accumulate", "unpack_refine", "integrate_ex", "integrate_mark"]
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +135,8 @@ def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets:
             ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor, dims: tuple[int, int, int],
             geom: torch.Tensor, s0: float, iterations: int, early_stop: bool, early_trans: float,
             early_rot_deg: float, max_advantage: int, simd: int = -1, budget_s: float = 0.0,
-            budget_min_iterations: int = 4) -> tuple[np.ndarray, float, int, int, int, bool]:
+            budget_min_iterations: int = 4,
+            table: torch.Tensor | None = None) -> tuple[np.ndarray, float, int, int, int, bool]:
     """RO iterations after the first sweep, in C++ (mirrors ``RandomizedOptimizer._loop``, the oracle; C++ only).
 
     ``sets[l]`` float32 [n_sets, K_l, 6] with pixel stride ``strides[l]``; ``pose``/``delta``/``fit``/``ok``:
@@ -145,7 +151,7 @@ def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets:
         list(sets), [int(x) for x in strides], _f64(pose, dev), _f64(delta, dev), float(fit), bool(ok),
         ref_cam_world, ref_intr, int(ref_size[0]), int(ref_size[1]), tsdf, dims[0], dims[1], dims[2], geom,
         float(s0), int(iterations), bool(early_stop), float(early_trans), float(early_rot_deg), int(max_advantage),
-        int(simd), float(budget_s), int(budget_min_iterations)).cpu().numpy()
+        int(simd), float(budget_s), int(budget_min_iterations), table).cpu().numpy()
     return o[:16].reshape(4, 4).copy(), float(o[16]), int(o[17]), int(o[18]), int(o[19]), bool(o[20])
 
 
@@ -161,11 +167,19 @@ def _dims3(dims) -> tuple[int, int, int]:
     return int(dims[0]), int(dims[1]), int(dims[2])
 
 
-def _check_ref_args(tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor) -> None:
+def _check_ref_args(tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor,
+                    table: torch.Tensor | None = None) -> None:
     nvox = dims[0] * dims[1] * dims[2]
     if any(d <= 0 or d % 8 for d in dims):
         raise ValueError(f"volume dims must be positive multiples of 8, got {dims}")
-    if tsdf.dtype != torch.float16 or tsdf.dim() != 1 or tsdf.numel() != nvox + 16:
+    if table is not None:
+        if table.dtype != torch.int32 or table.dim() != 1 or table.numel() != nvox // 512:
+            raise ValueError(f"table must be 1-D int32 of length {nvox // 512} (bricks of the window), got "
+                             f"{table.dtype} {tuple(table.shape)}")
+        if tsdf.dtype != torch.float16 or tsdf.dim() != 1 or tsdf.numel() < 512 + 16 or (tsdf.numel() - 16) % 512:
+            raise ValueError(f"tsdf of a sparse volume must be 1-D float16 of length slots * 512 + 16, got "
+                             f"{tsdf.dtype} {tuple(tsdf.shape)}")
+    elif tsdf.dtype != torch.float16 or tsdf.dim() != 1 or tsdf.numel() != nvox + 16:
         raise ValueError(f"tsdf must be 1-D float16 of length nvox + 16 = {nvox + 16}, got {tsdf.dtype} "
                          f"{tuple(tsdf.shape)}")
     if geom.numel() != 4:
@@ -174,31 +188,35 @@ def _check_ref_args(tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.
 
 def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tensor, pose: torch.Tensor,
                ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor,
-               dims: tuple[int, int, int], geom: torch.Tensor, simd: int = -1) -> tuple[torch.Tensor, torch.Tensor]:
+               dims: tuple[int, int, int], geom: torch.Tensor, simd: int = -1,
+               table: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """RO fitness of K candidate poses on N camera-frame points.
 
     Candidate k = base ``pose`` (T_world_cam) perturbed by ``particles[k] * scale`` (dt, quaternion vector part).
     A point counts if it projects into the reference camera (``ref_cam_world`` = T_cam_world, ``ref_intr``,
     ``ref_size`` = (W, H)) with z > 0 and its nearest voxel is inside the grid.
     Returns (sum of |tsdf| [K] float32, count [K] int32); fitness = sum / count.
-    ``simd``: -1 auto, 0 scalar, 1 avx2, 2 avx512 (an unsupported level raises).
+    ``simd``: -1 auto, 0 scalar, 1 avx2, 2 avx512 (an unsupported level raises). ``table``: brick table of a
+    sparse volume (module docstring).
     """
     dims = _dims3(dims)
     W, H = int(ref_size[0]), int(ref_size[1])
     _check_device(points, "ro_fitness")
     if _HAVE_EXT:
         return torch.ops.profusion.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, W, H, tsdf,
-                                              dims[0], dims[1], dims[2], geom, int(simd))
+                                              dims[0], dims[1], dims[2], geom, int(simd), table)
     if simd not in (-1, 0):
         raise RuntimeError(f"simd level {simd} requested but the C++ kernels are unavailable ({_WHY})")
-    _check_ref_args(tsdf, dims, geom)
-    return _reference.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, (W, H), tsdf, dims, geom)
+    _check_ref_args(tsdf, dims, geom, table)
+    return _reference.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, (W, H), tsdf, dims, geom,
+                                 table=table)
 
 
 def ro_iterate(points: torch.Tensor, particles: torch.Tensor, scale: np.ndarray,
                pose: np.ndarray, ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int],
                tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor, max_advantage: int,
-               simd: int = -1) -> tuple[np.ndarray, float, bool, np.ndarray, float, int, int]:
+               simd: int = -1,
+               table: torch.Tensor | None = None) -> tuple[np.ndarray, float, bool, np.ndarray, float, int, int]:
     """One RO iteration: :func:`ro_fitness` of every particle, then the update of METHOD.md section 3.
 
     ``scale`` (6) and ``pose`` (4x4 T_world_cam) are float64 numpy; the kernel scores candidates with their
@@ -212,11 +230,11 @@ def ro_iterate(points: torch.Tensor, particles: torch.Tensor, scale: np.ndarray,
     if _HAVE_EXT:
         o = torch.ops.profusion.ro_iterate(points, particles, s64, p64,
                                            ref_cam_world, ref_intr, W, H, tsdf, dims[0], dims[1], dims[2], geom,
-                                           int(max_advantage), int(simd)).cpu().numpy()
+                                           int(max_advantage), int(simd), table).cpu().numpy()
         return (o[:16].reshape(4, 4).copy(), float(o[16]), bool(o[17]), o[18:24].copy(), float(o[24]), int(o[25]),
                 int(o[26]))
     sums, counts = ro_fitness(points, particles, s64.float(), p64.float(), ref_cam_world, ref_intr, (W, H), tsdf,
-                              dims, geom, simd)
+                              dims, geom, simd, table)
     return _reference.ro_step(sums.numpy(), counts.numpy(), particles.numpy(), scale, pose, max_advantage)
 
 
@@ -226,13 +244,16 @@ _EMPTY_U8 = torch.empty(0, dtype=torch.uint8)
 def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tensor, cam_world: torch.Tensor,
               tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
               geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
-              mark_stride: int = 2, carve_stride: int = 0) -> torch.Tensor:
+              mark_stride: int = 2, carve_stride: int = 0, table: torch.Tensor | None = None,
+              bricks: torch.Tensor | None = None) -> torch.Tensor:
     """Fuse one depth (+ colour) frame into the bricked volume in place.
 
     ``depth`` [H,W] float32 metres (0/NaN/> depth_max invalid), ``color`` [H,W,3] uint8 RGB or None/empty,
     ``intr`` (fx, fy, cx, cy), ``cam_world`` = T_cam_world. Returns the touched brick ids (int64, ascending).
     ``carve_stride`` > 0: free-space carving — the bricks between the camera and each truncation band (rays of
     every ``carve_stride``-th pixel) are updated too, as integrating the whole frustum does.
+    Sparse volume: ``table`` (bricks on slot 0 are not written) and ``bricks`` = the frame's bricks from
+    :func:`integrate_mark`, allocated by the caller (None: marked here).
     """
     dims = _dims3(dims)
     if color is None:
@@ -241,8 +262,8 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     if _HAVE_EXT:
         return torch.ops.profusion.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims[0], dims[1],
                                              dims[2], geom, float(trunc), int(max_weight), float(depth_max),
-                                             int(mark_stride), int(carve_stride))
-    _check_ref_args(tsdf, dims, geom)
+                                             int(mark_stride), int(carve_stride), table, bricks)
+    _check_ref_args(tsdf, dims, geom, table)
     if depth.dim() != 2 or depth.dtype != torch.float32:
         raise ValueError(f"depth must be HxW float32, got {depth.dtype} {tuple(depth.shape)}")
     if mark_stride < 1:
@@ -250,11 +271,26 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     if carve_stride < 0:
         raise ValueError(f"carve_stride must be >= 0 (0 = no carving), got {carve_stride}")
     return _reference.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims, geom, trunc, max_weight,
-                                depth_max, mark_stride, carve_stride=carve_stride)
+                                depth_max, mark_stride, carve_stride=carve_stride, table=table, bricks=bricks)
+
+
+def integrate_mark(depth: torch.Tensor, intr: torch.Tensor, cam_world: torch.Tensor, dims: tuple[int, int, int],
+                   geom: torch.Tensor, trunc: float, depth_max: float = 8.0, mark_stride: int = 2,
+                   carve_stride: int = 0) -> torch.Tensor:
+    """The bricks (int64 ids in the grid ``dims``, ascending) that :func:`integrate` would update for this frame,
+    reading no volume: a sparse volume allocates their slots, then integrates them (``bricks=``)."""
+    dims = _dims3(dims)
+    _check_device(depth, "integrate_mark")
+    if has_kernel("integrate_mark"):
+        return torch.ops.profusion.integrate_mark(depth, intr, cam_world, dims[0], dims[1], dims[2], geom,
+                                                  float(trunc), float(depth_max), int(mark_stride),
+                                                  int(carve_stride))
+    return _reference.integrate_mark(depth, intr, cam_world, dims, geom, trunc, depth_max, mark_stride, carve_stride)
 
 
 def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor, dims: tuple[int, int, int],
-                      geom: torch.Tensor, trunc: float, huber: float = 0.01, simd: int = -1) -> np.ndarray:
+                      geom: torch.Tensor, trunc: float, huber: float = 0.01, simd: int = -1,
+                      table: torch.Tensor | None = None) -> np.ndarray:
     """Gauss-Newton terms of the dense point-to-TSDF refinement of ``pose`` (4x4 float64 T_world_cam).
 
     ``points`` [N,3] float32 camera frame. A point counts where all 8 trilinear corners are observed inside the
@@ -266,11 +302,11 @@ def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor
     p64 = np.ascontiguousarray(pose, dtype=np.float64)
     if has_kernel("refine_accumulate"):
         return torch.ops.profusion.refine_accumulate(points, torch.from_numpy(p64), tsdf, dims[0], dims[1], dims[2],
-                                                     geom, float(trunc), float(huber), int(simd)).numpy()
+                                                     geom, float(trunc), float(huber), int(simd), table).numpy()
     if simd not in (-1, 0):
         raise RuntimeError(f"simd level {simd} requested but the C++ kernels are unavailable ({_WHY})")
-    _check_ref_args(tsdf, dims, geom)
-    return _reference.refine_accumulate(points, p64, tsdf, dims, geom, trunc, huber)
+    _check_ref_args(tsdf, dims, geom, table)
+    return _reference.refine_accumulate(points, p64, tsdf, dims, geom, trunc, huber, table)
 
 
 def _sym_index() -> np.ndarray:
@@ -295,14 +331,15 @@ def integrate_ex(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Te
                  tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
                  geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
                  mark_stride: int = 2, pix_weight: torch.Tensor | None = None, weight_units: int = 1,
-                 deintegrate: bool = False) -> torch.Tensor:
+                 deintegrate: bool = False, table: torch.Tensor | None = None,
+                 bricks: torch.Tensor | None = None) -> torch.Tensor:
     """:func:`integrate` with per-pixel weights and/or de-integration.
 
     ``pix_weight`` [H,W] float32 in (0, 1] (None: every pixel 1): each observation adds
     ``round(w * weight_units)`` (at least 1) to the voxel weight, capped at ``max_weight * weight_units``, and
     the TSDF/colour keep the weighted running average. ``deintegrate``: subtract the frame's contribution
     instead (a voxel whose weight reaches 0 is unobserved again) — call it with the same depth, pose and
-    weights the frame was fused with. Returns the touched brick ids.
+    weights the frame was fused with. Returns the touched brick ids. ``table`` / ``bricks``: as :func:`integrate`.
     """
     dims = _dims3(dims)
     if color is None:
@@ -311,10 +348,12 @@ def integrate_ex(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Te
     if has_kernel("integrate_ex"):
         return torch.ops.profusion.integrate_ex(depth, color, intr, cam_world, tsdf, weight, rgb, dims[0], dims[1],
                                                 dims[2], geom, float(trunc), int(max_weight), float(depth_max),
-                                                int(mark_stride), pw, int(weight_units), bool(deintegrate))
-    _check_ref_args(tsdf, dims, geom)
+                                                int(mark_stride), pw, int(weight_units), bool(deintegrate), table,
+                                                bricks)
+    _check_ref_args(tsdf, dims, geom, table)
     return _reference.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims, geom, trunc, max_weight,
-                                depth_max, mark_stride, pix_weight, int(weight_units), bool(deintegrate))
+                                depth_max, mark_stride, pix_weight, int(weight_units), bool(deintegrate),
+                                table=table, bricks=bricks)
 
 
 def advise_hugepage(t: torch.Tensor) -> bool:

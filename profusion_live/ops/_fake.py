@@ -10,14 +10,14 @@ _lib = "profusion::"
 
 @torch.library.register_fake(_lib + "ro_fitness")
 def _ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
-                dim_z, geom, simd):
+                dim_z, geom, simd, table=None):
     K = particles.shape[0]
     return points.new_empty((K,)), points.new_empty((K,), dtype=torch.int32)
 
 
 @torch.library.register_fake(_lib + "ro_iterate")
 def _ro_iterate(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
-                dim_z, geom, max_advantage, simd):
+                dim_z, geom, max_advantage, simd, table=None):
     return scale.new_empty((27,))
 
 
@@ -30,13 +30,20 @@ def _ro_sample_points(depth, stride, v0, fx, fy, cx, cy, depth_min, depth_max):
 @torch.library.register_fake(_lib + "ro_loop")
 def _ro_loop(depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok, ref_cam_world,
              ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0, iterations, early_stop,
-             early_trans, early_rot_deg, max_advantage, simd, budget_s, budget_min_iterations):
+             early_trans, early_rot_deg, max_advantage, simd, budget_s, budget_min_iterations, table=None):
     return pose.new_empty((21,))
 
 
 @torch.library.register_fake(_lib + "integrate")
 def _integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc, max_weight,
-               depth_max, mark_stride, carve_stride=0):
+               depth_max, mark_stride, carve_stride=0, table=None, bricks=None):
+    n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
+    return depth.new_empty((n,), dtype=torch.int64)
+
+
+@torch.library.register_fake(_lib + "integrate_mark")
+def _integrate_mark(depth, intr, cam_world, dim_x, dim_y, dim_z, geom, trunc, depth_max, mark_stride,
+                    carve_stride=0):
     n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
     return depth.new_empty((n,), dtype=torch.int64)
 

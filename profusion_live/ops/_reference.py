@@ -13,16 +13,20 @@ import torch
 
 from profusion_live.geometry import quat_to_rot
 
-__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate", "refine_residuals", "huber",
+__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate", "integrate_mark", "refine_residuals", "huber",
            "refine_accumulate", "register_depth"]
 
 _F32 = torch.float32
 
 
-def brick_voxel_index(i: torch.Tensor, j: torch.Tensor, k: torch.Tensor, dims: tuple[int, int, int]) -> torch.Tensor:
-    """Linear index (int64) of voxel (i, j, k) in the bricked layout."""
+def brick_voxel_index(i: torch.Tensor, j: torch.Tensor, k: torch.Tensor, dims: tuple[int, int, int],
+                      table: torch.Tensor | None = None) -> torch.Tensor:
+    """Linear index (int64) of voxel (i, j, k) in the bricked layout; through the brick ``table`` (int32 pool
+    slot per brick of the grid, slot 0 = the empty brick) for a sparse volume."""
     nby, nbz = dims[1] // 8, dims[2] // 8
     b = ((i >> 3) * nby + (j >> 3)) * nbz + (k >> 3)
+    if table is not None:
+        b = table[b].to(torch.int64)
     return b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
 
 
@@ -66,8 +70,10 @@ def _row(M: torch.Tensor, r: int, x: torch.Tensor, y: torch.Tensor, z: torch.Ten
 @torch.no_grad()
 def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tensor, pose: torch.Tensor,
                ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor,
-               dims: tuple[int, int, int], geom: torch.Tensor, max_elems: int = 1 << 22) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-candidate (sum of |tsdf| over kept points [K] float32, kept count [K] int32)."""
+               dims: tuple[int, int, int], geom: torch.Tensor, max_elems: int = 1 << 22,
+               table: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-candidate (sum of |tsdf| over kept points [K] float32, kept count [K] int32). ``table``: brick
+    table of a sparse volume (:func:`brick_voxel_index`)."""
     W, H = float(ref_size[0]), float(ref_size[1])
     maps = particle_maps(particles, scale, pose, ref_cam_world, ref_intr, geom)
     pts = points.detach().to(_F32)
@@ -87,7 +93,7 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
         keep &= (gx >= 0) & (gx < dx) & (gy >= 0) & (gy < dy) & (gz >= 0) & (gz < dz)
         kk, nn = keep.nonzero(as_tuple=True)
         idx = brick_voxel_index(gx[kk, nn].to(torch.int64), gy[kk, nn].to(torch.int64), gz[kk, nn].to(torch.int64),
-                                dims)
+                                dims, table)
         vals = tsdf[idx].to(torch.float64).abs()
         sums[k0:k0 + chunk] = torch.zeros(M.shape[0], dtype=torch.float64).index_add_(0, kk, vals)
         counts[k0:k0 + chunk] = keep.sum(1).to(torch.int32)
@@ -194,12 +200,50 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
               tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
               geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
               mark_stride: int = 2, pix_weight: torch.Tensor | None = None, weight_units: int = 1,
-              deintegrate: bool = False, carve_stride: int = 0) -> torch.Tensor:
+              deintegrate: bool = False, carve_stride: int = 0, table: torch.Tensor | None = None,
+              bricks: torch.Tensor | None = None) -> torch.Tensor:
     """Block-sparse TSDF/colour update in place; returns the touched brick ids (int64, ascending).
 
     ``pix_weight`` [H,W] (per-pixel weights in (0, 1]) and ``deintegrate`` follow ``integrate_voxel_ex`` in
     ``kernels/integrate/integrate_impl.h``: weights quantised to 1/``weight_units``, de-integration subtracts.
-    ``carve_stride`` > 0 also marks the bricks on the rays from the camera to the bands (free-space carving)."""
+    ``carve_stride`` > 0 also marks the bricks on the rays from the camera to the bands (free-space carving).
+    Sparse volume: ``table`` maps bricks to pool slots (bricks on slot 0 are not written); ``bricks`` (from
+    :func:`integrate_mark`) skips the marking."""
+    depth = depth.detach().to(_F32)
+    touched = (integrate_mark(depth, intr, cam_world, dims, geom, trunc, depth_max, mark_stride, carve_stride)
+               if bricks is None else bricks.to(torch.int64))
+    fx, fy, cx, cy = (float(v) for v in intr.detach().to(_F32))
+    ox, oy, oz, vs = (float(v) for v in geom.detach().to(_F32))
+    nb = [d // 8 for d in dims]
+    tr = torch.tensor(trunc, dtype=_F32)
+    dmax = torch.tensor(depth_max, dtype=_F32)
+    cw = [[float(v) for v in row] for row in cam_world.detach().to(_F32).tolist()]
+    slots = touched
+    if table is not None:
+        slots = table[touched].to(torch.int64)
+        keep_b = slots > 0
+        slots, bricks_w = slots[keep_b], touched[keep_b]
+    else:
+        bricks_w = touched
+
+    # 2. update voxels of the touched bricks
+    l = torch.arange(512)
+    bz = bricks_w % nb[2]
+    by = (bricks_w // nb[2]) % nb[1]
+    bx = bricks_w // (nb[2] * nb[1])
+    i = (bx[:, None] * 8 + (l >> 6)[None]).reshape(-1)
+    j = (by[:, None] * 8 + ((l >> 3) & 7)[None]).reshape(-1)
+    k = (bz[:, None] * 8 + (l & 7)[None]).reshape(-1)
+    idx = (slots[:, None] * 512 + l[None]).reshape(-1)
+    return _update_voxels(depth, color, tsdf, weight, rgb, touched, i, j, k, idx, fx, fy, cx, cy, ox, oy, oz, vs,
+                          cw, tr, dmax, max_weight, pix_weight, weight_units, deintegrate)
+
+
+@torch.no_grad()
+def integrate_mark(depth: torch.Tensor, intr: torch.Tensor, cam_world: torch.Tensor, dims: tuple[int, int, int],
+                   geom: torch.Tensor, trunc: float, depth_max: float = 8.0, mark_stride: int = 2,
+                   carve_stride: int = 0) -> torch.Tensor:
+    """The bricks :func:`integrate` updates for this frame (int64, ascending), touching no volume."""
     depth = depth.detach().to(_F32)
     H, W = depth.shape
     fx, fy, cx, cy = (float(v) for v in intr.detach().to(_F32))
@@ -209,7 +253,6 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     dmax = torch.tensor(depth_max, dtype=_F32)
     n = int(math.ceil(2.0 * float(tr) / (4.0 * vs))) + 1
     wc = _rigid_inverse_rows(cam_world)
-    cw = [[float(v) for v in row] for row in cam_world.detach().to(_F32).tolist()]
 
     # 1. mark bricks
     vv, uu = torch.meshgrid(torch.arange(0, H, mark_stride), torch.arange(0, W, mark_stride), indexing="ij")
@@ -233,17 +276,13 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     if carve_stride > 0:
         bricks.extend(_free_space_bricks(depth, dmax, tr, fx, fy, cx, cy, wc, (ox, oy, oz), vs, dims, nb,
                                          carve_stride))
-    touched = torch.unique(torch.cat(bricks)) if bricks else torch.zeros(0, dtype=torch.int64)
+    return torch.unique(torch.cat(bricks)) if bricks else torch.zeros(0, dtype=torch.int64)
 
-    # 2. update voxels of the touched bricks
-    l = torch.arange(512)
-    bz = touched % nb[2]
-    by = (touched // nb[2]) % nb[1]
-    bx = touched // (nb[2] * nb[1])
-    i = (bx[:, None] * 8 + (l >> 6)[None]).reshape(-1)
-    j = (by[:, None] * 8 + ((l >> 3) & 7)[None]).reshape(-1)
-    k = (bz[:, None] * 8 + (l & 7)[None]).reshape(-1)
-    idx = (touched[:, None] * 512 + l[None]).reshape(-1)
+
+def _update_voxels(depth, color, tsdf, weight, rgb, touched, i, j, k, idx, fx, fy, cx, cy, ox, oy, oz, vs, cw, tr,
+                   dmax, max_weight, pix_weight, weight_units, deintegrate) -> torch.Tensor:
+    """The voxel update of :func:`integrate` for voxels (i, j, k) stored at ``idx``; returns ``touched``."""
+    H, W = depth.shape
     wx = ox + (i.to(_F32) + 0.5) * vs
     wy = oy + (j.to(_F32) + 0.5) * vs
     wz = oz + (k.to(_F32) + 0.5) * vs
@@ -331,7 +370,8 @@ def _update_ex(tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, colo
 
 @torch.no_grad()
 def refine_residuals(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor, dims: tuple[int, int, int],
-                     geom: torch.Tensor, trunc: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     geom: torch.Tensor, trunc: float,
+                     table: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per point of the dense refinement: (valid [N] bool, residual r [N] metres, Jacobian J [N,6]), float32.
 
     r = trunc * trilinear tsdf at the world point, valid where all 8 corners are inside the volume with
@@ -363,7 +403,8 @@ def refine_residuals(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor,
     g = [a[sel] for a in g]
     f0 = [a[sel] for a in f0]
     i, j, k = (a.to(torch.int64) for a in f0)
-    c = [tsdf[brick_voxel_index(i + (q >> 2), j + ((q >> 1) & 1), k + (q & 1), dims)].to(_F32) for q in range(8)]
+    c = [tsdf[brick_voxel_index(i + (q >> 2), j + ((q >> 1) & 1), k + (q & 1), dims, table)].to(_F32)
+         for q in range(8)]
     obs = torch.ones(sel.numel(), dtype=torch.bool)
     for v in c:
         obs &= v.abs() < 1
@@ -405,12 +446,13 @@ def huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
 
 @torch.no_grad()
 def refine_accumulate(points: torch.Tensor, pose: np.ndarray, tsdf: torch.Tensor, dims: tuple[int, int, int],
-                      geom: torch.Tensor, trunc: float, huber_delta: float) -> np.ndarray:
+                      geom: torch.Tensor, trunc: float, huber_delta: float,
+                      table: torch.Tensor | None = None) -> np.ndarray:
     """Gauss-Newton terms of the dense point-to-TSDF refinement (``kernels/refine/refine_impl.h``) from
     :func:`refine_residuals` with Huber weights. Returns float64 [29]: H = sum w J J^T upper triangle (21,
     row-major), g = sum w J r (6), Huber cost, count. Float32 per point (as the scalar kernel), float64 sums."""
     out = np.zeros(29)
-    valid, r, J = refine_residuals(points, pose, tsdf, dims, geom, trunc)
+    valid, r, J = refine_residuals(points, pose, tsdf, dims, geom, trunc, table)
     r, J = r[valid], J[valid]
     if r.numel() == 0:
         return out

@@ -126,12 +126,13 @@ class MapSnapshot:
 
     frame_index: int
     pose: np.ndarray
-    brick_ids: np.ndarray
+    brick_coords: np.ndarray
+    """[n,3] int64 brick coordinates counted from ``origin`` (stable while a sparse volume's window grows)."""
     tsdf: np.ndarray  # [n, 512] float16
     weight: np.ndarray  # [n, 512] uint8
     rgb: np.ndarray  # [n, 512, 3] uint8
-    brick_dims: tuple[int, int, int]
     origin: np.ndarray
+    """World position of brick (0,0,0)'s corner (the volume's ``anchor``)."""
     voxel_size: float
     copy_ms: float = 0.0
     stamp_ns: int | None = None
@@ -141,29 +142,15 @@ class MapSnapshot:
     def of(volume: Any, frame_index: int, pose: np.ndarray, stamp_ns: int | None = None) -> MapSnapshot:
         t0 = time.perf_counter()
         ids = np.flatnonzero(volume.touched)
-        n = volume.n_bricks
-        if getattr(volume, "device", None) is not None and volume.device.type != "cpu":  # GPU volume: copy bricks
-            import torch
-            sel = torch.from_numpy(ids).to(volume.device)
-            tsdf = volume.tsdf[: n * 512].view(n, 512)[sel].cpu().numpy()
-            weight = volume.weight.view(n, 512)[sel].cpu().numpy()
-            rgb = volume.rgb.view(n, 512, 3)[sel].cpu().numpy()
-        else:
-            tsdf = volume.tsdf[: n * 512].view(n, 512).numpy()[ids]  # fancy indexing copies
-            weight = volume.weight.view(n, 512).numpy()[ids]
-            rgb = volume.rgb.view(n, 512, 3).numpy()[ids]
+        tsdf, weight, rgb = volume.bricks(ids)
         ms = (time.perf_counter() - t0) * 1e3
-        return MapSnapshot(frame_index, np.array(pose, copy=True), ids, tsdf, weight, rgb, tuple(volume.brick_dims),
-                           np.array(volume.origin, copy=True), float(volume.voxel_size), ms, stamp_ns)
+        return MapSnapshot(frame_index, np.array(pose, copy=True), volume.brick_coords(ids), tsdf, weight, rgb,
+                           np.array(volume.anchor, copy=True), float(volume.voxel_size), ms, stamp_ns)
 
     def _voxel_coords(self, sel_b: np.ndarray, sel_v: np.ndarray) -> np.ndarray:
-        _nbx, nby, nbz = self.brick_dims
-        b = self.brick_ids[sel_b]
-        bx, rem = np.divmod(b, nby * nbz)
-        by, bz = np.divmod(rem, nbz)
         li, rem = np.divmod(sel_v, 64)
         lj, lk = np.divmod(rem, 8)
-        return np.stack([bx * 8 + li, by * 8 + lj, bz * 8 + lk], axis=1)
+        return self.brick_coords[sel_b] * 8 + np.stack([li, lj, lk], axis=1)
 
     def points(self, max_points: int = 200_000, band: float = 0.3, min_weight: int = 2) -> tuple[np.ndarray, np.ndarray]:
         """Surface voxels (|tsdf| < ``band``, observed): (xyz float32 [N,3] world, rgb uint8 [N,3])."""
@@ -179,23 +166,18 @@ class MapSnapshot:
     def mesh(self):
         """Marching-cubes mesh of the copy (same extraction as the offline outputs)."""
         from profusion_live.fusion.mesh import Mesh, extract_mesh
+        from profusion_live.fusion.volume import dense_from_bricks
 
-        if self.brick_ids.size == 0:
+        if len(self.brick_coords) == 0:
             return Mesh.empty()
-        _nbx, nby, nbz = self.brick_dims
-        b = self.brick_ids
-        bc = np.stack([b // (nby * nbz), (b // nbz) % nby, b % nbz], axis=1)
+        bc = self.brick_coords
         lo, hi = bc.min(0), bc.max(0) + 1
-        sx, sy, sz = (hi - lo) * 8
-        t = np.ones((sx, sy, sz), np.float32)
-        w = np.zeros((sx, sy, sz), np.uint8)
-        c = np.zeros((sx, sy, sz, 3), np.uint8)
-        rel = bc - lo
-        for arr, src in ((t, self.tsdf), (w, self.weight), (c, self.rgb)):
-            v = arr.reshape(hi[0] - lo[0], 8, hi[1] - lo[1], 8, hi[2] - lo[2], 8, *arr.shape[3:])
-            v = v.transpose(0, 2, 4, 1, 3, 5, *range(6, v.ndim))
-            v[rel[:, 0], rel[:, 1], rel[:, 2]] = src.reshape(len(b), 8, 8, 8, *src.shape[2:])
-        return extract_mesh(t, w, c, self.origin + lo * 8 * self.voxel_size, self.voxel_size)
+        n = hi - lo
+        ids = ((bc[:, 0] - lo[0]) * n[1] + (bc[:, 1] - lo[1])) * n[2] + (bc[:, 2] - lo[2])
+        t, w, c, origin = dense_from_bricks(ids, self.tsdf, self.weight, self.rgb, tuple(n.tolist()),
+                                            self.origin + lo * 8 * self.voxel_size, self.voxel_size,
+                                            np.zeros(3, np.int64), n)
+        return extract_mesh(t, w, c, origin, self.voxel_size)
 
 
 # ------------------------------------------------------------------------------------------- consumers

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from profusion_live.fusion.mesh import Mesh, extract_mesh
+from profusion_live.fusion.mesh import Mesh, mesh_brick_block
 
 Block = tuple[int, int, int]
 
@@ -37,11 +37,7 @@ class MeshStreamer:
         return sum(self.vertices.values())
 
     def _brick_coords(self, snap: Any) -> np.ndarray:
-        _nbx, nby, nbz = snap.brick_dims
-        b = np.asarray(snap.brick_ids, dtype=np.int64)
-        bx, rem = np.divmod(b, nby * nbz)
-        by, bz = np.divmod(rem, nbz)
-        return np.stack([bx, by, bz], axis=1)
+        return np.asarray(snap.brick_coords, dtype=np.int64).reshape(-1, 3)
 
     def _signatures(self, snap: Any, coords: np.ndarray) -> dict[Block, int]:
         if len(coords) == 0:
@@ -83,29 +79,5 @@ class MeshStreamer:
         return out
 
     def _mesh_block(self, snap: Any, k: Block, row: dict[tuple[int, int, int], int]) -> Mesh:
-        B = self.block
-        n = B * 8 + 1  # the block's voxels plus the first layer of its upper neighbours
-        t = np.ones((B + 1, B + 1, B + 1, 8, 8, 8), dtype=np.float32)
-        w = np.zeros((B + 1, B + 1, B + 1, 8, 8, 8), dtype=np.uint8)
-        c = np.zeros((B + 1, B + 1, B + 1, 8, 8, 8, 3), dtype=np.uint8)
-        any_brick = False
-        for i in range(B + 1):
-            for j in range(B + 1):
-                for l in range(B + 1):  # noqa: E741
-                    r = row.get((k[0] * B + i, k[1] * B + j, k[2] * B + l))
-                    if r is None:
-                        continue
-                    any_brick = True
-                    t[i, j, l] = snap.tsdf[r].reshape(8, 8, 8)
-                    w[i, j, l] = snap.weight[r].reshape(8, 8, 8)
-                    c[i, j, l] = snap.rgb[r].reshape(8, 8, 8, 3)
-        if not any_brick:
-            return Mesh.empty()
-        s = (B + 1) * 8
-
-        def dense(a: np.ndarray) -> np.ndarray:
-            perm = (0, 3, 1, 4, 2, 5) + tuple(range(6, a.ndim))
-            return a.transpose(perm).reshape((s, s, s) + a.shape[6:])[:n, :n, :n]
-
-        origin = np.asarray(snap.origin, dtype=np.float64) + np.array(k, dtype=np.float64) * B * 8 * snap.voxel_size
-        return extract_mesh(dense(t), dense(w), dense(c), origin, float(snap.voxel_size), min_weight=self.min_weight)
+        return mesh_brick_block(k, self.block, row, snap.tsdf, snap.weight, snap.rgb, snap.origin,
+                                float(snap.voxel_size), min_weight=self.min_weight)

@@ -108,7 +108,7 @@ class ReferenceTracker:
     def _iterate(self, pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size):
         new, fit, ok, delta, fit0, count0, _ = ops.ro_iterate(
             pts, self.sets[k][set_idx], s, pose, ref_cw, ref_i, ref_size, self.vol.tsdf, self.vol.dims,
-            self.vol.geom, MAX_ADVANTAGE)
+            self.vol.geom, MAX_ADVANTAGE, table=self.vol.table)
         return new, float(fit), bool(ok), np.asarray(delta, np.float64), float(fit0), int(count0)
 
     def optimize(self, fp: FramePoints, cands: list[tuple[str, np.ndarray]]) -> ROResult:

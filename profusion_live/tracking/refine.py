@@ -103,12 +103,12 @@ class DenseRefiner:
     def _terms(self, pts: torch.Tensor, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int]:
         v = self.vol
         return ops.unpack_refine(ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber,
-                                                       self.simd))
+                                                       self.simd, table=v.table))
 
     def _cost(self, pts: torch.Tensor, pose: np.ndarray) -> tuple[float, int]:
         """Mean robust cost over all sampled points (a point without valid interpolation: residual = trunc)."""
         v = self.vol
-        acc = ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd)
+        acc = ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd, table=v.table)
         c, n, m = float(acc[27]), int(acc[28]), len(pts)
         d, tr = self.huber, self.vol.trunc
         worst = d * (tr - 0.5 * d) if tr > d else 0.5 * tr * tr

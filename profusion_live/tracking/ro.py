@@ -192,7 +192,7 @@ class RandomizedOptimizer:
         """One RO iteration: (new pose, fit, success, |delta| 6-vector, fit of the pose, points it keeps)."""
         new, fit, ok, delta, fit0, count0, _ = ops.ro_iterate(
             pts, self.sets_t[k][set_idx], s, pose, ref_cw, ref_intr, ref_size,
-            self.vol.tsdf, self.vol.dims, self.vol.geom, self.cfg.max_advantage)
+            self.vol.tsdf, self.vol.dims, self.vol.geom, self.cfg.max_advantage, table=self.vol.table)
         return new, fit, ok, delta, fit0, count0
 
     def optimize(self, fp: FramePoints, starts: list[np.ndarray], ref_pose: np.ndarray,
@@ -241,7 +241,8 @@ class RandomizedOptimizer:
                 fp.depth_tensor, fp.intr, fp.depth_min, fp.depth_max, [self.sets_t[kl] for kl, _ in self.levels],
                 [st for _, st in self.levels], pose, delta, fit_it, ok, ref_cw, ref_i, ref_size, self.vol.tsdf,
                 self.vol.dims, self.vol.geom, cfg.s0, cfg.iterations, cfg.early_stop, cfg.early_stop_trans,
-                cfg.early_stop_rot_deg, cfg.max_advantage, budget_s=budget, budget_min_iterations=min_it)
+                cfg.early_stop_rot_deg, cfg.max_advantage, budget_s=budget, budget_min_iterations=min_it,
+                table=self.vol.table)
             pose, fit_it, succ, it, lk, bstop = loop
             successes = int(ok) + succ
         else:

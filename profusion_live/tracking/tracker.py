@@ -213,9 +213,7 @@ class Tracker:
         if len(gi) < 0.1 * len(pts):
             return 0.0, 0.0, in_vol
         i, j, k = gi[:, 0], gi[:, 1], gi[:, 2]
-        nby, nbz = vol.dims[1] // 8, vol.dims[2] // 8
-        b = ((i >> 3) * nby + (j >> 3)) * nbz + (k >> 3)
-        idx = b * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
+        idx = vol.voxel_index(i, j, k)
         w = vol.weight.numpy()[idx] > 0
         n_obs = int(w.sum())
         if n_obs == 0:
@@ -241,8 +239,7 @@ class Tracker:
         if n_in < 0.1 * n:
             return 0.0, 0.0, in_vol
         i, j, k = gi[:, 0], gi[:, 1], gi[:, 2]
-        nby, nbz = vol.dims[1] // 8, vol.dims[2] // 8
-        idx = (((i >> 3) * nby + (j >> 3)) * nbz + (k >> 3)) * 512 + (((i & 7) * 8 + (j & 7)) * 8 + (k & 7))
+        idx = vol.voxel_index(i, j, k)
         w = vol.weight[idx] > 0
         ts = vol.tsdf[idx[w]].float().abs()
         n_obs, n_in_band = (int(v) for v in torch.stack([w.sum(), (ts < 0.5).sum()]).tolist())
