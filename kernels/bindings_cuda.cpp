@@ -41,27 +41,48 @@ void check_t(const Tensor& t, const char* name, at::ScalarType st, std::initiali
                 t.device());
 }
 
-void check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const Tensor& geom, const at::Device& dev) {
+using OptTensor = c10::optional<Tensor>;
+
+// As check_volume in bindings.cpp: returns the brick table of a sparse volume (nullptr: dense) and the number of
+// voxels the tsdf stores in *nvox_out (the grid's, or the pool's).
+const int32_t* check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const Tensor& geom,
+                            const at::Device& dev, const OptTensor& table = c10::nullopt,
+                            int64_t* nvox_out = nullptr) {
     TORCH_CHECK(dx > 0 && dy > 0 && dz > 0 && dx % 8 == 0 && dy % 8 == 0 && dz % 8 == 0,
                 "volume dims must be positive multiples of 8, got ", dx, "x", dy, "x", dz);
     const int64_t nvox = dx * dy * dz;
-    TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "volume too large for int32 voxel indices: ", nvox);
-    TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && tsdf.size(0) == nvox + 16 &&
-                    tsdf.is_contiguous() && tsdf.device() == dev,
-                "tsdf must be a contiguous 1-D float16 tensor of length nvox + 16 = ", nvox + 16, " on ", dev,
-                ", got ", tsdf.scalar_type(), " ", tsdf.sizes(), " on ", tsdf.device());
     check_t(geom, "geom", at::kFloat, {4}, "[4] (origin xyz, voxel size)", dev);
+    if (!table.has_value()) {
+        TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "volume too large for int32 voxel indices: ", nvox);
+        TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && tsdf.size(0) == nvox + 16 &&
+                        tsdf.is_contiguous() && tsdf.device() == dev,
+                    "tsdf must be a contiguous 1-D float16 tensor of length nvox + 16 = ", nvox + 16, " on ", dev,
+                    ", got ", tsdf.scalar_type(), " ", tsdf.sizes(), " on ", tsdf.device());
+        if (nvox_out) *nvox_out = nvox;
+        return nullptr;
+    }
+    const int64_t nb = nvox / 512;
+    TORCH_CHECK(nb < (int64_t(1) << 31) - 64, "sparse volume window too large: ", dx, "x", dy, "x", dz);
+    check_t(*table, "table", at::kInt, {nb}, "[bricks of the window]", dev);
+    TORCH_CHECK(table->is_contiguous(), "table must be contiguous");
+    const int64_t pool = tsdf.size(0) - 16;
+    TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && pool >= 512 && pool % 512 == 0 &&
+                    pool < (int64_t(1) << 31) - 64 && tsdf.is_contiguous() && tsdf.device() == dev,
+                "tsdf of a sparse volume must be a contiguous 1-D float16 tensor of slots * 512 + 16 values on ", dev,
+                ", got ", tsdf.scalar_type(), " ", tsdf.sizes(), " on ", tsdf.device());
+    if (nvox_out) *nvox_out = pool;
+    return table->data_ptr<int32_t>();
 }
 
 // Reference camera and volume of the RO ops (contiguous copies kept alive in keep[]).
 void set_ref_and_volume(pf::RoFitnessArgs& a, Tensor* keep, const Tensor& ref_cam_world, const Tensor& ref_intr,
                         int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
-                        int64_t dim_z, const Tensor& geom, const at::Device& dev) {
+                        int64_t dim_z, const Tensor& geom, const at::Device& dev, const OptTensor& table) {
     check_t(ref_cam_world, "ref_cam_world", at::kFloat, {4, 4}, "[4,4]", dev);
     check_t(ref_intr, "ref_intr", at::kFloat, {4}, "[4] (fx, fy, cx, cy)", dev);
     TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
                 ref_height);
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev);
+    a.table = check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev, table);
     keep[0] = ref_cam_world.contiguous();
     keep[1] = ref_intr.contiguous();
     keep[2] = geom.contiguous();
@@ -85,7 +106,8 @@ cudaStream_t stream_of(const at::Device& dev) { return c10::cuda::getCurrentCUDA
 std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& particles, const Tensor& scale,
                                       const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
                                       int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
-                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd) {
+                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd,
+                                      const OptTensor& table) {
     const at::Device dev = points.device();
     const c10::cuda::CUDAGuard guard(dev);
     check_t(points, "points", at::kFloat, {-1, 3}, "[N,3]", dev);
@@ -95,7 +117,8 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
     check_simd(simd);
     pf::RoFitnessArgs a;
     Tensor keep[3];
-    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, dev);
+    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, dev,
+                       table);
     const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
                  po = pose.contiguous();
     const int64_t K = par.size(0);
@@ -115,7 +138,7 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
 Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& scale, const Tensor& pose,
                   const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                   const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-                  int64_t max_advantage, int64_t simd) {
+                  int64_t max_advantage, int64_t simd, const OptTensor& table) {
     const at::Device dev = points.device();
     const c10::cuda::CUDAGuard guard(dev);
     check_t(points, "points", at::kFloat, {-1, 3}, "[N,3]", dev);
@@ -126,7 +149,8 @@ Tensor ro_iterate(const Tensor& points, const Tensor& particles, const Tensor& s
     check_simd(simd);
     pf::RoFitnessArgs a;
     Tensor keep[3];
-    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, dev);
+    set_ref_and_volume(a, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, dev,
+                       table);
     const Tensor pts = points.contiguous(), par = particles.contiguous(), sc = scale.contiguous(),
                  po = pose.contiguous();
     const int64_t K = par.size(0);
@@ -168,7 +192,8 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
                bool ok, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
-               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations) {
+               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations,
+               const OptTensor& table) {
     const at::Device dev = depth.device();
     const c10::cuda::CUDAGuard guard(dev);
     check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", dev);
@@ -196,7 +221,7 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
     pf::RoLoopArgs L;
     Tensor keep[3];
     set_ref_and_volume(L.fitness, keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z,
-                       geom, dev);
+                       geom, dev, table);
     TORCH_CHECK(max_advantage >= 1 && iterations >= 1, "max_advantage and iterations must be >= 1");
     check_simd(simd);
     const Tensor d = depth.contiguous(), po = pose.contiguous(), de = delta.contiguous();
@@ -234,7 +259,8 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
 
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world, Tensor& tsdf,
                  Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-                 double trunc, int64_t max_weight, double depth_max, int64_t mark_stride, int64_t carve_stride) {
+                 double trunc, int64_t max_weight, double depth_max, int64_t mark_stride, int64_t carve_stride,
+                 const OptTensor& table, const OptTensor& bricks) {
     const at::Device dev = depth.device();
     TORCH_CHECK(carve_stride == 0, "free-space carving (carve_stride > 0) runs on the CPU only; use --device cpu");
     const c10::cuda::CUDAGuard guard(dev);
@@ -244,8 +270,8 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     if (has_color) check_t(color, "color", at::kByte, {H, W, 3}, "HxWx3 (matching depth, or empty)", dev);
     check_t(intr, "intr", at::kFloat, {4}, "[4] (fx, fy, cx, cy)", dev);
     check_t(cam_world, "cam_world", at::kFloat, {4, 4}, "[4,4]", dev);
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev);
-    const int64_t nvox = dim_x * dim_y * dim_z;
+    int64_t nvox = 0;
+    const int32_t* tb = check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev, table, &nvox);
     TORCH_CHECK(weight.scalar_type() == at::kByte && weight.dim() == 1 && weight.size(0) == nvox &&
                     weight.is_contiguous() && weight.device() == dev,
                 "weight must be a contiguous uint8 tensor [nvox=", nvox, "] on ", dev, ", got ", weight.scalar_type(),
@@ -277,13 +303,68 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
     a.max_weight = (int)max_weight;
     a.depth_max = (float)depth_max;
     a.mark_stride = (int)mark_stride;
-    const int64_t nb = nvox / 512;
+    a.table = tb;
     Tensor scratch = at::empty({(int64_t)pf::integrate_scratch_bytes(a.dim)}, depth.options().dtype(at::kByte));
+    if (bricks.has_value()) {  // marked by integrate_mark and allocated by the caller
+        check_t(*bricks, "bricks", at::kLong, {-1}, "[n] brick ids", dev);
+        const Tensor br = bricks->contiguous();
+        a.bricks = br.data_ptr<int64_t>();
+        a.n_bricks = br.numel();
+        check_launch(pf::integrate_cuda(a, scratch.data_ptr(), nullptr, nullptr, stream_of(dev)), "integrate");
+        return br;
+    }
+    const int64_t nb = dim_x * dim_y * dim_z / 512;
     Tensor touched = at::empty({nb}, depth.options().dtype(at::kLong));
     Tensor n = at::empty({1}, depth.options().dtype(at::kLong));
     check_launch(pf::integrate_cuda(a, scratch.data_ptr(), touched.data_ptr<int64_t>(), n.data_ptr<int64_t>(),
                                     stream_of(dev)),
                  "integrate");
+    const int64_t n_host = n.item<int64_t>();  // the one host sync: the touched-brick count is data-dependent
+    return touched.narrow(0, 0, n_host);
+}
+
+// The bricks integrate updates for this frame (ascending), no volume read (see bindings.cpp).
+Tensor integrate_mark(const Tensor& depth, const Tensor& intr, const Tensor& cam_world, int64_t dim_x, int64_t dim_y,
+                      int64_t dim_z, const Tensor& geom, double trunc, double depth_max, int64_t mark_stride,
+                      int64_t carve_stride) {
+    const at::Device dev = depth.device();
+    TORCH_CHECK(carve_stride == 0, "free-space carving (carve_stride > 0) runs on the CPU only; use --device cpu");
+    const c10::cuda::CUDAGuard guard(dev);
+    check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", dev);
+    check_t(intr, "intr", at::kFloat, {4}, "[4] (fx, fy, cx, cy)", dev);
+    check_t(cam_world, "cam_world", at::kFloat, {4, 4}, "[4,4]", dev);
+    check_t(geom, "geom", at::kFloat, {4}, "[4] (origin xyz, voxel size)", dev);
+    TORCH_CHECK(dim_x > 0 && dim_y > 0 && dim_z > 0 && dim_x % 8 == 0 && dim_y % 8 == 0 && dim_z % 8 == 0 &&
+                    dim_x * dim_y * dim_z / 512 < (int64_t(1) << 31) - 64,
+                "volume dims must be positive multiples of 8 (< 2^31 bricks), got ", dim_x, "x", dim_y, "x", dim_z);
+    TORCH_CHECK(trunc > 0, "trunc must be > 0, got ", trunc);
+    TORCH_CHECK(mark_stride >= 1, "mark_stride must be >= 1, got ", mark_stride);
+    const Tensor d = depth.contiguous(), in = intr.contiguous(), cw = cam_world.contiguous(), ge = geom.contiguous();
+    pf::IntegrateArgs a;
+    a.depth = d.data_ptr<float>();
+    a.height = (int)d.size(0);
+    a.width = (int)d.size(1);
+    a.color = nullptr;
+    a.intr = in.data_ptr<float>();
+    a.cam_world = cw.data_ptr<float>();
+    a.tsdf = nullptr;
+    a.weight = nullptr;
+    a.rgb = nullptr;
+    a.dim[0] = (int)dim_x;
+    a.dim[1] = (int)dim_y;
+    a.dim[2] = (int)dim_z;
+    a.geom = ge.data_ptr<float>();
+    a.trunc = (float)trunc;
+    a.max_weight = 1;
+    a.depth_max = (float)depth_max;
+    a.mark_stride = (int)mark_stride;
+    const int64_t nb = dim_x * dim_y * dim_z / 512;
+    Tensor scratch = at::empty({(int64_t)pf::integrate_scratch_bytes(a.dim)}, depth.options().dtype(at::kByte));
+    Tensor touched = at::empty({nb}, depth.options().dtype(at::kLong));
+    Tensor n = at::empty({1}, depth.options().dtype(at::kLong));
+    check_launch(pf::integrate_mark_cuda(a, scratch.data_ptr(), touched.data_ptr<int64_t>(), n.data_ptr<int64_t>(),
+                                         stream_of(dev)),
+                 "integrate_mark");
     const int64_t n_host = n.item<int64_t>();  // the one host sync: the touched-brick count is data-dependent
     return touched.narrow(0, 0, n_host);
 }
@@ -350,5 +431,6 @@ TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
+    m.impl("integrate_mark", &integrate_mark);
     m.impl("register_depth", &register_depth);
 }

@@ -38,8 +38,13 @@ cudaError_t ro_loop_cuda(const RoLoopArgs& L, double* out, cudaStream_t stream);
 // Block-sparse integration (as integrate_cpu): a's pointers are device pointers (color may be nullptr).
 // scratch: integrate_scratch_bytes(...) bytes of device memory; touched: n_bricks int64 (ascending brick ids
 // are written there); *n_touched (device int64) receives their number.
+// Sparse volumes: a.table (device) maps bricks to pool slots; with a.bricks (device, a.n_bricks ids from
+// integrate_mark_cuda, allocated by the caller) the marking is skipped and touched / n_touched are not written.
 size_t integrate_scratch_bytes(const int* dim);
 cudaError_t integrate_cuda(const IntegrateArgs& a, void* scratch, int64_t* touched, int64_t* n_touched,
                            cudaStream_t stream);
+// The marking half of integrate_cuda: the touched bricks (ascending) into touched / *n_touched, no voxel update.
+cudaError_t integrate_mark_cuda(const IntegrateArgs& a, void* scratch, int64_t* touched, int64_t* n_touched,
+                                cudaStream_t stream);
 
 }  // namespace pf

@@ -112,16 +112,20 @@ __global__ void __launch_bounds__(kScanThreads) compact_kernel(const uint8_t* ma
         if (b0 + q < n_bricks && marked[b0 + q]) touched[o++] = b0 + q;
 }
 
+// One block per touched brick (n_touched: device count, or nullptr: n_fixed). Sparse volumes (table): the
+// brick's voxels live at its pool slot; bricks on slot 0 (not allocated) are not written.
 __global__ void __launch_bounds__(512) update_kernel(const IntegrateParams* pp, const int64_t* touched, const int64_t* n_touched,
-                              uint16_t* tsdf, uint8_t* weight, uint8_t* rgb) {
-    if ((int64_t)blockIdx.x >= *n_touched) return;
+                              int64_t n_fixed, const int32_t* table, uint16_t* tsdf, uint8_t* weight, uint8_t* rgb) {
+    if ((int64_t)blockIdx.x >= (n_touched != nullptr ? *n_touched : n_fixed)) return;
     const IntegrateParams& p = *pp;
     const int64_t b = touched[blockIdx.x];
+    const int64_t slot = brick_slot(b, table);
+    if (table != nullptr && slot == 0) return;
     const int l = threadIdx.x;  // 0..511
     const int nby = p.nb[1], nbz = p.nb[2];
     const int bx = (int)(b / ((int64_t)nby * nbz)), by = (int)((b / nbz) % nby), bz = (int)(b % nbz);
     const int i = bx * 8 + (l >> 6), j = by * 8 + ((l >> 3) & 7), k = bz * 8 + (l & 7);
-    integrate_voxel(p, i, j, k, b * 512 + l, tsdf, weight, rgb);
+    integrate_voxel(p, i, j, k, slot * 512 + l, tsdf, weight, rgb);
 }
 
 }  // namespace
@@ -132,8 +136,8 @@ size_t integrate_scratch_bytes(const int* dim) {
     return align256(sizeof(IntegrateParams)) + align256((size_t)nb) + align256(sizeof(int64_t) * (size_t)n_chunks);
 }
 
-cudaError_t integrate_cuda(const IntegrateArgs& a, void* scratch, int64_t* touched, int64_t* n_touched,
-                           cudaStream_t stream) {
+cudaError_t integrate_mark_cuda(const IntegrateArgs& a, void* scratch, int64_t* touched, int64_t* n_touched,
+                                cudaStream_t stream) {
     const Scratch s = scratch_layout(scratch, a.dim);
     const int64_t nb = n_bricks_of(a.dim);
     const int64_t n_chunks = (nb + kChunk - 1) / kChunk;
@@ -145,7 +149,24 @@ cudaError_t integrate_cuda(const IntegrateArgs& a, void* scratch, int64_t* touch
     count_kernel<<<(unsigned)n_chunks, kScanThreads, 0, stream>>>(s.marked, nb, s.offsets);
     offsets_kernel<<<1, kScanThreads, 0, stream>>>(s.offsets, n_chunks, n_touched);
     compact_kernel<<<(unsigned)n_chunks, kScanThreads, 0, stream>>>(s.marked, nb, s.offsets, touched);
-    update_kernel<<<(unsigned)nb, 512, 0, stream>>>(s.params, touched, n_touched, a.tsdf, a.weight, a.rgb);
+    return cudaGetLastError();
+}
+
+cudaError_t integrate_cuda(const IntegrateArgs& a, void* scratch, int64_t* touched, int64_t* n_touched,
+                           cudaStream_t stream) {
+    const Scratch s = scratch_layout(scratch, a.dim);
+    if (a.bricks != nullptr) {  // marked (and allocated) by the caller
+        params_kernel<<<1, 1, 0, stream>>>(a, s.params);
+        if (a.n_bricks > 0)
+            update_kernel<<<(unsigned)a.n_bricks, 512, 0, stream>>>(s.params, a.bricks, nullptr, a.n_bricks, a.table,
+                                                                    a.tsdf, a.weight, a.rgb);
+        return cudaGetLastError();
+    }
+    const cudaError_t e = integrate_mark_cuda(a, scratch, touched, n_touched, stream);
+    if (e != cudaSuccess) return e;
+    const int64_t nb = n_bricks_of(a.dim);
+    update_kernel<<<(unsigned)nb, 512, 0, stream>>>(s.params, touched, n_touched, 0, a.table, a.tsdf, a.weight,
+                                                    a.rgb);
     return cudaGetLastError();
 }
 

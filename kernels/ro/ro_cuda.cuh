@@ -29,6 +29,7 @@ struct RoRef {
     const uint16_t* tsdf;
     int dim[3];
     const float* geom;
+    const int32_t* table;  // sparse volume: brick -> pool slot (common.h); nullptr: dense
 };
 
 __device__ __forceinline__ RoRef ro_ref_of(const RoFitnessArgs& a) {
@@ -42,6 +43,7 @@ __device__ __forceinline__ RoRef ro_ref_of(const RoFitnessArgs& a) {
     r.dim[1] = a.dim[1];
     r.dim[2] = a.dim[2];
     r.geom = a.geom;
+    r.table = a.table;
     return r;
 }
 
@@ -78,7 +80,7 @@ __device__ void fitness_block(const RoRef& r, const float* particle, const float
     for (int64_t i = threadIdx.x; i < n; i += blockDim.x) {
         float v;
         if (ro_point_lookup(M, pts[3 * i], pts[3 * i + 1], pts[3 * i + 2], r.tsdf, r.dim[0], r.dim[1], r.dim[2], nby,
-                            nbz, W, H, &v)) {
+                            nbz, W, H, &v, r.table)) {
             acc += v;
             ++c;
         }

@@ -22,6 +22,7 @@ namespace {
 struct LoopConfig {
     int device;
     const uint16_t* tsdf;
+    const int32_t* table;  // brick table of a sparse volume (nullptr: dense)
     int dim[3];
     int ref_w, ref_h;
     int height, width;
@@ -69,6 +70,7 @@ __device__ __forceinline__ RoRef loop_ref(const LoopDev& d) {
     r.ref_w = d.c.ref_w;
     r.ref_h = d.c.ref_h;
     r.tsdf = d.c.tsdf;
+    r.table = d.c.table;
     r.dim[0] = d.c.dim[0];
     r.dim[1] = d.c.dim[1];
     r.dim[2] = d.c.dim[2];
@@ -249,6 +251,7 @@ cudaError_t ro_loop_cuda(const RoLoopArgs& L, double* out, cudaStream_t stream) 
     if (e != cudaSuccess) return e;
     const RoFitnessArgs& f = L.fitness;
     c.tsdf = f.tsdf;
+    c.table = f.table;
     for (int i = 0; i < 3; ++i) c.dim[i] = f.dim[i];
     c.ref_w = f.ref_width;
     c.ref_h = f.ref_height;
