@@ -30,7 +30,17 @@ class VolumeConfig:
     trunc: float | None = None
     """Truncation distance in metres; null = 4 voxels (at least 3 cm)."""
     dims: tuple[int, int, int] | None = None
-    """Grid size in voxels (rounded up to multiples of 8); null = by dataset scale."""
+    """Grid size in voxels (rounded up to multiples of 8); null = by dataset scale. Dense storage: the fixed grid;
+    sparse: the first window of the world, which grows (by whole bricks) wherever the camera looks beyond it."""
+    storage: Literal["sparse", "dense"] = "sparse"
+    """'sparse': 8^3 bricks allocated on first touch from a pool that grows in chunks, found through a brick table
+    (memory ~ observed surface, no fixed extent); 'dense': every brick of ``dims`` allocated up front."""
+    grow: bool = True
+    """Sparse storage: grow the window wherever a frame reaches beyond it (no fixed extent); false: keep the
+    extent of ``dims`` as a dense grid would (what lies outside is not fused; for comparisons with dense)."""
+    max_memory: float | None = None
+    """Cap (GiB) of a sparse volume's bricks and brick table; null = half the memory available at start. Reaching
+    it stops the run with one clear line."""
     first_cam: tuple[float, float, float] = (0.5, 0.5, 0.25)
     """Where the first camera sits inside the grid, as fractions of its extent (x, y, z)."""
     depth_min: float = 0.1
@@ -399,6 +409,8 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
         raise ConfigError(f"trunc must be > 0, got {trunc}")
     if not (vc.device in ("auto", "cpu", "cuda") or re.fullmatch(r"cuda:\d+", str(vc.device))):
         raise ConfigError(f"volume.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {vc.device!r}")
+    if vc.max_memory is not None and not (vc.max_memory > 0):
+        raise ConfigError(f"volume.max_memory must be > 0 GiB (or null), got {vc.max_memory}")
     if vc.depth_max <= vc.depth_min:
         raise ConfigError(f"depth_max ({vc.depth_max}) must exceed depth_min ({vc.depth_min})")
     return replace(vc, voxel_size=float(voxel), dims=dims, trunc=float(trunc))

@@ -46,7 +46,12 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("volume")
     g.add_argument("--voxel-size", type=float, help="voxel edge in metres (default by scale: 0.01 TUM, 0.02 rooms)")
     g.add_argument("--trunc", type=float, help="truncation distance in metres (default 4 voxels, >= 3 cm)")
-    g.add_argument("--dims", type=int, nargs=3, metavar=("X", "Y", "Z"), help="grid size in voxels")
+    g.add_argument("--dims", type=int, nargs=3, metavar=("X", "Y", "Z"),
+                   help="grid size in voxels (sparse storage: the first window, which grows)")
+    g.add_argument("--storage", choices=["sparse", "dense"],
+                   help="volume storage: sparse bricks allocated on first touch (default) or a dense grid")
+    g.add_argument("--max-memory", type=float, metavar="GIB",
+                   help="memory cap of a sparse volume in GiB (default: half the available memory)")
     g.add_argument("--depth-max", type=float, help="ignore depth beyond this many metres (default 8)")
     g.add_argument("--device", help="where the volume and the RO loop run: auto (GPU if usable, default), cpu, "
                                     "cuda or cuda:N")
@@ -75,6 +80,7 @@ def _config_from_args(a: argparse.Namespace):
         volume=dict(voxel_size=getattr(a, "voxel_size", None), trunc=getattr(a, "trunc", None),
                     dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None),
                     carve_free_space=True if getattr(a, "carve", False) else None,
+                    storage=getattr(a, "storage", None), max_memory=getattr(a, "max_memory", None),
                     device=getattr(a, "device", None)),
         tracking=dict(method=getattr(a, "method", None), start=getattr(a, "start", None),
                       iterations=getattr(a, "iterations", None),

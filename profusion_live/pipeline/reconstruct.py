@@ -78,7 +78,8 @@ class Reconstruction:
         pose0 = np.eye(4) if first_pose is None else np.asarray(first_pose, dtype=np.float64)
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
-            depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev, weighting=v.weighting)
+            depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev, weighting=v.weighting,
+            sparse=v.storage == "sparse", grow=v.storage == "sparse" and v.grow, max_memory=None if v.max_memory is None else v.max_memory * 2**30)
         self.volume.carve_free_space = bool(v.carve_free_space)
         self.tracker = make_tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
@@ -208,9 +209,11 @@ class Reconstruction:
             pol["keyframes"] = len(self.tracker.keyframes)
             rep["tracking_policy"] = pol
         if self.volume is not None:
-            rep["volume"] = {"dims": list(self.volume.dims), "voxel_size": self.volume.voxel_size,
-                             "trunc": self.volume.trunc, "memory_mb": round(self.volume.memory_bytes / 2**20, 1),
-                             "bricks_touched": int(self.volume.touched.sum())}
+            vol = self.volume
+            rep["volume"] = {"dims": list(vol.dims), "voxel_size": vol.voxel_size, "trunc": vol.trunc,
+                             "storage": "sparse" if vol.sparse else "dense",
+                             "memory_mb": round(vol.memory_bytes / 2**20, 1),
+                             "bricks_touched": int(vol.touched.sum()), "bricks_allocated": vol.n_allocated}
         if groundtruth is not None and len(res) >= 3:
             from profusion_live.eval.trajectory import ate, rpe
             gt_t, gt_p = groundtruth
@@ -289,9 +292,11 @@ def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, pro
     outs = out_dir
     rec = Reconstruction(cfg, ds.layout, first_pose=first_pose)
     v = rec.vcfg
-    log.info("%s: %d frames (%s), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), volume memory %.0f MiB, kernels: %s",
+    mem = (f"volume memory {volume_memory_bytes(v.dims) / 2**20:.0f} MiB" if v.storage == "dense" else
+           f"sparse bricks, growing, volume memory cap {rec.volume.max_memory / 2**30:.1f} GiB")
+    log.info("%s: %d frames (%s), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), %s, kernels: %s",
              ds.name, len(ds), ds.layout, *v.dims, v.voxel_size * 100, *(np.asarray(v.dims) * v.voxel_size),
-             volume_memory_bytes(v.dims) / 2**20, ops.backend())
+             mem, ops.backend())
     rec.run(ds.iter_frames(prefetch=4), total=len(ds), progress=progress)
     if not rec.results:
         if rec.no_depth_error is not None:

@@ -1,0 +1,172 @@
+"""Sparse brick pool vs dense grid, side by side in one run (issue #19).
+
+Kernels (default): TUM fr1/desk frames fused into a dense 512^3 grid at 1 cm and into a sparse volume with the same
+window; integrate ms/frame, RO fitness G lookups/s per SIMD level (one thread, its CPU time, best of ``--reps``;
+calls alternate dense / sparse) and the volume bytes.
+
+End to end (``--e2e``): ``profusion reconstruct`` on the shared sequences with ``--storage dense``, sparse with the
+dense grid's fixed window (``volume.grow: false``) and sparse growing (the default), runs interleaved ``--runs``
+times: FPS, peak RSS of the run, volume bytes, bricks, ATE.
+
+    python benchmarks/bench_sparse.py [--reps 15]
+    python benchmarks/bench_sparse.py --e2e [--runs 2]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+# the shared data beside the checkout (../shared), also from a worktree one level deeper
+SHARED = next((p / "shared" / "data" for p in ROOT.parents if (p / "shared" / "data").is_dir()),
+              ROOT.parent / "shared" / "data")
+SIZES = [(10240, 32), (3072, 16), (1024, 8)]
+
+
+def kernels(reps: int, threads: int, search: float) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import bench_kernels
+    from bench_kernels import TUM_INTR, load_frames
+
+    bench_kernels.DATA = SHARED / "tum_fr1_desk_first9"
+
+    from profusion_live import ops
+    from profusion_live.frame import Intrinsics
+    from profusion_live.fusion.volume import TSDFVolume
+
+    # one thread, its CPU time (best of reps): robust to a loaded machine; lookups/s per core
+    clock = time.thread_time if threads == 1 else time.perf_counter
+    torch.set_num_threads(threads)
+    frames, src = load_frames(9)
+    K_ = Intrinsics(*TUM_INTR, 640, 480)
+    T0 = frames[0][2]
+    n, vs = 512, 0.01
+    origin = T0[:3, 3] + T0[:3, 2] * 1.5 - n * vs / 2
+    vols = {"dense": TSDFVolume((n, n, n), vs, origin, trunc=0.05, depth_max=4.0),
+            "sparse": TSDFVolume((n, n, n), vs, origin, trunc=0.05, depth_max=4.0, sparse=True, grow=False)}
+    print(f"backend: {ops.backend()}  threads: {torch.get_num_threads()}  data: {src}  grid {n}^3 at {vs * 100:.0f} cm")
+    ts: dict[str, list[float]] = {k: [] for k in vols}
+    for depth, color, T in frames:
+        for name, v in vols.items():
+            t0 = time.perf_counter()
+            v.integrate(depth.numpy(), color.numpy(), K_, T)
+            ts[name].append((time.perf_counter() - t0) * 1e3)
+    for name, v in vols.items():
+        print(f"integrate {name:6s}: {statistics.median(ts[name][1:]):6.2f} ms/frame (min {min(ts[name][1:]):.2f})  "
+              f"volume {v.memory_bytes / 2**20:7.1f} MiB  bricks {v.n_allocated}")
+    d, s = vols["dense"], vols["sparse"]
+    assert np.array_equal(d.bricks(np.flatnonzero(d.touched))[0], s.bricks(np.flatnonzero(s.touched))[0])
+    gen = torch.Generator().manual_seed(0)
+    depth, _, T = frames[-1]
+    ref_cw = torch.from_numpy(np.linalg.inv(frames[-2][2])).float()
+    pose = torch.from_numpy(T).float()
+    intr = torch.tensor(TUM_INTR, dtype=torch.float32)
+    fx, fy, cx, cy = TUM_INTR
+    print(f"{'ro_fitness':24s} {'simd':7s} {'dense G/s':>10s} {'sparse G/s':>11s} {'sparse/dense':>13s}")
+    for K, stride in SIZES:
+        H, W = depth.shape
+        v, u = torch.meshgrid(torch.arange(5, H, stride), torch.arange(5, W, stride), indexing="ij")
+        dd = depth[v, u]
+        ok = dd > 0
+        dd, uu, vv = dd[ok], u[ok].float(), v[ok].float()
+        pts = torch.stack([(uu - cx) / fx * dd, (vv - cy) / fy * dd, dd], 1).contiguous()
+        N = len(pts)
+        p = torch.randn(K, 6, generator=gen)
+        p = p / p.norm(dim=1, keepdim=True) * torch.rand(K, 1, generator=gen) ** (1 / 6)
+        p[0] = 0
+        scale = torch.full((6,), float(search))
+        for lv in ops.simd_levels():
+            calls = {name: (lambda vol=vol: ops.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), vol.tsdf,
+                                                           vol.dims, vol.geom, lv, table=vol.table))
+                     for name, vol in vols.items()}
+            assert torch.equal(calls["dense"]()[1], calls["sparse"]()[1])
+            t: dict[str, list[float]] = {k: [] for k in calls}
+            for _ in range(reps):  # interleaved: the machine's load hits both alike
+                for name, fn in calls.items():
+                    t0 = clock()
+                    fn()
+                    t[name].append(clock() - t0)
+            g = {k: K * N / min(x) / 1e9 for k, x in t.items()}
+            print(f"K={K:<6d} N={N:<6d}       {ops.SIMD_NAMES[lv]:7s} {g['dense']:10.2f} {g['sparse']:11.2f} "
+                  f"{g['sparse'] / g['dense']:13.2f}")
+
+
+SEQS = [("tum_fr1_rpy_first40", []), ("7scenes_redkitchen_0000-0199", ["--stride", "2"])]
+MODES = [("dense", ["--storage", "dense"]), ("sparse-fixed", ["--storage", "sparse", "--config", "{fixed}"]),
+         ("sparse-grow", ["--storage", "sparse"])]
+
+
+def e2e(runs: int) -> None:
+    tmp = Path(tempfile.mkdtemp(prefix="bench_sparse_"))
+    fixed = tmp / "fixed.yaml"
+    fixed.write_text("volume:\n  grow: false\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    for seq, extra in SEQS:
+        if not (SHARED / seq).is_dir():
+            print(f"{seq}: not found under {SHARED}, skipped")
+            continue
+        res: dict[str, list[dict]] = {m: [] for m, _ in MODES}
+        for r in range(runs):
+            for mode, args in MODES:
+                out = tmp / f"{seq}_{mode}_{r}"
+                args = [a.replace("{fixed}", str(fixed)) for a in args]
+                cmd = [sys.executable, "-c",
+                       "import resource, sys, runpy; sys.argv = sys.argv[1:]; "
+                       "from profusion_live.cli.main import main\n"
+                       "try:\n    rc = main(sys.argv[1:])\nexcept SystemExit as e:\n    rc = e.code\n"
+                       "print('PEAK_RSS_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+                       "sys.exit(rc)",
+                       "profusion", "reconstruct", str(SHARED / seq), "--out", str(out), *extra, *args]
+                p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+                if p.returncode != 0:
+                    print(f"{seq} {mode}: failed\n{p.stderr[-2000:]}")
+                    continue
+                rss = int(p.stderr.rsplit("PEAK_RSS_KB", 1)[1].split()[0])
+                rep = json.loads((out / "report.json").read_text())
+                res[mode].append({"fps": rep["fps"], "rss_mb": rss / 1024, "vol_mb": rep["volume"]["memory_mb"],
+                                  "bricks": rep["volume"]["bricks_allocated"],
+                                  "ate_cm": rep.get("ate", {}).get("rmse_cm", float("nan")),
+                                  "dims": rep["volume"]["dims"]})
+        print(f"\n{seq} {' '.join(extra)} ({runs} interleaved runs; FPS median)")
+        print(f"{'mode':13s} {'FPS':>6s} {'FPS/dense':>9s} {'peak RSS MB':>12s} {'volume MB':>10s} {'bricks':>7s} "
+              f"{'ATE cm':>14s}  window")
+        base = statistics.median([x["fps"] for x in res["dense"]]) if res["dense"] else float("nan")
+        for mode, xs in res.items():
+            if not xs:
+                continue
+            fps = statistics.median([x["fps"] for x in xs])
+            ates = " / ".join(f"{x['ate_cm']:.2f}" for x in xs)
+            print(f"{mode:13s} {fps:6.2f} {fps / base:9.2f} {max(x['rss_mb'] for x in xs):12.0f} "
+                  f"{xs[-1]['vol_mb']:10.1f} {xs[-1]['bricks']:7d} {ates:>14s}  {'x'.join(map(str, xs[-1]['dims']))}")
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--threads", type=int, default=1,
+                    help="fitness threads (1: thread CPU time, robust to load; else wall time)")
+    ap.add_argument("--search", type=float, default=0.02,
+                    help="search size of the particles (metres / quaternion units; RO: 0.09 at first, ~0.01 later)")
+    ap.add_argument("--e2e", action="store_true", help="end-to-end runs of profusion reconstruct instead")
+    ap.add_argument("--runs", type=int, default=2, help="interleaved runs per mode (--e2e)")
+    a = ap.parse_args(argv)
+    if a.e2e:
+        e2e(a.runs)
+    else:
+        kernels(a.reps, a.threads, a.search)
+
+
+if __name__ == "__main__":
+    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+    main()
