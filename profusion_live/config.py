@@ -40,7 +40,11 @@ class VolumeConfig:
     extent of ``dims`` as a dense grid would (what lies outside is not fused; for comparisons with dense)."""
     max_memory: float | None = None
     """Cap (GiB) of a sparse volume's bricks and brick table; null = half the memory available at start. Reaching
-    it stops the run with one clear line."""
+    it stops the run with one clear line, unless ``spill`` is set."""
+    spill: str | None = None
+    """Sparse storage: a folder where the bricks farthest from the camera go when ``max_memory`` is reached
+    (loaded back when a frame touches them again; the saved volume and the mesh include them), for very
+    long scans; null = reaching the cap is an error."""
     first_cam: tuple[float, float, float] = (0.5, 0.5, 0.25)
     """Where the first camera sits inside the grid, as fractions of its extent (x, y, z)."""
     depth_min: float = 0.1

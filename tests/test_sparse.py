@@ -7,7 +7,7 @@ import io
 import numpy as np
 import pytest
 import torch
-from test_ops import compare_fitness, f32, load_tum, make_pose, random_particles, tum_volume, TUM_INTR, backproject
+from test_ops import TUM_INTR, backproject, compare_fitness, f32, load_tum, make_pose, random_particles, tum_volume
 from test_refine import K, render, room_poses
 
 from profusion_live import ops
@@ -215,7 +215,8 @@ def test_window_growth_preserves_content():
     poses = room_poses()
     big = TSDFVolume((160, 128, 160), VS, np.array([-0.453125] * 3), trunc=0.1, depth_max=6.0, sparse=True,
                      grow=False)
-    small = TSDFVolume((32, 32, 32), VS, np.array([1.296875, 1.046875, 0.546875]), trunc=0.1, depth_max=6.0, sparse=True)
+    small = TSDFVolume((32, 32, 32), VS, np.array([1.296875, 1.046875, 0.546875]), trunc=0.1, depth_max=6.0,
+                       sparse=True)
     for i, T in enumerate(poses):
         col = np.random.default_rng(i).integers(0, 256, (K.height, K.width, 3), dtype=np.uint8)
         big.integrate(render(T), col, K, T)
@@ -301,3 +302,26 @@ def test_extract_mesh_dense_crop_helper_matches():
     assert np.array_equal(tt, t) and np.array_equal(cc, c)
     m1, m2 = extract_mesh(tt, ww, cc, o, 0.1), extract_mesh(t, w, c, np.zeros(3), 0.1)
     assert np.array_equal(m1.faces, m2.faces)
+
+
+@needs_ext
+def test_spill_evicts_far_bricks_to_disk_and_brings_them_back(tmp_path):
+    """With --spill, a volume at its memory cap moves the bricks farthest from the camera to disk and loads them
+    back when a frame touches them again: in the end it holds exactly the bricks of an uncapped volume."""
+    poses = room_poses() + room_poses()[::-1]  # walk there and back: evicted bricks are touched again
+    kw = dict(trunc=0.03, depth_max=6.0, sparse=True)
+    free = TSDFVolume((64, 64, 64), 1 / 128, np.array([1.5, 1.1, 0.5]), **kw)
+    capped = TSDFVolume((64, 64, 64), 1 / 128, np.array([1.5, 1.1, 0.5]), max_memory=20 * 2**20,
+                        spill=tmp_path / "spill", **kw)
+    for T in poses:
+        free.integrate(render(T), None, K, T)
+        capped.integrate(render(T), None, K, T)
+        assert capped.memory_bytes <= 20 * 2**20
+    assert capped._spill_files and free.n_allocated * 512 * 6 > 20 * 2**20
+    a, b = free.all_bricks(), capped.all_bricks()
+    oa, ob = np.lexsort(a[0].T[::-1]), np.lexsort(b[0].T[::-1])
+    for x, y in zip(a, b):
+        assert np.array_equal(x[oa], y[ob])
+    capped.save(tmp_path / "v.npz")
+    back = TSDFVolume.load(tmp_path / "v.npz")
+    assert back.n_allocated == len(a[0])

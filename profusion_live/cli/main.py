@@ -52,6 +52,8 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
                    help="volume storage: sparse bricks allocated on first touch (default) or a dense grid")
     g.add_argument("--max-memory", type=float, metavar="GIB",
                    help="memory cap of a sparse volume in GiB (default: half the available memory)")
+    g.add_argument("--spill", metavar="DIR",
+                   help="at the memory cap, move the bricks farthest from the camera to DIR (long scans)")
     g.add_argument("--depth-max", type=float, help="ignore depth beyond this many metres (default 8)")
     g.add_argument("--device", help="where the volume and the RO loop run: auto (GPU if usable, default), cpu, "
                                     "cuda or cuda:N")
@@ -81,6 +83,7 @@ def _config_from_args(a: argparse.Namespace):
                     dims=tuple(a.dims) if getattr(a, "dims", None) else None, depth_max=getattr(a, "depth_max", None),
                     carve_free_space=True if getattr(a, "carve", False) else None,
                     storage=getattr(a, "storage", None), max_memory=getattr(a, "max_memory", None),
+                    spill=getattr(a, "spill", None),
                     device=getattr(a, "device", None)),
         tracking=dict(method=getattr(a, "method", None), start=getattr(a, "start", None),
                       iterations=getattr(a, "iterations", None),

@@ -109,7 +109,7 @@ class VolumeFullError(ConfigError):
 
 
 def _gib(n: float) -> str:
-    return f"{n / 2**30:.2f} GiB"
+    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
 
 class TSDFVolume:
@@ -130,7 +130,7 @@ class TSDFVolume:
                  max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2,
                  device: str | torch.device = "cpu",
                  weighting: str = "none", sparse: bool = False, grow: bool | None = None,
-                 max_memory: float | None = None) -> None:
+                 max_memory: float | None = None, spill: str | Path | None = None) -> None:
         dims = tuple(int(d) for d in dims)
         if len(dims) != 3 or any(d <= 0 or d % 8 for d in dims):
             raise ConfigError(f"volume dims must be positive multiples of 8, got {dims}")
@@ -172,6 +172,19 @@ class TSDFVolume:
         self.frames_integrated = 0
         self.carve_free_space = False
         """Free-space carving on every :meth:`integrate` (``volume.carve_free_space``)."""
+        self.spill_dir = None if spill is None else Path(spill)
+        """Sparse: where bricks far from the camera go when the memory cap is reached (None: the cap is an error)."""
+        if self.spill_dir is not None:
+            if not self.sparse:
+                raise ConfigError("--spill needs a sparse volume (volume.storage: sparse)")
+            try:
+                self.spill_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise ConfigError(f"cannot create the spill folder {self.spill_dir}: {e}") from None
+        self._spill_files: list[Path] = []
+        self._spilled: dict[tuple[int, int, int], tuple[int, int]] = {}
+        """Brick coordinates -> (spill file, row) of the bricks evicted to disk and not loaded back."""
+        self._cam = np.zeros(3)
         self.table: torch.Tensor | None = None
         """Sparse: int32 [n_bricks] pool slot of every brick of the window (0 = not allocated); dense: None."""
         self._set_window(dims, self.brick_offset)
@@ -226,19 +239,25 @@ class TSDFVolume:
         self.slot_coords = sc
         self.capacity = capacity
 
-    def _ensure_slots(self, n_new: int) -> None:
+    def _ensure_slots(self, n_new: int, keep: np.ndarray | None = None) -> None:
         need = self.n_slots + n_new
         if need <= self.capacity:
             return
         cap = max(need, self.capacity + max(SLOT_CHUNK, self.capacity // 2))  # amortised: grow by half
         table_b = self.n_bricks * 4
-        if self._pool_bytes(cap) + table_b > self.max_memory:
-            cap = need
-            if self._pool_bytes(cap) + table_b > self.max_memory:
+        limit = max(0, self.max_memory - table_b) // self._pool_bytes(1)  # slots under the cap
+        if cap > limit:
+            cap = limit
+            if cap < need:
+                if self.spill_dir is not None:
+                    if limit > self.capacity:
+                        self._alloc_pool(limit)
+                    if self._spill(need - self.capacity, need - self.capacity + self.capacity // 4, keep):
+                        return
                 raise VolumeFullError(
                     f"the volume reached its memory cap: {need - 1} bricks need "
-                    f"{_gib(self._pool_bytes(cap) + table_b)} > volume.max_memory {_gib(self.max_memory)}; "
-                    f"raise volume.max_memory or use a larger --voxel-size")
+                    f"{_gib(self._pool_bytes(need) + table_b)} > volume.max_memory {_gib(self.max_memory)}; "
+                    f"raise volume.max_memory, use a larger --voxel-size or --spill DIR")
         self._alloc_pool(cap)
 
     def allocate(self, ids: torch.Tensor) -> int:
@@ -252,14 +271,109 @@ class TSDFVolume:
         n = int(new.size)
         if n == 0:
             return 0
-        self._ensure_slots(n)
+        self._ensure_slots(n, keep=ids_np[self.touched[ids_np]])
         s0 = self.n_slots
         slots = torch.arange(s0, s0 + n, dtype=torch.int32)
         self.table[torch.from_numpy(new).to(self.device)] = slots.to(self.device)
-        self.slot_coords[s0:s0 + n] = self._ids_to_coords(new)
+        coords = self._ids_to_coords(new)
+        self.slot_coords[s0:s0 + n] = coords
         self.n_slots += n
         self.touched[new] = True
+        if self._spilled:
+            self._unspill(coords, np.arange(s0, s0 + n))
         return n
+
+    # ------------------------------------------------------------------ spilling (sparse, --spill DIR)
+    def _pool_views(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        n = self.tsdf.numel() // 512
+        return self.tsdf[: n * 512].view(n, 512), self.weight.view(n, 512), self.rgb.view(n, 512, 3)
+
+    def _spill(self, n_min: int, n_free: int, keep: np.ndarray | None) -> bool:
+        """Evict up to ``n_free`` (at least ``n_min``) allocated bricks, the farthest from the camera, never those
+        in ``keep`` (window ids), to a file in ``spill_dir`` and compact the pool; False if fewer than ``n_min``
+        can go."""
+        used = np.arange(1, self.n_slots)
+        if keep is not None and keep.size:
+            protect = self.slots(keep).cpu().numpy()
+            used = np.setdiff1d(used, protect, assume_unique=False)
+        n_free = min(n_free, used.size)
+        if n_free < n_min or n_free <= 0:
+            return False
+        centre = self.anchor + (self.slot_coords[used] * 8 + 4) * self.voxel_size
+        far = used[np.argsort(-np.linalg.norm(centre - self._cam, axis=1), kind="stable")[:n_free]]
+        far.sort()
+        t, w, c = self._pool_views()
+        sel = torch.from_numpy(far).to(self.device)
+        coords = self.slot_coords[far].copy()
+        f = self.spill_dir / f"spill_{len(self._spill_files):05d}.npz"
+        try:
+            np.savez(f, coords=coords, tsdf=t[sel].cpu().numpy(), weight=w[sel].cpu().numpy(),
+                     rgb=c[sel].cpu().numpy())
+        except OSError as e:
+            raise ConfigError(f"cannot write spilled bricks to {f}: {e}") from None
+        fi = len(self._spill_files)
+        self._spill_files.append(f)
+        for r, cc in enumerate(coords):
+            self._spilled[(int(cc[0]), int(cc[1]), int(cc[2]))] = (fi, r)
+        ids = self._coords_to_ids(coords)
+        self.table[torch.from_numpy(ids).to(self.device)] = 0
+        self.touched[ids] = False
+        # compact: the surviving slots above the new end move into the holes
+        n_keep = self.n_slots - far.size
+        holes = far[far < n_keep]
+        movers = np.setdiff1d(np.arange(n_keep, self.n_slots), far)
+        if holes.size:
+            h, m = torch.from_numpy(holes).to(self.device), torch.from_numpy(movers).to(self.device)
+            t[h], w[h], c[h] = t[m], w[m], c[m]
+            self.slot_coords[holes] = self.slot_coords[movers]
+            self.table[torch.from_numpy(self._coords_to_ids(self.slot_coords[holes])).to(self.device)] = \
+                h.to(torch.int32)
+        t[n_keep:self.n_slots] = 1.0
+        w[n_keep:self.n_slots] = 0
+        c[n_keep:self.n_slots] = 0
+        self.n_slots = n_keep
+        log.info("volume: %d bricks far from the camera spilled to %s (%d in memory)", far.size, f, n_keep - 1)
+        return True
+
+    def _unspill(self, coords: np.ndarray, slots: np.ndarray) -> None:
+        """Load the spilled bricks among ``coords`` (just allocated at ``slots``) back from disk."""
+        hits = [(i, self._spilled.pop((int(a), int(b), int(c)))) for i, (a, b, c) in enumerate(coords)
+                if (int(a), int(b), int(c)) in self._spilled]
+        if not hits:
+            return
+        t, w, c = self._pool_views()
+        by_file: dict[int, list[tuple[int, int]]] = {}
+        for i, (fi, r) in hits:
+            by_file.setdefault(fi, []).append((i, r))
+        for fi, rows in by_file.items():
+            z = np.load(self._spill_files[fi])
+            ii = np.array([i for i, _ in rows])
+            rr = np.array([r for _, r in rows])
+            sel = torch.from_numpy(slots[ii]).to(self.device)
+            t[sel] = torch.from_numpy(z["tsdf"][rr]).to(self.device)
+            w[sel] = torch.from_numpy(z["weight"][rr]).to(self.device)
+            c[sel] = torch.from_numpy(z["rgb"][rr]).to(self.device)
+
+    def _coords_to_ids(self, coords: np.ndarray) -> np.ndarray:
+        rel = np.asarray(coords, dtype=np.int64) - self.brick_offset
+        nb = self.brick_dims
+        return (rel[:, 0] * nb[1] + rel[:, 1]) * nb[2] + rel[:, 2]
+
+    def all_bricks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(brick coordinates [n,3], tsdf, weight, rgb) of every brick holding data: in memory and spilled."""
+        ids = np.flatnonzero(self.touched)
+        coords, (t, w, c) = self.brick_coords(ids), self.bricks(ids)
+        if not self._spilled:
+            return coords, t, w, c
+        parts = [(coords, t, w, c)]
+        by_file: dict[int, list[int]] = {}
+        for fi, r in self._spilled.values():
+            by_file.setdefault(fi, []).append(r)
+        for fi, rows in by_file.items():
+            z = np.load(self._spill_files[fi])
+            rr = np.array(sorted(rows))
+            parts.append((z["coords"][rr], z["tsdf"][rr], z["weight"][rr], z["rgb"][rr]))
+        return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))  # type: ignore[return-value]
 
     def _ids_to_coords(self, ids: np.ndarray) -> np.ndarray:
         _nbx, nby, nbz = self.brick_dims
@@ -399,6 +513,7 @@ class TSDFVolume:
         up = self.upload
         dmax = self.depth_max if depth_max is None else float(depth_max)
         carve = self.carve_free_space if carve is None else bool(carve)
+        self._cam = np.asarray(T_world_cam, dtype=np.float64)[:3, 3].copy()
         if self.grow:
             self._fit_frame(depth, intr, T_world_cam, dmax, carve)
         d = up("depth", np.asarray(depth, dtype=np.float32))
@@ -472,6 +587,9 @@ class TSDFVolume:
         while it holds at most ``max_crop_voxels`` voxels, else block by block over the allocated bricks only
         (:func:`profusion_live.fusion.mesh.extract_mesh_bricks`, the same mesh)."""
         from profusion_live.fusion.mesh import Mesh, extract_mesh, extract_mesh_bricks
+        if self._spilled:  # part of the map is on disk: block by block over all of it
+            coords, t, w, c = self.all_bricks()
+            return extract_mesh_bricks(coords, t, w, c, self.anchor, self.voxel_size)
         bb = self._brick_bbox()
         if bb is None:
             return Mesh.empty()
@@ -491,12 +609,11 @@ class TSDFVolume:
         brick (0,0,0)'s corner), ``tsdf`` [n,512] float16, ``weight`` [n,512], ``rgb`` [n,512,3]; ``dims`` /
         ``origin`` give the window at save time. ``load`` also reads v1 files (dense brick ids)."""
         path = Path(path)
-        ids = np.flatnonzero(self.touched)
-        t, w, c = self.bricks(ids)
+        coords, t, w, c = self.all_bricks()
         buf = io.BytesIO()
         np.savez_compressed(buf, format="profusion-tsdf-v2", dims=np.array(self.dims), voxel_size=self.voxel_size,
                             origin=self.origin, anchor=self.anchor, trunc=self.trunc, max_weight=self.max_weight,
-                            depth_max=self.depth_max, sparse=self.sparse, coords=self.brick_coords(ids),
+                            depth_max=self.depth_max, sparse=self.sparse, coords=coords,
                             tsdf=t, weight=w, rgb=c)
         from profusion_live.util import atomic_write
 

@@ -28,8 +28,9 @@ import torch
 
 from profusion_live.ops import _reference
 
-__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend", "simd_levels", "advise_hugepage", "SIMD_NAMES",
-           "cuda_built", "refine_accumulate", "unpack_refine", "integrate_ex", "integrate_mark"]
+__all__ = ["ro_fitness", "ro_iterate", "ro_sample_points", "ro_loop", "has_kernel", "integrate", "backend",
+           "simd_levels", "advise_hugepage", "SIMD_NAMES", "cuda_built", "refine_accumulate", "unpack_refine",
+           "integrate_ex", "integrate_mark"]
 
 log = logging.getLogger(__name__)
 

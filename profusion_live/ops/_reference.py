@@ -13,8 +13,8 @@ import torch
 
 from profusion_live.geometry import quat_to_rot
 
-__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate", "integrate_mark", "refine_residuals", "huber",
-           "refine_accumulate", "register_depth"]
+__all__ = ["particle_maps", "brick_voxel_index", "ro_fitness", "ro_step", "integrate", "integrate_mark",
+           "refine_residuals", "huber", "refine_accumulate", "register_depth"]
 
 _F32 = torch.float32
 

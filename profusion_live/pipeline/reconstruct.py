@@ -79,7 +79,8 @@ class Reconstruction:
         self.volume = TSDFVolume.around_camera(
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
             depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev, weighting=v.weighting,
-            sparse=v.storage == "sparse", grow=v.storage == "sparse" and v.grow, max_memory=None if v.max_memory is None else v.max_memory * 2**30)
+            sparse=v.storage == "sparse", grow=v.storage == "sparse" and v.grow,
+            max_memory=None if v.max_memory is None else v.max_memory * 2**30, spill=v.spill)
         self.volume.carve_free_space = bool(v.carve_free_space)
         self.tracker = make_tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0
@@ -293,7 +294,8 @@ def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, pro
     rec = Reconstruction(cfg, ds.layout, first_pose=first_pose)
     v = rec.vcfg
     mem = (f"volume memory {volume_memory_bytes(v.dims) / 2**20:.0f} MiB" if v.storage == "dense" else
-           f"sparse bricks, growing, volume memory cap {rec.volume.max_memory / 2**30:.1f} GiB")
+           f"sparse bricks{', growing' if v.grow else ''}, volume memory cap {rec.volume.max_memory / 2**30:.1f} GiB"
+           f"{f', spilling to {v.spill}' if v.spill else ''}")
     log.info("%s: %d frames (%s), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), %s, kernels: %s",
              ds.name, len(ds), ds.layout, *v.dims, v.voxel_size * 100, *(np.asarray(v.dims) * v.voxel_size),
              mem, ops.backend())
