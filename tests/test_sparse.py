@@ -177,7 +177,7 @@ def test_sparse_volume_allocates_what_integration_touches(fused):
     for a, b in zip(vd.bricks(ids), vs.bricks(ids)):
         assert np.array_equal(a, b)
     assert vs.capacity >= vs.n_slots == len(ids) + 1 and vs.n_allocated < 0.5 * vd.n_bricks
-    assert vs.memory_bytes == vs.capacity * 512 * 6 + vs.n_bricks * 4
+    assert vs.memory_bytes == vs.capacity * 512 * 6 + vs.n_bricks * 5  # pool + table and touched flags
     # reading bricks that were never touched: the empty brick
     free = np.flatnonzero(~vs.touched)[:5]
     t, w, c = vs.bricks(free)
@@ -325,3 +325,19 @@ def test_spill_evicts_far_bricks_to_disk_and_brings_them_back(tmp_path):
     capped.save(tmp_path / "v.npz")
     back = TSDFVolume.load(tmp_path / "v.npz")
     assert back.n_allocated == len(a[0])
+
+
+@needs_ext
+def test_weighted_fusion_and_deintegration_on_a_sparse_volume():
+    """integrate_ex through the table: weighted fusion and de-integration give the dense grid's bricks exactly."""
+    vd = _room_volume(False, weighting="depth")
+    vs = _room_volume(True, grow=False, weighting="depth")
+    poses = room_poses(3)
+    for v in (vd, vs):
+        for T in poses:
+            v.integrate(render(T), None, K, T)
+        v.deintegrate(render(poses[1]), None, K, poses[1])
+    ids = np.flatnonzero(vd.touched)
+    assert np.array_equal(vd.touched, vs.touched) and len(ids) > 100
+    for a, b in zip(vd.bricks(ids), vs.bricks(ids)):
+        assert np.array_equal(a, b)

@@ -100,6 +100,8 @@ def _gpu_free_bytes(device: torch.device) -> int:
 
 SLOT_CHUNK = 4096
 """Smallest growth of a sparse volume's brick pool (slots of 8^3 voxels: 12 MiB)."""
+WINDOW_BYTES_PER_BRICK = 4 + 1
+"""A sparse volume's bytes per brick of its window: the int32 brick table and the ``touched`` flag."""
 WINDOW_MARGIN_BRICKS = 16
 """A sparse volume's window grows to keep this many bricks (1.28 m at 1 cm) around everything a frame touches."""
 
@@ -188,6 +190,13 @@ class TSDFVolume:
         self.table: torch.Tensor | None = None
         """Sparse: int32 [n_bricks] pool slot of every brick of the window (0 = not allocated); dense: None."""
         self._set_window(dims, self.brick_offset)
+        if self.sparse:
+            need = self.n_bricks * WINDOW_BYTES_PER_BRICK + self._pool_bytes(SLOT_CHUNK)
+            if need > self.max_memory:
+                raise VolumeFullError(
+                    f"the volume window {dims[0]}x{dims[1]}x{dims[2]} voxels needs {_gib(need)} for its brick table "
+                    f"and first bricks > volume.max_memory {_gib(self.max_memory)} (available: {_gib(avail)}); "
+                    f"use a larger --voxel-size or smaller --dims (the window grows as needed)")
         self.touched = np.zeros(self.n_bricks, dtype=bool)
         """Bricks of the window that hold data (integrated; for a sparse volume: allocated)."""
         if self.sparse:
@@ -244,7 +253,7 @@ class TSDFVolume:
         if need <= self.capacity:
             return
         cap = max(need, self.capacity + max(SLOT_CHUNK, self.capacity // 2))  # amortised: grow by half
-        table_b = self.n_bricks * 4
+        table_b = self.n_bricks * WINDOW_BYTES_PER_BRICK
         limit = max(0, self.max_memory - table_b) // self._pool_bytes(1)  # slots under the cap
         if cap > limit:
             cap = limit
@@ -434,7 +443,7 @@ class TSDFVolume:
         new_lo = np.where(lo < 0, np.minimum(lo - m, -step), 0)
         new_hi = np.where(hi > nb, np.maximum(hi + m, nb + step), nb)
         new_nb = new_hi - new_lo
-        table_b = int(np.prod(new_nb)) * 4
+        table_b = int(np.prod(new_nb)) * WINDOW_BYTES_PER_BRICK
         if self._pool_bytes(self.capacity) + table_b > self.max_memory:
             raise VolumeFullError(
                 f"the volume reached its memory cap: a window of {new_nb[0]}x{new_nb[1]}x{new_nb[2]} bricks needs a "
@@ -489,7 +498,7 @@ class TSDFVolume:
         """Bytes of the voxel storage: the grid (dense), or the pool and the brick table (sparse)."""
         if not self.sparse:
             return volume_memory_bytes(self.dims)
-        return self._pool_bytes(self.capacity) + self.n_bricks * 4
+        return self._pool_bytes(self.capacity) + self.n_bricks * WINDOW_BYTES_PER_BRICK
 
     @property
     def n_allocated(self) -> int:
