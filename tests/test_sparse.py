@@ -87,7 +87,7 @@ def test_lookups_in_unallocated_bricks_read_unobserved(level):
                           pool, dims, geom, simd=level, table=table)
     assert int(c.min()) > 0 and torch.equal(s, c.float())
     acc = ops.refine_accumulate(pts, np.eye(4), pool, dims, geom, 0.1, simd=level, table=table)
-    assert acc[28] == 0
+    assert acc.n == 0
 
 
 @needs_ext
@@ -139,16 +139,19 @@ def test_integrate_and_refine_through_the_table():
     for level in LEVELS:
         a_d = ops.refine_accumulate(pts, pose, dense[0], dims, geom, 0.06, simd=level)
         a_s = ops.refine_accumulate(pts, pose, pools[0][0], dims, geom, 0.06, simd=level, table=table)
-        assert a_d[28] > 100 and np.array_equal(a_d, a_s)
+        assert a_d.n > 100 and a_d.n == a_s.n and a_d.cost == a_s.cost
+        assert np.array_equal(a_d.H, a_s.H) and np.array_equal(a_d.g, a_s.g)
     a_r = ref.refine_accumulate(pts, pose, pools[0][0], dims, geom, 0.06, 0.01, table=table)
-    np.testing.assert_allclose(a_r, ops.refine_accumulate(pts, pose, dense[0], dims, geom, 0.06, simd=0),
-                               rtol=1e-4, atol=1e-6)
+    a_k = ops.refine_accumulate(pts, pose, dense[0], dims, geom, 0.06, simd=0)
+    assert a_r.n == a_k.n
+    np.testing.assert_allclose(a_r.H, a_k.H, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(a_r.g, a_k.g, rtol=1e-4, atol=1e-6)
     parts = random_particles(1024, gen)
     ref_cw = f32(np.linalg.inv(frames[2][2]))
-    got_d = ops.ro_iterate(pts, parts, np.full(6, 0.03), pose, ref_cw, intr, (640, 480), dense[0], dims, geom, 200)
-    got_s = ops.ro_iterate(pts, parts, np.full(6, 0.03), pose, ref_cw, intr, (640, 480), pools[0][0], dims, geom,
-                           200, table=table)
-    assert got_d[2] and np.array_equal(got_d[0], got_s[0]) and got_d[1] == got_s[1]
+    got_d = ops.ro_step(pts, parts, np.full(6, 0.03), pose, ref_cw, intr, (640, 480), dense[0], dims, geom, 200)
+    got_s = ops.ro_step(pts, parts, np.full(6, 0.03), pose, ref_cw, intr, (640, 480), pools[0][0], dims, geom,
+                        200, table=table)
+    assert got_d.ok and np.array_equal(got_d.pose, got_s.pose) and got_d.fit == got_s.fit
 
 
 # ----------------------------------------------------------------------------------------------- the volume

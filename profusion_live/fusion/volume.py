@@ -222,7 +222,7 @@ class TSDFVolume:
         self.n_bricks = int(np.prod(self.brick_dims))
         self.brick_offset = np.asarray(brick_offset, dtype=np.int64).copy()
         self.origin = self.anchor + self.brick_offset * 8 * self.voxel_size
-        self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32, device=self.device)
+        self.geom = ops.volume_geom(self.origin, self.voxel_size, self.device)
 
     def _pool_bytes(self, slots: int) -> int:
         return slots * 512 * BYTES_PER_VOXEL
