@@ -463,8 +463,9 @@ class TSDFVolume:
 
     def _fit_frame(self, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, dmax: float,
                    carve: bool) -> None:
-        """:meth:`fit_window` around what a frame can touch: its depth points (every 4th pixel) within the
-        truncation band, and the camera itself when carving."""
+        """:meth:`fit_window` around what a frame can touch: its depth points (every 4th pixel; the extreme
+        0.05 % per axis ignored) within the truncation band, and the camera itself when carving. The window's
+        margin covers the rest; a brick still outside is not fused by this frame."""
         d = np.asarray(depth, dtype=np.float32)[::4, ::4]
         v, u = np.mgrid[0:depth.shape[0]:4, 0:depth.shape[1]:4]
         ok = (d > 0) & (d <= dmax)
@@ -475,7 +476,10 @@ class TSDFVolume:
         y = (v[ok] - intr.cy) / intr.fy * z
         T = np.asarray(T_world_cam, dtype=np.float64)
         p = np.stack([x, y, z], 1) @ T[:3, :3].T + T[:3, 3]
-        lo, hi = p.min(0), p.max(0)
+        if len(p) > 4000:  # a few stray depths (tens of metres off) must not blow the window (and its table) up
+            lo, hi = np.quantile(p, [0.0005, 0.9995], axis=0)
+        else:
+            lo, hi = p.min(0), p.max(0)
         if carve:
             lo, hi = np.minimum(lo, T[:3, 3]), np.maximum(hi, T[:3, 3])
         pad = self.trunc + 4 * self.voxel_size * 8  # the band, and the pixels between the subsampled ones
