@@ -229,8 +229,8 @@ def extract_mesh_bricks(coords: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
     row = {(int(a), int(b), int(c)): r for r, (a, b, c) in enumerate(coords)}
     keys = np.unique(coords // block, axis=0)
     # a block also meshes the cubes reaching into its upper neighbours: blocks just below allocated ones count
-    meshes = [mesh_brick_block(tuple(int(x) for x in k), block, row, tsdf, weight, rgb, anchor, voxel_size,
-                               min_weight) for k in keys]
+    meshes = [mesh_brick_block((int(k[0]), int(k[1]), int(k[2])), block, row, tsdf, weight, rgb, anchor,
+                               voxel_size, min_weight) for k in keys]
     return merge_meshes(meshes)
 
 

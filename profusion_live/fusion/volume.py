@@ -133,9 +133,9 @@ class TSDFVolume:
                  device: str | torch.device = "cpu",
                  weighting: str = "none", sparse: bool = False, grow: bool | None = None,
                  max_memory: float | None = None, spill: str | Path | None = None) -> None:
-        dims = tuple(int(d) for d in dims)
-        if len(dims) != 3 or any(d <= 0 or d % 8 for d in dims):
-            raise ConfigError(f"volume dims must be positive multiples of 8, got {dims}")
+        if len(dims) != 3 or any(int(d) <= 0 or int(d) % 8 for d in dims):
+            raise ConfigError(f"volume dims must be positive multiples of 8, got {tuple(dims)}")
+        dims = (int(dims[0]), int(dims[1]), int(dims[2]))
         self.device = torch.device(device)
         """Where the volume lives; RO and fusion run there (``ops`` dispatch on the tensors' device)."""
         self.sparse = bool(sparse)
@@ -216,8 +216,8 @@ class TSDFVolume:
             self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8, device=dev)
 
     # ------------------------------------------------------------------ sparse storage
-    def _set_window(self, dims: tuple[int, int, int], brick_offset: np.ndarray) -> None:
-        self.dims = tuple(int(d) for d in dims)
+    def _set_window(self, dims: tuple[int, ...], brick_offset: np.ndarray) -> None:
+        self.dims: tuple[int, int, int] = (int(dims[0]), int(dims[1]), int(dims[2]))
         self.brick_dims = (self.dims[0] // 8, self.dims[1] // 8, self.dims[2] // 8)
         self.n_bricks = int(np.prod(self.brick_dims))
         self.brick_offset = np.asarray(brick_offset, dtype=np.int64).copy()
@@ -283,6 +283,7 @@ class TSDFVolume:
         self._ensure_slots(n, keep=ids_np[self.touched[ids_np]])
         s0 = self.n_slots
         slots = torch.arange(s0, s0 + n, dtype=torch.int32)
+        assert self.table is not None
         self.table[torch.from_numpy(new).to(self.device)] = slots.to(self.device)
         coords = self._ids_to_coords(new)
         self.slot_coords[s0:s0 + n] = coords
@@ -314,6 +315,7 @@ class TSDFVolume:
         t, w, c = self._pool_views()
         sel = torch.from_numpy(far).to(self.device)
         coords = self.slot_coords[far].copy()
+        assert self.spill_dir is not None and self.table is not None
         f = self.spill_dir / f"spill_{len(self._spill_files):05d}.npz"
         try:
             np.savez(f, coords=coords, tsdf=t[sel].cpu().numpy(), weight=w[sel].cpu().numpy(),
@@ -450,6 +452,7 @@ class TSDFVolume:
                 f"{_gib(table_b)} table beside the {_gib(self._pool_bytes(self.capacity))} pool > volume.max_memory "
                 f"{_gib(self.max_memory)}; raise volume.max_memory or use a larger --voxel-size")
         off = -new_lo
+        assert self.table is not None
         table = torch.zeros(int(np.prod(new_nb)), dtype=torch.int32, device=self.device)
         table.view(*new_nb.tolist())[off[0]:off[0] + nb[0], off[1]:off[1] + nb[1], off[2]:off[2] + nb[2]] = \
             self.table.view(*nb.tolist())
@@ -608,7 +611,9 @@ class TSDFVolume:
             return Mesh.empty()
         lo, hi = bb
         if int(np.prod(hi - lo)) * 512 <= max_crop_voxels:
-            t, w, c, origin = self.dense_crop()
+            crop = self.dense_crop()
+            assert crop is not None
+            t, w, c, origin = crop
             return extract_mesh(t, w, c, origin, self.voxel_size)
         ids = np.flatnonzero(self.touched)
         t, w, c = self.bricks(ids)
@@ -659,8 +664,8 @@ class TSDFVolume:
                 saved_sparse = bool(z["sparse"])
             sp = saved_sparse if sparse is None else bool(sparse)
             offset = np.rint((origin - anchor) / (8 * vs)).astype(np.int64)
-            vol = cls(dims, vs, anchor, float(z["trunc"]), int(z["max_weight"]), float(z["depth_max"]),
-                      device=device, sparse=sp)
+            vol = cls((dims[0], dims[1], dims[2]), vs, anchor, float(z["trunc"]), int(z["max_weight"]),
+                      float(z["depth_max"]), device=device, sparse=sp)
             if np.any(offset != 0):  # the saved window started away from the anchor
                 vol._set_window(dims, offset)
             rel = coords - vol.brick_offset
