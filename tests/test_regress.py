@@ -29,7 +29,7 @@ from profusion_live.regress.suite import SuiteError
 ROOT = Path(__file__).resolve().parents[1]
 XSD = Path(__file__).with_name("data") / "junit.xsd"
 W, H, N = 160, 120, 20
-VOLUME = {"voxel_size": 0.02, "dims": [160, 128, 160]}
+VOLUME = {"voxel_size": 0.02, "dims": [160, 128, 160], "grow": False}  # the extent the baselines were made with
 # timings depend on the machine's load, not on the code: reported, never judged in these tests
 NO_FPS = {"fps": {"judge": False}}
 
