@@ -428,6 +428,20 @@ class TSDFVolume:
         """``table=`` for the ``ops`` calls that read this volume (None for a dense grid)."""
         return {"table": self.table}
 
+    def clear(self) -> None:
+        """Every voxel unobserved again, in place (a sparse volume frees its bricks: the pool and the window
+        keep their size; spilled bricks are forgotten)."""
+        self.tsdf.fill_(1.0)
+        self.weight.zero_()
+        self.rgb.zero_()
+        self.touched[:] = False
+        self.frames_integrated = 0
+        if self.sparse:
+            assert self.table is not None
+            self.table.zero_()
+            self.n_slots = 1
+            self._spilled.clear()
+
     # ------------------------------------------------------------------ window growth
     def fit_window(self, lo: np.ndarray, hi: np.ndarray) -> bool:
         """Grow the window (sparse, ``grow``) so that it holds the bricks [lo, hi) (window brick coordinates,
