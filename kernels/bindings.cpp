@@ -24,6 +24,7 @@ namespace {
 
 using at::Tensor;
 using pf_ops::check_t;
+using pf_ops::OptTensor;
 
 const at::Device kCPU(at::kCPU);
 
@@ -37,10 +38,11 @@ void check_simd(int64_t simd) {
 std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& particles, const Tensor& scale,
                                       const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
                                       int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
-                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd) {
+                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd,
+                                      const OptTensor& table) {
     pf_ops::RoFitnessOpArgs P;
     pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kFloat, ref_cam_world, ref_intr, ref_width,
-                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU);
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU, table);
     check_simd(simd);
     const int64_t K = P.a.n_particles;
     Tensor sum = at::empty({K}, points.options());
@@ -54,10 +56,10 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
 Tensor ro_step(const Tensor& points, const Tensor& particles, const Tensor& scale, const Tensor& pose,
                const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-               int64_t max_advantage, int64_t simd) {
+               int64_t max_advantage, int64_t simd, const OptTensor& table) {
     pf_ops::RoFitnessOpArgs P;
     pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kDouble, ref_cam_world, ref_intr, ref_width,
-                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU);
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU, table);
     TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
     check_simd(simd);
     const pf::RoStep r = pf::ro_step_cpu(P.a, P.scale64, P.pose64, (int)max_advantage, (int)simd);
@@ -87,12 +89,13 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
                bool ok, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
-               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations) {
+               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations,
+               const OptTensor& table) {
     pf_ops::RoLoopOpArgs P;
     pf_ops::pack_ro_loop(P, depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok,
                          ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0,
                          iterations, early_stop, early_trans, early_rot_deg, max_advantage, simd, budget_s,
-                         budget_min_iterations, kCPU, pf::kRoMaxLevels);
+                         budget_min_iterations, kCPU, pf::kRoMaxLevels, table);
     check_simd(simd);
     const pf::RoLoopResult r = pf::ro_loop_cpu(P.L);
     Tensor out = at::empty({pf::kRoLoopPacked}, pose.options());
@@ -104,10 +107,11 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
 Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                 int64_t carve_stride, const pf::IntegrateArgs* extra) {
+                 int64_t carve_stride, const pf::IntegrateArgs* extra, const OptTensor& table,
+                 const OptTensor& bricks) {
     pf_ops::IntegrateOpArgs P;
     pf_ops::pack_integrate(P, depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                           max_weight, depth_max, mark_stride, kCPU);
+                           max_weight, depth_max, mark_stride, kCPU, table, bricks);
     TORCH_CHECK(carve_stride >= 0, "carve_stride must be >= 0 (0 = no carving), got ", carve_stride);
     pf::IntegrateArgs& a = P.a;
     if (extra != nullptr) {
@@ -125,9 +129,23 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                 int64_t carve_stride) {
+                 int64_t carve_stride, const OptTensor& table, const OptTensor& bricks) {
     return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                          max_weight, depth_max, mark_stride, carve_stride, nullptr);
+                          max_weight, depth_max, mark_stride, carve_stride, nullptr, table, bricks);
+}
+
+// The bricks integrate would update for this frame (ascending), reading no volume: a sparse volume allocates
+// their pool slots, then integrates them (integrate(..., table, bricks)).
+Tensor integrate_mark(const Tensor& depth, const Tensor& intr, const Tensor& cam_world, int64_t dim_x, int64_t dim_y,
+                      int64_t dim_z, const Tensor& geom, double trunc, double depth_max, int64_t mark_stride,
+                      int64_t carve_stride) {
+    Tensor keep[4];
+    const pf::IntegrateArgs a = pf_ops::pack_integrate_mark(keep, depth, intr, cam_world, dim_x, dim_y, dim_z, geom,
+                                                            trunc, depth_max, mark_stride, carve_stride, kCPU);
+    std::vector<int64_t> touched = pf::integrate_mark_cpu(a);
+    Tensor out = at::empty({(int64_t)touched.size()}, depth.options().dtype(at::kLong));
+    if (!touched.empty()) memcpy(out.data_ptr<int64_t>(), touched.data(), touched.size() * sizeof(int64_t));
+    return out;
 }
 
 // integrate with per-pixel weights (pix_weight [H,W] float32, or empty: all 1) and/or de-integration
@@ -135,7 +153,8 @@ Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, c
 Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                     Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                     const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                    const Tensor& pix_weight, int64_t weight_units, bool deintegrate) {
+                    const Tensor& pix_weight, int64_t weight_units, bool deintegrate, const OptTensor& table,
+                    const OptTensor& bricks) {
     check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", kCPU);
     const bool has_pw = pix_weight.numel() > 0;
     if (has_pw) check_t(pix_weight, "pix_weight", at::kFloat, {depth.size(0), depth.size(1)}, "HxW (matching depth)",
@@ -147,17 +166,18 @@ Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr
     extra.weight_units = (int)weight_units;
     extra.deintegrate = deintegrate;
     return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                          max_weight, depth_max, mark_stride, 0, &extra);
+                          max_weight, depth_max, mark_stride, 0, &extra, table, bricks);
 }
 
 // Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
 // Returns float64 [kRefinePacked]: H upper triangle (21, row-major), g (6), Huber cost, point count (decoded by
 // RefineTerms.unpack in profusion_live/ops/structs.py).
 Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor& tsdf, int64_t dim_x, int64_t dim_y,
-                         int64_t dim_z, const Tensor& geom, double trunc, double huber, int64_t simd) {
+                         int64_t dim_z, const Tensor& geom, double trunc, double huber, int64_t simd,
+                         const OptTensor& table) {
     check_t(points, "points", at::kFloat, {-1, 3}, "[N,3]", kCPU);
     check_t(pose, "pose", at::kDouble, {4, 4}, "[4,4]", kCPU);
-    pf_ops::check_volume(tsdf, dim_x, dim_y, dim_z, geom, kCPU);
+    const int32_t* tb = pf_ops::check_volume(tsdf, dim_x, dim_y, dim_z, geom, kCPU, table);
     TORCH_CHECK(std::isfinite(trunc) && trunc > 0 && huber > 0, "trunc and huber must be > 0 (trunc finite), got ",
                 trunc, ", ", huber);
     check_simd(simd);
@@ -171,6 +191,7 @@ Tensor refine_accumulate(const Tensor& points, const Tensor& pose, const Tensor&
     a.geom = ge.data_ptr<float>();
     a.trunc = (float)trunc;
     a.huber = (float)huber;
+    a.table = tb;
     Tensor out = at::empty({pf::kRefinePacked}, pose.options());
     pf::refine_accumulate_cpu(a, (int)simd, out.data_ptr<double>());
     return out;
@@ -223,26 +244,29 @@ Tensor register_depth(const Tensor& depth, const Tensor& depth_intr, const Tenso
 TORCH_LIBRARY(profusion, m) {
     m.def("ro_fitness(Tensor points, Tensor particles, Tensor scale, Tensor pose, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
-          "Tensor geom, int simd) -> (Tensor, Tensor)");
+          "Tensor geom, int simd, Tensor? table=None) -> (Tensor, Tensor)");
     m.def("ro_step(Tensor points, Tensor particles, Tensor scale, Tensor pose, "
           "Tensor ref_cam_world, Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, "
-          "int dim_z, Tensor geom, int max_advantage, int simd) -> Tensor");
+          "int dim_z, Tensor geom, int max_advantage, int simd, Tensor? table=None) -> Tensor");
     m.def("ro_sample_points(Tensor depth, int stride, int v0, float fx, float fy, float cx, float cy, "
           "float depth_min, float depth_max) -> Tensor");
     m.def("ro_loop(Tensor depth, float fx, float fy, float cx, float cy, float depth_min, float depth_max, "
           "Tensor[] sets, int[] strides, Tensor pose, Tensor delta, float fit, bool ok, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
           "Tensor geom, float s0, int iterations, bool early_stop, float early_trans, float early_rot_deg, "
-          "int max_advantage, int simd, float budget_s, int budget_min_iterations) -> Tensor");
+          "int max_advantage, int simd, float budget_s, int budget_min_iterations, Tensor? table=None) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
-          "int max_weight, float depth_max, int mark_stride, int carve_stride=0) -> Tensor");
+          "int max_weight, float depth_max, int mark_stride, int carve_stride=0, Tensor? table=None, "
+          "Tensor? bricks=None) -> Tensor");
+    m.def("integrate_mark(Tensor depth, Tensor intr, Tensor cam_world, int dim_x, int dim_y, int dim_z, Tensor geom, "
+          "float trunc, float depth_max, int mark_stride, int carve_stride=0) -> Tensor");
     m.def("integrate_ex(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride, Tensor pix_weight, int weight_units, "
-          "bool deintegrate) -> Tensor");
+          "bool deintegrate, Tensor? table=None, Tensor? bricks=None) -> Tensor");
     m.def("refine_accumulate(Tensor points, Tensor pose, Tensor tsdf, int dim_x, int dim_y, int dim_z, Tensor geom, "
-          "float trunc, float huber, int simd) -> Tensor");
+          "float trunc, float huber, int simd, Tensor? table=None) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);
     m.def("advise_hugepage(Tensor t) -> bool", &advise_hugepage);
     m.def("register_depth(Tensor depth, Tensor depth_intr, Tensor T_color_depth, Tensor color_intr, "
@@ -256,6 +280,7 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
+    m.impl("integrate_mark", &integrate_mark);
     m.impl("refine_accumulate", &refine_accumulate);
     m.impl("integrate_ex", &integrate_ex);
     m.impl("register_depth", &register_depth);
@@ -264,8 +289,8 @@ TORCH_LIBRARY_IMPL(profusion, CPU, m) {
 #ifndef PF_WITH_CUDA
 TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
     for (const char* op :
-         {"ro_fitness", "ro_step", "ro_sample_points", "ro_loop", "integrate", "register_depth", "integrate_ex",
-          "refine_accumulate"})
+         {"ro_fitness", "ro_step", "ro_sample_points", "ro_loop", "integrate", "integrate_mark", "register_depth",
+          "integrate_ex", "refine_accumulate"})
         m.impl(op, torch::CppFunction::makeFromBoxedFunction<&no_cuda>());
 }
 #endif

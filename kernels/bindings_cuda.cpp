@@ -29,18 +29,20 @@ void check_launch(cudaError_t e, const char* op) {
 }
 
 using pf_ops::check_t;
+using pf_ops::OptTensor;
 
 cudaStream_t stream_of(const at::Device& dev) { return c10::cuda::getCurrentCUDAStream(dev.index()).stream(); }
 
 std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& particles, const Tensor& scale,
                                       const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
                                       int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
-                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd) {
+                                      int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd,
+                                      const OptTensor& table) {
     const at::Device dev = points.device();
     const c10::cuda::CUDAGuard guard(dev);
     pf_ops::RoFitnessOpArgs P;
     pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kFloat, ref_cam_world, ref_intr, ref_width,
-                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, dev);
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, dev, table);
     const int64_t K = P.a.n_particles;
     Tensor sum = at::empty({K}, points.options());
     Tensor count = at::empty({K}, points.options().dtype(at::kInt));
@@ -52,12 +54,12 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
 Tensor ro_step(const Tensor& points, const Tensor& particles, const Tensor& scale, const Tensor& pose,
                const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-               int64_t max_advantage, int64_t simd) {
+               int64_t max_advantage, int64_t simd, const OptTensor& table) {
     const at::Device dev = points.device();
     const c10::cuda::CUDAGuard guard(dev);
     pf_ops::RoFitnessOpArgs P;
     pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kDouble, ref_cam_world, ref_intr, ref_width,
-                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, dev);
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, dev, table);
     TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
     const int64_t K = P.a.n_particles;
     Tensor sf = at::empty({K + 22}, points.options());
@@ -93,14 +95,15 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
                bool ok, const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
-               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations) {
+               int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations,
+               const OptTensor& table) {
     const at::Device dev = depth.device();
     const c10::cuda::CUDAGuard guard(dev);
     pf_ops::RoLoopOpArgs P;
     pf_ops::pack_ro_loop(P, depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok,
                          ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0,
                          iterations, early_stop, early_trans, early_rot_deg, max_advantage, simd, budget_s,
-                         budget_min_iterations, dev, pf::kRoMaxLevelsCuda);
+                         budget_min_iterations, dev, pf::kRoMaxLevelsCuda, table);
     Tensor out = at::empty({pf::kRoLoopPacked}, pose.options());
     check_launch(pf::ro_loop_cuda(P.L, out.data_ptr<double>(), stream_of(dev)), "ro_loop");
     return out;
@@ -108,20 +111,46 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
 
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world, Tensor& tsdf,
                  Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-                 double trunc, int64_t max_weight, double depth_max, int64_t mark_stride, int64_t carve_stride) {
+                 double trunc, int64_t max_weight, double depth_max, int64_t mark_stride, int64_t carve_stride,
+                 const OptTensor& table, const OptTensor& bricks) {
     const at::Device dev = depth.device();
     TORCH_CHECK(carve_stride == 0, "free-space carving (carve_stride > 0) runs on the CPU only; use --device cpu");
     const c10::cuda::CUDAGuard guard(dev);
     pf_ops::IntegrateOpArgs P;
     pf_ops::pack_integrate(P, depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                           max_weight, depth_max, mark_stride, dev);
-    const int64_t nb = dim_x * dim_y * dim_z / 512;
+                           max_weight, depth_max, mark_stride, dev, table, bricks);
     Tensor scratch = at::empty({(int64_t)pf::integrate_scratch_bytes(P.a.dim)}, depth.options().dtype(at::kByte));
+    if (bricks.has_value()) {  // marked by integrate_mark and allocated by the caller
+        check_launch(pf::integrate_cuda(P.a, scratch.data_ptr(), nullptr, nullptr, stream_of(dev)), "integrate");
+        return P.keep[5];
+    }
+    const int64_t nb = dim_x * dim_y * dim_z / 512;
     Tensor touched = at::empty({nb}, depth.options().dtype(at::kLong));
     Tensor n = at::empty({1}, depth.options().dtype(at::kLong));
     check_launch(pf::integrate_cuda(P.a, scratch.data_ptr(), touched.data_ptr<int64_t>(), n.data_ptr<int64_t>(),
                                     stream_of(dev)),
                  "integrate");
+    const int64_t n_host = n.item<int64_t>();  // the one host sync: the touched-brick count is data-dependent
+    return touched.narrow(0, 0, n_host);
+}
+
+// The bricks integrate updates for this frame (ascending), reading no volume (see bindings.cpp).
+Tensor integrate_mark(const Tensor& depth, const Tensor& intr, const Tensor& cam_world, int64_t dim_x, int64_t dim_y,
+                      int64_t dim_z, const Tensor& geom, double trunc, double depth_max, int64_t mark_stride,
+                      int64_t carve_stride) {
+    const at::Device dev = depth.device();
+    TORCH_CHECK(carve_stride == 0, "free-space carving (carve_stride > 0) runs on the CPU only; use --device cpu");
+    const c10::cuda::CUDAGuard guard(dev);
+    Tensor keep[4];
+    const pf::IntegrateArgs a = pf_ops::pack_integrate_mark(keep, depth, intr, cam_world, dim_x, dim_y, dim_z, geom,
+                                                            trunc, depth_max, mark_stride, carve_stride, dev);
+    const int64_t nb = dim_x * dim_y * dim_z / 512;
+    Tensor scratch = at::empty({(int64_t)pf::integrate_scratch_bytes(a.dim)}, depth.options().dtype(at::kByte));
+    Tensor touched = at::empty({nb}, depth.options().dtype(at::kLong));
+    Tensor n = at::empty({1}, depth.options().dtype(at::kLong));
+    check_launch(pf::integrate_mark_cuda(a, scratch.data_ptr(), touched.data_ptr<int64_t>(), n.data_ptr<int64_t>(),
+                                         stream_of(dev)),
+                 "integrate_mark");
     const int64_t n_host = n.item<int64_t>();  // the one host sync: the touched-brick count is data-dependent
     return touched.narrow(0, 0, n_host);
 }
@@ -159,5 +188,6 @@ TORCH_LIBRARY_IMPL(profusion, CUDA, m) {
     m.impl("ro_sample_points", &ro_sample_points);
     m.impl("ro_loop", &ro_loop);
     m.impl("integrate", &integrate);
+    m.impl("integrate_mark", &integrate_mark);
     m.impl("register_depth", &register_depth);
 }

@@ -77,6 +77,10 @@ class Case:
         return (self.depth, self.color, self.intr, cw, self.tsdf.clone(), self.weight.clone(), self.rgb.clone(),
                 *self.dims, self.geom, 0.08, 40, 5.0, 2)
 
+    def integrate_mark_args(self):
+        cw = f32(np.linalg.inv(self.T)).to(self.dev)
+        return (self.depth, self.intr, cw, *self.dims, self.geom, 0.08, 5.0, 2)
+
     def integrate_ex_args(self, deintegrate=False):
         pw = torch.rand(self.depth.shape, generator=torch.Generator().manual_seed(5)).clamp_(0.05, 1.0).to(self.dev)
         return (*self.integrate_args(), pw, 4, deintegrate)
@@ -99,7 +103,7 @@ def cuda_case():
 
 
 # --------------------------------------------------------------------------------------------------- CPU (here)
-OPS = ["ro_sample_points", "ro_fitness", "ro_step", "ro_loop", "integrate", "register_depth"]
+OPS = ["ro_sample_points", "ro_fitness", "ro_step", "ro_loop", "integrate", "integrate_mark", "register_depth"]
 CPU_ONLY_OPS = ["integrate_ex", "refine_accumulate"]  # no CUDA body yet (bindings_cuda.cpp: cpu_only)
 
 
@@ -108,6 +112,7 @@ def _args(case: Case, name: str):
     return {"ro_sample_points": (case.depth, 8, 5, *TUM_INTR, 0.1, 5.0), "ro_fitness": case.fitness_args(pts),
             "ro_step": case.step_args(pts), "ro_loop": case.loop_args(iterations=6),
             "integrate": case.integrate_args(), "register_depth": case.register_args(),
+            "integrate_mark": case.integrate_mark_args(),
             "integrate_ex": case.integrate_ex_args(), "refine_accumulate": case.refine_args(pts)}[name]
 
 
@@ -144,6 +149,7 @@ def _args_stub(name: str):
             "ro_loop": (z, 1.0, 1.0, 1.0, 1.0, 0.1, 8.0, [z], [1], z, z, 0.5, True, z, z, 1, 1, z, 8, 8, 8, z, 0.09,
                         2, True, 0.003, 0.3, 1, -1, 0.0, 4),
             "integrate": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2),
+            "integrate_mark": (z, z, z, 8, 8, 8, z, 0.04, 8.0, 2),
             "integrate_ex": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2, z, 1, False),
             "refine_accumulate": (z, z, z, 8, 8, 8, z, 0.04, 0.01, -1),
             "register_depth": (z, z, z, z, 1, 1, 0.05, 8)}[name]

@@ -17,6 +17,7 @@
 namespace pf_ops {
 
 using at::Tensor;
+using OptTensor = c10::optional<Tensor>;
 
 // dtype, shape (-1 = any) and device of one argument.
 inline void check_t(const Tensor& t, const char* name, at::ScalarType st, std::initializer_list<int64_t> shape,
@@ -40,21 +41,42 @@ inline void check_simd(int64_t simd) {
 // The bricked volume: dims, tsdf [nvox + 16] float16, geom [4] float32 (origin xyz, voxel size). The voxel size
 // is checked where geom is host memory (on a GPU, reading it would sync the stream; ops.volume_geom checks it
 // when the volume is made).
-inline void check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const Tensor& geom,
-                         const at::Device& dev) {
+// Sparse volumes (table given, common/common.h): table int32 [dx*dy*dz / 512] maps the window's bricks to slots
+// of a pool, tsdf [slots * 512 + 16] (slot 0: the empty brick); the entries must be valid slots (the volume's
+// invariant, not checked per call). Returns the table (nullptr: dense) and the voxels the tsdf stores in
+// *nvox_out (the grid's, or the pool's).
+inline const int32_t* check_volume(const Tensor& tsdf, int64_t dx, int64_t dy, int64_t dz, const Tensor& geom,
+                                   const at::Device& dev, const OptTensor& table = c10::nullopt,
+                                   int64_t* nvox_out = nullptr) {
     TORCH_CHECK(dx > 0 && dy > 0 && dz > 0 && dx % 8 == 0 && dy % 8 == 0 && dz % 8 == 0,
                 "volume dims must be positive multiples of 8, got ", dx, "x", dy, "x", dz);
     const int64_t nvox = dx * dy * dz;
-    TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "volume too large for int32 voxel indices: ", nvox);
-    TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && tsdf.size(0) == nvox + 16 &&
-                    tsdf.is_contiguous() && tsdf.device() == dev,
-                "tsdf must be a contiguous 1-D float16 tensor of length nvox + 16 = ", nvox + 16, " on ", dev,
-                ", got ", tsdf.scalar_type(), " ", tsdf.sizes(), " on ", tsdf.device());
     check_t(geom, "geom", at::kFloat, {4}, "[4] (origin xyz, voxel size)", dev);
     if (dev.is_cpu()) {
         const double vs = geom[3].item<double>();
         TORCH_CHECK(std::isfinite(vs) && vs > 0, "voxel size (geom[3]) must be a finite number > 0, got ", vs);
     }
+    if (!table.has_value()) {
+        TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "volume too large for int32 voxel indices: ", nvox);
+        TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && tsdf.size(0) == nvox + 16 &&
+                        tsdf.is_contiguous() && tsdf.device() == dev,
+                    "tsdf must be a contiguous 1-D float16 tensor of length nvox + 16 = ", nvox + 16, " on ", dev,
+                    ", got ", tsdf.scalar_type(), " ", tsdf.sizes(), " on ", tsdf.device());
+        if (nvox_out) *nvox_out = nvox;
+        return nullptr;
+    }
+    const int64_t nb = nvox / 512;
+    TORCH_CHECK(dx < 32768 * 8 && dy < 32768 * 8 && dz < 32768 * 8 && nb < (int64_t(1) << 31) - 64,
+                "sparse volume window too large: ", dx, "x", dy, "x", dz);
+    check_t(*table, "table", at::kInt, {nb}, "[bricks of the window]", dev);
+    TORCH_CHECK(table->is_contiguous(), "table must be contiguous");
+    const int64_t pool = tsdf.size(0) - 16;
+    TORCH_CHECK(tsdf.scalar_type() == at::kHalf && tsdf.dim() == 1 && pool >= 512 && pool % 512 == 0 &&
+                    pool < (int64_t(1) << 31) - 64 && tsdf.is_contiguous() && tsdf.device() == dev,
+                "tsdf of a sparse volume must be a contiguous 1-D float16 tensor of slots * 512 + 16 (< 2^31) values "
+                "on ", dev, ", got ", tsdf.scalar_type(), " ", tsdf.sizes(), " on ", tsdf.device());
+    if (nvox_out) *nvox_out = pool;
+    return table->data_ptr<int32_t>();
 }
 
 inline void set_dims(int64_t dx, int64_t dy, int64_t dz, int* dim) {
@@ -67,12 +89,12 @@ inline void set_dims(int64_t dx, int64_t dy, int64_t dz, int* dim) {
 inline void set_ref_and_volume(pf::RoFitnessArgs& a, Tensor* keep, const Tensor& ref_cam_world,
                                const Tensor& ref_intr, int64_t ref_width, int64_t ref_height, const Tensor& tsdf,
                                int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-                               const at::Device& dev) {
+                               const at::Device& dev, const OptTensor& table = c10::nullopt) {
     check_t(ref_cam_world, "ref_cam_world", at::kFloat, {4, 4}, "[4,4]", dev);
     check_t(ref_intr, "ref_intr", at::kFloat, {4}, "[4] (fx, fy, cx, cy)", dev);
     TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
                 ref_height);
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev);
+    a.table = check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev, table);
     keep[0] = ref_cam_world.contiguous();
     keep[1] = ref_intr.contiguous();
     keep[2] = geom.contiguous();
@@ -99,14 +121,14 @@ inline void pack_ro_fitness(RoFitnessOpArgs& P, const Tensor& points, const Tens
                             const Tensor& pose, at::ScalarType pose_dtype, const Tensor& ref_cam_world,
                             const Tensor& ref_intr, int64_t ref_width, int64_t ref_height, const Tensor& tsdf,
                             int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd,
-                            const at::Device& dev) {
+                            const at::Device& dev, const OptTensor& table = c10::nullopt) {
     check_t(points, "points", at::kFloat, {-1, 3}, "[N,3]", dev);
     check_t(particles, "particles", at::kFloat, {-1, 6}, "[K,6]", dev);
     check_t(scale, "scale", pose_dtype, {6}, "[6]", dev);
     check_t(pose, "pose", pose_dtype, {4, 4}, "[4,4]", dev);
     check_simd(simd);
     set_ref_and_volume(P.a, P.keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom,
-                       dev);
+                       dev, table);
     P.keep[3] = points.contiguous();
     P.keep[4] = particles.contiguous();
     P.keep[5] = scale.contiguous();
@@ -144,7 +166,7 @@ inline void pack_ro_loop(RoLoopOpArgs& P, const Tensor& depth, double fx, double
                          int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                          int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
                          int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations,
-                         const at::Device& dev, int max_levels) {
+                         const at::Device& dev, int max_levels, const OptTensor& table = c10::nullopt) {
     check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", dev);
     TORCH_CHECK(!sets.empty() && sets.size() == strides.size(), "sets and strides must be non-empty and match");
     TORCH_CHECK((int64_t)sets.size() <= max_levels, "at most ", max_levels, " RO levels on ", dev, ", got ",
@@ -167,7 +189,7 @@ inline void pack_ro_loop(RoLoopOpArgs& P, const Tensor& depth, double fx, double
     check_t(delta, "delta", at::kDouble, {6}, "[6]", dev);
     pf::RoLoopArgs& L = P.L;
     set_ref_and_volume(L.fitness, P.keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z,
-                       geom, dev);
+                       geom, dev, table);
     TORCH_CHECK(max_advantage >= 1 && iterations >= 1, "max_advantage and iterations must be >= 1, got ",
                 max_advantage, " and ", iterations);
     check_simd(simd);
@@ -204,24 +226,39 @@ inline void pack_ro_loop(RoLoopOpArgs& P, const Tensor& depth, double fx, double
     p.budget_min_iterations = (int)budget_min_iterations;
 }
 
-// The arguments of integrate (integrate_ex adds pix_weight / weight_units / deintegrate on the CPU).
+// The arguments of integrate (integrate_ex adds pix_weight / weight_units / deintegrate on the CPU). Sparse
+// volumes: table (check_volume) and bricks, the frame's bricks from integrate_mark allocated by the caller
+// (a.bricks / a.n_bricks; absent: the op marks them).
 struct IntegrateOpArgs {
     pf::IntegrateArgs a{};
-    Tensor keep[5];
+    Tensor keep[6];
 };
 
 inline void pack_integrate(IntegrateOpArgs& P, const Tensor& depth, const Tensor& color, const Tensor& intr,
                            const Tensor& cam_world, Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x,
                            int64_t dim_y, int64_t dim_z, const Tensor& geom, double trunc, int64_t max_weight,
-                           double depth_max, int64_t mark_stride, const at::Device& dev) {
+                           double depth_max, int64_t mark_stride, const at::Device& dev,
+                           const OptTensor& table = c10::nullopt, const OptTensor& bricks = c10::nullopt) {
     check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", dev);
     const int64_t H = depth.size(0), W = depth.size(1);
     const bool has_color = color.numel() > 0;
     if (has_color) check_t(color, "color", at::kByte, {H, W, 3}, "HxWx3 (matching depth, or empty)", dev);
     check_t(intr, "intr", at::kFloat, {4}, "[4] (fx, fy, cx, cy)", dev);
     check_t(cam_world, "cam_world", at::kFloat, {4, 4}, "[4,4]", dev);
-    check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev);
-    const int64_t nvox = dim_x * dim_y * dim_z;
+    int64_t nvox = 0;
+    P.a.table = check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev, table, &nvox);
+    if (bricks.has_value()) {
+        check_t(*bricks, "bricks", at::kLong, {-1}, "[n] brick ids (integrate_mark)", dev);
+        P.keep[5] = bricks->contiguous();
+        const int64_t* bp = P.keep[5].data_ptr<int64_t>();
+        const int64_t nb = dim_x * dim_y * dim_z / 512;
+        if (dev.is_cpu())  // on a GPU the ids stay there (they come from integrate_mark on the same grid)
+            for (int64_t q = 0; q < P.keep[5].numel(); ++q)
+                TORCH_CHECK(bp[q] >= 0 && bp[q] < nb, "bricks[", q, "] = ", bp[q], " is outside the grid of ", nb,
+                            " bricks");
+        P.a.bricks = bp;
+        P.a.n_bricks = P.keep[5].numel();
+    }
     TORCH_CHECK(weight.scalar_type() == at::kByte && weight.dim() == 1 && weight.size(0) == nvox &&
                     weight.is_contiguous() && weight.device() == dev,
                 "weight must be a contiguous uint8 tensor [nvox=", nvox, "] on ", dev, ", got ", weight.scalar_type(),
@@ -254,6 +291,45 @@ inline void pack_integrate(IntegrateOpArgs& P, const Tensor& depth, const Tensor
     a.max_weight = (int)max_weight;
     a.depth_max = (float)depth_max;
     a.mark_stride = (int)mark_stride;
+}
+
+// The arguments of integrate_mark: integrate's without a volume (keep: 4 tensors).
+inline pf::IntegrateArgs pack_integrate_mark(Tensor* keep, const Tensor& depth, const Tensor& intr,
+                                             const Tensor& cam_world, int64_t dim_x, int64_t dim_y, int64_t dim_z,
+                                             const Tensor& geom, double trunc, double depth_max, int64_t mark_stride,
+                                             int64_t carve_stride, const at::Device& dev) {
+    check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", dev);
+    check_t(intr, "intr", at::kFloat, {4}, "[4] (fx, fy, cx, cy)", dev);
+    check_t(cam_world, "cam_world", at::kFloat, {4, 4}, "[4,4]", dev);
+    check_t(geom, "geom", at::kFloat, {4}, "[4] (origin xyz, voxel size)", dev);
+    TORCH_CHECK(dim_x > 0 && dim_y > 0 && dim_z > 0 && dim_x % 8 == 0 && dim_y % 8 == 0 && dim_z % 8 == 0 &&
+                    dim_x * dim_y * dim_z / 512 < (int64_t(1) << 31) - 64,
+                "volume dims must be positive multiples of 8 (< 2^31 bricks), got ", dim_x, "x", dim_y, "x", dim_z);
+    TORCH_CHECK(std::isfinite(trunc) && trunc > 0, "trunc must be a finite number > 0, got ", trunc);
+    TORCH_CHECK(mark_stride >= 1, "mark_stride must be >= 1, got ", mark_stride);
+    TORCH_CHECK(carve_stride >= 0, "carve_stride must be >= 0 (0 = no carving), got ", carve_stride);
+    keep[0] = depth.contiguous();
+    keep[1] = intr.contiguous();
+    keep[2] = cam_world.contiguous();
+    keep[3] = geom.contiguous();
+    pf::IntegrateArgs a{};
+    a.depth = keep[0].data_ptr<float>();
+    a.height = (int)keep[0].size(0);
+    a.width = (int)keep[0].size(1);
+    a.color = nullptr;
+    a.intr = keep[1].data_ptr<float>();
+    a.cam_world = keep[2].data_ptr<float>();
+    a.tsdf = nullptr;
+    a.weight = nullptr;
+    a.rgb = nullptr;
+    set_dims(dim_x, dim_y, dim_z, a.dim);
+    a.geom = keep[3].data_ptr<float>();
+    a.trunc = (float)trunc;
+    a.max_weight = 1;
+    a.depth_max = (float)depth_max;
+    a.mark_stride = (int)mark_stride;
+    a.carve_stride = (int)carve_stride;
+    return a;
 }
 
 // register_depth's parameters. The intrinsics and T_color_depth (24 floats) are host values in p: on a GPU they

@@ -47,11 +47,7 @@ def _pyramid(frame: RGBDFrame, depth_min: float, depth_max: float) -> dict[int, 
 def _clear(vol: TSDFVolume) -> TSDFVolume:
     """Empty ``vol`` in place (every voxel unobserved again): the passes reuse the first pass's volume, so that
     no second grid is allocated (a 512³ TUM grid is 768 MiB)."""
-    vol.tsdf.fill_(1.0)
-    vol.weight.zero_()
-    vol.rgb.zero_()
-    vol.touched[:] = False
-    vol.frames_integrated = 0
+    vol.clear()
     return vol
 
 

@@ -102,12 +102,13 @@ class DenseRefiner:
 
     def _terms(self, pts: torch.Tensor, pose: np.ndarray) -> ops.RefineTerms:
         v = self.vol
-        return ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd)
+        return ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd,
+                                     table=v.table)
 
     def _cost(self, pts: torch.Tensor, pose: np.ndarray) -> tuple[float, int]:
         """Mean robust cost over all sampled points (a point without valid interpolation: residual = trunc)."""
         v = self.vol
-        acc = ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd)
+        acc = ops.refine_accumulate(pts, pose, v.tsdf, v.dims, v.geom, v.trunc, self.huber, self.simd, table=v.table)
         c, n, m = acc.cost, acc.n, len(pts)
         d, tr = self.huber, self.vol.trunc
         worst = d * (tr - 0.5 * d) if tr > d else 0.5 * tr * tr
