@@ -38,7 +38,7 @@ class Mesh:
         return len(self.faces) == 0 or len(self.vertices) == 0
 
     @staticmethod
-    def empty() -> "Mesh":
+    def empty() -> Mesh:
         return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8))
 
     def face_normals(self) -> np.ndarray:
@@ -184,7 +184,7 @@ def mesh_brick_block(key: tuple[int, int, int], block: int, row: dict[tuple[int,
     any_brick = False
     for i in range(B + 1):
         for j in range(B + 1):
-            for l in range(B + 1):  # noqa: E741
+            for l in range(B + 1):
                 r = row.get((key[0] * B + i, key[1] * B + j, key[2] * B + l))
                 if r is None:
                     continue

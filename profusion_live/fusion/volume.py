@@ -507,7 +507,7 @@ class TSDFVolume:
     # ------------------------------------------------------------------ placement
     @classmethod
     def around_camera(cls, dims: tuple[int, int, int], voxel_size: float, first_cam: tuple[float, float, float],
-                      T_world_cam0: np.ndarray, **kw) -> "TSDFVolume":
+                      T_world_cam0: np.ndarray, **kw) -> TSDFVolume:
         """Place the grid so that the first camera sits at ``first_cam`` (fractions of the extent)."""
         extent = np.asarray(dims, dtype=np.float64) * voxel_size
         cam = np.asarray(T_world_cam0)[:3, 3]
@@ -596,7 +596,7 @@ class TSDFVolume:
         ids = np.flatnonzero(self.touched)
         if ids.size == 0:
             return None
-        nbx, nby, nbz = self.brick_dims
+        _nbx, nby, nbz = self.brick_dims
         bx, rem = np.divmod(ids, nby * nbz)
         by, bz = np.divmod(rem, nbz)
         lo = np.array([bx.min(), by.min(), bz.min()])
@@ -653,7 +653,7 @@ class TSDFVolume:
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device = "cpu",
-             sparse: bool | None = None) -> "TSDFVolume":
+             sparse: bool | None = None) -> TSDFVolume:
         """Read :meth:`save`'s file (v2, or v1 with dense brick ids). ``sparse``: the storage of the loaded
         volume (None: as saved; v1 files were dense)."""
         path = Path(path)
@@ -668,7 +668,7 @@ class TSDFVolume:
             origin = np.asarray(z["origin"], dtype=np.float64)
             vs = float(z["voxel_size"])
             if fmt == "profusion-tsdf-v1":
-                nbx, nby, nbz = (d // 8 for d in dims)
+                _nbx, nby, nbz = (d // 8 for d in dims)
                 ids = np.asarray(z["bricks"], dtype=np.int64)
                 bx, rem = np.divmod(ids, nby * nbz)
                 by, bz = np.divmod(rem, nbz)

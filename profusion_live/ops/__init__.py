@@ -88,7 +88,7 @@ def _select_backend() -> tuple[bool, str]:
         return False, "PROFUSION_FORCE_REFERENCE=1"
     err: Exception | None = None
     try:
-        import profusion_live._C  # type: ignore[import-not-found]  # noqa: F401  (registers torch.ops.profusion.*)
+        import profusion_live._C  # noqa: F401  (registers torch.ops.profusion.*)
         return True, ""
     except ImportError as e:
         err = e

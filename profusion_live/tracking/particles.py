@@ -42,8 +42,8 @@ def generate_set(k: int, seed: int, relax_iters: int = 4) -> np.ndarray:
     spacing = (np.pi ** 3 / 6 / n) ** (1 / 6)
     for _ in range(relax_iters):
         tree = cKDTree(pts)
-        d, idx = tree.query(pts, k=7)
-        d, idx = d[:, 1:], idx[:, 1:]
+        dq, iq = tree.query(pts, k=7)
+        d, idx = np.asarray(dq)[:, 1:], np.asarray(iq)[:, 1:]
         diff = pts[:, None, :] - pts[idx]
         w = np.clip(spacing - d, 0, None) / np.maximum(d, 1e-9)
         pts = pts + 0.25 * (diff * w[..., None]).sum(1)
