@@ -32,9 +32,11 @@ class VolumeConfig:
     dims: tuple[int, int, int] | None = None
     """Grid size in voxels (rounded up to multiples of 8); null = by dataset scale. Dense storage: the fixed grid;
     sparse: the first window of the world, which grows (by whole bricks) wherever the camera looks beyond it."""
-    storage: Literal["sparse", "dense"] = "sparse"
+    storage: Literal["sparse", "dense"] = "dense"
     """'sparse': 8^3 bricks allocated on first touch from a pool that grows in chunks, found through a brick table
-    (memory ~ observed surface, no fixed extent); 'dense': every brick of ``dims`` allocated up front."""
+    (memory ~ observed surface, no fixed extent); 'dense': every brick of ``dims`` allocated up front. Dense stays
+    the default while sparse RO lookups run at ~0.7x the dense ones (the table gather; benchmarks/bench_sparse.py):
+    choose sparse for scenes larger than the grid or when memory is short."""
     grow: bool = True
     """Sparse storage: grow the window wherever a frame reaches beyond it (no fixed extent); false: keep the
     extent of ``dims`` as a dense grid would (what lies outside is not fused; for comparisons with dense)."""

@@ -118,7 +118,7 @@ def test_bad_inputs_give_one_clear_line_and_exit_1(tmp_path):
     zero.write_text("camera_name: bad\nimage_width: 640\nimage_height: 480\nfx: 0\nfy: 500\ncx: 320\ncy: 240\n")
     r = _cli(["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--intrinsics", str(zero)])
     assert r.returncode == 1 and "focal" in r.stderr.lower(), r.stderr
-    for storage in (["--storage", "dense"], ["--max-memory", "1"]):  # a dense grid / a sparse window over its cap
+    for storage in (["--storage", "dense"], ["--storage", "sparse", "--max-memory", "1"]):  # a dense grid / a sparse window over its cap
         r = _cli(["reconstruct", str(seq), "--out", str(tmp_path / "o"), "--dims", "8000", "8000", "8000", *storage])
         assert r.returncode == 1 and "GiB" in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
