@@ -152,12 +152,31 @@ def cmd_mesh(a: argparse.Namespace) -> int:
 
 
 def cmd_synth(a: argparse.Namespace) -> int:
+    from profusion_live.errors import ConfigError
     from profusion_live.synth import generate_sequence
 
-    info = generate_sequence(a.out, scene_seed=a.scene_seed, motion=a.motion, n_frames=a.frames, sensor=a.sensor,
+    scene = None
+    motion, frames = a.motion, a.frames
+    if a.scene == "rooms":
+        from profusion_live.synth.rooms import make_rooms
+        from profusion_live.synth.trajectory import walk_frames
+
+        try:
+            scene = make_rooms(a.scene_seed, tuple(a.extent), tuple(a.rooms) if a.rooms else None, a.room[2])
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        motion = motion or "walk"
+        if frames is None:
+            if motion != "walk":
+                raise ConfigError("--scene rooms with a motion other than 'walk' needs --frames")
+            frames = walk_frames(scene, a.seed, a.walk_speed)
+    elif motion == "walk":
+        raise ConfigError("--motion walk needs a multi-room scene (--scene rooms)")
+    motion, frames = motion or "fast", 60 if frames is None else frames
+    info = generate_sequence(a.out, scene_seed=a.scene_seed, motion=motion, n_frames=frames, sensor=a.sensor,
                              width=a.width, height=a.height, seed=a.seed, drop_rate=a.drop_rate,
-                             room_size=tuple(a.room), imu=a.imu)
-    print(f"wrote {a.frames} frames to {a.out}")
+                             room_size=tuple(a.room), imu=a.imu, scene=scene)
+    print(f"wrote {frames} frames to {a.out}")
     stats = info.get("motion_stats") if isinstance(info, dict) else None
     if stats:
         print("motion: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()))
@@ -217,12 +236,23 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="render a synthetic RGB-D sequence with ground truth (TUM layout)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     s.add_argument("out", help="output folder")
-    s.add_argument("--motion", default="fast", choices=["smooth", "fast", "shake", "fast_rotation"])
+    s.add_argument("--scene", default="room", choices=["room", "rooms"],
+                   help="'room': one furnished room (--room); 'rooms': a storey of connected furnished rooms "
+                        "(--extent, --rooms, height from --room H), walked through with --motion walk")
+    s.add_argument("--motion", default=None, choices=["smooth", "fast", "shake", "fast_rotation", "walk"],
+                   help="default: 'fast' in a room, 'walk' (through every room) in --scene rooms")
     s.add_argument("--sensor", default="raw", choices=["raw", "noisy"])
-    s.add_argument("--frames", type=int, default=60)
+    s.add_argument("--frames", type=int, default=None,
+                   help="default: 60; for a walk, as many as --walk-speed takes")
     s.add_argument("--width", type=int, default=640)
     s.add_argument("--height", type=int, default=480)
     s.add_argument("--room", type=float, nargs=3, default=(4.0, 5.0, 2.7), metavar=("W", "D", "H"))
+    s.add_argument("--extent", type=float, nargs=2, default=(20.0, 20.0), metavar=("X", "Y"),
+                   help="--scene rooms: size of the storey in metres (e.g. 5 5 for a small test scene)")
+    s.add_argument("--rooms", type=int, nargs=2, default=None, metavar=("NX", "NY"),
+                   help="--scene rooms: rooms per axis (default: ~6.5 m rooms, at least 2 x 2)")
+    s.add_argument("--walk-speed", type=float, default=1.0,
+                   help="--motion walk without --frames: walking speed in m/s (the frame count follows)")
     s.add_argument("--scene-seed", type=int, default=0)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--drop-rate", type=float, default=0.0)

@@ -113,9 +113,10 @@ def render_full(scene: Scene, T_world_cam: np.ndarray, intrinsics: Intrinsics | 
         if shading:
             shade = np.full(b - a, AMBIENT, dtype=np.float32)
             lights = np.asarray(scene.lights, dtype=np.float32)
-            w_l = np.float32(DIFFUSE / max(1, len(lights)) ** 0.5)
-            for L in lights:
-                lv = L[None, :] - pts
+            own = scene.light_index(pts)                              # multi-room: each room its own light
+            w_l = np.float32(DIFFUSE / (max(1, len(lights)) ** 0.5 if own is None else 1.0))
+            for L in (lights if own is None else [lights[own]]):
+                lv = L - pts
                 d2 = np.einsum("ij,ij->i", lv, lv)
                 lam = np.maximum(np.einsum("ij,ij->i", n, lv), np.float32(0.0))
                 lam *= w_l / (np.sqrt(d2) * (np.float32(1.0) + d2 * np.float32(1.0 / 16.0)))

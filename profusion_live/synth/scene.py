@@ -13,12 +13,16 @@ renderer at any resolution gets sharp, ORB-friendly detail.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from profusion_live.util import import_open3d
 
 o3d = import_open3d()
+
+if TYPE_CHECKING:
+    from profusion_live.synth.rooms import RoomsLayout
 
 # Pattern kinds (Surface.kind)
 NOISE, CHECKER, TILES, BRICKS, WOOD, WALLPAPER = range(6)
@@ -49,7 +53,9 @@ class Scene:
     ``triangle_surface`` (T int32) the surface id of each triangle, ``surfaces`` the texture
     of each id. ``free_box`` is ``(lo, hi)``: an axis-aligned region whose points are at least
     ``clearance`` metres from every surface (where trajectories may put the camera).
-    ``lights``: point light positions (world) used for shading.
+    ``lights``: point light positions (world) used for shading. ``layout``: the floor plan of a
+    multi-room scene (:func:`profusion_live.synth.rooms.make_rooms`; one light per room, lighting only
+    its own room), None for a single room (every light lights everything).
     """
 
     seed: int
@@ -62,7 +68,8 @@ class Scene:
     clearance: float
     lights: np.ndarray
     objects: list[dict] = field(default_factory=list)
-    _raycaster: object = field(default=None, repr=False, compare=False)
+    layout: RoomsLayout | None = None
+    _raycaster: Any = field(default=None, repr=False, compare=False)
     _tables: dict | None = field(default=None, repr=False, compare=False)
 
     # ------------------------------------------------------------------ geometry
@@ -111,6 +118,13 @@ class Scene:
         """Unsigned distance (metres) of world points (Nx3) to the scene surface."""
         pts = o3d.core.Tensor(np.asarray(points, dtype=np.float32).reshape(-1, 3))
         return self.raycaster().compute_distance(pts).numpy().astype(np.float64)
+
+    def light_index(self, points: np.ndarray) -> np.ndarray | None:
+        """Index into ``lights`` of the one light that lights each world point (its room's), or None
+        when every light lights every point (single-room scenes)."""
+        if self.layout is None:
+            return None
+        return self.layout.room_of(np.asarray(points)[:, :2])
 
     def inside_room(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Boolean mask: points inside the room box shrunk by ``margin``."""

@@ -16,6 +16,10 @@ Kinds (``make_trajectory(kind, ...)``):
 - ``shake``: the smooth path plus sudden jolts (damped 6-12 Hz oscillations of 2-6 deg and
   1-3 cm, ~1 per second), ETH3D-like.
 - ``fast_rotation``: turning on the spot, yaw rate >= 90 deg/s (120 by default), < 0.1 m/s.
+- ``walk``: (multi-room scenes, :func:`profusion_live.synth.rooms.make_rooms`) walking through every
+  room at a steady handheld pace (1 m/s by default, or as fast as ``n_frames`` asks), looking ahead and
+  around (+-45 deg sweeps, straighter through doorways); :func:`walk_frames` gives the frame count
+  of a walk at a given speed.
 """
 from __future__ import annotations
 
@@ -26,7 +30,7 @@ import numpy as np
 from profusion_live.geometry.se3 import make_se3, rotation_angle
 from profusion_live.synth.scene import Scene
 
-MOTIONS = ("smooth", "fast", "shake", "fast_rotation")
+MOTIONS = ("smooth", "fast", "shake", "fast_rotation", "walk")
 
 
 # ---------------------------------------------------------------------- rotations
@@ -272,8 +276,86 @@ def fast_rotation(scene: Scene, n_frames: int, fps: float = 30.0, seed: int = 0,
     return _poses(pos, yaw, pitch, roll)
 
 
+# ---------------------------------------------------------------------- walks through multi-room scenes
+WALK_HEIGHT = 1.45
+"""Camera height (metres) of a walk, +- a few cm of slow drift and step bob."""
+
+
+def _chaikin(P: np.ndarray, iterations: int = 4) -> np.ndarray:
+    """Corner cutting (1/4, 3/4) of an open polyline, end points kept."""
+    for _ in range(iterations):
+        q = 0.75 * P[:-1] + 0.25 * P[1:]
+        r = 0.25 * P[:-1] + 0.75 * P[1:]
+        P = np.concatenate([P[:1], np.stack([q, r], 1).reshape(-1, P.shape[1]), P[-1:]])
+    return P
+
+
+def _walk_path(scene: Scene, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Smoothed floor path (Mx2), its cumulative arc length (M) and the door centres passed (Dx2)."""
+    from profusion_live.synth.rooms import walk_waypoints
+
+    if scene.layout is None:
+        raise ValueError("the 'walk' motion needs a multi-room scene (synth.rooms.make_rooms / --scene rooms)")
+    wp, doors = walk_waypoints(scene.layout, seed, scene.clearance)
+    P = _chaikin(wp)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+    return P, s, doors
+
+
+def walk_frames(scene: Scene, seed: int = 0, speed: float = 1.0, fps: float = 30.0) -> int:
+    """Frames of a ``walk`` through ``scene`` at ``speed`` m/s (steady pace; 1 s to start and to stop)."""
+    if speed <= 0:
+        raise ValueError(f"walking speed must be positive, got {speed}")
+    _, s, _ = _walk_path(scene, seed)
+    return int(np.ceil((s[-1] / speed + 1.0) * fps)) + 1
+
+
+def walk(scene: Scene, n_frames: int, fps: float = 30.0, seed: int = 0, *, sweep_deg: float = 45.0) -> np.ndarray:
+    """Walk through every room of a multi-room scene in ``n_frames`` frames: a smoothed path through the
+    rooms' free centres and straight through the doors, at a steady pace (1 s speeding up and slowing
+    down at the ends); the view follows the walking direction (smoothed over ~1 s) plus slow
+    +-``sweep_deg`` looks to the sides (narrowed near doorways, so that the camera looks through them and
+    not at the wall beside them), a pitch of -12 +- 7 deg and a little roll."""
+    P, s, doors = _walk_path(scene, seed)
+    rng = np.random.default_rng(seed + 31337)
+    n = int(n_frames)
+    t = np.arange(n) / fps
+    T = max(t[-1], 1e-9)
+    tau = min(1.0, T / 4)                                    # ramps of the trapezoidal speed profile
+    v = np.clip(np.minimum(t, T - t) / max(tau, 1e-9), 0.0, 1.0)
+    u = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]))]) if n > 1 else np.zeros(1)
+    dist = u / max(u[-1], 1e-12) * s[-1]
+    xy = np.stack([np.interp(dist, s, P[:, 0]), np.interp(dist, s, P[:, 1])], axis=1)
+    # walking direction from the path itself (defined during the ramps too), smoothed over ~1 s
+    ahead = np.stack([np.interp(np.minimum(dist + 0.3, s[-1]), s, P[:, 0]),
+                      np.interp(np.minimum(dist + 0.3, s[-1]), s, P[:, 1])], axis=1)
+    back = np.stack([np.interp(np.maximum(dist - 0.3, 0.0), s, P[:, 0]),
+                     np.interp(np.maximum(dist - 0.3, 0.0), s, P[:, 1])], axis=1)
+    dirv = ahead - back
+    heading = np.unwrap(np.arctan2(dirv[:, 1], dirv[:, 0]))
+    sig = 0.5 * fps
+    k = np.arange(-int(3 * sig), int(3 * sig) + 1)
+    g = np.exp(-0.5 * (k / sig) ** 2)
+    g /= g.sum()
+    heading = np.convolve(np.pad(heading, len(k) // 2, mode="edge"), g, mode="valid")[:n]
+    # looks to the sides, narrowed within ~1.5 m of a doorway
+    ph = rng.uniform(0, 2 * np.pi, 6)
+    d_door = (np.min(np.linalg.norm(xy[:, None, :] - doors[None, :, :], axis=2), axis=1) if len(doors)
+              else np.full(n, np.inf))
+    env = np.clip((d_door - 0.4) / 1.2, 0.15, 1.0)
+    env = np.convolve(np.pad(env, len(k) // 2, mode="edge"), g, mode="valid")[:n]
+    sweep = np.radians(sweep_deg) * env * (0.75 * np.sin(2 * np.pi * 0.11 * t + ph[0])
+                                           + 0.25 * np.sin(2 * np.pi * 0.23 * t + ph[1]))
+    yaw = heading + sweep
+    pitch = np.radians(-12.0) + np.radians(7.0) * np.sin(2 * np.pi * 0.17 * t + ph[2])
+    roll = np.radians(3.0) * np.sin(2 * np.pi * 0.3 * t + ph[3])
+    z = WALK_HEIGHT + 0.05 * np.sin(2 * np.pi * 0.07 * t + ph[4]) + 0.012 * np.sin(2 * np.pi * 1.8 * t + ph[5]) * v
+    pos = np.concatenate([xy, z[:, None]], axis=1)
+    return _poses(pos, yaw, pitch, roll)
+
+
 _GENERATORS: dict[str, Callable[..., np.ndarray]] = {
-    "smooth": smooth, "fast": fast, "shake": shake, "fast_rotation": fast_rotation,
+    "smooth": smooth, "fast": fast, "shake": shake, "fast_rotation": fast_rotation, "walk": walk,
 }
 
 
@@ -302,5 +384,5 @@ def drop_frames(indices: int | np.ndarray, rate: float, seed: int = 0) -> np.nda
     return idx[keep]
 
 
-__all__ = ["MOTIONS", "make_trajectory", "smooth", "fast", "shake", "fast_rotation", "drop_frames",
-           "motion_stats", "look_rotation", "make_se3"]
+__all__ = ["MOTIONS", "make_trajectory", "smooth", "fast", "shake", "fast_rotation", "walk", "walk_frames",
+           "drop_frames", "motion_stats", "look_rotation", "make_se3"]
