@@ -300,3 +300,129 @@ def test_sequence_frames_and_bad_arguments() -> None:
     with pytest.raises(ValueError):
         make_scene(0, (1.0, 1.0, 1.0))
     assert make_se3(np.eye(3), np.zeros(3)).shape == (4, 4)
+
+
+# ---------------------------------------------------------------------- multi-room scenes (issue #19)
+@pytest.fixture(scope="module")
+def rooms():
+    from profusion_live.synth.rooms import make_rooms
+
+    return make_rooms(0, (5.0, 5.0))
+
+
+@pytest.fixture(scope="module")
+def walk_poses(rooms: Scene) -> np.ndarray:
+    from profusion_live.synth.trajectory import walk_frames
+
+    return make_trajectory("walk", rooms, walk_frames(rooms, seed=0, speed=1.0), 30.0, seed=0)
+
+
+def _first_hit(sc: Scene, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance along the segment a -> b to the first surface (inf: none before b)."""
+    d = b - a
+    L = float(np.linalg.norm(d))
+    ray = np.concatenate([a, d / L]).astype(np.float32)[None]
+    t = float(sc.raycaster().cast_rays(o3d.core.Tensor(ray))["t_hit"].numpy()[0])
+    return t if t < L else float("inf")
+
+
+def test_rooms_are_connected_through_open_doors(rooms: Scene) -> None:
+    L = rooms.layout
+    assert L is not None and L.n_rooms == 4 and rooms.size[:2] == (5.0, 5.0)
+    nb = L.neighbours()
+    seen, todo = {L.order[0]}, [L.order[0]]
+    while todo:                                             # every room reachable through doors
+        for q in nb[todo.pop()] - seen:
+            seen.add(q)
+            todo.append(q)
+    assert seen == set(range(L.n_rooms))
+    assert all(L.order[k + 1] in nb[L.order[k]] for k in range(L.n_rooms - 1))   # the snake is walkable
+    for d in L.doors:                                       # the mesh is open at each door, closed beside it
+        n = np.zeros(3)
+        n[d.axis] = 1.0
+        c = np.array([*d.centre, 1.0])
+        assert _first_hit(rooms, c - 0.5 * n, c + 0.5 * n) == float("inf")
+        side = np.zeros(3)
+        side[1 - d.axis] = d.width / 2 + 0.05
+        for sgn in (-1, 1):
+            assert _first_hit(rooms, c + sgn * side - 0.5 * n, c + sgn * side + 0.5 * n) < 0.5
+        above = c + np.array([0.0, 0.0, d.height - c[2] + 0.1])
+        assert _first_hit(rooms, above - 0.5 * n, above + 0.5 * n) < 0.5             # lintel
+    # rooms without a door between them are walled off
+    for r in range(L.n_rooms):
+        for q in range(L.n_rooms):
+            if q > r and q not in nb[r]:
+                a = np.array([*(0.5 * sum(L.room_rect(r))), 1.0])
+                b = np.array([*(0.5 * sum(L.room_rect(q))), 1.0])
+                assert _first_hit(rooms, a, b) < np.linalg.norm(b - a)
+
+
+def test_walk_visits_every_room_in_free_space(rooms: Scene, walk_poses: np.ndarray) -> None:
+    L = rooms.layout
+    P = walk_poses
+    pos, R = P[:, :3, 3], P[:, :3, :3]
+    assert np.allclose(np.einsum("nji,njk->nik", R, R), np.eye(3), atol=1e-9)
+    visited = L.room_of(pos[:, :2])
+    assert list(dict.fromkeys(visited.tolist())) == list(L.order)    # every room, in the snake order
+    assert rooms.distance(pos).min() >= rooms.clearance            # never in or near a wall or furniture
+    assert np.all(rooms.inside_room(pos, margin=rooms.clearance))
+    assert np.all((pos[:, 2] > 1.2) & (pos[:, 2] < 1.7))
+    m = motion_stats(P, 30.0)
+    assert 0.8 <= m["mean_linear_speed_m_s"] <= 1.05 and m["max_linear_speed_m_s"] <= 1.1
+    assert 10 <= m["mean_angular_speed_deg_s"] <= 40 and m["max_rotation_per_frame_deg"] < 4
+    # the view holds content: the optical axis meets geometry >= 0.8 m away, never the ceiling
+    rays = np.concatenate([pos, R[:, :, 2]], 1).astype(np.float32)
+    ans = rooms.raycaster().cast_rays(o3d.core.Tensor(rays))
+    hit = ans["t_hit"].numpy()
+    assert np.all(np.isfinite(hit)) and hit.min() >= 0.8
+    assert np.all(R[:, 2, 2] < np.sin(np.radians(25)))
+
+
+def test_rooms_frames_render_valid_textured_depth(rooms: Scene, walk_poses: np.ndarray) -> None:
+    K = default_intrinsics(320, 240)
+    for T in walk_poses[::60]:
+        r = render_full(rooms, T, K)
+        assert np.mean(r.depth > 0) > 0.99                   # a closed storey: every ray hits
+        v, u = np.nonzero(r.depth > 0)
+        z = r.depth[v, u]
+        p = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], 1) @ T[:3, :3].T + T[:3, 3]
+        assert np.percentile(rooms.distance(p), 99) < 2e-3      # depth lies on the mesh
+        assert z.max() < 8.0 and float(r.color.std()) > 15      # within range; textured and lit
+        gray = cv2.cvtColor(r.color, cv2.COLOR_RGB2GRAY)
+        assert len(cv2.ORB_create(1000).detect(gray, None)) > 200
+    # each room is lit by its own light: a point sees only its room's light
+    own = rooms.light_index(rooms.lights)
+    np.testing.assert_array_equal(own, np.arange(len(rooms.lights)))
+
+
+def test_rooms_and_walk_are_deterministic_by_seed() -> None:
+    from profusion_live.synth.rooms import make_rooms
+
+    a, b, c = make_rooms(3, (5.0, 5.0)), make_rooms(3, (5.0, 5.0)), make_rooms(4, (5.0, 5.0))
+    np.testing.assert_array_equal(a.vertices, b.vertices)
+    np.testing.assert_array_equal(a.triangle_surface, b.triangle_surface)
+    assert a.layout == b.layout and a.layout != c.layout
+    pa, pb = make_trajectory("walk", a, 50, seed=1), make_trajectory("walk", b, 50, seed=1)
+    np.testing.assert_array_equal(pa, pb)
+    assert not np.allclose(pa, make_trajectory("walk", a, 50, seed=2))
+    ra, rb = render_full(a, pa[10], SMALL), render_full(b, pb[10], SMALL)
+    assert ra.depth.tobytes() == rb.depth.tobytes() and ra.color.tobytes() == rb.color.tobytes()
+    big = make_rooms(0, (20.0, 20.0))                          # the benchmark storey: 3 x 3 rooms
+    assert big.layout.n_rooms == 9 and big.size[:2] == (20.0, 20.0)
+
+
+def test_rooms_bad_arguments_and_cli(tmp_path: Path) -> None:
+    from profusion_live.cli.main import main
+    from profusion_live.synth.rooms import make_rooms
+
+    with pytest.raises(ValueError, match="too small"):
+        make_rooms(0, (4.0, 4.0), (3, 3))
+    with pytest.raises(ValueError, match="multi-room"):
+        make_trajectory("walk", make_scene(0, (4.0, 5.0, 2.7)), 10)
+    assert main(["synth", str(tmp_path / "w"), "--scene", "rooms", "--extent", "5", "5", "--frames", "6",
+                 "--width", "80", "--height", "60"]) == 0
+    meta = json.loads((tmp_path / "w" / "synth.json").read_text())
+    assert meta["params"]["motion"] == "walk" and meta["n_written"] == 6
+    assert meta["scene"]["layout"]["rooms"] == [2, 2] and len(meta["scene"]["layout"]["doors"]) >= 3
+    assert main(["synth", str(tmp_path / "x"), "--motion", "walk"]) == 1
+    assert not (tmp_path / "x").exists()

@@ -161,7 +161,7 @@ def _interior_wall(B: _Builder, axis: int, pos: float, span: tuple[float, float]
 
 def _wall_surfaces(B: _Builder, name: str) -> tuple[int, int]:
     """Surface ids of a room's walls along x (plane y = const) and along y (plane x = const)."""
-    kind = int(B.rng.choice([BRICKS, WALLPAPER, NOISE, TILES, WALLPAPER]))
+    kind = int(B.rng.choice([BRICKS, WALLPAPER, NOISE, WALLPAPER]))  # no big plain tiles on walls
     colors = None
     sx = B.add_surface(name + "_x", kind=kind, u=(1, 0, 0), v=(0, 0, 1))
     s = B.surfaces[sx]
