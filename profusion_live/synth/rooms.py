@@ -16,8 +16,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from profusion_live.synth.scene import (BRICKS, CHECKER, NOISE, TILES, WALLPAPER, WOOD, Scene, Surface, _Builder,
-                                        _clutter, _furniture)
+from profusion_live.synth.scene import (
+    BRICKS,
+    CHECKER,
+    NOISE,
+    TILES,
+    WALLPAPER,
+    WOOD,
+    Scene,
+    Surface,
+    _Builder,
+    _clutter,
+    _furniture,
+)
 
 MIN_ROOM = 2.4
 """Smallest room edge (metres, wall centre to wall centre)."""
@@ -106,7 +117,7 @@ def snake_order(nx: int, ny: int) -> list[int]:
 
 def default_rooms(extent: tuple[float, float]) -> tuple[int, int]:
     """Rooms per axis for a storey of ``extent`` (x, y): about 6.5 m rooms, at least 2 per axis."""
-    return tuple(max(2, int(round(e / 6.5))) for e in extent)  # type: ignore[return-value]
+    return max(2, round(extent[0] / 6.5)), max(2, round(extent[1] / 6.5))
 
 
 # ---------------------------------------------------------------------- mesh pieces
@@ -152,7 +163,7 @@ def _interior_wall(B: _Builder, axis: int, pos: float, span: tuple[float, float]
         _rect(B, axis, hi_face, r1, r2, +1.0, sid_hi)
     for d0, d1, dh in cuts:                                 # jambs and lintel underside
         thick = (lo_face, hi_face)
-        r1j, r2j = (thick, (0.0, dh)) if axis == 0 else (thick, (0.0, dh))
+        r1j, r2j = thick, (0.0, dh)                         # jamb planes: the wall's axis, then z
         _rect(B, s_ax, d0, r1j, r2j, +1.0, frame_sid)
         _rect(B, s_ax, d1, r1j, r2j, -1.0, frame_sid)
         r1l, r2l = (thick, (d0, d1)) if axis == 0 else ((d0, d1), thick)
@@ -301,9 +312,9 @@ def make_rooms(seed: int = 0, extent: tuple[float, float] = (20.0, 20.0), rooms:
             s0, s1 = xw[ia], xw[ia + 1]
             axis, pos = 1, yw[ja + 1]
         lo_c, hi_c = s0 + door_width / 2 + wall + 0.15, s1 - door_width / 2 - wall - 0.15
-        q = 0.25 * max(0.0, hi_c - lo_c)                   # within the middle half of the wall
-        c = float(rng.uniform(lo_c + q, hi_c - q)) if hi_c > lo_c else 0.5 * (s0 + s1)
-        centre = (pos, c) if axis == 0 else (c, pos)
+        slack = 0.25 * max(0.0, hi_c - lo_c)               # within the middle half of the wall
+        at = float(rng.uniform(lo_c + slack, hi_c - slack)) if hi_c > lo_c else 0.5 * (s0 + s1)
+        centre = (pos, at) if axis == 0 else (at, pos)
         doors.append(Door(axis, float(pos), (float(centre[0]), float(centre[1])), float(door_width),
                           float(door_height), (a, b)))
     layout0 = RoomsLayout(tuple(xw), tuple(yw), float(wall), tuple(doors), tuple(order))
@@ -350,7 +361,8 @@ def make_rooms(seed: int = 0, extent: tuple[float, float] = (20.0, 20.0), rooms:
 
     V, F, S = B.build()
     layout = RoomsLayout(tuple(xw), tuple(yw), float(wall), tuple(doors), tuple(order), frozenset(shell))
-    lights = np.array([[*(0.5 * sum(layout.room_rect(r))), H - 0.05] for r in range(nx * ny)])
+    mids = [0.5 * (lo_r + hi_r) for lo_r, hi_r in map(layout.room_rect, range(nx * ny))]
+    lights = np.array([[float(m[0]), float(m[1]), H - 0.05] for m in mids])
     flo, fhi = layout.free_rect(order[0], clearance)
     z_lo, z_hi = 0.9, min(1.8, H - 0.2 - clearance - 0.15)
     free_box = (np.array([flo[0], flo[1], z_lo]), np.array([fhi[0], fhi[1], z_hi]))

@@ -75,10 +75,10 @@ class Scene:
     # ------------------------------------------------------------------ geometry
     @property
     def n_triangles(self) -> int:
-        return int(len(self.triangles))
+        return len(self.triangles)
 
     @property
-    def mesh(self) -> o3d.t.geometry.TriangleMesh:
+    def mesh(self) -> Any:
         """Open3D tensor mesh (float32 positions, int32 triangles, ``surface_id`` triangle attribute)."""
         m = o3d.t.geometry.TriangleMesh()
         m.vertex.positions = o3d.core.Tensor(self.vertices.astype(np.float32))
@@ -86,7 +86,7 @@ class Scene:
         m.triangle.surface_id = o3d.core.Tensor(self.triangle_surface.astype(np.int32).reshape(-1, 1))
         return m
 
-    def legacy_mesh(self, with_colors: bool = True) -> o3d.geometry.TriangleMesh:
+    def legacy_mesh(self, with_colors: bool = True) -> Any:
         """Legacy Open3D mesh (for PLY export), vertex colours from the texture when asked.
 
         Vertices are shared only within one surface, so each vertex has one surface id.
@@ -103,7 +103,7 @@ class Scene:
         m.compute_triangle_normals()
         return m
 
-    def raycaster(self) -> o3d.t.geometry.RaycastingScene:
+    def raycaster(self) -> Any:
         """Cached ``RaycastingScene`` over the mesh (CPU)."""
         if self._raycaster is None:
             rc = o3d.t.geometry.RaycastingScene()
@@ -112,7 +112,7 @@ class Scene:
             m.triangle.indices = o3d.core.Tensor(self.triangles.astype(np.int32))
             rc.add_triangles(m)
             self._raycaster = rc
-        return self._raycaster  # type: ignore[return-value]
+        return self._raycaster
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance (metres) of world points (Nx3) to the scene surface."""
@@ -331,9 +331,8 @@ class _Builder:
         if kind == WOOD:  # random grain direction for objects (axis aligned)
             ax = [np.eye(3)[i] for i in rng.permutation(3)]
             u, v = tuple(ax[0]), tuple(ax[1])
-        self.surfaces.append(Surface(name, int(kind), tuple(map(float, colors[0])), tuple(map(float, colors[1])),
-                                     float(scale), tuple(map(float, u)), tuple(map(float, v)),
-                                     int(rng.integers(0, 2**31 - 1))))
+        self.surfaces.append(Surface(name, int(kind), _vec3(colors[0]), _vec3(colors[1]), float(scale), _vec3(u),
+                                     _vec3(v), int(rng.integers(0, 2**31 - 1))))
         return len(self.surfaces) - 1
 
     def add_mesh(self, V: np.ndarray, F: np.ndarray, sid: int) -> None:
@@ -361,12 +360,17 @@ class _Builder:
             F = F[:, ::-1]
         self.add_mesh(V, F, sid)
 
-    def legacy(self, m: o3d.geometry.TriangleMesh, sid: int) -> None:
+    def legacy(self, m: Any, sid: int) -> None:
         self.add_mesh(np.asarray(m.vertices), np.asarray(m.triangles), sid)
 
     def build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return (np.concatenate(self.V), np.concatenate(self.F).astype(np.int32),
                 np.concatenate(self.S).astype(np.int32))
+
+
+def _vec3(a: Any) -> tuple[float, float, float]:
+    x, y, z = (float(t) for t in a)
+    return (x, y, z)
 
 
 def _hsv(h: float, s: float, v: float) -> np.ndarray:
@@ -562,19 +566,19 @@ def make_scene(seed: int = 0, size: tuple[float, float, float] | None = None, *,
     for o, a, nrm, L, yaw in walls:
         s_ = rng.uniform(0.05, 0.5)
         while s_ < L - 0.4:
-            kind = str(rng.choice(["table", "shelf", "cabinet", "sofa", "chair", "shelf", "cabinet"]))
+            piece = str(rng.choice(["table", "shelf", "cabinet", "sofa", "chair", "shelf", "cabinet"]))
             w_ = {"table": rng.uniform(0.8, 1.6), "shelf": rng.uniform(0.6, 1.2), "cabinet": rng.uniform(0.6, 1.4),
-                  "sofa": rng.uniform(1.4, 2.2), "chair": 0.45}[kind]
+                  "sofa": rng.uniform(1.4, 2.2), "chair": 0.45}[piece]
             dp = {"table": rng.uniform(0.5, 0.8), "shelf": rng.uniform(0.28, 0.4), "cabinet": rng.uniform(0.4, 0.6),
-                  "sofa": rng.uniform(0.7, 0.9), "chair": 0.45}[kind]
+                  "sofa": rng.uniform(0.7, 0.9), "chair": 0.45}[piece]
             dp = min(dp, max_depth - 0.05)
             w_ = min(w_, L - s_ - 0.1)
             if w_ < 0.4:
                 break
             if rng.uniform() < 0.85:
                 c2 = o + a * (s_ + w_ / 2) + nrm * (dp / 2 + 0.04)
-                top = _furniture(B, rng, kind, float(c2[0]), float(c2[1]), yaw, w_, dp)
-                if kind in ("table", "cabinet"):
+                top = _furniture(B, rng, piece, float(c2[0]), float(c2[1]), yaw, w_, dp)
+                if piece in ("table", "cabinet"):
                     _clutter(B, rng, float(c2[0]), float(c2[1]), top, yaw, (w_, dp), int(rng.integers(1, 5)))
             s_ += w_ + rng.uniform(0.05, 0.6)
 
@@ -592,16 +596,16 @@ def make_scene(seed: int = 0, size: tuple[float, float, float] | None = None, *,
         while yy < y_island_hi - 0.6:
             xx = x_lo
             while xx < x_hi - 0.6:
-                kind = str(rng.choice(["table", "sofa", "cabinet", "table"]))
+                piece = str(rng.choice(["table", "sofa", "cabinet", "table"]))
                 w_ = min(rng.uniform(0.8, 1.6), x_hi - xx)
                 dp = min(rng.uniform(0.6, 0.9), y_island_hi - yy)
                 if w_ > 0.5 and dp > 0.4 and rng.uniform() < 0.7:
                     cx_, cy_ = xx + w_ / 2, yy + dp / 2
                     yaw = float(rng.choice([0.0, np.pi]))
-                    top = _furniture(B, rng, kind, cx_, cy_, yaw, w_, dp)
-                    if kind in ("table", "cabinet"):
+                    top = _furniture(B, rng, piece, cx_, cy_, yaw, w_, dp)
+                    if piece in ("table", "cabinet"):
                         _clutter(B, rng, cx_, cy_, top, yaw, (w_, dp), int(rng.integers(2, 6)))
-                    if kind == "table":
+                    if piece == "table":
                         for sy in (-1, 1):
                             if rng.uniform() < 0.6:
                                 _furniture(B, rng, "chair", cx_ + rng.uniform(-0.2, 0.2), cy_ + sy * (dp / 2 + 0.2),

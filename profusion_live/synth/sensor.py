@@ -103,7 +103,8 @@ def motion_blur(color: np.ndarray, flow_exposure: np.ndarray, max_samples: int =
     acc = np.zeros((H, W, 3), dtype=np.uint16)
     for s in (np.arange(n) + 0.5) / n - 0.5:
         m = base + np.float32(s) * flow_exposure
-        acc += cv2.remap(color, m, None, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        acc += np.asarray(cv2.remap(color, m, None, interpolation=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_REPLICATE), dtype=np.uint16)
     return ((acc + n // 2) // n).astype(np.uint8)
 
 

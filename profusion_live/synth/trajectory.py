@@ -23,7 +23,7 @@ Kinds (``make_trajectory(kind, ...)``):
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -247,7 +247,7 @@ def shake(scene: Scene, n_frames: int, fps: float = 30.0, seed: int = 0, *,
         rotvec += env[:, None] * amp * axis[None, :]
         dpos += env[:, None] * rng.uniform(*jolt_m) * dirv[None, :]
     out = base.copy()
-    from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation  # type: ignore[import-untyped]
     Rj = Rotation.from_rotvec(rotvec).as_matrix()          # camera-frame jolts
     out[:, :3, :3] = np.einsum("nij,njk->nik", base[:, :3, :3], Rj)
     out[:, :3, 3] = base[:, :3, 3] + dpos
@@ -373,7 +373,7 @@ def make_trajectory(kind: str, scene: Scene, n_frames: int, fps: float = 30.0, s
 def drop_frames(indices: int | np.ndarray, rate: float, seed: int = 0) -> np.ndarray:
     """Frame indices kept after dropping a share ``rate`` of them at random (the first frame is
     always kept). ``indices`` is a count ``n`` (meaning ``range(n)``) or an array of indices."""
-    idx = np.arange(indices) if np.isscalar(indices) else np.asarray(indices, dtype=np.int64)
+    idx = np.arange(int(indices)) if isinstance(indices, (int, np.integer)) else np.asarray(indices, dtype=np.int64)
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"drop rate must be in [0, 1), got {rate}")
     if rate == 0.0 or len(idx) <= 1:
@@ -384,5 +384,17 @@ def drop_frames(indices: int | np.ndarray, rate: float, seed: int = 0) -> np.nda
     return idx[keep]
 
 
-__all__ = ["MOTIONS", "make_trajectory", "smooth", "fast", "shake", "fast_rotation", "walk", "walk_frames",
-           "drop_frames", "motion_stats", "look_rotation", "make_se3"]
+__all__ = [
+    "MOTIONS",
+    "drop_frames",
+    "fast",
+    "fast_rotation",
+    "look_rotation",
+    "make_se3",
+    "make_trajectory",
+    "motion_stats",
+    "shake",
+    "smooth",
+    "walk",
+    "walk_frames",
+]
