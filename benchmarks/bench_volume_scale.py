@@ -79,8 +79,9 @@ def sparse_available() -> bool:
     return "sparse" in inspect.signature(TSDFVolume.__init__).parameters
 
 
-def _sparse_cfg_overrides() -> dict[str, Any]:
-    """Volume config fields that select the sparse store in ``Reconstruction`` (``volume.storage: sparse``)."""
+def _sparse_cfg_overrides() -> dict[str, Any] | None:
+    """Volume config fields that select the sparse store in ``Reconstruction`` (``volume.storage: sparse``), or
+    None where the config has no such option yet (the worker then swaps a sparse volume in by hand)."""
     import dataclasses
 
     from profusion_live.config import VolumeConfig
@@ -90,7 +91,7 @@ def _sparse_cfg_overrides() -> dict[str, Any]:
         return {"storage": "sparse"}
     if "sparse" in names:
         return {"sparse": True}
-    raise RuntimeError("this checkout's VolumeConfig has no sparse storage option (volume.storage)")
+    return None
 
 
 def dense_box(bounds_lo: np.ndarray, bounds_hi: np.ndarray, cam0: np.ndarray, voxel: float,
@@ -189,7 +190,7 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
         dev = o3c.Device("CPU:0")
         vbg = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-            attr_channels=((1), (1), (3)), voxel_size=voxel, block_resolution=8, block_count=20000, device=dev)
+            attr_channels=((1), (1), (3)), voxel_size=voxel, block_resolution=8, block_count=1000, device=dev)  # grows by itself
         K = o3c.Tensor(first.intrinsics.K, o3c.float64)
         mult = trunc / voxel
         for f in frames():
@@ -240,10 +241,22 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
                 ext = np.asarray(spec["dims"]) * voxel
                 vo.update(dims=tuple(spec["dims"]),
                           first_cam=tuple(float(v) for v in (cam0 - np.asarray(spec["origin"])) / ext))
-            else:
-                vo.update(_sparse_cfg_overrides())
+            sparse_cfg = _sparse_cfg_overrides() if method == "sparse" else None
+            if method == "sparse" and sparse_cfg is None:
+                vo.update(dims=(8, 8, 8))              # replaced below
+            elif sparse_cfg:
+                vo.update(sparse_cfg)
             cfg = load_config().with_overrides(volume=vo)
             rec = Reconstruction(cfg, ds.layout, first_pose=first.T_world_cam_gt)
+            if method == "sparse" and sparse_cfg is None:
+                from profusion_live.tracking.tracker import make_tracker
+
+                v = rec.vcfg
+                rec.volume = TSDFVolume.around_camera((64, 64, 64), voxel, (0.5, 0.5, 0.5), first.T_world_cam_gt,
+                                                      trunc=v.trunc, max_weight=v.max_weight, depth_max=v.depth_max,
+                                                      mark_stride=v.mark_stride, device=v.device, sparse=True)
+                rec.tracker = make_tracker(rec.volume, cfg.tracking, v)
+                out["sparse_swapped_in"] = True
             vol = rec.volume
             for f in frames():
                 if n >= n_frames:

@@ -154,13 +154,9 @@ def _interior_wall(B: _Builder, axis: int, pos: float, span: tuple[float, float]
         pieces.append((s, span[1], 0.0, H))
     lo_face, hi_face = pos - t / 2, pos + t / 2
 
-    def rng2(s0: float, s1: float, z0: float, z1: float) -> tuple[tuple[float, float], tuple[float, float]]:
-        return (s0, s1), (z0, z1)  # the other axes, in order: (floor axis, z)
-
-    for s0, s1, z0, z1 in pieces:
-        r1, r2 = rng2(s0, s1, z0, z1)
-        _rect(B, axis, lo_face, r1, r2, -1.0, sid_lo)
-        _rect(B, axis, hi_face, r1, r2, +1.0, sid_hi)
+    for s0, s1, z0, z1 in pieces:                           # the other axes in order: the floor axis, z
+        _rect(B, axis, lo_face, (s0, s1), (z0, z1), -1.0, sid_lo)
+        _rect(B, axis, hi_face, (s0, s1), (z0, z1), +1.0, sid_hi)
     for d0, d1, dh in cuts:                                 # jambs and lintel underside
         thick = (lo_face, hi_face)
         r1j, r2j = thick, (0.0, dh)                         # jamb planes: the wall's axis, then z
@@ -173,7 +169,6 @@ def _interior_wall(B: _Builder, axis: int, pos: float, span: tuple[float, float]
 def _wall_surfaces(B: _Builder, name: str) -> tuple[int, int]:
     """Surface ids of a room's walls along x (plane y = const) and along y (plane x = const)."""
     kind = int(B.rng.choice([BRICKS, WALLPAPER, NOISE, WALLPAPER]))  # no big plain tiles on walls
-    colors = None
     sx = B.add_surface(name + "_x", kind=kind, u=(1, 0, 0), v=(0, 0, 1))
     s = B.surfaces[sx]
     colors = (np.array(s.color_a), np.array(s.color_b))
