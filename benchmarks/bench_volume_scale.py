@@ -24,6 +24,7 @@ Every run is a fresh subprocess (``--worker``) that streams the frames from disk
     python benchmarks/bench_volume_scale.py --quick              # small + medium, 2 cm, 320x240, GT poses
     python benchmarks/bench_volume_scale.py --voxel 0.02 0.01    # all sizes, both voxel sizes
     python benchmarks/bench_volume_scale.py --sizes large --voxel 0.01 --methods sparse open3d dense
+    python benchmarks/bench_volume_scale.py --sizes small medium --reps 3     # FPS: median of 3 interleaved runs
 """
 from __future__ import annotations
 
@@ -331,6 +332,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="where the rendered walks are kept")
     ap.add_argument("--json", help="also write all results to this JSON file")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per run")
+    ap.add_argument("--reps", type=int, default=1,
+                    help="runs of each method, interleaved; FPS = their median (min-max shown), the rest from run 1")
     a = ap.parse_args(argv)
     if a.worker:
         print(json.dumps(worker(json.loads(a.worker))))
@@ -363,7 +366,8 @@ def main(argv: list[str] | None = None) -> int:
             origin, dims, covers = dense_box(lo, hi, cam0, voxel, a.dense_max_gib)
             dbox = (origin, origin + np.asarray(dims) * voxel)
             for pose_kind in poses:
-                for method in methods:
+                runs: dict[str, list[dict[str, Any]]] = {}
+                for rep, method in [(k, m) for k in range(max(1, a.reps)) for m in methods]:
                     if method == "open3d" and pose_kind == "tracked":
                         continue                   # Open3D integrates at our GT poses only
                     if method == "dense" and pose_kind == "tracked" and not covers:
@@ -380,8 +384,17 @@ def main(argv: list[str] | None = None) -> int:
                         pts = np.load(spec["points_out"])
                         r["compl5"], r["acc_cm"] = completeness(pts, ref, None)
                         r["compl5_dense_box"], _ = completeness(pts, ref, dbox)
-                    rows.append(r)
+                    r["rep"] = rep
+                    runs.setdefault(method, []).append(r)
                     _print_row(r)
+                for method, rs in runs.items():
+                    ok = [x for x in rs if "error" not in x]
+                    row = dict(ok[0] if ok else rs[0])
+                    if ok:
+                        fps = [x["fps"] for x in ok]
+                        row.update(fps=float(np.median(fps)), fps_min=min(fps), fps_max=max(fps), reps=len(ok),
+                                   peak_kib=max(x["peak_kib"] for x in ok))
+                    rows.append(row)
     print()
     print(table(rows))
     if a.json:
@@ -404,18 +417,24 @@ def _print_row(r: dict[str, Any]) -> None:
 
 def table(rows: list[dict[str, Any]]) -> str:
     names = {"dense": "ours dense", "sparse": "ours sparse", "open3d": "Open3D VoxelBlockGrid"}
-    out = [("| scene | frames | voxel | poses | method | peak MiB | volume MiB | mesh MiB | FPS | compl. 5 cm | "
-            "in dense box | acc. cm | ATE cm | RO G/s |"),
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = [("| scene | frames | voxel | poses | method | peak MiB | volume MiB | mesh MiB | FPS | x dense | "
+            "compl. 5 cm | in dense box | acc. cm | ATE cm | RO G/s |"),
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    dense_fps = {(r["size"], r["voxel"], r["poses"]): r["fps"] for r in rows
+                 if r["method"] == "dense" and r.get("dense_covers") and "error" not in r}
     for r in rows:
         m = names[r["method"]] + ("" if r["method"] != "dense" or r["dense_covers"] else " (part)")
+        d = dense_fps.get((r["size"], r["voxel"], r["poses"]))
+        ratio = r["fps"] / d if d and "fps" in r else None
+        fps = (f"{r['fps']:.1f}" if r.get("reps", 1) < 2
+               else f"{r['fps']:.1f} ({r['fps_min']:.1f}-{r['fps_max']:.1f})")
         if "error" in r:
             out.append(f"| {r['extent']} | - | {r['voxel'] * 100:g} cm | {r['poses']} | {m} | error: "
-                       f"{r['error'][:80]} |||||||||")
+                       f"{r['error'][:80]} ||||||||||")
             continue
         out.append(f"| {r['extent']} | {r['frames']} | {r['voxel'] * 100:g} cm | {r['poses']} | {m} | "
                    f"{r['peak_kib'] / 1024:.0f} | {r['volume_bytes'] / MIB:.0f} | {r['mesh_peak_kib'] / 1024:.0f} | "
-                   f"{r['fps']:.1f} | {_fmt(r['compl5'], '.3f')} | {_fmt(r['compl5_dense_box'], '.3f')} | "
+                   f"{fps} | {_fmt(ratio, '.2f')} | {_fmt(r['compl5'], '.3f')} | {_fmt(r['compl5_dense_box'], '.3f')} | "
                    f"{_fmt(r['acc_cm'], '.2f')} | {_fmt(r.get('ate_cm'), '.2f')} | "
                    f"{_fmt(r.get('ro_glookups_s'), '.2f')} |")
     return "\n".join(out)
