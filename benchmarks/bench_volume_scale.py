@@ -114,8 +114,8 @@ def dense_box(bounds_lo: np.ndarray, bounds_hi: np.ndarray, cam0: np.ndarray, vo
 
 
 # ---------------------------------------------------------------------- data
-def make_sequence(size: str, data: Path, width: int, height: int, seed: int, speed: float,
-                  max_frames: int | None) -> Path:
+def make_sequence(size: str, data: Path, width: int, height: int, seed: int, speed: float) -> Path:
+    """The whole walk through storey ``size`` at ``speed`` (rendered once; ``--max-frames`` cuts it when read)."""
     from profusion_live.synth import generate_sequence
     from profusion_live.synth.rooms import make_rooms
     from profusion_live.synth.trajectory import walk_frames
@@ -126,8 +126,6 @@ def make_sequence(size: str, data: Path, width: int, height: int, seed: int, spe
         return out
     scene = make_rooms(seed, extent, rooms)
     n = walk_frames(scene, seed, speed)
-    if max_frames:
-        n = min(n, max_frames)
     t0 = time.perf_counter()
     print(f"rendering {size} ({extent[0]:g} x {extent[1]:g} m, {n} frames, {width}x{height}) into {out} ...",
           flush=True)
@@ -137,9 +135,9 @@ def make_sequence(size: str, data: Path, width: int, height: int, seed: int, spe
     return out
 
 
-def reference_points(seq: Path, depth_max: float, density: float) -> np.ndarray:
-    """Samples of the reference mesh the walk saw (cached beside the sequence)."""
-    cache = seq.parent / f"ref_points_d{density:g}_z{depth_max:g}.npy"
+def reference_points(seq: Path, depth_max: float, density: float, max_frames: int | None = None) -> np.ndarray:
+    """Samples of the reference mesh the walk (its first ``max_frames``) saw, cached beside the sequence."""
+    cache = seq.parent / f"ref_points_d{density:g}_z{depth_max:g}_n{max_frames or 'all'}.npy"
     if cache.is_file():
         return np.load(cache)
     from profusion_live.datasets import open_dataset
@@ -150,7 +148,7 @@ def reference_points(seq: Path, depth_max: float, density: float) -> np.ndarray:
     m = o3d.io.read_triangle_mesh(str(seq / "reference_mesh.ply"))
     area = float(m.get_surface_area())
     pts = sample_points(m, n_points=int(min(4e6, area * density)), seed=0)
-    frames = list(open_dataset(seq, stride=5))
+    frames = list(open_dataset(seq, stride=5, max_frames=-(-max_frames // 5) if max_frames else None))
     vis = visible_points(pts, frames, [f.T_world_cam_gt for f in frames], depth_max=depth_max, tol=0.05, step=4)
     np.save(cache, vis)
     return vis
@@ -168,14 +166,18 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
     ds = open_dataset(spec["seq"])
     it = iter(ds)
     first = next(it)
-    method, voxel, trunc, dmax = spec["method"], float(spec["voxel"]), float(spec["trunc"]), float(spec["depth_max"])
+    real = bool(spec.get("real"))
+    method = spec["method"]
+    voxel, trunc, dmax = (0.0, 0.0, 0.0) if real else (float(spec["voxel"]), float(spec["trunc"]),
+                                                       float(spec["depth_max"]))
     n_frames = int(spec.get("max_frames") or len(ds))
     peak_ok = _reset_peak()
     base_kib = _status_kib("VmRSS")
     out: dict[str, Any] = {"peak_reset": peak_ok}
     t_proc = 0.0
     n = 0
-    cam0 = first.T_world_cam_gt[:3, 3]
+    pose0 = np.eye(4) if real or first.T_world_cam_gt is None else first.T_world_cam_gt
+    cam0 = pose0[:3, 3]
 
     def frames():
         yield first
@@ -237,8 +239,8 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
             from profusion_live.eval.trajectory import ate
             from profusion_live.pipeline.reconstruct import Reconstruction
 
-            vo: dict[str, Any] = {"voxel_size": voxel, "trunc": trunc, "depth_max": dmax}
-            if method == "dense":
+            vo: dict[str, Any] = {} if real else {"voxel_size": voxel, "trunc": trunc, "depth_max": dmax}
+            if method == "dense" and not real:
                 ext = np.asarray(spec["dims"]) * voxel
                 vo.update(dims=tuple(spec["dims"]),
                           first_cam=tuple(float(v) for v in (cam0 - np.asarray(spec["origin"])) / ext))
@@ -248,12 +250,12 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
             elif sparse_cfg:
                 vo.update(sparse_cfg)
             cfg = load_config().with_overrides(volume=vo)
-            rec = Reconstruction(cfg, ds.layout, first_pose=first.T_world_cam_gt)
+            rec = Reconstruction(cfg, ds.layout, first_pose=None if real else pose0)
             if method == "sparse" and sparse_cfg is None:
                 from profusion_live.tracking.tracker import make_tracker
 
-                v = rec.vcfg
-                rec.volume = TSDFVolume.around_camera((64, 64, 64), voxel, (0.5, 0.5, 0.5), first.T_world_cam_gt,
+                v = rec.vcfg                           # the dataset's voxel size (real runs), as the dense run
+                rec.volume = TSDFVolume.around_camera((64, 64, 64), v.voxel_size, (0.5, 0.5, 0.5), pose0,
                                                       trunc=v.trunc, max_weight=v.max_weight, depth_max=v.depth_max,
                                                       mark_stride=v.mark_stride, device=v.device, sparse=True)
                 rec.tracker = make_tracker(rec.volume, cfg.tracking, v)
@@ -276,6 +278,11 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
         out["peak_kib"] = _status_kib("VmHWM") - base_kib
         out["volume_bytes"] = int(vol.memory_bytes)
         out["origin"], out["dims"] = [float(v) for v in vol.origin], [int(v) for v in vol.dims]
+        out["voxel_used"] = float(vol.voxel_size)
+        if spec.get("no_mesh"):
+            out.update(frames=n, proc_s=t_proc, fps=n / max(t_proc, 1e-9), base_mib=base_kib / 1024,
+                       mesh_peak_kib=float("nan"))
+            return out
         _reset_peak()
         t0 = time.perf_counter()
         mesh = vol.extract_mesh()
@@ -311,6 +318,54 @@ def completeness(pts: np.ndarray, ref: np.ndarray, box: tuple[np.ndarray, np.nda
     return m["completeness"]["5cm"], m["accuracy_mean_cm"]
 
 
+REAL_SEQS = ["tum_fr1_rpy_first40", "tum_fr1_desk_first9", "7scenes_redkitchen_0000-0199"]
+
+
+def run_real(seqs: list[str], methods: list[str], reps: int, timeout: float,
+             max_frames: int | None) -> list[dict[str, Any]]:
+    """Our tracker on real sequences, dense grid (the dataset's default dims) vs sparse, interleaved runs."""
+    roots = [Path(p) for p in (os.environ.get("PROFUSION_TEST_DATA"),) if p]
+    roots += [ROOT.parent / "shared" / "data", ROOT.parents[1] / "shared" / "data"]   # main checkout, worktree
+    rows = []
+    for name in seqs:
+        seq = Path(name) if Path(name).exists() else next((r / name for r in roots if (r / name).exists()),
+                                                          roots[0] / name)
+        if not seq.exists():
+            print(f"skip {name}: not found ({seq})")
+            continue
+        runs: dict[str, list[dict[str, Any]]] = {}
+        for rep, method in [(k, m) for k in range(reps) for m in methods]:
+            spec = {"seq": str(seq), "method": method, "poses": "tracked", "real": True, "no_mesh": True,
+                    "max_frames": max_frames, "n_points": 0, "points_out": ""}
+            r = run_worker(spec, timeout)
+            r.update(size=seq.name, extent=seq.name, voxel=r.get("voxel_used", float("nan")), method=method,
+                     poses="tracked", dense_covers=True, rep=rep, compl5=float("nan"), compl5_dense_box=float("nan"),
+                     acc_cm=float("nan"))
+            runs.setdefault(method, []).append(r)
+            if "error" in r:
+                print(f"  {seq.name} {method}: ERROR {r['error']}", flush=True)
+            else:
+                print(f"  {seq.name} {method}: {r['fps']:.1f} FPS, ATE {r['ate_cm']:.2f} cm, "
+                      f"RO {r['ro_glookups_s']:.3f} G/s, peak {r['peak_kib'] / 1024:.0f} MiB", flush=True)
+        rows += [_merge_reps(rs) for rs in runs.values()]
+    return rows
+
+
+def _merge_reps(rs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row from repeated runs: median FPS / RO rate / ATE with their ranges, the largest peak."""
+    ok = [x for x in rs if "error" not in x]
+    row = dict(ok[0] if ok else rs[0])
+    if ok:
+        fps = [x["fps"] for x in ok]
+        row.update(fps=float(np.median(fps)), fps_min=min(fps), fps_max=max(fps), reps=len(ok),
+                   peak_kib=max(x["peak_kib"] for x in ok))
+        for k in ("ate_cm", "ro_glookups_s"):
+            if all(k in x for x in ok):
+                v = [x[k] for x in ok]
+                row.update({k: float(np.median(v)), k + "_min": min(v), k + "_max": max(v)})
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -332,6 +387,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="where the rendered walks are kept")
     ap.add_argument("--json", help="also write all results to this JSON file")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per run")
+    ap.add_argument("--real", nargs="*", default=None, metavar="SEQ",
+                    help="instead: our tracker, dense vs sparse, on real sequences (names under ../shared/data or "
+                         "paths; none given: the shared TUM / 7-Scenes ones) at their default voxel size")
     ap.add_argument("--reps", type=int, default=1,
                     help="runs of each method, interleaved; FPS = their median (min-max shown), the rest from run 1")
     a = ap.parse_args(argv)
@@ -352,12 +410,20 @@ def main(argv: list[str] | None = None) -> int:
           f"dense cap {a.dense_max_gib:g} GiB")
     data = Path(a.data)
     rows: list[dict[str, Any]] = []
+    if a.real is not None:
+        rows = run_real(a.real or REAL_SEQS, [m for m in methods if m != "open3d"], max(1, a.reps), a.timeout,
+                        a.max_frames)
+        print()
+        print(table(rows))
+        if a.json:
+            Path(a.json).write_text(json.dumps(rows, indent=1, default=float))
+        return 0
     for size in sizes:
-        seq = make_sequence(size, data, width, height, a.seed, a.speed, a.max_frames)
+        seq = make_sequence(size, data, width, height, a.seed, a.speed)
         meta = json.loads((seq / "synth.json").read_text())
         X, Y, H = meta["scene"]["size"]
         lo, hi = np.zeros(3), np.array([X, Y, H])
-        ref = reference_points(seq, a.depth_max, a.density)
+        ref = reference_points(seq, a.depth_max, a.density, a.max_frames)
         gt_rows = [ln.split() for ln in (seq / "groundtruth.txt").read_text().splitlines() if ln[:1] not in ("#", "")]
         cam0 = np.array([float(v) for v in gt_rows[0][1:4]])
         n_pts = int(min(4e6, a.density * 2 * (X * Y + (X + Y) * H)))
@@ -387,14 +453,7 @@ def main(argv: list[str] | None = None) -> int:
                     r["rep"] = rep
                     runs.setdefault(method, []).append(r)
                     _print_row(r)
-                for method, rs in runs.items():
-                    ok = [x for x in rs if "error" not in x]
-                    row = dict(ok[0] if ok else rs[0])
-                    if ok:
-                        fps = [x["fps"] for x in ok]
-                        row.update(fps=float(np.median(fps)), fps_min=min(fps), fps_max=max(fps), reps=len(ok),
-                                   peak_kib=max(x["peak_kib"] for x in ok))
-                    rows.append(row)
+                rows += [_merge_reps(rs) for rs in runs.values()]
     print()
     print(table(rows))
     if a.json:
@@ -404,6 +463,16 @@ def main(argv: list[str] | None = None) -> int:
 
 def _fmt(v: Any, spec: str) -> str:
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+
+
+def _rng(r: dict[str, Any], k: str) -> str:
+    """``median (min-max)`` of a repeated figure, or the figure."""
+    v = r.get(k)
+    if v is None:
+        return "-"
+    if r.get("reps", 1) > 1 and k + "_min" in r:
+        return f"{v:.2f} ({r[k + '_min']:.2f}-{r[k + '_max']:.2f})"
+    return f"{v:.2f}"
 
 
 def _print_row(r: dict[str, Any]) -> None:
@@ -433,10 +502,9 @@ def table(rows: list[dict[str, Any]]) -> str:
                        f"{r['error'][:80]} ||||||||||")
             continue
         out.append(f"| {r['extent']} | {r['frames']} | {r['voxel'] * 100:g} cm | {r['poses']} | {m} | "
-                   f"{r['peak_kib'] / 1024:.0f} | {r['volume_bytes'] / MIB:.0f} | {r['mesh_peak_kib'] / 1024:.0f} | "
+                   f"{r['peak_kib'] / 1024:.0f} | {r['volume_bytes'] / MIB:.0f} | {_fmt(r['mesh_peak_kib'] / 1024, '.0f')} | "
                    f"{fps} | {_fmt(ratio, '.2f')} | {_fmt(r['compl5'], '.3f')} | {_fmt(r['compl5_dense_box'], '.3f')} | "
-                   f"{_fmt(r['acc_cm'], '.2f')} | {_fmt(r.get('ate_cm'), '.2f')} | "
-                   f"{_fmt(r.get('ro_glookups_s'), '.2f')} |")
+                   f"{_fmt(r['acc_cm'], '.2f')} | {_rng(r, 'ate_cm')} | {_rng(r, 'ro_glookups_s')} |")
     return "\n".join(out)
 
 
