@@ -80,6 +80,15 @@ def sparse_available() -> bool:
     return "sparse" in inspect.signature(TSDFVolume.__init__).parameters
 
 
+def _dense_cfg_overrides() -> dict[str, Any]:
+    """Volume config fields that keep ``Reconstruction`` on the dense grid (sparse is the default after #19)."""
+    import dataclasses
+
+    from profusion_live.config import VolumeConfig
+
+    return {"storage": "dense"} if "storage" in {f.name for f in dataclasses.fields(VolumeConfig)} else {}
+
+
 def _sparse_cfg_overrides() -> dict[str, Any] | None:
     """Volume config fields that select the sparse store in ``Reconstruction`` (``volume.storage: sparse``), or
     None where the config has no such option yet (the worker then swaps a sparse volume in by hand)."""
@@ -240,6 +249,8 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
             from profusion_live.pipeline.reconstruct import Reconstruction
 
             vo: dict[str, Any] = {} if real else {"voxel_size": voxel, "trunc": trunc, "depth_max": dmax}
+            if method == "dense":
+                vo.update(_dense_cfg_overrides())
             if method == "dense" and not real:
                 ext = np.asarray(spec["dims"]) * voxel
                 vo.update(dims=tuple(spec["dims"]),
