@@ -21,6 +21,9 @@ Every run is a fresh subprocess (``--worker``) that streams the frames from disk
   same over the part the dense grid covers (the dense grid is fitted to the storey when it needs at most
   ``--dense-max-gib``, else it is the largest full-height square around the first camera within that).
 
+The speed targets on the shared *real* sequences (FPS, RO G lookups/s, dense vs sparse) are measured by
+``benchmarks/bench_sparse.py`` (``--e2e``).
+
     python benchmarks/bench_volume_scale.py --quick              # small + medium, 2 cm, 320x240, GT poses
     python benchmarks/bench_volume_scale.py --voxel 0.02 0.01    # all sizes, both voxel sizes
     python benchmarks/bench_volume_scale.py --sizes large --voxel 0.01 --methods sparse open3d dense
@@ -175,17 +178,14 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
     ds = open_dataset(spec["seq"])
     it = iter(ds)
     first = next(it)
-    real = bool(spec.get("real"))
-    method = spec["method"]
-    voxel, trunc, dmax = (0.0, 0.0, 0.0) if real else (float(spec["voxel"]), float(spec["trunc"]),
-                                                       float(spec["depth_max"]))
+    method, voxel, trunc, dmax = spec["method"], float(spec["voxel"]), float(spec["trunc"]), float(spec["depth_max"])
     n_frames = int(spec.get("max_frames") or len(ds))
     peak_ok = _reset_peak()
     base_kib = _status_kib("VmRSS")
     out: dict[str, Any] = {"peak_reset": peak_ok}
     t_proc = 0.0
     n = 0
-    pose0 = np.eye(4) if real or first.T_world_cam_gt is None else first.T_world_cam_gt
+    pose0 = first.T_world_cam_gt
     cam0 = pose0[:3, 3]
 
     def frames():
@@ -248,10 +248,9 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
             from profusion_live.eval.trajectory import ate
             from profusion_live.pipeline.reconstruct import Reconstruction
 
-            vo: dict[str, Any] = {} if real else {"voxel_size": voxel, "trunc": trunc, "depth_max": dmax}
+            vo: dict[str, Any] = {"voxel_size": voxel, "trunc": trunc, "depth_max": dmax}
             if method == "dense":
                 vo.update(_dense_cfg_overrides())
-            if method == "dense" and not real:
                 ext = np.asarray(spec["dims"]) * voxel
                 vo.update(dims=tuple(spec["dims"]),
                           first_cam=tuple(float(v) for v in (cam0 - np.asarray(spec["origin"])) / ext))
@@ -261,11 +260,11 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
             elif sparse_cfg:
                 vo.update(sparse_cfg)
             cfg = load_config().with_overrides(volume=vo)
-            rec = Reconstruction(cfg, ds.layout, first_pose=None if real else pose0)
+            rec = Reconstruction(cfg, ds.layout, first_pose=pose0)
             if method == "sparse" and sparse_cfg is None:
                 from profusion_live.tracking.tracker import make_tracker
 
-                v = rec.vcfg                           # the dataset's voxel size (real runs), as the dense run
+                v = rec.vcfg
                 rec.volume = TSDFVolume.around_camera((64, 64, 64), v.voxel_size, (0.5, 0.5, 0.5), pose0,
                                                       trunc=v.trunc, max_weight=v.max_weight, depth_max=v.depth_max,
                                                       mark_stride=v.mark_stride, device=v.device, sparse=True)
@@ -289,11 +288,6 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
         out["peak_kib"] = _status_kib("VmHWM") - base_kib
         out["volume_bytes"] = int(vol.memory_bytes)
         out["origin"], out["dims"] = [float(v) for v in vol.origin], [int(v) for v in vol.dims]
-        out["voxel_used"] = float(vol.voxel_size)
-        if spec.get("no_mesh"):
-            out.update(frames=n, proc_s=t_proc, fps=n / max(t_proc, 1e-9), base_mib=base_kib / 1024,
-                       mesh_peak_kib=float("nan"))
-            return out
         _reset_peak()
         t0 = time.perf_counter()
         mesh = vol.extract_mesh()
@@ -327,39 +321,6 @@ def completeness(pts: np.ndarray, ref: np.ndarray, box: tuple[np.ndarray, np.nda
         return float("nan"), float("nan")
     m = reconstruction_metrics(pts, ref, thresholds=(0.05,))
     return m["completeness"]["5cm"], m["accuracy_mean_cm"]
-
-
-REAL_SEQS = ["tum_fr1_rpy_first40", "tum_fr1_desk_first9", "7scenes_redkitchen_0000-0199"]
-
-
-def run_real(seqs: list[str], methods: list[str], reps: int, timeout: float,
-             max_frames: int | None) -> list[dict[str, Any]]:
-    """Our tracker on real sequences, dense grid (the dataset's default dims) vs sparse, interleaved runs."""
-    roots = [Path(p) for p in (os.environ.get("PROFUSION_TEST_DATA"),) if p]
-    roots += [ROOT.parent / "shared" / "data", ROOT.parents[1] / "shared" / "data"]   # main checkout, worktree
-    rows = []
-    for name in seqs:
-        seq = Path(name) if Path(name).exists() else next((r / name for r in roots if (r / name).exists()),
-                                                          roots[0] / name)
-        if not seq.exists():
-            print(f"skip {name}: not found ({seq})")
-            continue
-        runs: dict[str, list[dict[str, Any]]] = {}
-        for rep, method in [(k, m) for k in range(reps) for m in methods]:
-            spec = {"seq": str(seq), "method": method, "poses": "tracked", "real": True, "no_mesh": True,
-                    "max_frames": max_frames, "n_points": 0, "points_out": ""}
-            r = run_worker(spec, timeout)
-            r.update(size=seq.name, extent=seq.name, voxel=r.get("voxel_used", float("nan")), method=method,
-                     poses="tracked", dense_covers=True, rep=rep, compl5=float("nan"), compl5_dense_box=float("nan"),
-                     acc_cm=float("nan"))
-            runs.setdefault(method, []).append(r)
-            if "error" in r:
-                print(f"  {seq.name} {method}: ERROR {r['error']}", flush=True)
-            else:
-                print(f"  {seq.name} {method}: {r['fps']:.1f} FPS, ATE {r['ate_cm']:.2f} cm, "
-                      f"RO {r['ro_glookups_s']:.3f} G/s, peak {r['peak_kib'] / 1024:.0f} MiB", flush=True)
-        rows += [_merge_reps(rs) for rs in runs.values()]
-    return rows
 
 
 def _merge_reps(rs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -398,9 +359,6 @@ def main(argv: list[str] | None = None) -> int:
                     help="where the rendered walks are kept")
     ap.add_argument("--json", help="also write all results to this JSON file")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per run")
-    ap.add_argument("--real", nargs="*", default=None, metavar="SEQ",
-                    help="instead: our tracker, dense vs sparse, on real sequences (names under ../shared/data or "
-                         "paths; none given: the shared TUM / 7-Scenes ones) at their default voxel size")
     ap.add_argument("--reps", type=int, default=1,
                     help="runs of each method, interleaved; FPS = their median (min-max shown), the rest from run 1")
     a = ap.parse_args(argv)
@@ -421,14 +379,6 @@ def main(argv: list[str] | None = None) -> int:
           f"dense cap {a.dense_max_gib:g} GiB")
     data = Path(a.data)
     rows: list[dict[str, Any]] = []
-    if a.real is not None:
-        rows = run_real(a.real or REAL_SEQS, [m for m in methods if m != "open3d"], max(1, a.reps), a.timeout,
-                        a.max_frames)
-        print()
-        print(table(rows))
-        if a.json:
-            Path(a.json).write_text(json.dumps(rows, indent=1, default=float))
-        return 0
     for size in sizes:
         seq = make_sequence(size, data, width, height, a.seed, a.speed)
         meta = json.loads((seq / "synth.json").read_text())
