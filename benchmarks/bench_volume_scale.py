@@ -74,39 +74,6 @@ def _reset_peak() -> bool:
 
 
 # ---------------------------------------------------------------------- which volumes exist
-def sparse_available() -> bool:
-    """Whether this checkout's TSDFVolume has sparse storage (branch issue19: ``TSDFVolume(..., sparse=True)``)."""
-    import inspect
-
-    from profusion_live.fusion.volume import TSDFVolume
-
-    return "sparse" in inspect.signature(TSDFVolume.__init__).parameters
-
-
-def _dense_cfg_overrides() -> dict[str, Any]:
-    """Volume config fields that keep ``Reconstruction`` on the dense grid (sparse is the default after #19)."""
-    import dataclasses
-
-    from profusion_live.config import VolumeConfig
-
-    return {"storage": "dense"} if "storage" in {f.name for f in dataclasses.fields(VolumeConfig)} else {}
-
-
-def _sparse_cfg_overrides() -> dict[str, Any] | None:
-    """Volume config fields that select the sparse store in ``Reconstruction`` (``volume.storage: sparse``), or
-    None where the config has no such option yet (the worker then swaps a sparse volume in by hand)."""
-    import dataclasses
-
-    from profusion_live.config import VolumeConfig
-
-    names = {f.name for f in dataclasses.fields(VolumeConfig)}
-    if "storage" in names:
-        return {"storage": "sparse"}
-    if "sparse" in names:
-        return {"sparse": True}
-    return None
-
-
 def dense_box(bounds_lo: np.ndarray, bounds_hi: np.ndarray, cam0: np.ndarray, voxel: float,
               max_gib: float, margin: float = 0.16) -> tuple[np.ndarray, tuple[int, int, int], bool]:
     """Origin and dims of the dense grid: the storey's bounds (+ ``margin``) when that fits ``max_gib``, else the
@@ -234,8 +201,8 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
             if method == "dense":
                 vol = TSDFVolume(tuple(spec["dims"]), voxel, np.asarray(spec["origin"]), trunc, depth_max=dmax)
             else:
-                vol = TSDFVolume.around_camera((64, 64, 64), voxel, (0.5, 0.5, 0.5), first.T_world_cam_gt,
-                                               trunc=trunc, depth_max=dmax, sparse=True)
+                vol = TSDFVolume.around_camera((64, 64, 64), voxel, (0.5, 0.5, 0.5), pose0, trunc=trunc,
+                                               depth_max=dmax, sparse=True)      # grows as the walk goes
             for f in frames():
                 if n >= n_frames:
                     break
@@ -248,28 +215,13 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
             from profusion_live.eval.trajectory import ate
             from profusion_live.pipeline.reconstruct import Reconstruction
 
-            vo: dict[str, Any] = {"voxel_size": voxel, "trunc": trunc, "depth_max": dmax}
+            vo: dict[str, Any] = {"voxel_size": voxel, "trunc": trunc, "depth_max": dmax, "storage": method}
             if method == "dense":
-                vo.update(_dense_cfg_overrides())
                 ext = np.asarray(spec["dims"]) * voxel
                 vo.update(dims=tuple(spec["dims"]),
                           first_cam=tuple(float(v) for v in (cam0 - np.asarray(spec["origin"])) / ext))
-            sparse_cfg = _sparse_cfg_overrides() if method == "sparse" else None
-            if method == "sparse" and sparse_cfg is None:
-                vo.update(dims=(8, 8, 8))              # replaced below
-            elif sparse_cfg:
-                vo.update(sparse_cfg)
-            cfg = load_config().with_overrides(volume=vo)
+            cfg = load_config().with_overrides(volume=vo)   # sparse: the default window, growing
             rec = Reconstruction(cfg, ds.layout, first_pose=pose0)
-            if method == "sparse" and sparse_cfg is None:
-                from profusion_live.tracking.tracker import make_tracker
-
-                v = rec.vcfg
-                rec.volume = TSDFVolume.around_camera((64, 64, 64), v.voxel_size, (0.5, 0.5, 0.5), pose0,
-                                                      trunc=v.trunc, max_weight=v.max_weight, depth_max=v.depth_max,
-                                                      mark_stride=v.mark_stride, device=v.device, sparse=True)
-                rec.tracker = make_tracker(rec.volume, cfg.tracking, v)
-                out["sparse_swapped_in"] = True
             vol = rec.volume
             for f in frames():
                 if n >= n_frames:
@@ -370,9 +322,6 @@ def main(argv: list[str] | None = None) -> int:
     poses = a.poses or (["gt"] if a.quick else ["gt", "tracked"])
     width, height = a.width or (320 if a.quick else 640), a.height or (240 if a.quick else 480)
     methods = list(a.methods)
-    if "sparse" in methods and not sparse_available():
-        print("sparse volume: not in this checkout (branch issue19 not merged); column skipped")
-        methods.remove("sparse")
     from profusion_live import ops
 
     print(f"kernels: {ops.backend()}; {width}x{height}, walk {a.speed:g} m/s, depth <= {a.depth_max:g} m, "
