@@ -19,7 +19,8 @@ Every run is a fresh subprocess (``--worker``) that streams the frames from disk
 - ``compl. 5 cm``: share of the ground-truth surface *seen by the walk* (reference mesh samples within
   5 cm of a back-projected depth pixel) that lies within 5 cm of the extracted mesh; ``in dense box``: the
   same over the part the dense grid covers (the dense grid is fitted to the storey when it needs at most
-  ``--dense-max-gib``, else it is the largest full-height square around the first camera within that).
+  ``--dense-max-gib``, else it is the largest full-height square around the first camera within that), each
+  method's mesh samples there thinned to one count (:func:`box_completeness`).
 
 The speed targets on the shared *real* sequences (FPS, RO G lookups/s, dense vs sparse) are measured by
 ``benchmarks/bench_sparse.py`` (``--e2e``).
@@ -290,6 +291,28 @@ def _merge_reps(rs: list[dict[str, Any]]) -> dict[str, Any]:
     return row
 
 
+def box_completeness(runs: list[dict[str, Any]], ref: np.ndarray, box: tuple[np.ndarray, np.ndarray],
+                     seed: int = 0) -> None:
+    """``compl5_dense_box`` of each run: its mesh samples inside the dense grid's box, thinned to the count of
+    the run with the fewest there, against the reference inside it (each run samples its whole mesh with the
+    same count: a dense grid covering part of the storey would otherwise be sampled more densely there)."""
+    lo, hi = box
+    inside = {}
+    for r in runs:
+        if "error" not in r:
+            p = np.load(r["points_out"])
+            inside[id(r)] = p[np.all((p >= lo) & (p <= hi), axis=1)]
+    if not inside:
+        return
+    n = min(len(p) for p in inside.values())
+    for r in runs:
+        if id(r) in inside:
+            p = inside[id(r)]
+            p = p[np.random.default_rng(seed).choice(len(p), n, replace=False)] if len(p) > n else p
+            r["compl5_dense_box"], _ = completeness(p, ref, box)
+            r["box_samples"] = int(n)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -359,10 +382,10 @@ def main(argv: list[str] | None = None) -> int:
                     if "error" not in r:
                         pts = np.load(spec["points_out"])
                         r["compl5"], r["acc_cm"] = completeness(pts, ref, None)
-                        r["compl5_dense_box"], _ = completeness(pts, ref, dbox)
-                    r["rep"] = rep
+                    r["rep"], r["points_out"] = rep, spec["points_out"]
                     runs.setdefault(method, []).append(r)
                     _print_row(r)
+                box_completeness([x for rs in runs.values() for x in rs], ref, dbox)
                 rows += [_merge_reps(rs) for rs in runs.values()]
     print()
     print(table(rows))
@@ -391,7 +414,7 @@ def _print_row(r: dict[str, Any]) -> None:
         return
     print(f"  {r['size']} {r['voxel'] * 100:g} cm {r['method']} {r['poses']}: {r['frames']} frames, "
           f"peak {r['peak_kib'] / 1024:.0f} MiB, volume {r['volume_bytes'] / MIB:.0f} MiB, {r['fps']:.1f} FPS, "
-          f"compl5 {r['compl5']:.3f} (dense box {r['compl5_dense_box']:.3f}), run {r['wall_s']:.0f} s", flush=True)
+          f"compl5 {r['compl5']:.3f}, run {r['wall_s']:.0f} s", flush=True)
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -413,7 +436,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             continue
         out.append(f"| {r['extent']} | {r['frames']} | {r['voxel'] * 100:g} cm | {r['poses']} | {m} | "
                    f"{r['peak_kib'] / 1024:.0f} | {r['volume_bytes'] / MIB:.0f} | {_fmt(r['mesh_peak_kib'] / 1024, '.0f')} | "
-                   f"{fps} | {_fmt(ratio, '.2f')} | {_fmt(r['compl5'], '.3f')} | {_fmt(r['compl5_dense_box'], '.3f')} | "
+                   f"{fps} | {_fmt(ratio, '.2f')} | {_fmt(r['compl5'], '.3f')} | {_fmt(r.get('compl5_dense_box'), '.3f')} | "
                    f"{_fmt(r['acc_cm'], '.2f')} | {_rng(r, 'ate_cm')} | {_rng(r, 'ro_glookups_s')} |")
     return "\n".join(out)
 
