@@ -4,6 +4,8 @@ build without CUDA, and the --device resolution."""
 from __future__ import annotations
 
 import os
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -52,7 +54,7 @@ class Case:
         pose = torch.from_numpy(self.T.astype(np.float32)).to(self.dev)
         return (pts, self.particles, s, pose, self.ref_cw, self.intr, 640, 480, self.tsdf, *self.dims, self.geom, simd)
 
-    def iterate_args(self, pts, scale=0.03, simd=0):
+    def step_args(self, pts, scale=0.03, simd=0):
         s = torch.full((6,), scale, dtype=torch.float64, device=self.dev)
         pose = torch.from_numpy(self.T).to(self.dev)
         return (pts, self.particles, s, pose, self.ref_cw, self.intr, 640, 480, self.tsdf, *self.dims, self.geom, 200,
@@ -75,6 +77,18 @@ class Case:
         return (self.depth, self.color, self.intr, cw, self.tsdf.clone(), self.weight.clone(), self.rgb.clone(),
                 *self.dims, self.geom, 0.08, 40, 5.0, 2)
 
+    def integrate_mark_args(self):
+        cw = f32(np.linalg.inv(self.T)).to(self.dev)
+        return (self.depth, self.intr, cw, *self.dims, self.geom, 0.08, 5.0, 2)
+
+    def integrate_ex_args(self, deintegrate=False):
+        pw = torch.rand(self.depth.shape, generator=torch.Generator().manual_seed(5)).clamp_(0.05, 1.0).to(self.dev)
+        return (*self.integrate_args(), pw, 4, deintegrate)
+
+    def refine_args(self, pts, simd=0):
+        pose = torch.from_numpy(self.T).to(self.dev)
+        return (pts, pose, self.tsdf, *self.dims, self.geom, 0.08, 0.01, simd)
+
 
 @pytest.fixture(scope="module")
 def cpu_case():
@@ -89,20 +103,32 @@ def cuda_case():
 
 
 # --------------------------------------------------------------------------------------------------- CPU (here)
-OPS = ["ro_sample_points", "ro_fitness", "ro_iterate", "ro_loop", "integrate", "register_depth"]
+OPS = ["ro_sample_points", "ro_fitness", "ro_step", "ro_loop", "integrate", "integrate_mark", "register_depth"]
+CPU_ONLY_OPS = ["integrate_ex", "refine_accumulate"]  # no CUDA body yet (bindings_cuda.cpp: cpu_only)
 
 
 def _args(case: Case, name: str):
     pts = case.points()
     return {"ro_sample_points": (case.depth, 8, 5, *TUM_INTR, 0.1, 5.0), "ro_fitness": case.fitness_args(pts),
-            "ro_iterate": case.iterate_args(pts), "ro_loop": case.loop_args(iterations=6),
-            "integrate": case.integrate_args(), "register_depth": case.register_args()}[name]
+            "ro_step": case.step_args(pts), "ro_loop": case.loop_args(iterations=6),
+            "integrate": case.integrate_args(), "register_depth": case.register_args(),
+            "integrate_mark": case.integrate_mark_args(),
+            "integrate_ex": case.integrate_ex_args(), "refine_accumulate": case.refine_args(pts)}[name]
 
 
 @needs_ext
-@pytest.mark.parametrize("name", OPS)
+@pytest.mark.parametrize("name", OPS + CPU_ONLY_OPS)
 def test_opcheck_cpu(cpu_case, name):
     torch.library.opcheck(getattr(P, name), _args(cpu_case, name))
+
+
+@needs_ext
+def test_opcheck_covers_every_kernel_op():
+    """Every op of the library is opcheck-ed above, but the host utilities (cpu_simd_level, cuda_built,
+    advise_hugepage: no tensor result, nothing to trace)."""
+    text = (Path(__file__).resolve().parents[1] / "kernels" / "bindings.cpp").read_text()
+    defined = set(re.findall(r'm\.def\("(\w+)\(', text))
+    assert defined - {"cpu_simd_level", "cuda_built", "advise_hugepage"} == set(OPS + CPU_ONLY_OPS)
 
 
 @needs_ext
@@ -110,7 +136,7 @@ def test_build_without_cuda_gives_one_clear_line():
     if ops.cuda_built():
         pytest.skip("this build has the CUDA kernels")
     ks = torch._C.DispatchKeySet(torch._C.DispatchKey.CUDA)
-    for name in OPS:  # the CUDA slot of every op holds the stub of bindings.cpp
+    for name in OPS + CPU_ONLY_OPS:  # the CUDA slot of every op holds the stub of bindings.cpp
         with pytest.raises(RuntimeError, match=f"profusion::{name}: profusion_live._C was built without CUDA"):
             getattr(P, name).default.redispatch(ks, *(_args_stub(name)))
 
@@ -119,10 +145,13 @@ def _args_stub(name: str):
     z = torch.zeros(1)
     return {"ro_sample_points": (torch.zeros(4, 4), 1, 1, 1.0, 1.0, 1.0, 1.0, 0.1, 8.0),
             "ro_fitness": (z, z, z, z, z, z, 1, 1, z, 8, 8, 8, z, -1),
-            "ro_iterate": (z, z, z, z, z, z, 1, 1, z, 8, 8, 8, z, 1, -1),
+            "ro_step": (z, z, z, z, z, z, 1, 1, z, 8, 8, 8, z, 1, -1),
             "ro_loop": (z, 1.0, 1.0, 1.0, 1.0, 0.1, 8.0, [z], [1], z, z, 0.5, True, z, z, 1, 1, z, 8, 8, 8, z, 0.09,
                         2, True, 0.003, 0.3, 1, -1, 0.0, 4),
             "integrate": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2),
+            "integrate_mark": (z, z, z, 8, 8, 8, z, 0.04, 8.0, 2),
+            "integrate_ex": (z, z, z, z, z, z, z, 8, 8, 8, z, 0.04, 40, 8.0, 2, z, 1, False),
+            "refine_accumulate": (z, z, z, 8, 8, 8, z, 0.04, 0.01, -1),
             "register_depth": (z, z, z, z, 1, 1, 0.05, 8)}[name]
 
 
@@ -212,13 +241,14 @@ def test_cuda_fitness_random_volume():
 
 
 @_cuda
-def test_cuda_iterate_matches_cpu(cpu_case, cuda_case):
+def test_cuda_step_matches_cpu(cpu_case, cuda_case):
     pts = cpu_case.points(8, 5)
-    o_c = P.ro_iterate(*cpu_case.iterate_args(pts, simd=0))
-    o_g = P.ro_iterate(*cuda_case.iterate_args(pts.cuda())).cpu()
-    assert o_g[17] == o_c[17] and o_g[25] == o_c[25]  # ok, count0
-    assert abs(float(o_g[26] - o_c[26])) <= 1  # n_better (a fit within float rounding of fit0 may flip)
-    torch.testing.assert_close(o_g[:17], o_c[:17], rtol=1e-5, atol=1e-6)
+    c = ops.RoStep.unpack(P.ro_step(*cpu_case.step_args(pts, simd=0)).numpy())
+    g = ops.RoStep.unpack(P.ro_step(*cuda_case.step_args(pts.cuda())).cpu().numpy())
+    assert g.ok == c.ok and g.count0 == c.count0
+    assert abs(g.n_better - c.n_better) <= 1  # a fit within float rounding of fit0 may flip
+    np.testing.assert_allclose(g.pose, c.pose, rtol=1e-5, atol=1e-6)
+    assert abs(g.fit - c.fit) <= 1e-6 + 1e-5 * abs(c.fit)
 
 
 @_cuda
@@ -229,10 +259,9 @@ def test_cuda_loop_matches_cpu_and_graph_replay_is_exact(cpu_case, cuda_case, mo
         monkeypatch.setenv("PROFUSION_CUDA_GRAPH", graph)
         outs.append(P.ro_loop(*cuda_case.loop_args()).cpu())
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])  # deterministic kernels
-    o_g = outs[0]
-    T_c, T_g = o_c[:16].reshape(4, 4).numpy(), o_g[:16].reshape(4, 4).numpy()
-    assert np.linalg.norm(T_c[:3, 3] - T_g[:3, 3]) < 5e-4
-    assert abs(float(o_c[16] - o_g[16])) < 1e-3
+    c, g = ops.RoLoopResult.unpack(o_c.numpy()), ops.RoLoopResult.unpack(outs[0].numpy())
+    assert np.linalg.norm(c.pose[:3, 3] - g.pose[:3, 3]) < 5e-4
+    assert abs(c.fit - g.fit) < 1e-3
 
 
 @_cuda

@@ -7,7 +7,7 @@ import io
 import numpy as np
 import pytest
 import torch
-from test_ops import compare_fitness, f32, load_tum, make_pose, random_particles, tum_volume, TUM_INTR, backproject
+from test_ops import TUM_INTR, backproject, compare_fitness, f32, load_tum, make_pose, random_particles, tum_volume
 from test_refine import K, render, room_poses
 
 from profusion_live import ops
@@ -87,7 +87,7 @@ def test_lookups_in_unallocated_bricks_read_unobserved(level):
                           pool, dims, geom, simd=level, table=table)
     assert int(c.min()) > 0 and torch.equal(s, c.float())
     acc = ops.refine_accumulate(pts, np.eye(4), pool, dims, geom, 0.1, simd=level, table=table)
-    assert acc[28] == 0
+    assert acc.n == 0
 
 
 @needs_ext
@@ -139,16 +139,19 @@ def test_integrate_and_refine_through_the_table():
     for level in LEVELS:
         a_d = ops.refine_accumulate(pts, pose, dense[0], dims, geom, 0.06, simd=level)
         a_s = ops.refine_accumulate(pts, pose, pools[0][0], dims, geom, 0.06, simd=level, table=table)
-        assert a_d[28] > 100 and np.array_equal(a_d, a_s)
+        assert a_d.n > 100 and a_d.n == a_s.n and a_d.cost == a_s.cost
+        assert np.array_equal(a_d.H, a_s.H) and np.array_equal(a_d.g, a_s.g)
     a_r = ref.refine_accumulate(pts, pose, pools[0][0], dims, geom, 0.06, 0.01, table=table)
-    np.testing.assert_allclose(a_r, ops.refine_accumulate(pts, pose, dense[0], dims, geom, 0.06, simd=0),
-                               rtol=1e-4, atol=1e-6)
+    a_k = ops.refine_accumulate(pts, pose, dense[0], dims, geom, 0.06, simd=0)
+    assert a_r.n == a_k.n
+    np.testing.assert_allclose(a_r.H, a_k.H, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(a_r.g, a_k.g, rtol=1e-4, atol=1e-6)
     parts = random_particles(1024, gen)
     ref_cw = f32(np.linalg.inv(frames[2][2]))
-    got_d = ops.ro_iterate(pts, parts, np.full(6, 0.03), pose, ref_cw, intr, (640, 480), dense[0], dims, geom, 200)
-    got_s = ops.ro_iterate(pts, parts, np.full(6, 0.03), pose, ref_cw, intr, (640, 480), pools[0][0], dims, geom,
-                           200, table=table)
-    assert got_d[2] and np.array_equal(got_d[0], got_s[0]) and got_d[1] == got_s[1]
+    got_d = ops.ro_step(pts, parts, np.full(6, 0.03), pose, ref_cw, intr, (640, 480), dense[0], dims, geom, 200)
+    got_s = ops.ro_step(pts, parts, np.full(6, 0.03), pose, ref_cw, intr, (640, 480), pools[0][0], dims, geom,
+                        200, table=table)
+    assert got_d.ok and np.array_equal(got_d.pose, got_s.pose) and got_d.fit == got_s.fit
 
 
 # ----------------------------------------------------------------------------------------------- the volume
@@ -177,7 +180,7 @@ def test_sparse_volume_allocates_what_integration_touches(fused):
     for a, b in zip(vd.bricks(ids), vs.bricks(ids)):
         assert np.array_equal(a, b)
     assert vs.capacity >= vs.n_slots == len(ids) + 1 and vs.n_allocated < 0.5 * vd.n_bricks
-    assert vs.memory_bytes == vs.capacity * 512 * 6 + vs.n_bricks * 4
+    assert vs.memory_bytes == vs.capacity * 512 * 6 + vs.n_bricks * 5  # pool + table and touched flags
     # reading bricks that were never touched: the empty brick
     free = np.flatnonzero(~vs.touched)[:5]
     t, w, c = vs.bricks(free)
@@ -215,7 +218,8 @@ def test_window_growth_preserves_content():
     poses = room_poses()
     big = TSDFVolume((160, 128, 160), VS, np.array([-0.453125] * 3), trunc=0.1, depth_max=6.0, sparse=True,
                      grow=False)
-    small = TSDFVolume((32, 32, 32), VS, np.array([1.296875, 1.046875, 0.546875]), trunc=0.1, depth_max=6.0, sparse=True)
+    small = TSDFVolume((32, 32, 32), VS, np.array([1.296875, 1.046875, 0.546875]), trunc=0.1, depth_max=6.0,
+                       sparse=True)
     for i, T in enumerate(poses):
         col = np.random.default_rng(i).integers(0, 256, (K.height, K.width, 3), dtype=np.uint8)
         big.integrate(render(T), col, K, T)
@@ -301,3 +305,42 @@ def test_extract_mesh_dense_crop_helper_matches():
     assert np.array_equal(tt, t) and np.array_equal(cc, c)
     m1, m2 = extract_mesh(tt, ww, cc, o, 0.1), extract_mesh(t, w, c, np.zeros(3), 0.1)
     assert np.array_equal(m1.faces, m2.faces)
+
+
+@needs_ext
+def test_spill_evicts_far_bricks_to_disk_and_brings_them_back(tmp_path):
+    """With --spill, a volume at its memory cap moves the bricks farthest from the camera to disk and loads them
+    back when a frame touches them again: in the end it holds exactly the bricks of an uncapped volume."""
+    poses = room_poses() + room_poses()[::-1]  # walk there and back: evicted bricks are touched again
+    kw = dict(trunc=0.03, depth_max=6.0, sparse=True)
+    free = TSDFVolume((64, 64, 64), 1 / 128, np.array([1.5, 1.1, 0.5]), **kw)
+    capped = TSDFVolume((64, 64, 64), 1 / 128, np.array([1.5, 1.1, 0.5]), max_memory=20 * 2**20,
+                        spill=tmp_path / "spill", **kw)
+    for T in poses:
+        free.integrate(render(T), None, K, T)
+        capped.integrate(render(T), None, K, T)
+        assert capped.memory_bytes <= 20 * 2**20
+    assert capped._spill_files and free.n_allocated * 512 * 6 > 20 * 2**20
+    a, b = free.all_bricks(), capped.all_bricks()
+    oa, ob = np.lexsort(a[0].T[::-1]), np.lexsort(b[0].T[::-1])
+    for x, y in zip(a, b):
+        assert np.array_equal(x[oa], y[ob])
+    capped.save(tmp_path / "v.npz")
+    back = TSDFVolume.load(tmp_path / "v.npz")
+    assert back.n_allocated == len(a[0])
+
+
+@needs_ext
+def test_weighted_fusion_and_deintegration_on_a_sparse_volume():
+    """integrate_ex through the table: weighted fusion and de-integration give the dense grid's bricks exactly."""
+    vd = _room_volume(False, weighting="depth")
+    vs = _room_volume(True, grow=False, weighting="depth")
+    poses = room_poses(3)
+    for v in (vd, vs):
+        for T in poses:
+            v.integrate(render(T), None, K, T)
+        v.deintegrate(render(poses[1]), None, K, poses[1])
+    ids = np.flatnonzero(vd.touched)
+    assert np.array_equal(vd.touched, vs.touched) and len(ids) > 100
+    for a, b in zip(vd.bricks(ids), vs.bricks(ids)):
+        assert np.array_equal(a, b)

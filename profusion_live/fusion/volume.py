@@ -100,6 +100,8 @@ def _gpu_free_bytes(device: torch.device) -> int:
 
 SLOT_CHUNK = 4096
 """Smallest growth of a sparse volume's brick pool (slots of 8^3 voxels: 12 MiB)."""
+WINDOW_BYTES_PER_BRICK = 4 + 1
+"""A sparse volume's bytes per brick of its window: the int32 brick table and the ``touched`` flag."""
 WINDOW_MARGIN_BRICKS = 16
 """A sparse volume's window grows to keep this many bricks (1.28 m at 1 cm) around everything a frame touches."""
 
@@ -109,7 +111,7 @@ class VolumeFullError(ConfigError):
 
 
 def _gib(n: float) -> str:
-    return f"{n / 2**30:.2f} GiB"
+    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
 
 
 class TSDFVolume:
@@ -130,10 +132,10 @@ class TSDFVolume:
                  max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2,
                  device: str | torch.device = "cpu",
                  weighting: str = "none", sparse: bool = False, grow: bool | None = None,
-                 max_memory: float | None = None) -> None:
-        dims = tuple(int(d) for d in dims)
-        if len(dims) != 3 or any(d <= 0 or d % 8 for d in dims):
-            raise ConfigError(f"volume dims must be positive multiples of 8, got {dims}")
+                 max_memory: float | None = None, spill: str | Path | None = None) -> None:
+        if len(dims) != 3 or any(int(d) <= 0 or int(d) % 8 for d in dims):
+            raise ConfigError(f"volume dims must be positive multiples of 8, got {tuple(dims)}")
+        dims = (int(dims[0]), int(dims[1]), int(dims[2]))
         self.device = torch.device(device)
         """Where the volume lives; RO and fusion run there (``ops`` dispatch on the tensors' device)."""
         self.sparse = bool(sparse)
@@ -172,9 +174,29 @@ class TSDFVolume:
         self.frames_integrated = 0
         self.carve_free_space = False
         """Free-space carving on every :meth:`integrate` (``volume.carve_free_space``)."""
+        self.spill_dir = None if spill is None else Path(spill)
+        """Sparse: where bricks far from the camera go when the memory cap is reached (None: the cap is an error)."""
+        if self.spill_dir is not None:
+            if not self.sparse:
+                raise ConfigError("--spill needs a sparse volume (volume.storage: sparse)")
+            try:
+                self.spill_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise ConfigError(f"cannot create the spill folder {self.spill_dir}: {e}") from None
+        self._spill_files: list[Path] = []
+        self._spilled: dict[tuple[int, int, int], tuple[int, int]] = {}
+        """Brick coordinates -> (spill file, row) of the bricks evicted to disk and not loaded back."""
+        self._cam = np.zeros(3)
         self.table: torch.Tensor | None = None
         """Sparse: int32 [n_bricks] pool slot of every brick of the window (0 = not allocated); dense: None."""
         self._set_window(dims, self.brick_offset)
+        if self.sparse:
+            need = self.n_bricks * WINDOW_BYTES_PER_BRICK + self._pool_bytes(SLOT_CHUNK)
+            if need > self.max_memory:
+                raise VolumeFullError(
+                    f"the volume window {dims[0]}x{dims[1]}x{dims[2]} voxels needs {_gib(need)} for its brick table "
+                    f"and first bricks > volume.max_memory {_gib(self.max_memory)} (available: {_gib(avail)}); "
+                    f"use a larger --voxel-size or smaller --dims (the window grows as needed)")
         self.touched = np.zeros(self.n_bricks, dtype=bool)
         """Bricks of the window that hold data (integrated; for a sparse volume: allocated)."""
         if self.sparse:
@@ -194,13 +216,13 @@ class TSDFVolume:
             self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8, device=dev)
 
     # ------------------------------------------------------------------ sparse storage
-    def _set_window(self, dims: tuple[int, int, int], brick_offset: np.ndarray) -> None:
-        self.dims = tuple(int(d) for d in dims)
+    def _set_window(self, dims: tuple[int, ...], brick_offset: np.ndarray) -> None:
+        self.dims: tuple[int, int, int] = (int(dims[0]), int(dims[1]), int(dims[2]))
         self.brick_dims = (self.dims[0] // 8, self.dims[1] // 8, self.dims[2] // 8)
         self.n_bricks = int(np.prod(self.brick_dims))
         self.brick_offset = np.asarray(brick_offset, dtype=np.int64).copy()
         self.origin = self.anchor + self.brick_offset * 8 * self.voxel_size
-        self.geom = torch.tensor([*self.origin, self.voxel_size], dtype=torch.float32, device=self.device)
+        self.geom = ops.volume_geom(self.origin, self.voxel_size, self.device)
 
     def _pool_bytes(self, slots: int) -> int:
         return slots * 512 * BYTES_PER_VOXEL
@@ -226,19 +248,25 @@ class TSDFVolume:
         self.slot_coords = sc
         self.capacity = capacity
 
-    def _ensure_slots(self, n_new: int) -> None:
+    def _ensure_slots(self, n_new: int, keep: np.ndarray | None = None) -> None:
         need = self.n_slots + n_new
         if need <= self.capacity:
             return
         cap = max(need, self.capacity + max(SLOT_CHUNK, self.capacity // 2))  # amortised: grow by half
-        table_b = self.n_bricks * 4
-        if self._pool_bytes(cap) + table_b > self.max_memory:
-            cap = need
-            if self._pool_bytes(cap) + table_b > self.max_memory:
+        table_b = self.n_bricks * WINDOW_BYTES_PER_BRICK
+        limit = max(0, self.max_memory - table_b) // self._pool_bytes(1)  # slots under the cap
+        if cap > limit:
+            cap = limit
+            if cap < need:
+                if self.spill_dir is not None:
+                    if limit > self.capacity:
+                        self._alloc_pool(limit)
+                    if self._spill(need - self.capacity, need - self.capacity + self.capacity // 4, keep):
+                        return
                 raise VolumeFullError(
                     f"the volume reached its memory cap: {need - 1} bricks need "
-                    f"{_gib(self._pool_bytes(cap) + table_b)} > volume.max_memory {_gib(self.max_memory)}; "
-                    f"raise volume.max_memory or use a larger --voxel-size")
+                    f"{_gib(self._pool_bytes(need) + table_b)} > volume.max_memory {_gib(self.max_memory)}; "
+                    f"raise volume.max_memory, use a larger --voxel-size or --spill DIR")
         self._alloc_pool(cap)
 
     def allocate(self, ids: torch.Tensor) -> int:
@@ -252,14 +280,111 @@ class TSDFVolume:
         n = int(new.size)
         if n == 0:
             return 0
-        self._ensure_slots(n)
+        self._ensure_slots(n, keep=ids_np[self.touched[ids_np]])
         s0 = self.n_slots
         slots = torch.arange(s0, s0 + n, dtype=torch.int32)
+        assert self.table is not None
         self.table[torch.from_numpy(new).to(self.device)] = slots.to(self.device)
-        self.slot_coords[s0:s0 + n] = self._ids_to_coords(new)
+        coords = self._ids_to_coords(new)
+        self.slot_coords[s0:s0 + n] = coords
         self.n_slots += n
         self.touched[new] = True
+        if self._spilled:
+            self._unspill(coords, np.arange(s0, s0 + n))
         return n
+
+    # ------------------------------------------------------------------ spilling (sparse, --spill DIR)
+    def _pool_views(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        n = self.tsdf.numel() // 512
+        return self.tsdf[: n * 512].view(n, 512), self.weight.view(n, 512), self.rgb.view(n, 512, 3)
+
+    def _spill(self, n_min: int, n_free: int, keep: np.ndarray | None) -> bool:
+        """Evict up to ``n_free`` (at least ``n_min``) allocated bricks, the farthest from the camera, never those
+        in ``keep`` (window ids), to a file in ``spill_dir`` and compact the pool; False if fewer than ``n_min``
+        can go."""
+        used = np.arange(1, self.n_slots)
+        if keep is not None and keep.size:
+            protect = self.slots(keep).cpu().numpy()
+            used = np.setdiff1d(used, protect, assume_unique=False)
+        n_free = min(n_free, used.size)
+        if n_free < n_min or n_free <= 0:
+            return False
+        centre = self.anchor + (self.slot_coords[used] * 8 + 4) * self.voxel_size
+        far = used[np.argsort(-np.linalg.norm(centre - self._cam, axis=1), kind="stable")[:n_free]]
+        far.sort()
+        t, w, c = self._pool_views()
+        sel = torch.from_numpy(far).to(self.device)
+        coords = self.slot_coords[far].copy()
+        assert self.spill_dir is not None and self.table is not None
+        f = self.spill_dir / f"spill_{len(self._spill_files):05d}.npz"
+        try:
+            np.savez(f, coords=coords, tsdf=t[sel].cpu().numpy(), weight=w[sel].cpu().numpy(),
+                     rgb=c[sel].cpu().numpy())
+        except OSError as e:
+            raise ConfigError(f"cannot write spilled bricks to {f}: {e}") from None
+        fi = len(self._spill_files)
+        self._spill_files.append(f)
+        for r, cc in enumerate(coords):
+            self._spilled[(int(cc[0]), int(cc[1]), int(cc[2]))] = (fi, r)
+        ids = self._coords_to_ids(coords)
+        self.table[torch.from_numpy(ids).to(self.device)] = 0
+        self.touched[ids] = False
+        # compact: the surviving slots above the new end move into the holes
+        n_keep = self.n_slots - far.size
+        holes = far[far < n_keep]
+        movers = np.setdiff1d(np.arange(n_keep, self.n_slots), far)
+        if holes.size:
+            h, m = torch.from_numpy(holes).to(self.device), torch.from_numpy(movers).to(self.device)
+            t[h], w[h], c[h] = t[m], w[m], c[m]
+            self.slot_coords[holes] = self.slot_coords[movers]
+            self.table[torch.from_numpy(self._coords_to_ids(self.slot_coords[holes])).to(self.device)] = \
+                h.to(torch.int32)
+        t[n_keep:self.n_slots] = 1.0
+        w[n_keep:self.n_slots] = 0
+        c[n_keep:self.n_slots] = 0
+        self.n_slots = n_keep
+        log.info("volume: %d bricks far from the camera spilled to %s (%d in memory)", far.size, f, n_keep - 1)
+        return True
+
+    def _unspill(self, coords: np.ndarray, slots: np.ndarray) -> None:
+        """Load the spilled bricks among ``coords`` (just allocated at ``slots``) back from disk."""
+        hits = [(i, self._spilled.pop((int(a), int(b), int(c)))) for i, (a, b, c) in enumerate(coords)
+                if (int(a), int(b), int(c)) in self._spilled]
+        if not hits:
+            return
+        t, w, c = self._pool_views()
+        by_file: dict[int, list[tuple[int, int]]] = {}
+        for i, (fi, r) in hits:
+            by_file.setdefault(fi, []).append((i, r))
+        for fi, rows in by_file.items():
+            z = np.load(self._spill_files[fi])
+            ii = np.array([i for i, _ in rows])
+            rr = np.array([r for _, r in rows])
+            sel = torch.from_numpy(slots[ii]).to(self.device)
+            t[sel] = torch.from_numpy(z["tsdf"][rr]).to(self.device)
+            w[sel] = torch.from_numpy(z["weight"][rr]).to(self.device)
+            c[sel] = torch.from_numpy(z["rgb"][rr]).to(self.device)
+
+    def _coords_to_ids(self, coords: np.ndarray) -> np.ndarray:
+        rel = np.asarray(coords, dtype=np.int64) - self.brick_offset
+        nb = self.brick_dims
+        return (rel[:, 0] * nb[1] + rel[:, 1]) * nb[2] + rel[:, 2]
+
+    def all_bricks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(brick coordinates [n,3], tsdf, weight, rgb) of every brick holding data: in memory and spilled."""
+        ids = np.flatnonzero(self.touched)
+        coords, (t, w, c) = self.brick_coords(ids), self.bricks(ids)
+        if not self._spilled:
+            return coords, t, w, c
+        parts = [(coords, t, w, c)]
+        by_file: dict[int, list[int]] = {}
+        for fi, r in self._spilled.values():
+            by_file.setdefault(fi, []).append(r)
+        for fi, rows in by_file.items():
+            z = np.load(self._spill_files[fi])
+            rr = np.array(sorted(rows))
+            parts.append((z["coords"][rr], z["tsdf"][rr], z["weight"][rr], z["rgb"][rr]))
+        return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))  # type: ignore[return-value]
 
     def _ids_to_coords(self, ids: np.ndarray) -> np.ndarray:
         _nbx, nby, nbz = self.brick_dims
@@ -320,13 +445,14 @@ class TSDFVolume:
         new_lo = np.where(lo < 0, np.minimum(lo - m, -step), 0)
         new_hi = np.where(hi > nb, np.maximum(hi + m, nb + step), nb)
         new_nb = new_hi - new_lo
-        table_b = int(np.prod(new_nb)) * 4
+        table_b = int(np.prod(new_nb)) * WINDOW_BYTES_PER_BRICK
         if self._pool_bytes(self.capacity) + table_b > self.max_memory:
             raise VolumeFullError(
                 f"the volume reached its memory cap: a window of {new_nb[0]}x{new_nb[1]}x{new_nb[2]} bricks needs a "
                 f"{_gib(table_b)} table beside the {_gib(self._pool_bytes(self.capacity))} pool > volume.max_memory "
                 f"{_gib(self.max_memory)}; raise volume.max_memory or use a larger --voxel-size")
         off = -new_lo
+        assert self.table is not None
         table = torch.zeros(int(np.prod(new_nb)), dtype=torch.int32, device=self.device)
         table.view(*new_nb.tolist())[off[0]:off[0] + nb[0], off[1]:off[1] + nb[1], off[2]:off[2] + nb[2]] = \
             self.table.view(*nb.tolist())
@@ -340,8 +466,9 @@ class TSDFVolume:
 
     def _fit_frame(self, depth: np.ndarray, intr: Intrinsics, T_world_cam: np.ndarray, dmax: float,
                    carve: bool) -> None:
-        """:meth:`fit_window` around what a frame can touch: its depth points (every 4th pixel) within the
-        truncation band, and the camera itself when carving."""
+        """:meth:`fit_window` around what a frame can touch: its depth points (every 4th pixel; the extreme
+        0.05 % per axis ignored) within the truncation band, and the camera itself when carving. The window's
+        margin covers the rest; a brick still outside is not fused by this frame."""
         d = np.asarray(depth, dtype=np.float32)[::4, ::4]
         v, u = np.mgrid[0:depth.shape[0]:4, 0:depth.shape[1]:4]
         ok = (d > 0) & (d <= dmax)
@@ -352,7 +479,10 @@ class TSDFVolume:
         y = (v[ok] - intr.cy) / intr.fy * z
         T = np.asarray(T_world_cam, dtype=np.float64)
         p = np.stack([x, y, z], 1) @ T[:3, :3].T + T[:3, 3]
-        lo, hi = p.min(0), p.max(0)
+        if len(p) > 4000:  # a few stray depths (tens of metres off) must not blow the window (and its table) up
+            lo, hi = np.quantile(p, [0.0005, 0.9995], axis=0)
+        else:
+            lo, hi = p.min(0), p.max(0)
         if carve:
             lo, hi = np.minimum(lo, T[:3, 3]), np.maximum(hi, T[:3, 3])
         pad = self.trunc + 4 * self.voxel_size * 8  # the band, and the pixels between the subsampled ones
@@ -375,7 +505,7 @@ class TSDFVolume:
         """Bytes of the voxel storage: the grid (dense), or the pool and the brick table (sparse)."""
         if not self.sparse:
             return volume_memory_bytes(self.dims)
-        return self._pool_bytes(self.capacity) + self.n_bricks * 4
+        return self._pool_bytes(self.capacity) + self.n_bricks * WINDOW_BYTES_PER_BRICK
 
     @property
     def n_allocated(self) -> int:
@@ -399,6 +529,7 @@ class TSDFVolume:
         up = self.upload
         dmax = self.depth_max if depth_max is None else float(depth_max)
         carve = self.carve_free_space if carve is None else bool(carve)
+        self._cam = np.asarray(T_world_cam, dtype=np.float64)[:3, 3].copy()
         if self.grow:
             self._fit_frame(depth, intr, T_world_cam, dmax, carve)
         d = up("depth", np.asarray(depth, dtype=np.float32))
@@ -472,12 +603,17 @@ class TSDFVolume:
         while it holds at most ``max_crop_voxels`` voxels, else block by block over the allocated bricks only
         (:func:`profusion_live.fusion.mesh.extract_mesh_bricks`, the same mesh)."""
         from profusion_live.fusion.mesh import Mesh, extract_mesh, extract_mesh_bricks
+        if self._spilled:  # part of the map is on disk: block by block over all of it
+            coords, t, w, c = self.all_bricks()
+            return extract_mesh_bricks(coords, t, w, c, self.anchor, self.voxel_size)
         bb = self._brick_bbox()
         if bb is None:
             return Mesh.empty()
         lo, hi = bb
         if int(np.prod(hi - lo)) * 512 <= max_crop_voxels:
-            t, w, c, origin = self.dense_crop()
+            crop = self.dense_crop()
+            assert crop is not None
+            t, w, c, origin = crop
             return extract_mesh(t, w, c, origin, self.voxel_size)
         ids = np.flatnonzero(self.touched)
         t, w, c = self.bricks(ids)
@@ -491,12 +627,11 @@ class TSDFVolume:
         brick (0,0,0)'s corner), ``tsdf`` [n,512] float16, ``weight`` [n,512], ``rgb`` [n,512,3]; ``dims`` /
         ``origin`` give the window at save time. ``load`` also reads v1 files (dense brick ids)."""
         path = Path(path)
-        ids = np.flatnonzero(self.touched)
-        t, w, c = self.bricks(ids)
+        coords, t, w, c = self.all_bricks()
         buf = io.BytesIO()
         np.savez_compressed(buf, format="profusion-tsdf-v2", dims=np.array(self.dims), voxel_size=self.voxel_size,
                             origin=self.origin, anchor=self.anchor, trunc=self.trunc, max_weight=self.max_weight,
-                            depth_max=self.depth_max, sparse=self.sparse, coords=self.brick_coords(ids),
+                            depth_max=self.depth_max, sparse=self.sparse, coords=coords,
                             tsdf=t, weight=w, rgb=c)
         from profusion_live.util import atomic_write
 
@@ -529,8 +664,8 @@ class TSDFVolume:
                 saved_sparse = bool(z["sparse"])
             sp = saved_sparse if sparse is None else bool(sparse)
             offset = np.rint((origin - anchor) / (8 * vs)).astype(np.int64)
-            vol = cls(dims, vs, anchor, float(z["trunc"]), int(z["max_weight"]), float(z["depth_max"]),
-                      device=device, sparse=sp)
+            vol = cls((dims[0], dims[1], dims[2]), vs, anchor, float(z["trunc"]), int(z["max_weight"]),
+                      float(z["depth_max"]), device=device, sparse=sp)
             if np.any(offset != 0):  # the saved window started away from the anchor
                 vol._set_window(dims, offset)
             rel = coords - vol.brick_offset
