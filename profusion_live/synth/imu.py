@@ -27,7 +27,7 @@ GRAVITY = np.array([0.0, 0.0, -9.81])
 
 
 def _so3_log(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation  # type: ignore[import-untyped]
+    from scipy.spatial.transform import Rotation
 
     return Rotation.from_matrix(R).as_rotvec()
 

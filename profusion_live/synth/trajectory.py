@@ -247,7 +247,7 @@ def shake(scene: Scene, n_frames: int, fps: float = 30.0, seed: int = 0, *,
         rotvec += env[:, None] * amp * axis[None, :]
         dpos += env[:, None] * rng.uniform(*jolt_m) * dirv[None, :]
     out = base.copy()
-    from scipy.spatial.transform import Rotation  # type: ignore[import-untyped]
+    from scipy.spatial.transform import Rotation
     Rj = Rotation.from_rotvec(rotvec).as_matrix()          # camera-frame jolts
     out[:, :3, :3] = np.einsum("nij,njk->nik", base[:, :3, :3], Rj)
     out[:, :3, 3] = base[:, :3, 3] + dpos
