@@ -6,6 +6,7 @@
 // one block per touched brick, 512 threads = its voxels.
 #include <cuda_runtime.h>
 
+#include "common/cuda_scan.cuh"
 #include "common/api_cuda.h"
 #include "integrate/integrate_impl.h"
 
@@ -47,22 +48,6 @@ __global__ void __launch_bounds__(256) mark_kernel(const IntegrateParams* pp, ui
     if (t >= (int64_t)nu * nv) return;
     const int u = (int)(t % nu) * s, v = (int)(t / nu) * s;
     integrate_mark_pixel(p, u, v, [&](int64_t b) { marked[b] = 1; });
-}
-
-__device__ int block_exclusive_scan(int v, int* s, int* total) {
-    const int t = threadIdx.x;
-    s[t] = v;
-    __syncthreads();
-    for (int off = 1; off < (int)blockDim.x; off <<= 1) {
-        const int add = t >= off ? s[t - off] : 0;
-        __syncthreads();
-        s[t] += add;
-        __syncthreads();
-    }
-    const int incl = s[t];
-    *total = s[blockDim.x - 1];
-    __syncthreads();
-    return incl - v;
 }
 
 // Marked bricks per chunk of kChunk bricks (4 contiguous per thread).

@@ -10,6 +10,7 @@
 
 #include <cstdint>
 
+#include "common/cuda_scan.cuh"
 #include "common/api.h"
 #include "ro/ro_fitness_impl.h"
 #include "ro/ro_sample_impl.h"
@@ -45,24 +46,6 @@ __device__ __forceinline__ RoRef ro_ref_of(const RoFitnessArgs& a) {
     r.geom = a.geom;
     r.table = a.table;
     return r;
-}
-
-// Exclusive block-wide scan of one int per thread (blockDim.x threads, s: blockDim.x ints of shared memory).
-// Returns the exclusive prefix; *total gets the block sum. Contains __syncthreads: call from all threads.
-__device__ int block_exclusive_scan(int v, int* s, int* total) {
-    const int t = threadIdx.x;
-    s[t] = v;
-    __syncthreads();
-    for (int off = 1; off < (int)blockDim.x; off <<= 1) {
-        const int add = t >= off ? s[t - off] : 0;
-        __syncthreads();
-        s[t] += add;
-        __syncthreads();
-    }
-    const int incl = s[t];
-    *total = s[blockDim.x - 1];
-    __syncthreads();
-    return incl - v;
 }
 
 // Sum and kept count of one particle over n points (AoS [n,3]); whole block, result written by thread 0.
