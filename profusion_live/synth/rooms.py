@@ -28,6 +28,7 @@ from profusion_live.synth.scene import (
     _Builder,
     _clutter,
     _furniture,
+    furniture_piece,
 )
 
 MIN_ROOM = 2.4
@@ -229,13 +230,7 @@ def _furnish(B: _Builder, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarr
             B.box((c2[0], c2[1], z), size3, sid)
         s_ = rng.uniform(0.05, 0.5)
         while s_ < L - 0.4:
-            kind = str(rng.choice(["table", "shelf", "cabinet", "sofa", "chair", "shelf", "cabinet"]))
-            w_ = {"table": rng.uniform(0.8, 1.6), "shelf": rng.uniform(0.6, 1.2), "cabinet": rng.uniform(0.6, 1.4),
-                  "sofa": rng.uniform(1.4, 2.2), "chair": 0.45}[kind]
-            dp = {"table": rng.uniform(0.5, 0.8), "shelf": rng.uniform(0.28, 0.4), "cabinet": rng.uniform(0.4, 0.6),
-                  "sofa": rng.uniform(0.7, 0.9), "chair": 0.45}[kind]
-            dp = min(dp, max_depth - 0.05)
-            w_ = min(w_, L - s_ - 0.1)
+            kind, w_, dp = furniture_piece(rng, max_depth, L - s_ - 0.1)
             if w_ < 0.4:
                 break
             end = free(s_, s_ + w_, bl)

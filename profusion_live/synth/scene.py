@@ -388,6 +388,17 @@ def _random_colors(rng: np.random.Generator, kind: int) -> tuple[np.ndarray, np.
     return a, b
 
 
+def furniture_piece(rng: np.random.Generator, max_depth: float, room_left: float) -> tuple[str, float, float]:
+    """A random piece of furniture along a wall: its kind, width (at most ``room_left``) and depth (less than
+    ``max_depth``), in metres. The random draws are the same for every caller (one room or a storey)."""
+    piece = str(rng.choice(["table", "shelf", "cabinet", "sofa", "chair", "shelf", "cabinet"]))
+    w_ = {"table": rng.uniform(0.8, 1.6), "shelf": rng.uniform(0.6, 1.2), "cabinet": rng.uniform(0.6, 1.4),
+          "sofa": rng.uniform(1.4, 2.2), "chair": 0.45}[piece]
+    dp = {"table": rng.uniform(0.5, 0.8), "shelf": rng.uniform(0.28, 0.4), "cabinet": rng.uniform(0.4, 0.6),
+          "sofa": rng.uniform(0.7, 0.9), "chair": 0.45}[piece]
+    return piece, min(w_, room_left), min(dp, max_depth - 0.05)
+
+
 def _furniture(B: _Builder, rng: np.random.Generator, kind: str, x: float, y: float, yaw: float,
                w: float, dpt: float, floor_z: float = 0.0) -> float:
     """Add one piece of furniture whose footprint (w along its local x, dpt along local y) is
@@ -566,13 +577,7 @@ def make_scene(seed: int = 0, size: tuple[float, float, float] | None = None, *,
     for o, a, nrm, L, yaw in walls:
         s_ = rng.uniform(0.05, 0.5)
         while s_ < L - 0.4:
-            piece = str(rng.choice(["table", "shelf", "cabinet", "sofa", "chair", "shelf", "cabinet"]))
-            w_ = {"table": rng.uniform(0.8, 1.6), "shelf": rng.uniform(0.6, 1.2), "cabinet": rng.uniform(0.6, 1.4),
-                  "sofa": rng.uniform(1.4, 2.2), "chair": 0.45}[piece]
-            dp = {"table": rng.uniform(0.5, 0.8), "shelf": rng.uniform(0.28, 0.4), "cabinet": rng.uniform(0.4, 0.6),
-                  "sofa": rng.uniform(0.7, 0.9), "chair": 0.45}[piece]
-            dp = min(dp, max_depth - 0.05)
-            w_ = min(w_, L - s_ - 0.1)
+            piece, w_, dp = furniture_piece(rng, max_depth, L - s_ - 0.1)
             if w_ < 0.4:
                 break
             if rng.uniform() < 0.85:
