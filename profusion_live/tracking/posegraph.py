@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -253,9 +254,6 @@ class PoseGraph:
         """Gauss-Newton (Levenberg damping when a step raises the cost), iteratively reweighted with a Cauchy kernel
         of scale ``robust`` on the whitened residual norm (None: plain least squares), so that a wrong loop edge
         loses its say; updates :attr:`poses` in place. Returns a summary (iterations, cost before / after)."""
-        import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
-
         n = len(self.poses)
         free = [k for k in range(n) if k != self.fixed]
         col = {k: i for i, k in enumerate(free)}
@@ -263,59 +261,77 @@ class PoseGraph:
         c0 = cost = self.cost(robust=robust)
         it = 0
         for it in range(1, iterations + 1):
-            rows, cols, vals = [], [], []
-            b = np.zeros(6 * len(free))
-            for e in self.edges:
-                r = self.residual(e)
-                E = inv_se3(e.Z) @ inv_se3(self.poses[e.i]) @ self.poses[e.j]
-                Jj = np.eye(6)
-                Ji = -_adjoint(inv_se3(E))
-                c2 = float(r @ e.info @ r)
-                wgt = _rho_weight(c2, robust)
-                Om = wgt * e.info
-                blocks = [(e.i, Ji), (e.j, Jj)]
-                for a, Ja in blocks:
-                    if a not in col:
-                        continue
-                    b[6 * col[a]: 6 * col[a] + 6] += Ja.T @ Om @ r
-                    for bb, Jb in blocks:
-                        if bb not in col:
-                            continue
-                        blk = Ja.T @ Om @ Jb
-                        ia, ib = 6 * col[a], 6 * col[bb]
-                        ii, jj = np.meshgrid(np.arange(ia, ia + 6), np.arange(ib, ib + 6), indexing="ij")
-                        rows.append(ii.ravel())
-                        cols.append(jj.ravel())
-                        vals.append(blk.ravel())
-            if not rows:
+            system = self._normal_equations(col, robust)
+            if system is None:
                 break
-            Hs = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                               shape=(6 * len(free),) * 2)
-            diag = Hs.diagonal()
-            improved = False
-            for _ in range(8):
-                A = Hs + sp.diags(lam * np.maximum(diag, 1e-9) + 1e-12)
-                try:
-                    dx = -spla.spsolve(A.tocsc(), b)
-                except RuntimeError:
-                    dx = None
-                if dx is None or not np.all(np.isfinite(dx)):
-                    lam *= 10
-                    continue
-                new = list(self.poses)
-                for k, c in col.items():
-                    new[k] = orthonormalize(self.poses[k] @ se3_exp(dx[6 * c: 6 * c + 6]))
-                cn = self.cost(new, robust)
-                if cn <= cost:
-                    self.poses, improved = new, True
-                    rel = (cost - cn) / max(cost, 1e-300)
-                    cost = cn
-                    lam = max(lam / 10, 1e-9)
-                    break
-                lam *= 10
+            improved, cost_new, lam = self._damped_step(*system, col, cost, lam, robust)
+            rel = (cost - cost_new) / max(cost, 1e-300) if improved else 0.0
+            cost = cost_new
             if not improved or rel < tol:
                 break
         return {"iterations": it, "cost0": c0, "cost": cost, "edges": len(self.edges), "nodes": n}
+
+    def _normal_equations(self, col: dict[int, int], robust: float | None) -> tuple[Any, np.ndarray] | None:
+        """The reweighted Gauss-Newton system (sparse JᵀWJ, JᵀWr) over the free poses ``col`` (pose -> column);
+        None when no edge touches a free pose."""
+        import scipy.sparse as sp
+
+        rows, cols, vals = [], [], []
+        b = np.zeros(6 * len(col))
+        for e in self.edges:
+            r = self.residual(e)
+            E = inv_se3(e.Z) @ inv_se3(self.poses[e.i]) @ self.poses[e.j]
+            Jj = np.eye(6)
+            Ji = -_adjoint(inv_se3(E))
+            c2 = float(r @ e.info @ r)
+            wgt = _rho_weight(c2, robust)
+            Om = wgt * e.info
+            blocks = [(e.i, Ji), (e.j, Jj)]
+            for a, Ja in blocks:
+                if a not in col:
+                    continue
+                b[6 * col[a]: 6 * col[a] + 6] += Ja.T @ Om @ r
+                for bb, Jb in blocks:
+                    if bb not in col:
+                        continue
+                    blk = Ja.T @ Om @ Jb
+                    ia, ib = 6 * col[a], 6 * col[bb]
+                    ii, jj = np.meshgrid(np.arange(ia, ia + 6), np.arange(ib, ib + 6), indexing="ij")
+                    rows.append(ii.ravel())
+                    cols.append(jj.ravel())
+                    vals.append(blk.ravel())
+        if not rows:
+            return None
+        Hs = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(6 * len(col),) * 2)
+        return Hs, b
+
+    def _damped_step(self, Hs: Any, b: np.ndarray, col: dict[int, int], cost: float, lam: float,
+                     robust: float | None) -> tuple[bool, float, float]:
+        """Up to 8 Levenberg tries of the step; the first that does not raise the cost is taken (poses updated).
+        Returns (improved, cost, damping)."""
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        diag = Hs.diagonal()
+        for _ in range(8):
+            A = Hs + sp.diags(lam * np.maximum(diag, 1e-9) + 1e-12)
+            try:
+                dx = -spla.spsolve(A.tocsc(), b)
+            except RuntimeError:
+                dx = None
+            if dx is None or not np.all(np.isfinite(dx)):
+                lam *= 10
+                continue
+            new = list(self.poses)
+            for k, c in col.items():
+                new[k] = orthonormalize(self.poses[k] @ se3_exp(dx[6 * c: 6 * c + 6]))
+            cn = self.cost(new, robust)
+            if cn <= cost:
+                self.poses = new
+                return True, cn, max(lam / 10, 1e-9)
+            lam *= 10
+        return False, cost, lam
 
 
 def _rho(c2: float, c: float | None) -> float:
