@@ -104,6 +104,7 @@ def kernels(reps: int, threads: int, search: float) -> None:
 
 SEQS = [("tum_fr1_rpy_first40", []), ("7scenes_redkitchen_0000-0199", ["--stride", "2"])]
 MODES = [("dense", ["--storage", "dense"]), ("sparse-fixed", ["--storage", "sparse", "--config", "{fixed}"]),
+         ("sparse-fixed-nocache", ["--storage", "sparse", "--config", "{nocache}"]),
          ("sparse-grow", ["--storage", "sparse"])]
 
 
@@ -111,6 +112,8 @@ def e2e(runs: int) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_sparse_"))
     fixed = tmp / "fixed.yaml"
     fixed.write_text("volume:\n  grow: false\n")
+    nocache = tmp / "nocache.yaml"
+    nocache.write_text("volume:\n  grow: false\n  ro_cache: 0\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     for seq, extra in SEQS:
         if not (SHARED / seq).is_dir():
@@ -120,7 +123,7 @@ def e2e(runs: int) -> None:
         for r in range(runs):
             for mode, args in MODES:
                 out = tmp / f"{seq}_{mode}_{r}"
-                args = [a.replace("{fixed}", str(fixed)) for a in args]
+                args = [a.replace("{fixed}", str(fixed)).replace("{nocache}", str(nocache)) for a in args]
                 cmd = [sys.executable, "-c",
                        "import resource, sys, runpy; sys.argv = sys.argv[1:]; "
                        "from profusion_live.cli.main import main\n"
@@ -134,21 +137,23 @@ def e2e(runs: int) -> None:
                     continue
                 rss = int(p.stderr.rsplit("PEAK_RSS_KB", 1)[1].split()[0])
                 rep = json.loads((out / "report.json").read_text())
-                res[mode].append({"fps": rep["fps"], "rss_mb": rss / 1024, "vol_mb": rep["volume"]["memory_mb"],
+                same = (out / "trajectory.txt").read_bytes() == (tmp / f"{seq}_dense_{r}" / "trajectory.txt").read_bytes()
+                res[mode].append({"same": same, "fps": rep["fps"], "rss_mb": rss / 1024, "vol_mb": rep["volume"]["memory_mb"],
                                   "bricks": rep["volume"]["bricks_allocated"],
                                   "ate_cm": rep.get("ate", {}).get("rmse_cm", float("nan")),
                                   "dims": rep["volume"]["dims"]})
         print(f"\n{seq} {' '.join(extra)} ({runs} interleaved runs; FPS median)")
-        print(f"{'mode':13s} {'FPS':>6s} {'FPS/dense':>9s} {'peak RSS MB':>12s} {'volume MB':>10s} {'bricks':>7s} "
-              f"{'ATE cm':>14s}  window")
+        print(f"{'mode':21s} {'FPS':>6s} {'FPS/dense':>9s} {'peak RSS MB':>12s} {'volume MB':>10s} {'bricks':>7s} "
+              f"{'ATE cm':>14s} {'traj = dense':>12s}  window")
         base = statistics.median([x["fps"] for x in res["dense"]]) if res["dense"] else float("nan")
         for mode, xs in res.items():
             if not xs:
                 continue
             fps = statistics.median([x["fps"] for x in xs])
             ates = " / ".join(f"{x['ate_cm']:.2f}" for x in xs)
-            print(f"{mode:13s} {fps:6.2f} {fps / base:9.2f} {max(x['rss_mb'] for x in xs):12.0f} "
-                  f"{xs[-1]['vol_mb']:10.1f} {xs[-1]['bricks']:7d} {ates:>14s}  {'x'.join(map(str, xs[-1]['dims']))}")
+            print(f"{mode:21s} {fps:6.2f} {fps / base:9.2f} {max(x['rss_mb'] for x in xs):12.0f} "
+                  f"{xs[-1]['vol_mb']:10.1f} {xs[-1]['bricks']:7d} {ates:>14s} "
+                  f"{'yes' if all(x['same'] for x in xs) else 'no':>12s}  {'x'.join(map(str, xs[-1]['dims']))}")
 
 
 def main(argv=None) -> None:

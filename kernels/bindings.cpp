@@ -39,10 +39,11 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
                                       const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
                                       int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
                                       int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd,
-                                      const OptTensor& table) {
+                                      const OptTensor& table,
+               const OptTensor& cache, at::OptionalIntArrayRef cache_box) {
     pf_ops::RoFitnessOpArgs P;
     pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kFloat, ref_cam_world, ref_intr, ref_width,
-                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU, table);
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU, table, cache, cache_box);
     check_simd(simd);
     const int64_t K = P.a.n_particles;
     Tensor sum = at::empty({K}, points.options());
@@ -56,10 +57,11 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
 Tensor ro_step(const Tensor& points, const Tensor& particles, const Tensor& scale, const Tensor& pose,
                const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-               int64_t max_advantage, int64_t simd, const OptTensor& table) {
+               int64_t max_advantage, int64_t simd, const OptTensor& table,
+               const OptTensor& cache, at::OptionalIntArrayRef cache_box) {
     pf_ops::RoFitnessOpArgs P;
     pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kDouble, ref_cam_world, ref_intr, ref_width,
-                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU, table);
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, kCPU, table, cache, cache_box);
     TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
     check_simd(simd);
     const pf::RoStep r = pf::ro_step_cpu(P.a, P.scale64, P.pose64, (int)max_advantage, (int)simd);
@@ -90,12 +92,13 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
                int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations,
-               const OptTensor& table) {
+               const OptTensor& table,
+               const OptTensor& cache, at::OptionalIntArrayRef cache_box) {
     pf_ops::RoLoopOpArgs P;
     pf_ops::pack_ro_loop(P, depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok,
                          ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0,
                          iterations, early_stop, early_trans, early_rot_deg, max_advantage, simd, budget_s,
-                         budget_min_iterations, kCPU, pf::kRoMaxLevels, table);
+                         budget_min_iterations, kCPU, pf::kRoMaxLevels, table, cache, cache_box);
     check_simd(simd);
     const pf::RoLoopResult r = pf::ro_loop_cpu(P.L);
     Tensor out = at::empty({pf::kRoLoopPacked}, pose.options());
@@ -244,17 +247,19 @@ Tensor register_depth(const Tensor& depth, const Tensor& depth_intr, const Tenso
 TORCH_LIBRARY(profusion, m) {
     m.def("ro_fitness(Tensor points, Tensor particles, Tensor scale, Tensor pose, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
-          "Tensor geom, int simd, Tensor? table=None) -> (Tensor, Tensor)");
+          "Tensor geom, int simd, Tensor? table=None, Tensor? cache=None, int[]? cache_box=None) -> (Tensor, Tensor)");
     m.def("ro_step(Tensor points, Tensor particles, Tensor scale, Tensor pose, "
           "Tensor ref_cam_world, Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, "
-          "int dim_z, Tensor geom, int max_advantage, int simd, Tensor? table=None) -> Tensor");
+          "int dim_z, Tensor geom, int max_advantage, int simd, Tensor? table=None, Tensor? cache=None, "
+          "int[]? cache_box=None) -> Tensor");
     m.def("ro_sample_points(Tensor depth, int stride, int v0, float fx, float fy, float cx, float cy, "
           "float depth_min, float depth_max) -> Tensor");
     m.def("ro_loop(Tensor depth, float fx, float fy, float cx, float cy, float depth_min, float depth_max, "
           "Tensor[] sets, int[] strides, Tensor pose, Tensor delta, float fit, bool ok, Tensor ref_cam_world, "
           "Tensor ref_intr, int ref_width, int ref_height, Tensor tsdf, int dim_x, int dim_y, int dim_z, "
           "Tensor geom, float s0, int iterations, bool early_stop, float early_trans, float early_rot_deg, "
-          "int max_advantage, int simd, float budget_s, int budget_min_iterations, Tensor? table=None) -> Tensor");
+          "int max_advantage, int simd, float budget_s, int budget_min_iterations, Tensor? table=None, "
+          "Tensor? cache=None, int[]? cache_box=None) -> Tensor");
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride, int carve_stride=0, Tensor? table=None, "

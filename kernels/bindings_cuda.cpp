@@ -37,12 +37,13 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
                                       const Tensor& pose, const Tensor& ref_cam_world, const Tensor& ref_intr,
                                       int64_t ref_width, int64_t ref_height, const Tensor& tsdf, int64_t dim_x,
                                       int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd,
-                                      const OptTensor& table) {
+                                      const OptTensor& table,
+               const OptTensor& cache, at::OptionalIntArrayRef cache_box) {
     const at::Device dev = points.device();
     const c10::cuda::CUDAGuard guard(dev);
     pf_ops::RoFitnessOpArgs P;
     pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kFloat, ref_cam_world, ref_intr, ref_width,
-                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, dev, table);
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, dev, table, cache, cache_box);
     const int64_t K = P.a.n_particles;
     Tensor sum = at::empty({K}, points.options());
     Tensor count = at::empty({K}, points.options().dtype(at::kInt));
@@ -54,12 +55,13 @@ std::tuple<Tensor, Tensor> ro_fitness(const Tensor& points, const Tensor& partic
 Tensor ro_step(const Tensor& points, const Tensor& particles, const Tensor& scale, const Tensor& pose,
                const Tensor& ref_cam_world, const Tensor& ref_intr, int64_t ref_width, int64_t ref_height,
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-               int64_t max_advantage, int64_t simd, const OptTensor& table) {
+               int64_t max_advantage, int64_t simd, const OptTensor& table,
+               const OptTensor& cache, at::OptionalIntArrayRef cache_box) {
     const at::Device dev = points.device();
     const c10::cuda::CUDAGuard guard(dev);
     pf_ops::RoFitnessOpArgs P;
     pf_ops::pack_ro_fitness(P, points, particles, scale, pose, at::kDouble, ref_cam_world, ref_intr, ref_width,
-                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, dev, table);
+                            ref_height, tsdf, dim_x, dim_y, dim_z, geom, simd, dev, table, cache, cache_box);
     TORCH_CHECK(max_advantage >= 1, "max_advantage must be >= 1, got ", max_advantage);
     const int64_t K = P.a.n_particles;
     Tensor sf = at::empty({K + 22}, points.options());
@@ -96,14 +98,15 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
                const Tensor& tsdf, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
                int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations,
-               const OptTensor& table) {
+               const OptTensor& table,
+               const OptTensor& cache, at::OptionalIntArrayRef cache_box) {
     const at::Device dev = depth.device();
     const c10::cuda::CUDAGuard guard(dev);
     pf_ops::RoLoopOpArgs P;
     pf_ops::pack_ro_loop(P, depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok,
                          ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0,
                          iterations, early_stop, early_trans, early_rot_deg, max_advantage, simd, budget_s,
-                         budget_min_iterations, dev, pf::kRoMaxLevelsCuda, table);
+                         budget_min_iterations, dev, pf::kRoMaxLevelsCuda, table, cache, cache_box);
     Tensor out = at::empty({pf::kRoLoopPacked}, pose.options());
     check_launch(pf::ro_loop_cuda(P.L, out.data_ptr<double>(), stream_of(dev)), "ro_loop");
     return out;

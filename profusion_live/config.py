@@ -47,6 +47,10 @@ class VolumeConfig:
     """Sparse storage: a folder where the bricks farthest from the camera go when ``max_memory`` is reached
     (loaded back when a frame touches them again; the saved volume and the mesh include them), for very
     long scans; null = reaching the cap is an error."""
+    ro_cache: float = 4.0
+    """Sparse storage on CPUs with AVX-512: side (metres) of the RO cache, a dense float16 copy of the TSDF over
+    a cube in front of the last fused camera that RO's fitness reads instead of going through the brick table
+    (same values, same results; 2 bytes a voxel: 122 MiB at 1 cm, 15 MiB at 2 cm); 0 = none."""
     first_cam: tuple[float, float, float] = (0.5, 0.5, 0.25)
     """Where the first camera sits inside the grid, as fractions of its extent (x, y, z)."""
     depth_min: float = 0.1
@@ -475,6 +479,8 @@ def resolve_volume(vc: VolumeConfig, layout: str | None) -> VolumeConfig:
         raise ConfigError(f"volume.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {vc.device!r}")
     if vc.max_memory is not None and not (vc.max_memory > 0):
         raise ConfigError(f"volume.max_memory must be > 0 GiB (or null), got {vc.max_memory}")
+    if not (vc.ro_cache >= 0):
+        raise ConfigError(f"volume.ro_cache must be >= 0 metres (0: none), got {vc.ro_cache}")
     if vc.depth_max <= vc.depth_min:
         raise ConfigError(f"depth_max ({vc.depth_max}) must exceed depth_min ({vc.depth_min})")
     return replace(vc, voxel_size=float(voxel), dims=(nx, ny, nz), trunc=float(trunc))

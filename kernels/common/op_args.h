@@ -85,16 +85,43 @@ inline void set_dims(int64_t dx, int64_t dy, int64_t dz, int* dim) {
     dim[2] = (int)dz;
 }
 
+// The RO cache of a sparse volume (pf::RoFitnessArgs::cache): cache float16 [prod(box dims) + 16], contiguous
+// (not copied: it is large), box = corner in window voxels (multiples of 8) and dims (positive multiples of 8).
+// Absent: none. Only the CPU AVX-512 path reads it; other backends ignore it (it holds the same values).
+inline void set_ro_cache(pf::RoFitnessArgs& a, const OptTensor& cache, at::OptionalIntArrayRef box,
+                         const at::Device& dev) {
+    if (!cache.has_value()) return;
+    TORCH_CHECK(a.table != nullptr, "an RO cache needs a sparse volume (table)");
+    TORCH_CHECK(box.has_value() && box->size() == 6, "cache_box must be 6 ints (corner xyz, dims xyz)");
+    const auto& b = *box;
+    for (int d = 0; d < 3; ++d) {
+        TORCH_CHECK(b[d] % 8 == 0 && std::abs(b[d]) < (int64_t(1) << 28), "cache_box corner must be multiples of 8, got ",
+                    b[d]);
+        TORCH_CHECK(b[3 + d] > 0 && b[3 + d] % 8 == 0 && b[3 + d] < 32768 * 8,
+                    "cache_box dims must be positive multiples of 8, got ", b[3 + d]);
+    }
+    const int64_t nvox = b[3] * b[4] * b[5];
+    TORCH_CHECK(nvox < (int64_t(1) << 31) - 64, "RO cache too large for int32 voxel indices: ", nvox);
+    TORCH_CHECK(cache->scalar_type() == at::kHalf && cache->dim() == 1 && cache->size(0) == nvox + 16 &&
+                    cache->is_contiguous() && cache->device() == dev,
+                "cache must be a contiguous 1-D float16 tensor of length prod(dims) + 16 = ", nvox + 16, " on ", dev,
+                ", got ", cache->scalar_type(), " ", cache->sizes(), " on ", cache->device());
+    a.cache = reinterpret_cast<const uint16_t*>(cache->data_ptr<at::Half>());
+    for (int d = 0; d < 6; ++d) a.cache_box[d] = (int)b[d];
+}
+
 // The reference camera and the volume of the RO ops, set in a (keep: 3 tensors).
 inline void set_ref_and_volume(pf::RoFitnessArgs& a, Tensor* keep, const Tensor& ref_cam_world,
                                const Tensor& ref_intr, int64_t ref_width, int64_t ref_height, const Tensor& tsdf,
                                int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
-                               const at::Device& dev, const OptTensor& table = c10::nullopt) {
+                               const at::Device& dev, const OptTensor& table = c10::nullopt,
+                               const OptTensor& cache = c10::nullopt, at::OptionalIntArrayRef cache_box = c10::nullopt) {
     check_t(ref_cam_world, "ref_cam_world", at::kFloat, {4, 4}, "[4,4]", dev);
     check_t(ref_intr, "ref_intr", at::kFloat, {4}, "[4] (fx, fy, cx, cy)", dev);
     TORCH_CHECK(ref_width > 0 && ref_height > 0, "ref_width/ref_height must be positive, got ", ref_width, "x",
                 ref_height);
     a.table = check_volume(tsdf, dim_x, dim_y, dim_z, geom, dev, table);
+    set_ro_cache(a, cache, cache_box, dev);
     keep[0] = ref_cam_world.contiguous();
     keep[1] = ref_intr.contiguous();
     keep[2] = geom.contiguous();
@@ -121,14 +148,15 @@ inline void pack_ro_fitness(RoFitnessOpArgs& P, const Tensor& points, const Tens
                             const Tensor& pose, at::ScalarType pose_dtype, const Tensor& ref_cam_world,
                             const Tensor& ref_intr, int64_t ref_width, int64_t ref_height, const Tensor& tsdf,
                             int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, int64_t simd,
-                            const at::Device& dev, const OptTensor& table = c10::nullopt) {
+                            const at::Device& dev, const OptTensor& table = c10::nullopt,
+                            const OptTensor& cache = c10::nullopt, at::OptionalIntArrayRef cache_box = c10::nullopt) {
     check_t(points, "points", at::kFloat, {-1, 3}, "[N,3]", dev);
     check_t(particles, "particles", at::kFloat, {-1, 6}, "[K,6]", dev);
     check_t(scale, "scale", pose_dtype, {6}, "[6]", dev);
     check_t(pose, "pose", pose_dtype, {4, 4}, "[4,4]", dev);
     check_simd(simd);
     set_ref_and_volume(P.a, P.keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom,
-                       dev, table);
+                       dev, table, cache, cache_box);
     P.keep[3] = points.contiguous();
     P.keep[4] = particles.contiguous();
     P.keep[5] = scale.contiguous();
@@ -166,7 +194,8 @@ inline void pack_ro_loop(RoLoopOpArgs& P, const Tensor& depth, double fx, double
                          int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom, double s0,
                          int64_t iterations, bool early_stop, double early_trans, double early_rot_deg,
                          int64_t max_advantage, int64_t simd, double budget_s, int64_t budget_min_iterations,
-                         const at::Device& dev, int max_levels, const OptTensor& table = c10::nullopt) {
+                         const at::Device& dev, int max_levels, const OptTensor& table = c10::nullopt,
+                         const OptTensor& cache = c10::nullopt, at::OptionalIntArrayRef cache_box = c10::nullopt) {
     check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", dev);
     TORCH_CHECK(!sets.empty() && sets.size() == strides.size(), "sets and strides must be non-empty and match");
     TORCH_CHECK((int64_t)sets.size() <= max_levels, "at most ", max_levels, " RO levels on ", dev, ", got ",
@@ -189,7 +218,7 @@ inline void pack_ro_loop(RoLoopOpArgs& P, const Tensor& depth, double fx, double
     check_t(delta, "delta", at::kDouble, {6}, "[6]", dev);
     pf::RoLoopArgs& L = P.L;
     set_ref_and_volume(L.fitness, P.keep, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z,
-                       geom, dev, table);
+                       geom, dev, table, cache, cache_box);
     TORCH_CHECK(max_advantage >= 1 && iterations >= 1, "max_advantage and iterations must be >= 1, got ",
                 max_advantage, " and ", iterations);
     check_simd(simd);

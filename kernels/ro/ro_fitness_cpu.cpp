@@ -14,6 +14,14 @@
 // Sparse volumes (a.table != nullptr, see common/common.h): every lookup first gathers the brick's pool slot
 // from the brick table (one extra dword gather per 16 lookups), then the voxel; unallocated bricks map to the
 // empty slot 0 and read 1.0, exactly as the unobserved voxels of a dense grid.
+//
+// RO cache (sparse, AVX-512; a.cache, see api.h): on this CPU a 16-lane gather costs the same whatever its mask,
+// so the table gather costs ~35 % of an inner lookup. The cache is a dense float16 copy of the pool's TSDF over
+// a box around the reference camera's view, kept in step by the volume (fusion/volume.py). An inner point whose
+// every candidate position also lies inside that box (same exact bound as the volume box) is "cached"; a group of
+// 16 inner points that are all cached reads the cache with the dense index (the box corner subtracted in integers),
+// the other groups go through the table. Same values, same points, same order: counts and sums are bit-identical
+// to the table path (and to a dense grid holding the same voxels).
 #include <immintrin.h>
 #include <omp.h>
 
@@ -157,15 +165,23 @@ PF_AVX512 inline GridMap512 grid_map512(const float* M) {
 
 // Bricked index of the nearest voxel of 16 points under one grid map (no bounds test: inner points).
 // kTable: through the brick table (lanes outside mask m, the zero padding, read no table entry).
-template <bool kTable>
+// kOff: the index in a dense box whose corner is voxel `off` of the window (the RO cache; off subtracted from
+// the integer voxel coordinates, so the voxel is the same one bit for bit).
+template <bool kTable, bool kOff = false>
 PF_AVX512 inline __m512i inner_index512(const GridMap512& G, __m512 x, __m512 y, __m512 z, __m512i mulb, __m512i mull,
-                                        __m512i seven2, __m512i seven, __mmask16 m, const int32_t* table) {
+                                        __m512i seven2, __m512i seven, __mmask16 m, const int32_t* table,
+                                        const __m512i* off = nullptr) {
     const __m512 gx = _mm512_fmadd_ps(G.m[2], z, _mm512_fmadd_ps(G.m[1], y, _mm512_fmadd_ps(G.m[0], x, G.m[3])));
     const __m512 gy = _mm512_fmadd_ps(G.m[6], z, _mm512_fmadd_ps(G.m[5], y, _mm512_fmadd_ps(G.m[4], x, G.m[7])));
     const __m512 gz = _mm512_fmadd_ps(G.m[10], z, _mm512_fmadd_ps(G.m[9], y, _mm512_fmadd_ps(G.m[8], x, G.m[11])));
-    const __m512i ix = _mm512_cvt_roundps_epi32(gx, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-    const __m512i iy = _mm512_cvt_roundps_epi32(gy, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-    const __m512i iz = _mm512_cvt_roundps_epi32(gz, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    __m512i ix = _mm512_cvt_roundps_epi32(gx, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    __m512i iy = _mm512_cvt_roundps_epi32(gy, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    __m512i iz = _mm512_cvt_roundps_epi32(gz, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    if (kOff) {
+        ix = _mm512_sub_epi32(ix, off[0]);
+        iy = _mm512_sub_epi32(iy, off[1]);
+        iz = _mm512_sub_epi32(iz, off[2]);
+    }
     const __m512i p = _mm512_or_si512(ix, _mm512_slli_epi32(iy, 16));
     __m512i b = _mm512_add_epi32(_mm512_madd_epi16(_mm512_srli_epi16(p, 3), mulb), _mm512_srli_epi32(iz, 3));
     if (kTable) b = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, b, table, 4);
@@ -177,13 +193,26 @@ PF_AVX512 inline __m512i inner_index512(const GridMap512& G, __m512 x, __m512 y,
 // no bounds tests, every lookup is kept. The bricked index from packed 16-bit (ix, iy) pairs: one vpsrlw and
 // one vpmaddwd give bx*(nby*nbz) + by*nbz, one vpand and one vpmaddwd give lx*64 + ly*8.
 // NP particles per step: the point loads, the tail mask and the f16 unpacking are shared, and NP independent
-// gathers are in flight at once.
+// gathers are in flight at once. cache (sparse volumes with an RO cache, else nullptr): the groups of 16 points
+// flagged in cache->group read the cache instead of going through the table.
+struct CacheCtx {
+    const uint16_t* tsdf;
+    int off[3];
+    int nby, nbz;
+    const uint8_t* group;  // per 16 inner points (SoA order): 1 = every candidate position inside the box
+};
+
 template <int NP, bool kTable>
 PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64_t i0, int64_t i1, int64_t end,
-                                   double* const* sums, int32_t* const* cnts) {
+                                   double* const* sums, int32_t* const* cnts, const CacheCtx* cache = nullptr) {
     GridMap512 G[NP];
     for (int q = 0; q < NP; ++q) G[q] = grid_map512(Ms[q]);
     const __m512i mulb = _mm512_set1_epi32((int32_t)(((uint32_t)c.nbz << 16) | (uint32_t)(c.nby * c.nbz)));
+    __m512i cmulb = mulb, coff[3] = {_mm512_setzero_si512(), _mm512_setzero_si512(), _mm512_setzero_si512()};
+    if (cache) {
+        cmulb = _mm512_set1_epi32((int32_t)(((uint32_t)cache->nbz << 16) | (uint32_t)(cache->nby * cache->nbz)));
+        for (int d = 0; d < 3; ++d) coff[d] = _mm512_set1_epi32(cache->off[d]);
+    }
     const __m512i mull = _mm512_set1_epi32((int32_t)((8u << 16) | 64u));
     const __m512i seven2 = _mm512_set1_epi32(0x00070007), seven = _mm512_set1_epi32(7);
     const __m512i pairwords = _mm512_set_epi16(62, 60, 58, 56, 54, 52, 50, 48, 46, 44, 42, 40, 38, 36, 34, 32, 30, 28,
@@ -196,10 +225,18 @@ PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64
         const __m512 x = _mm512_loadu_ps(c.px + i), y = _mm512_loadu_ps(c.py + i), z = _mm512_loadu_ps(c.pz + i);
         const __mmask16 m = stop - i >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << (stop - i)) - 1u);
         __m512i raw[NP];
-        for (int q = 0; q < NP; ++q)
-            raw[q] = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m,
-                                                 inner_index512<kTable>(G[q], x, y, z, mulb, mull, seven2, seven, m, c.table),
-                                                 c.tsdf, 2);
+        if (kTable && cache && cache->group[i >> 4]) {
+            for (int q = 0; q < NP; ++q)
+                raw[q] = _mm512_mask_i32gather_epi32(
+                    _mm512_setzero_si512(), m,
+                    inner_index512<false, true>(G[q], x, y, z, cmulb, mull, seven2, seven, m, nullptr, coff),
+                    cache->tsdf, 2);
+        } else {
+            for (int q = 0; q < NP; ++q)
+                raw[q] = _mm512_mask_i32gather_epi32(
+                    _mm512_setzero_si512(), m,
+                    inner_index512<kTable>(G[q], x, y, z, mulb, mull, seven2, seven, m, c.table), c.tsdf, 2);
+        }
         for (int q = 0; q + 1 < NP; q += 2) {  // the low words (f16 bits) of two gathers in one vector
             const __m512i h = _mm512_and_si512(_mm512_permutex2var_epi16(raw[q], pairwords, raw[q + 1]), absmask);
             acc[q] = _mm512_add_ps(acc[q], _mm512_cvtph_ps(_mm512_castsi512_si256(h)));
@@ -369,9 +406,10 @@ void particle_maps8(const RoFitnessArgs& a, int64_t k, float* out) {
 
 using TileFn = void (*)(const RoCtx&, const float*, int64_t, int64_t, int64_t, double*, int32_t*);
 
-// Marks the inner points (see the top of the file); returns how many. Candidate k maps camera point p to
-// dR_k R p + t + dt_k, at most 2|qv_k||p| + |dt_k| from the base R p + t (|dR v - v| = 2 sin(theta/2)|v|).
-int64_t classify_inner(const RoFitnessArgs& a, uint8_t* inner) {
+// Marks the inner points (see the top of the file; inner[i] = 1, and 3 if also inside the RO cache box when
+// `cached`); returns how many are inner. Candidate k maps camera point p to dR_k R p + t + dt_k, at most
+// 2|qv_k||p| + |dt_k| from the base R p + t (|dR v - v| = 2 sin(theta/2)|v|).
+int64_t classify_inner(const RoFitnessArgs& a, uint8_t* inner, bool cached) {
     const int64_t N = a.n_points, K = a.n_particles;
     double dt_max = 0.0, qv_max = 0.0;
     for (int64_t k = 0; k < K; ++k) {
@@ -411,14 +449,20 @@ int64_t classify_inner(const RoFitnessArgs& a, uint8_t* inner) {
         const double need = 2.0 * qv_max * pn + dt_max + 1e-4 * (1.0 + cn);
         bool in = true;
         for (auto& nv : nrm) in = in && (nv[0] * c0[0] + nv[1] * c0[1] + nv[2] * c0[2] > need);
-        for (int r = 0; r < 3 && in; ++r) {  // volume box, same bound
+        bool in_cache = cached;
+        for (int r = 0; r < 3 && in; ++r) {  // volume box (and the cache box), same bound
             const double w = (double)a.pose[r * 4] * x + (double)a.pose[r * 4 + 1] * y + (double)a.pose[r * 4 + 2] * z +
                              (double)a.pose[r * 4 + 3] - (double)a.geom[r];
             const double ext = (double)a.dim[r] * a.geom[3];
             const double needw = 2.0 * qv_max * pn + dt_max + 1e-4 * (1.0 + std::fabs(w) + ext);
             in = w > needw && ext - w > needw;
+            if (in_cache) {
+                const double wc = w - (double)a.cache_box[r] * a.geom[3], extc = (double)a.cache_box[3 + r] * a.geom[3];
+                const double needc = 2.0 * qv_max * pn + dt_max + 1e-4 * (1.0 + std::fabs(w) + std::fabs(wc) + ext + extc);
+                in_cache = wc > needc && extc - wc > needc;
+            }
         }
-        inner[i] = in;
+        inner[i] = in ? (in_cache ? 3 : 1) : 0;
         n_inner += in;
     }
     return n_inner;
@@ -455,7 +499,10 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     if (K == 0) return;
     thread_local std::vector<uint8_t> inner;
     inner.resize((size_t)N);
-    const int64_t n_inner = classify_inner(a, inner.data());
+    // The RO cache serves the AVX-512 inner path of a sparse volume (its indices in packed 16-bit pairs).
+    const bool cached = a.cache != nullptr && a.table != nullptr && simd == 2 && a.cache_box[3] < 32768 &&
+                        a.cache_box[4] < 32768 && (int64_t)(a.cache_box[4] / 8) * (a.cache_box[5] / 8) < 32768;
+    const int64_t n_inner = classify_inner(a, inner.data(), cached);
     const int64_t n_edge = N - n_inner;
     const int64_t e0 = (n_inner + 15) / 16 * 16;  // edge points start here (inner section padded)
     const int64_t Npad = e0 + (n_edge + 15) / 16 * 16;
@@ -466,15 +513,22 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     float* px = soa.data();
     float* py = px + Npad + 16;
     float* pz = py + Npad + 16;
+    thread_local std::vector<uint8_t> group;  // RO cache: per 16 inner points, all of them inside the cache box
+    group.assign((size_t)(e0 / 16 + 1), 1);
     {
         int64_t ii = 0, ie = e0;
         for (int64_t i = 0; i < N; ++i) {
-            const int64_t o = inner[(size_t)i] ? ii++ : ie++;
+            const uint8_t f = inner[(size_t)i];
+            if (f && !(f & 2)) group[(size_t)(ii >> 4)] = 0;
+            const int64_t o = f ? ii++ : ie++;
             px[o] = a.points[3 * i];
             py[o] = a.points[3 * i + 1];
             pz[o] = a.points[3 * i + 2];
         }
     }
+    const CacheCtx cache_ctx{a.cache, {a.cache_box[0], a.cache_box[1], a.cache_box[2]}, a.cache_box[4] / 8,
+                             a.cache_box[5] / 8, group.data()};
+    const CacheCtx* cache = cached ? &cache_ctx : nullptr;
     RoCtx c{px, py, pz, a.tsdf, a.dim[0], a.dim[1], a.dim[2], a.dim[1] / 8, a.dim[2] / 8,
             (float)a.ref_width, (float)a.ref_height, a.table};
     const bool packed16 = small_bricks(c);
@@ -522,11 +576,19 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
                     double* ss[2] = {&sums_p[k], &sums_p[k + 1]};
                     int32_t* cs[2] = {&count_out[k], &count_out[k + 1]};
                     if (sparse)
-                        tile_avx512_inner_n<2, true>(c, Ms, i0, i1, n_inner, ss, cs);
+                        tile_avx512_inner_n<2, true>(c, Ms, i0, i1, n_inner, ss, cs, cache);
                     else
                         tile_avx512_inner_n<2, false>(c, Ms, i0, i1, n_inner, ss, cs);
                 }
-            for (; k < k1; ++k) fn_in(c, maps_p + kMapFloats * k, i0, i1, n_inner, &sums_p[k], &count_out[k]);
+            for (; k < k1; ++k) {
+                const float* M = maps_p + kMapFloats * k;
+                double* sk = &sums_p[k];
+                int32_t* ck = &count_out[k];
+                if (pairs && cache)
+                    tile_avx512_inner_n<1, true>(c, &M, i0, i1, n_inner, &sk, &ck, cache);
+                else
+                    fn_in(c, M, i0, i1, n_inner, sk, ck);
+            }
         }
         for (int64_t i0 = e0; i0 < e0 + n_edge; i0 += kTile) {
             const int64_t i1 = std::min<int64_t>(e0 + n_edge, i0 + kTile);

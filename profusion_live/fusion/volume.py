@@ -20,6 +20,7 @@ import torch
 from profusion_live import ops
 from profusion_live.errors import ConfigError, ProfusionError
 from profusion_live.frame import Intrinsics
+from profusion_live.fusion.ro_cache import RoCacheStore, ro_cache_bytes
 from profusion_live.geometry import inv_se3
 from profusion_live.ops.device import Uploader
 
@@ -124,6 +125,8 @@ class TSDFVolume:
     With ``grow`` (default for sparse) the window re-centres/grows, by whole bricks, whenever a frame reaches
     near its border: the pool does not move, only the table is rebuilt and ``origin`` / ``dims`` change.
     ``max_memory`` (bytes; default half the memory available at start) caps the pool and the table.
+    ``ro_cache`` (metres, sparse CPU volumes on AVX-512 CPUs; 0: none): side of the RO cache
+    (:mod:`profusion_live.fusion.ro_cache`), a dense tsdf copy in front of the last fused camera that RO reads.
     ``tsdf`` / ``weight`` / ``rgb`` are the stores the kernels read (the grid, or the pool); index them with
     :meth:`voxel_index` or :meth:`bricks`, never with a dense formula.
     """
@@ -132,7 +135,7 @@ class TSDFVolume:
                  max_weight: int = 40, depth_max: float = 8.0, mark_stride: int = 2,
                  device: str | torch.device = "cpu",
                  weighting: str = "none", sparse: bool = False, grow: bool | None = None,
-                 max_memory: float | None = None, spill: str | Path | None = None) -> None:
+                 max_memory: float | None = None, spill: str | Path | None = None, ro_cache: float = 0.0) -> None:
         if len(dims) != 3 or any(int(d) <= 0 or int(d) % 8 for d in dims):
             raise ConfigError(f"volume dims must be positive multiples of 8, got {tuple(dims)}")
         dims = (int(dims[0]), int(dims[1]), int(dims[2]))
@@ -214,6 +217,13 @@ class TSDFVolume:
             self.tsdf.fill_(1.0)
             self.weight = torch.zeros(nvox, dtype=torch.uint8, device=dev)
             self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8, device=dev)
+        self._ro_cache: RoCacheStore | None = None
+        if self.sparse and ro_cache > 0 and self.device.type == "cpu" and 2 in ops.simd_levels():
+            if ro_cache_bytes(ro_cache, self.voxel_size) <= self.max_memory // 4:
+                self._ro_cache = RoCacheStore(ro_cache, self.voxel_size)
+            else:
+                log.info("volume: no RO cache (a %.1f m cube needs more than a quarter of volume.max_memory)",
+                         ro_cache)
 
     # ------------------------------------------------------------------ sparse storage
     def _set_window(self, dims: tuple[int, ...], brick_offset: np.ndarray) -> None:
@@ -329,6 +339,8 @@ class TSDFVolume:
         ids = self._coords_to_ids(coords)
         self.table[torch.from_numpy(ids).to(self.device)] = 0
         self.touched[ids] = False
+        if self._ro_cache is not None:
+            self._ro_cache.invalidate()
         # compact: the surviving slots above the new end move into the holes
         n_keep = self.n_slots - far.size
         holes = far[far < n_keep]
@@ -352,6 +364,8 @@ class TSDFVolume:
                 if (int(a), int(b), int(c)) in self._spilled]
         if not hits:
             return
+        if self._ro_cache is not None:
+            self._ro_cache.invalidate()
         t, w, c = self._pool_views()
         by_file: dict[int, list[tuple[int, int]]] = {}
         for i, (fi, r) in hits:
@@ -428,6 +442,10 @@ class TSDFVolume:
         """``table=`` for the ``ops`` calls that read this volume (None for a dense grid)."""
         return {"table": self.table}
 
+    def ro_args(self) -> dict:
+        """``table=`` and ``cache=`` (its RO cache, :mod:`profusion_live.fusion.ro_cache`) for the RO ops."""
+        return {"table": self.table, "cache": None if self._ro_cache is None else self._ro_cache.args(self)}
+
     def clear(self) -> None:
         """Every voxel unobserved again, in place (a sparse volume frees its bricks: the pool and the window
         keep their size; spilled bricks are forgotten)."""
@@ -441,6 +459,8 @@ class TSDFVolume:
             self.table.zero_()
             self.n_slots = 1
             self._spilled.clear()
+            if self._ro_cache is not None:
+                self._ro_cache.invalidate()
 
     # ------------------------------------------------------------------ window growth
     def fit_window(self, lo: np.ndarray, hi: np.ndarray) -> bool:
@@ -519,7 +539,8 @@ class TSDFVolume:
         """Bytes of the voxel storage: the grid (dense), or the pool and the brick table (sparse)."""
         if not self.sparse:
             return volume_memory_bytes(self.dims)
-        return self._pool_bytes(self.capacity) + self.n_bricks * WINDOW_BYTES_PER_BRICK
+        cache = 0 if self._ro_cache is None else self._ro_cache.nbytes
+        return self._pool_bytes(self.capacity) + self.n_bricks * WINDOW_BYTES_PER_BRICK + cache
 
     @property
     def n_allocated(self) -> int:
@@ -570,6 +591,8 @@ class TSDFVolume:
         idx = touched.cpu().numpy()
         self.touched[idx] = True
         self.frames_integrated += 1
+        if self._ro_cache is not None:
+            self._ro_cache.after_write(self, idx, view_centre(depth, T_world_cam, dmax))
         return int(idx.size)
 
     def deintegrate(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
@@ -589,6 +612,8 @@ class TSDFVolume:
                                    self.trunc, self.max_weight, self.depth_max, self.mark_stride, pw,
                                    self.weight_units, deintegrate=True, table=self.table)
         self.frames_integrated -= 1
+        if self._ro_cache is not None:
+            self._ro_cache.after_write(self, touched.cpu().numpy(), None)
         return int(touched.numel())
 
     # ------------------------------------------------------------------ dense views
@@ -699,6 +724,16 @@ class TSDFVolume:
             raise ProfusionError(f"{path} is not a readable profusion volume (truncated or corrupt? "
                                  f"{type(e).__name__}: {e})") from None
         return vol
+
+
+def view_centre(depth: np.ndarray, T_world_cam: np.ndarray, dmax: float) -> np.ndarray | None:
+    """World point on a camera's optical axis at the median of its valid depths (every 8th pixel; None if none)."""
+    d = np.asarray(depth, dtype=np.float32)[::8, ::8]
+    d = d[(d > 0) & (d <= dmax)]
+    if d.size == 0:
+        return None
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    return T[:3, 3] + T[:3, 2] * float(np.median(d))
 
 
 def dense_from_bricks(ids: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, rgb: np.ndarray,

@@ -32,11 +32,12 @@ import torch
 
 from profusion_live.errors import ConfigError
 from profusion_live.ops import _reference
-from profusion_live.ops.structs import RefineTerms, RoLoopParams, RoLoopResult, RoStep
+from profusion_live.ops.structs import RefineTerms, RoCache, RoLoopParams, RoLoopResult, RoStep
 
 __all__ = [
     "SIMD_NAMES",
     "RefineTerms",
+    "RoCache",
     "RoLoopParams",
     "RoLoopResult",
     "RoStep",
@@ -158,13 +159,13 @@ def ro_sample_points(depth: torch.Tensor, stride: int, v0: int, fx: float, fy: f
 def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets: Sequence[torch.Tensor],
             strides: Sequence[int], start: RoStep, ref_cam_world: torch.Tensor, ref_intr: torch.Tensor,
             ref_size: tuple[int, int], tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor,
-            params: RoLoopParams, table: torch.Tensor | None = None) -> RoLoopResult:
+            params: RoLoopParams, table: torch.Tensor | None = None, cache: RoCache | None = None) -> RoLoopResult:
     """RO iterations after the first sweep, in C++ (mirrors ``RandomizedOptimizer._loop``, the oracle; C++ only).
 
     ``depth`` [H,W] float32 and ``intr`` (fx, fy, cx, cy attributes) of the frame, sampled in (depth_min,
     depth_max]; ``sets[l]`` float32 [n_sets, K_l, 6] (n_sets >= 1) with pixel stride ``strides[l]``; ``start``:
     the first sweep's :class:`RoStep` (pose, delta, fit, ok); the reference camera and volume as
-    :func:`ro_fitness`; ``params``: the schedule."""
+    :func:`ro_fitness`; ``params``: the schedule; ``cache``: as :func:`ro_fitness`."""
     dims = _dims3(dims)
     _check_device(depth, "ro_loop")
     if not sets or len(sets) != len(strides):
@@ -181,7 +182,8 @@ def ro_loop(depth: torch.Tensor, intr, depth_min: float, depth_max: float, sets:
         bool(start.ok), ref_cam_world, ref_intr, int(ref_size[0]), int(ref_size[1]), tsdf, dims[0], dims[1], dims[2],
         geom, s0=float(p.s0), iterations=int(p.iterations), early_stop=bool(p.early_stop),
         early_trans=float(p.early_trans), early_rot_deg=float(p.early_rot_deg), max_advantage=int(p.max_advantage),
-        simd=int(p.simd), budget_s=float(p.budget_s), budget_min_iterations=int(p.budget_min_iterations), table=table)
+        simd=int(p.simd), budget_s=float(p.budget_s), budget_min_iterations=int(p.budget_min_iterations), table=table,
+        **_cache_kw(cache))
     return RoLoopResult.unpack(o.cpu().numpy())
 
 
@@ -201,6 +203,11 @@ def _f64(a: np.ndarray, device: torch.device) -> torch.Tensor:
     """A float64 numpy array as a tensor on ``device`` (shares memory on the CPU)."""
     t = torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))
     return t if device.type == "cpu" else t.to(device, non_blocking=True)
+
+
+def _cache_kw(cache: RoCache | None) -> dict:
+    """``cache`` / ``cache_box`` of the C++ RO ops."""
+    return {} if cache is None else {"cache": cache.tsdf, "cache_box": [int(x) for x in cache.box]}
 
 
 def _dims3(dims) -> tuple[int, int, int]:
@@ -231,7 +238,7 @@ def _check_ref_args(tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.
 def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tensor, pose: torch.Tensor,
                ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int], tsdf: torch.Tensor,
                dims: tuple[int, int, int], geom: torch.Tensor, simd: int = -1,
-               table: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               table: torch.Tensor | None = None, cache: RoCache | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """RO fitness of K candidate poses on N camera-frame points.
 
     Candidate k = base ``pose`` (T_world_cam) perturbed by ``particles[k] * scale`` (dt, quaternion vector part).
@@ -239,14 +246,15 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
     ``ref_size`` = (W, H)) with z > 0 and its nearest voxel is inside the grid.
     Returns (sum of |tsdf| [K] float32, count [K] int32); fitness = sum / count.
     ``simd``: -1 auto, 0 scalar, 1 avx2, 2 avx512 (an unsupported level raises). ``table``: brick table of a
-    sparse volume (module docstring).
+    sparse volume (module docstring); ``cache``: its RO cache (:class:`RoCache`: the same values, read faster by
+    the AVX-512 path; ignored by the other paths and the reference).
     """
     dims = _dims3(dims)
     W, H = int(ref_size[0]), int(ref_size[1])
     _check_device(points, "ro_fitness")
     if _HAVE_EXT:
         return torch.ops.profusion.ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, W, H, tsdf,
-                                              dims[0], dims[1], dims[2], geom, int(simd), table)
+                                              dims[0], dims[1], dims[2], geom, int(simd), table, **_cache_kw(cache))
     if simd not in (-1, 0):
         raise RuntimeError(f"simd level {simd} requested but the C++ kernels are unavailable ({_WHY})")
     _check_ref_args(tsdf, dims, geom, table)
@@ -257,7 +265,7 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
 def ro_step(points: torch.Tensor, particles: torch.Tensor, scale: np.ndarray,
                pose: np.ndarray, ref_cam_world: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int],
                tsdf: torch.Tensor, dims: tuple[int, int, int], geom: torch.Tensor, max_advantage: int,
-               simd: int = -1, table: torch.Tensor | None = None) -> RoStep:
+               simd: int = -1, table: torch.Tensor | None = None, cache: RoCache | None = None) -> RoStep:
     """One RO iteration: :func:`ro_fitness` of every particle, then the update of METHOD.md section 3.
 
     ``scale`` (6) and ``pose`` (4x4 T_world_cam) are float64 numpy; the kernel scores candidates with their
@@ -271,7 +279,7 @@ def ro_step(points: torch.Tensor, particles: torch.Tensor, scale: np.ndarray,
     if _HAVE_EXT:
         o = torch.ops.profusion.ro_step(points, particles, s64, p64,
                                            ref_cam_world, ref_intr, W, H, tsdf, dims[0], dims[1], dims[2], geom,
-                                           int(max_advantage), int(simd), table).cpu().numpy()
+                                           int(max_advantage), int(simd), table, **_cache_kw(cache)).cpu().numpy()
         return RoStep.unpack(o)
     sums, counts = ro_fitness(points, particles, s64.float(), p64.float(), ref_cam_world, ref_intr, (W, H), tsdf,
                               dims, geom, simd, table)

@@ -12,14 +12,14 @@ _lib = "profusion::"
 
 @torch.library.register_fake(_lib + "ro_fitness")
 def _ro_fitness(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
-                dim_z, geom, simd, table=None):
+                dim_z, geom, simd, table=None, cache=None, cache_box=None):
     K = particles.shape[0]
     return points.new_empty((K,)), points.new_empty((K,), dtype=torch.int32)
 
 
 @torch.library.register_fake(_lib + "ro_step")
 def _ro_step(points, particles, scale, pose, ref_cam_world, ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y,
-             dim_z, geom, max_advantage, simd, table=None):
+             dim_z, geom, max_advantage, simd, table=None, cache=None, cache_box=None):
     return scale.new_empty((RO_STEP_PACKED,))
 
 
@@ -32,7 +32,8 @@ def _ro_sample_points(depth, stride, v0, fx, fy, cx, cy, depth_min, depth_max):
 @torch.library.register_fake(_lib + "ro_loop")
 def _ro_loop(depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, delta, fit, ok, ref_cam_world,
              ref_intr, ref_width, ref_height, tsdf, dim_x, dim_y, dim_z, geom, s0, iterations, early_stop,
-             early_trans, early_rot_deg, max_advantage, simd, budget_s, budget_min_iterations, table=None):
+             early_trans, early_rot_deg, max_advantage, simd, budget_s, budget_min_iterations, table=None,
+             cache=None, cache_box=None):
     return pose.new_empty((RO_LOOP_PACKED,))
 
 

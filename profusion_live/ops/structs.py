@@ -8,18 +8,33 @@ named fields.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from profusion_live.errors import ConfigError
 
-__all__ = ["REFINE_PACKED", "RO_LOOP_PACKED", "RO_STEP_PACKED", "RefineTerms", "RoLoopParams", "RoLoopResult",
-           "RoStep"]
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ["REFINE_PACKED", "RO_LOOP_PACKED", "RO_STEP_PACKED", "RefineTerms", "RoCache", "RoLoopParams",
+           "RoLoopResult", "RoStep"]
 
 RO_STEP_PACKED = 27  # = kRoStepPacked (kernels/ro/ro_step_impl.h)
 RO_LOOP_PACKED = 21  # = kRoLoopPacked
 REFINE_PACKED = 29   # refine_accumulate's output (kernels/refine/refine_cpu.cpp)
+
+
+class RoCache(NamedTuple):
+    """The RO cache of a sparse volume (``cache=`` of the RO ops; :meth:`TSDFVolume.ro_cache`): a dense float16
+    copy of the pool's TSDF over a box of the window, which the CPU AVX-512 fitness path reads instead of going
+    through the brick table (``kernels/ro/ro_fitness_cpu.cpp``). It holds the same values, so results are
+    bit-identical with and without it; other backends and the reference ignore it."""
+
+    tsdf: torch.Tensor
+    """float16 [prod(dims) + 16], bricked like a dense grid of ``box[3:]``."""
+    box: tuple[int, int, int, int, int, int]
+    """Corner in window voxels (multiples of 8, may lie outside the window), then the dims (multiples of 8)."""
 
 
 class RoStep(NamedTuple):

@@ -85,7 +85,8 @@ class Reconstruction:
             v.dims, v.voxel_size, v.first_cam, pose0, trunc=v.trunc, max_weight=v.max_weight,
             depth_max=v.depth_max, mark_stride=v.mark_stride, device=dev, weighting=v.weighting,
             sparse=v.storage == "sparse", grow=v.storage == "sparse" and v.grow,
-            max_memory=None if v.max_memory is None else v.max_memory * 2**30, spill=v.spill)
+            max_memory=None if v.max_memory is None else v.max_memory * 2**30, spill=v.spill,
+            ro_cache=v.ro_cache)
         self.volume.carve_free_space = bool(v.carve_free_space)
         self.tracker = make_tracker(self.volume, self.cfg.tracking, v)
         self.setup_s = time.perf_counter() - t0

@@ -115,7 +115,7 @@ class ReferenceTracker:
 
     def _step(self, pts, k, set_idx, s, pose, ref_cw, ref_i, ref_size) -> ops.RoStep:
         return ops.ro_step(pts, self.sets[k][set_idx], s, pose, ref_cw, ref_i, ref_size, self.vol.tsdf,
-                           self.vol.dims, self.vol.geom, MAX_ADVANTAGE, table=self.vol.table)
+                           self.vol.dims, self.vol.geom, MAX_ADVANTAGE, **self.vol.ro_args())
 
     def optimize(self, fp: FramePoints, cands: list[tuple[str, np.ndarray]]) -> ROResult:
         """RO from the candidates (one first sweep each, the lowest fit continues; ties to the network)."""

@@ -191,7 +191,7 @@ class RandomizedOptimizer:
               ref_cw: torch.Tensor, ref_intr: torch.Tensor, ref_size: tuple[int, int]) -> ops.RoStep:
         """One RO iteration (``ops.ro_step``) with particle set ``set_idx`` of level size ``k``."""
         return ops.ro_step(pts, self.sets_t[k][set_idx], s, pose, ref_cw, ref_intr, ref_size,
-                           self.vol.tsdf, self.vol.dims, self.vol.geom, self.cfg.max_advantage, table=self.vol.table)
+                           self.vol.tsdf, self.vol.dims, self.vol.geom, self.cfg.max_advantage, **self.vol.ro_args())
 
     def optimize(self, fp: FramePoints, starts: list[np.ndarray], ref_pose: np.ndarray,
                  ref_intr: Intrinsics, deadline: float | None = None) -> ROResult:
@@ -241,7 +241,7 @@ class RandomizedOptimizer:
             loop = ops.ro_loop(
                 fp.depth_tensor, fp.intr, fp.depth_min, fp.depth_max, [self.sets_t[kl] for kl, _ in self.levels],
                 [st for _, st in self.levels], start, ref_cw, ref_i, ref_size, self.vol.tsdf, self.vol.dims,
-                self.vol.geom, params, table=self.vol.table)
+                self.vol.geom, params, **self.vol.ro_args())
         else:
             loop = self._loop(fp, start, ref_cw, ref_i, ref_size, params)
         successes = int(start.ok) + loop.successes
