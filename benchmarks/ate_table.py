@@ -4,6 +4,7 @@
     python benchmarks/ate_table.py                 # all shared sequences, strides 1 and 3, modes zero and mix
     python benchmarks/ate_table.py --modes zero const_vel mix --strides 1 2 3
     python benchmarks/ate_table.py --modes mix zero reference:zero mix+carve   # the paper's tracker, carving
+    python benchmarks/ate_table.py --modes mix --strides 1 --storage dense sparse   # both volumes, side by side
 
 A mode ``reference:<start>`` runs ``tracking.method: reference`` (tracking/reference.py); ``<mode>+carve``
 runs our tracker with ``volume.carve_free_space``.
@@ -105,6 +106,8 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=ROOT / "out" / "bench", help="where the synthetic input is kept")
     ap.add_argument("--json", type=Path, help="also write the reports of every run to this JSON file")
     ap.add_argument("--max-frames", type=int, help="first N frames of each sequence (before the stride)")
+    ap.add_argument("--storage", nargs="*", choices=["dense", "sparse"], default=None,
+                    help="volume.storage of each run (default: the config's); several: one row each, interleaved")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     from profusion_live import ops
@@ -113,8 +116,8 @@ def main() -> int:
 
     seqs = a.seqs if a.seqs is not None else SEQS + ([SYNTH] if a.ablation else [])
     modes = a.modes or (["mix"] if a.ablation else ["zero", "mix"])
-    runs = [(m, v) for m in modes for v in (a.variants if a.ablation else [None])]
-    bad = [v for _, v in runs if v is not None and v not in VARIANTS]
+    runs = [(m, v, s) for m in modes for v in (a.variants if a.ablation else [None]) for s in (a.storage or [None])]
+    bad = [v for _, v, _ in runs if v is not None and v not in VARIANTS]
     if bad:
         raise SystemExit(f"unknown variant(s) {bad}; known: {list(VARIANTS)}")
     print(f"kernels: {ops.backend()}")
@@ -129,7 +132,7 @@ def main() -> int:
             print(f"skip {name}: {seq} not found")
             continue
         for stride in a.strides:
-            for mode, variant in runs:
+            for mode, variant, storage in runs:
                 over = {k: dict(v) for k, v in VARIANTS[variant].items()} if variant else {}
                 method, start = ("reference", mode.split(":", 1)[1]) if mode.startswith("reference:") else ("ours", mode)
                 carve = start.endswith("+carve")
@@ -137,6 +140,8 @@ def main() -> int:
                 over.setdefault("tracking", {}).update(start=start, method=method)
                 if carve:
                     over.setdefault("volume", {})["carve_free_space"] = True
+                if storage:
+                    over.setdefault("volume", {})["storage"] = storage
                 n = None if a.max_frames is None else -(-a.max_frames // stride)  # the same span at every stride
                 cfg = load_config().with_overrides(data=dict(stride=stride, max_frames=n), **over)
                 if synthetic:
@@ -144,11 +149,11 @@ def main() -> int:
                 else:
                     with tempfile.TemporaryDirectory() as td:
                         r = reconstruct(seq, td, cfg, progress=False, mesh=False)
-                label = f"{variant} ({mode})" if variant else mode
+                label = (f"{variant} ({mode})" if variant else mode) + (f", {storage}" if storage else "")
                 print(_row(name, stride, label, r), flush=True)
-                out.append({"sequence": name, "stride": stride, "start": mode, "variant": variant,
+                out.append({"sequence": name, "stride": stride, "start": mode, "variant": variant, "storage": storage,
                             **{k: r.get(k) for k in ("frames", "failed", "gated", "fps", "ate", "ate_best_offset",
-                                                     "rpe", "stage_ms", "global_pass")}})
+                                                     "rpe", "stage_ms", "global_pass", "volume")}})
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(out, indent=2, default=str))

@@ -30,13 +30,14 @@ class VolumeConfig:
     trunc: float | None = None
     """Truncation distance in metres; null = 4 voxels (at least 3 cm)."""
     dims: tuple[int, int, int] | None = None
-    """Grid size in voxels (rounded up to multiples of 8); null = by dataset scale. Dense storage: the fixed grid;
-    sparse: the first window of the world, which grows (by whole bricks) wherever the camera looks beyond it."""
-    storage: Literal["sparse", "dense"] = "dense"
-    """'sparse': 8^3 bricks allocated on first touch from a pool that grows in chunks, found through a brick table
-    (memory ~ observed surface, no fixed extent); 'dense': every brick of ``dims`` allocated up front. Dense stays
-    the default while sparse RO lookups run at ~0.7x the dense ones (the table gather; benchmarks/bench_sparse.py):
-    choose sparse for scenes larger than the grid or when memory is short."""
+    """Grid size in voxels (rounded up to multiples of 8); null = by dataset scale. Sparse storage (the default):
+    the first window of the world, placed around the first camera, which grows (by whole bricks) wherever a frame
+    reaches beyond it, so it bounds nothing; dense storage: the fixed grid (what lies outside is not fused)."""
+    storage: Literal["sparse", "dense"] = "sparse"
+    """'sparse' (the default): 8^3 bricks allocated on first touch from a pool that grows in chunks, found through
+    a brick table (memory ~ observed surface, no fixed extent, capped by ``max_memory``); 'dense': every brick of
+    ``dims`` allocated up front, a fixed grid (RO reads it directly: ~1.1x the sparse fitness speed with the RO
+    cache, benchmarks/bench_sparse.py)."""
     grow: bool = True
     """Sparse storage: grow the window wherever a frame reaches beyond it (no fixed extent); false: keep the
     extent of ``dims`` as a dense grid would (what lies outside is not fused; for comparisons with dense)."""

@@ -50,7 +50,7 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--dims", type=int, nargs=3, metavar=("X", "Y", "Z"),
                    help="grid size in voxels (sparse storage: the first window, which grows)")
     g.add_argument("--storage", choices=["sparse", "dense"],
-                   help="volume storage: a dense grid of --dims (default) or sparse bricks allocated on first touch, with no fixed extent (memory ~ observed surface; RO ~0.7x slower)")
+                   help="volume storage: sparse bricks allocated on first touch, with no fixed extent (default; memory ~ observed surface, capped by --max-memory) or a dense, fixed grid of --dims")
     g.add_argument("--max-memory", type=float, metavar="GIB",
                    help="memory cap of a sparse volume in GiB (default: half the available memory)")
     g.add_argument("--spill", metavar="DIR",
