@@ -125,6 +125,28 @@ def test_bad_inputs_give_one_clear_line_and_exit_1(tmp_path):
     assert not (tmp_path / "o" / "report.json").exists()
 
 
+def test_default_volume_has_no_fixed_extent_and_dense_keeps_its_grid(tmp_path, capsys):
+    """By default the world starts at the first camera and grows (sparse bricks): from a first window of 0.64 m
+    the desk beyond it is fused and the frames are tracked against it; --storage dense keeps the fixed grid,
+    fuses only what lies inside it, and there the same frames cannot be tracked (one clear line, exit 1)."""
+    seq = shared_seq("tum_fr1_desk_first9")
+    rcs, reps = {}, {}
+    for name, extra in (("default", []), ("dense", ["--storage", "dense"])):
+        out = tmp_path / name
+        rcs[name] = _run(["reconstruct", str(seq), "--out", str(out), "--max-frames", "4", "--dims", "64", "64", "64",
+                          "--no-mesh", "-q", *extra])
+        reps[name] = json.loads((out / "report.json").read_text())
+    sp, de = reps["default"]["volume"], reps["dense"]["volume"]
+    assert sp["storage"] == "sparse" and de["storage"] == "dense"
+    assert de["dims"] == [64, 64, 64] and max(sp["dims"]) > 64, (sp, de)
+    assert sp["bricks_allocated"] > max(100, 10 * de["bricks_touched"]), (sp, de)  # the desk lies outside the grid
+    assert rcs["default"] == 0 and reps["default"]["tracked"] == 3, reps["default"]
+    assert reps["default"]["ate"]["rmse_cm"] < 1.0, reps["default"]["ate"]
+    assert rcs["dense"] == 1 and reps["dense"]["tracked"] == 0, reps["dense"]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "were tracked" in err[0], err
+
+
 def test_corrupt_frame_is_skipped_and_counted(tmp_path):
     seq = _copy_frames(shared_seq("tum_fr1_desk_first9"), tmp_path / "desk", 5)
     victim = sorted((seq / "depth").iterdir())[2]
