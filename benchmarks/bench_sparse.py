@@ -6,7 +6,8 @@ calls alternate dense / sparse) and the volume bytes.
 
 End to end (``--e2e``): ``profusion reconstruct`` on the shared sequences with ``--storage dense``, sparse with the
 dense grid's fixed window (``volume.grow: false``) and sparse growing (the default), runs interleaved ``--runs``
-times: FPS, peak RSS of the run, volume bytes, bricks, ATE.
+times: FPS (median), CPU ms per frame of the whole process (user + system, the least of the runs: robust to a
+loaded machine), peak RSS of the run, volume bytes, bricks, ATE, and whether the trajectory equals dense's bit for bit.
 
     python benchmarks/bench_sparse.py [--reps 15]
     python benchmarks/bench_sparse.py --e2e [--runs 2]
@@ -128,7 +129,8 @@ def e2e(runs: int) -> None:
                        "import resource, sys, runpy; sys.argv = sys.argv[1:]; "
                        "from profusion_live.cli.main import main\n"
                        "try:\n    rc = main(sys.argv[1:])\nexcept SystemExit as e:\n    rc = e.code\n"
-                       "print('PEAK_RSS_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
+                       "ru = resource.getrusage(resource.RUSAGE_SELF)\n"
+                       "print('PEAK_RSS_KB', ru.ru_maxrss, 'CPU_S', ru.ru_utime + ru.ru_stime, file=sys.stderr)\n"
                        "sys.exit(rc)",
                        "profusion", "reconstruct", str(SHARED / seq), "--out", str(out), *extra, *args]
                 p = subprocess.run(cmd, env=env, capture_output=True, text=True)
@@ -136,22 +138,25 @@ def e2e(runs: int) -> None:
                     print(f"{seq} {mode}: failed\n{p.stderr[-2000:]}")
                     continue
                 rss = int(p.stderr.rsplit("PEAK_RSS_KB", 1)[1].split()[0])
+                cpu_s = float(p.stderr.rsplit("CPU_S", 1)[1].split()[0])
                 rep = json.loads((out / "report.json").read_text())
                 same = (out / "trajectory.txt").read_bytes() == (tmp / f"{seq}_dense_{r}" / "trajectory.txt").read_bytes()
-                res[mode].append({"same": same, "fps": rep["fps"], "rss_mb": rss / 1024, "vol_mb": rep["volume"]["memory_mb"],
+                res[mode].append({"same": same, "fps": rep["fps"], "cpu_ms": cpu_s * 1e3 / rep["frames"], "rss_mb": rss / 1024, "vol_mb": rep["volume"]["memory_mb"],
                                   "bricks": rep["volume"]["bricks_allocated"],
                                   "ate_cm": rep.get("ate", {}).get("rmse_cm", float("nan")),
                                   "dims": rep["volume"]["dims"]})
         print(f"\n{seq} {' '.join(extra)} ({runs} interleaved runs; FPS median)")
-        print(f"{'mode':21s} {'FPS':>6s} {'FPS/dense':>9s} {'peak RSS MB':>12s} {'volume MB':>10s} {'bricks':>7s} "
+        print(f"{'mode':21s} {'FPS':>6s} {'FPS/dense':>9s} {'CPU ms/frame':>12s} {'CPU/dense':>9s} {'peak RSS MB':>12s} {'volume MB':>10s} {'bricks':>7s} "
               f"{'ATE cm':>14s} {'traj = dense':>12s}  window")
         base = statistics.median([x["fps"] for x in res["dense"]]) if res["dense"] else float("nan")
+        base_cpu = min(x["cpu_ms"] for x in res["dense"]) if res["dense"] else float("nan")
         for mode, xs in res.items():
             if not xs:
                 continue
             fps = statistics.median([x["fps"] for x in xs])
+            cpu = min(x["cpu_ms"] for x in xs)
             ates = " / ".join(f"{x['ate_cm']:.2f}" for x in xs)
-            print(f"{mode:21s} {fps:6.2f} {fps / base:9.2f} {max(x['rss_mb'] for x in xs):12.0f} "
+            print(f"{mode:21s} {fps:6.2f} {fps / base:9.2f} {cpu:12.1f} {cpu / base_cpu:9.2f} {max(x['rss_mb'] for x in xs):12.0f} "
                   f"{xs[-1]['vol_mb']:10.1f} {xs[-1]['bricks']:7d} {ates:>14s} "
                   f"{'yes' if all(x['same'] for x in xs) else 'no':>12s}  {'x'.join(map(str, xs[-1]['dims']))}")
 
