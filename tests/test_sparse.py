@@ -344,3 +344,41 @@ def test_weighted_fusion_and_deintegration_on_a_sparse_volume():
     assert np.array_equal(vd.touched, vs.touched) and len(ids) > 100
     for a, b in zip(vd.bricks(ids), vs.bricks(ids)):
         assert np.array_equal(a, b)
+
+
+def _vertex_order(m) -> tuple[np.ndarray, np.ndarray]:
+    """(vertex order by position, each vertex's place in it) of a mesh whose vertices are distinct."""
+    order = np.lexsort(m.vertices.T[::-1])
+    place = np.empty_like(order)
+    place[order] = np.arange(len(order))
+    return order, place
+
+
+@needs_ext
+@pytest.mark.parametrize("block, voxel, anchor", [(8, VS, None), (2, VS, None), (2, 0.01, (0.1234, -4.5678, 2.71))])
+def test_brick_mesh_welded_block_by_block_equals_merging_all_blocks(fused, block, voxel, anchor):
+    """extract_mesh_bricks welds each block's mesh into the output as it comes (memory: one block and the mesh)
+    and TSDFVolume.extract_mesh reads the pool in place: the very mesh of merge_meshes over all the blocks'
+    meshes at once (same vertices, colours and faces, faces in the same order; vertices in another order),
+    also with a voxel size and an anchor that floats do not hold exactly."""
+    from profusion_live.fusion.mesh import extract_mesh_bricks, merge_meshes, mesh_brick_block
+
+    _, vs = fused
+    ids = np.flatnonzero(vs.touched)
+    coords, (t, w, c) = vs.brick_coords(ids), vs.bricks(ids)
+    anchor = vs.anchor if anchor is None else np.array(anchor)
+    row = {(int(a), int(b), int(d)): i for i, (a, b, d) in enumerate(coords)}
+    blocks = [mesh_brick_block((int(k[0]), int(k[1]), int(k[2])), block, row, t, w, c, anchor, voxel)
+              for k in np.unique(coords // block, axis=0)]
+    want = merge_meshes(blocks)
+    got = extract_mesh_bricks(coords, t, w, c, anchor, voxel, block=block)
+    assert len(want.faces) > 10000 and sum(len(m.vertices) for m in blocks) - len(want.vertices) > 200  # welds
+    assert len(got.vertices) == len(want.vertices) and len(got.faces) == len(want.faces)
+    assert got.vertices.dtype == np.float32 and got.faces.dtype == np.int32 and got.colors.dtype == np.uint8
+    (og, pg), (ow, pw) = _vertex_order(got), _vertex_order(want)
+    assert np.array_equal(got.vertices[og], want.vertices[ow]) and np.array_equal(got.colors[og], want.colors[ow])
+    assert np.array_equal(pg[got.faces], pw[want.faces])
+    if block == 8 and voxel == VS:
+        m = vs.extract_mesh(max_crop_voxels=0)  # the pool read in place through the brick table
+        assert all(np.array_equal(a, b) for a, b in zip((m.vertices, m.faces, m.colors),
+                                                        (got.vertices, got.faces, got.colors)))

@@ -168,6 +168,38 @@ def extract_mesh(tsdf: np.ndarray, weight: np.ndarray, color: np.ndarray | None,
     return Mesh(world.astype(np.float32), faces.astype(np.int32), cols)
 
 
+def _brick_block(rows: np.ndarray, key: tuple[int, int, int], block: int, tsdf: np.ndarray, weight: np.ndarray,
+                 rgb: np.ndarray, anchor: np.ndarray, voxel_size: float, min_weight: int) -> Mesh:
+    """:func:`mesh_brick_block` with the block's ``(block+1)^3`` brick rows given as an array (-1: unobserved),
+    in ``(i, j, l)`` order of brick ``key * block + (i, j, l)``."""
+    B = block
+    n = B * 8 + 1
+    rows = np.asarray(rows, dtype=np.int64).reshape(B + 1, B + 1, B + 1)
+    have = rows >= 0
+    if not have.any():
+        return Mesh.empty()
+    t = np.ones((B + 1, B + 1, B + 1, 8, 8, 8), dtype=np.float32)
+    w = np.zeros((B + 1, B + 1, B + 1, 8, 8, 8), dtype=np.uint8)
+    c = np.zeros((B + 1, B + 1, B + 1, 8, 8, 8, 3), dtype=np.uint8)
+    r = rows[have]
+    t[have] = tsdf[r].reshape(-1, 8, 8, 8)
+    w[have] = weight[r].reshape(-1, 8, 8, 8)
+    c[have] = rgb[r].reshape(-1, 8, 8, 8, 3)
+    s = (B + 1) * 8
+
+    def dense(a: np.ndarray) -> np.ndarray:
+        perm = (0, 3, 1, 4, 2, 5) + tuple(range(6, a.ndim))
+        return a.transpose(perm).reshape((s, s, s) + a.shape[6:])[:n, :n, :n]
+
+    origin = _block_origin(key, B, anchor, voxel_size)
+    return extract_mesh(dense(t), dense(w), dense(c), origin, float(voxel_size), min_weight=min_weight)
+
+
+def _block_origin(key: tuple[int, int, int], block: int, anchor: np.ndarray, voxel_size: float) -> np.ndarray:
+    """World position of the corner of block ``key``'s first voxel."""
+    return np.asarray(anchor, dtype=np.float64) + np.array(key, dtype=np.float64) * block * 8 * voxel_size
+
+
 def mesh_brick_block(key: tuple[int, int, int], block: int, row: dict[tuple[int, int, int], int], tsdf: np.ndarray,
                      weight: np.ndarray, rgb: np.ndarray, anchor: np.ndarray, voxel_size: float,
                      min_weight: int = 1) -> Mesh:
@@ -177,31 +209,9 @@ def mesh_brick_block(key: tuple[int, int, int], block: int, row: dict[tuple[int,
     ``weight`` [n,512], ``rgb`` [n,512,3]; bricks not in it are unobserved. Brick (0,0,0)'s corner is at
     ``anchor``."""
     B = block
-    n = B * 8 + 1
-    t = np.ones((B + 1, B + 1, B + 1, 8, 8, 8), dtype=np.float32)
-    w = np.zeros((B + 1, B + 1, B + 1, 8, 8, 8), dtype=np.uint8)
-    c = np.zeros((B + 1, B + 1, B + 1, 8, 8, 8, 3), dtype=np.uint8)
-    any_brick = False
-    for i in range(B + 1):
-        for j in range(B + 1):
-            for l in range(B + 1):
-                r = row.get((key[0] * B + i, key[1] * B + j, key[2] * B + l))
-                if r is None:
-                    continue
-                any_brick = True
-                t[i, j, l] = tsdf[r].reshape(8, 8, 8)
-                w[i, j, l] = weight[r].reshape(8, 8, 8)
-                c[i, j, l] = rgb[r].reshape(8, 8, 8, 3)
-    if not any_brick:
-        return Mesh.empty()
-    s = (B + 1) * 8
-
-    def dense(a: np.ndarray) -> np.ndarray:
-        perm = (0, 3, 1, 4, 2, 5) + tuple(range(6, a.ndim))
-        return a.transpose(perm).reshape((s, s, s) + a.shape[6:])[:n, :n, :n]
-
-    origin = np.asarray(anchor, dtype=np.float64) + np.array(key, dtype=np.float64) * B * 8 * voxel_size
-    return extract_mesh(dense(t), dense(w), dense(c), origin, float(voxel_size), min_weight=min_weight)
+    rows = [row.get((key[0] * B + i, key[1] * B + j, key[2] * B + l), -1)
+            for i in range(B + 1) for j in range(B + 1) for l in range(B + 1)]
+    return _brick_block(np.array(rows, dtype=np.int64), key, B, tsdf, weight, rgb, anchor, voxel_size, min_weight)
 
 
 def merge_meshes(meshes: list[Mesh], decimals: int = 5) -> Mesh:
@@ -218,20 +228,120 @@ def merge_meshes(meshes: list[Mesh], decimals: int = 5) -> Mesh:
     return Mesh(v[first], inv.reshape(-1)[f].astype(np.int32), c[first])
 
 
+class _Rows:
+    """Rows growing in one array, in place: :meth:`numpy.ndarray.resize` reallocates, which for large arrays
+    remaps the pages (no second copy), and the final :meth:`take` trims the array to its rows."""
+
+    def __init__(self, width: int, dtype: type) -> None:
+        self.a: np.ndarray = np.empty((1 << 14, width), dtype=dtype)
+        self.n = 0
+
+    def append(self, x: np.ndarray) -> None:
+        need = self.n + len(x)
+        if need > len(self.a):
+            self.a.resize((max(need, len(self.a) * 5 // 4), self.a.shape[1]), refcheck=False)
+        self.a[self.n:need] = x
+        self.n = need
+
+    def take(self) -> np.ndarray:
+        self.a.resize((self.n, self.a.shape[1]), refcheck=False)
+        return self.a
+
+
+class _BlockWelder:
+    """The meshes of the blocks of a brick store welded into one as they come, as :func:`merge_meshes` of all of
+    them in that order (the same vertices, colours and faces; vertices in order of first appearance).
+
+    Vertices merge where equal to ``decimals`` places (metres). Within a block that is one :func:`numpy.unique`;
+    across blocks only vertices within ``margin`` of the block's border can be equal to another block's (those
+    meet where their boxes touch, and two equal vertices are < 10^-decimals apart), and only with the border
+    vertices of the 26 neighbours: each block keeps its new border vertices (keys and indices) for the later ones.
+    The first appearance in block order keeps its position and colour, as in :func:`merge_meshes`.
+    """
+
+    def __init__(self, block: int, anchor: np.ndarray, voxel_size: float, decimals: int = 5) -> None:
+        self.block, self.anchor, self.voxel_size, self.decimals = block, anchor, float(voxel_size), decimals
+        self.v, self.c, self.f = _Rows(3, np.float32), _Rows(3, np.uint8), _Rows(3, np.int32)
+        self.border: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+    def add(self, key: tuple[int, int, int], m: Mesh) -> None:
+        if m.is_empty:
+            return
+        keys = np.round(m.vertices.astype(np.float64), self.decimals)
+        _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        order = np.argsort(first)  # the block's distinct vertices in order of first appearance
+        first = first[order]
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        local = rank[inv.reshape(-1)]
+        keys, verts = keys[first], m.vertices[first]
+        # within margin of the block's box [first voxel centre, + block*8 voxels]
+        lo = _block_origin(key, self.block, self.anchor, self.voxel_size) + 0.5 * self.voxel_size
+        hi = lo + self.block * 8 * self.voxel_size
+        v64 = verts.astype(np.float64)
+        margin = (0.01 * self.voxel_size + 4 * 10.0 ** -self.decimals
+                  + 8 * float(np.spacing(np.float32(np.abs(v64).max()))))
+        near = np.flatnonzero(np.any((v64 < lo + margin) | (v64 > hi - margin), axis=1))
+        gidx = np.full(len(first), -1, dtype=np.int64)
+        prev = [self.border[n] for n in _neighbours(key) if n in self.border]
+        if prev and len(near):
+            pk = np.concatenate([p[0] for p in prev])
+            pi = np.concatenate([p[1] for p in prev])
+            _, f2, i2 = np.unique(np.concatenate([pk, keys[near]]), axis=0, return_index=True, return_inverse=True)
+            hit = f2[i2.reshape(-1)[len(pk):]]  # first appearance of each near vertex's key among prev + near
+            old = hit < len(pk)
+            gidx[near[old]] = pi[hit[old]]
+        n0 = self.v.n
+        new = np.flatnonzero(gidx < 0)
+        gidx[new] = n0 + np.arange(len(new))
+        self.v.append(verts[new])
+        self.c.append(m.colors[first[new]])
+        self.f.append(gidx[local][m.faces].astype(np.int32))
+        own = near[gidx[near] >= n0]
+        self.border[key] = (keys[own], gidx[own])
+
+    def mesh(self) -> Mesh:
+        self.border.clear()
+        return Mesh(self.v.take(), self.f.take(), self.c.take())
+
+
+def _neighbours(key: tuple[int, int, int]) -> list[tuple[int, int, int]]:
+    return [(key[0] + a, key[1] + b, key[2] + c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+            if a or b or c]
+
+
 def extract_mesh_bricks(coords: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, rgb: np.ndarray,
-                        anchor: np.ndarray, voxel_size: float, block: int = 8, min_weight: int = 1) -> Mesh:
-    """Marching-cubes mesh of a sparse brick store (brick coordinates ``coords`` [n,3] from ``anchor``, voxels
-    [n,512] ...), block by block over the allocated bricks only: memory per block, never the scene's box.
-    The same surface as :func:`extract_mesh` of the dense crop (shared block-border vertices merged)."""
+                        anchor: np.ndarray, voxel_size: float, block: int = 8, min_weight: int = 1,
+                        rows: np.ndarray | None = None) -> Mesh:
+    """Marching-cubes mesh of a sparse brick store (brick coordinates ``coords`` [n,3] from ``anchor``; brick
+    ``i``'s voxels in row ``rows[i]`` (default ``i``) of ``tsdf`` [*,512], ``weight`` [*,512], ``rgb``
+    [*,512,3], which may be the store itself), block by block over the allocated bricks only, each block's mesh
+    welded into the output as it comes: memory for a block and the mesh, never the scene's box nor a copy of the
+    store. The same surface as :func:`extract_mesh` of the dense crop (shared block-border vertices merged), and
+    the same mesh as :func:`merge_meshes` of the blocks' :func:`mesh_brick_block` (vertices in another order)."""
     coords = np.asarray(coords, dtype=np.int64).reshape(-1, 3)
     if len(coords) == 0:
         return Mesh.empty()
-    row = {(int(a), int(b), int(c)): r for r, (a, b, c) in enumerate(coords)}
-    keys = np.unique(coords // block, axis=0)
+    rows = np.arange(len(coords)) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+    B = block
+    # brick coordinates as one int64 key, over a box with room for the blocks' upper neighbour layer
+    lo = coords.min(axis=0) - B
+    span = coords.max(axis=0) - lo + B + 1
+    lin = ((coords[:, 0] - lo[0]) * span[1] + coords[:, 1] - lo[1]) * span[2] + coords[:, 2] - lo[2]
+    order = np.argsort(lin)
+    lin, rows = lin[order], rows[order]
+    g = np.arange(B + 1)
+    offs = ((g[:, None, None] * span[1] + g[None, :, None]) * span[2] + g[None, None, :]).reshape(-1)
+    weld = _BlockWelder(B, anchor, voxel_size)
     # a block also meshes the cubes reaching into its upper neighbours: blocks just below allocated ones count
-    meshes = [mesh_brick_block((int(k[0]), int(k[1]), int(k[2])), block, row, tsdf, weight, rgb, anchor,
-                               voxel_size, min_weight) for k in keys]
-    return merge_meshes(meshes)
+    for k in np.unique(coords // B, axis=0):
+        key = (int(k[0]), int(k[1]), int(k[2]))
+        base = k * B - lo
+        q = (base[0] * span[1] + base[1]) * span[2] + base[2] + offs
+        at = np.minimum(np.searchsorted(lin, q), len(lin) - 1)
+        r = np.where(lin[at] == q, rows[at], -1)
+        weld.add(key, _brick_block(r, key, B, tsdf, weight, rgb, anchor, voxel_size, min_weight))
+    return weld.mesh()
 
 
 def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> None:

@@ -630,8 +630,12 @@ class TSDFVolume:
             t, w, c, origin = crop
             return extract_mesh(t, w, c, origin, self.voxel_size)
         ids = np.flatnonzero(self.touched)
-        t, w, c = self.bricks(ids)
-        return extract_mesh_bricks(self.brick_coords(ids), t, w, c, self.anchor, self.voxel_size)
+        if self.device.type != "cpu":
+            t, w, c = self.bricks(ids)
+            return extract_mesh_bricks(self.brick_coords(ids), t, w, c, self.anchor, self.voxel_size)
+        t, w, c = (a.numpy() for a in self._pool_views())  # read in place: no copy of the map
+        return extract_mesh_bricks(self.brick_coords(ids), t, w, c, self.anchor, self.voxel_size,
+                                   rows=self.slots(ids).numpy())
 
     # ------------------------------------------------------------------ persistence
     def save(self, path: str | Path) -> None:
