@@ -31,8 +31,9 @@ def _umask() -> int:
     return m
 
 
-def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder, fsync, then rename.
+def atomic_write(path: str | os.PathLike[str], data: bytes | str | Iterable[bytes]) -> None:
+    """Write ``data`` (bytes, text, or byte chunks written in turn) to ``path`` via a temporary file in the same
+    folder, fsync, then rename.
 
     An existing file is replaced whole or not at all; the temporary file is removed on error.
     The file gets the permissions a plain ``open(path, "w")`` would (0666 minus the umask), not
@@ -44,7 +45,11 @@ def atomic_write(path: str | os.PathLike[str], data: bytes | str) -> None:
     try:
         os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
+            if isinstance(data, (str, bytes)):
+                f.write(data.encode() if isinstance(data, str) else data)
+            else:
+                for chunk in data:
+                    f.write(chunk)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -147,8 +147,11 @@ def test_ply_round_trip_open3d(sphere, tmp_path):
     *_, mesh = sphere
     p = tmp_path / "mesh.ply"
     p.write_bytes(b"old content")
-    write_ply(p, mesh)
+    write_ply(p, mesh, chunk=97)  # written 97 vertices / faces at a time: the bytes of one piece
     assert not (tmp_path / "mesh.ply.tmp").exists()
+    assert len(mesh.faces) > 10 * 97
+    write_ply(tmp_path / "whole.ply", mesh, chunk=len(mesh.faces))
+    assert p.read_bytes() == (tmp_path / "whole.ply").read_bytes()
     m = o3d.io.read_triangle_mesh(str(p))
     assert len(m.vertices) == len(mesh.vertices)
     assert np.array_equal(np.asarray(m.triangles), mesh.faces)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -344,8 +345,9 @@ def extract_mesh_bricks(coords: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
     return weld.mesh()
 
 
-def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> None:
-    """Binary little-endian PLY (x y z float, red green blue uchar, uchar/int face lists), written atomically."""
+def write_ply(path: str | os.PathLike[str], mesh: Mesh, chunk: int = 1 << 20) -> None:
+    """Binary little-endian PLY (x y z float, red green blue uchar, uchar/int face lists), written atomically,
+    ``chunk`` vertices / faces at a time (memory: the chunk, not a second copy of the mesh)."""
     path = Path(path)
     v = np.ascontiguousarray(mesh.vertices, dtype="<f4").reshape(-1, 3)
     c = np.ascontiguousarray(mesh.colors, dtype=np.uint8).reshape(-1, 3)
@@ -359,11 +361,19 @@ def write_ply(path: str | os.PathLike[str], mesh: Mesh) -> None:
         f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
     ).encode("ascii")
     vdt = np.dtype([("p", "<f4", 3), ("c", "u1", 3)])
-    vrec = np.empty(len(v), dtype=vdt)
-    vrec["p"] = v
-    vrec["c"] = c
     fdt = np.dtype([("n", "u1"), ("i", "<i4", 3)])
-    frec = np.empty(len(f), dtype=fdt)
-    frec["n"] = 3
-    frec["i"] = f
-    atomic_write(path, header + vrec.tobytes() + frec.tobytes())
+
+    def parts() -> Iterator[bytes]:
+        yield header
+        for s in range(0, len(v), chunk):
+            vrec = np.empty(len(v[s:s + chunk]), dtype=vdt)
+            vrec["p"] = v[s:s + chunk]
+            vrec["c"] = c[s:s + chunk]
+            yield vrec.tobytes()
+        for s in range(0, len(f), chunk):
+            frec = np.empty(len(f[s:s + chunk]), dtype=fdt)
+            frec["n"] = 3
+            frec["i"] = f[s:s + chunk]
+            yield frec.tobytes()
+
+    atomic_write(path, parts())
