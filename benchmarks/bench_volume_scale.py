@@ -194,6 +194,7 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
         lm = vbg.extract_triangle_mesh(weight_threshold=1.0).to_legacy()  # as ours: every observed voxel
         out["mesh_s"] = time.perf_counter() - t0
         out["mesh_peak_kib"] = _status_kib("VmHWM") - base_kib
+        out["mesh_vertices"], out["mesh_faces"] = len(lm.vertices), len(lm.triangles)
         pts = sample_points(lm, n_points=int(spec["n_points"]), seed=1) if len(lm.triangles) else np.zeros((0, 3))
     else:
         from profusion_live.fusion.volume import TSDFVolume
@@ -246,6 +247,7 @@ def worker(spec: dict[str, Any]) -> dict[str, Any]:
         mesh = vol.extract_mesh()
         out["mesh_s"] = time.perf_counter() - t0
         out["mesh_peak_kib"] = _status_kib("VmHWM") - base_kib
+        out["mesh_vertices"], out["mesh_faces"] = len(mesh.vertices), len(mesh.faces)
         pts = sample_points(mesh, n_points=int(spec["n_points"]), seed=1) if len(mesh.faces) else np.zeros((0, 3))
     out.update(frames=n, proc_s=t_proc, fps=n / max(t_proc, 1e-9), base_mib=base_kib / 1024)
     np.save(spec["points_out"], pts.astype(np.float32))
@@ -413,7 +415,9 @@ def _print_row(r: dict[str, Any]) -> None:
         print(f"  {r['size']} {r['voxel'] * 100:g} cm {r['method']} {r['poses']}: ERROR {r['error']}", flush=True)
         return
     print(f"  {r['size']} {r['voxel'] * 100:g} cm {r['method']} {r['poses']}: {r['frames']} frames, "
-          f"peak {r['peak_kib'] / 1024:.0f} MiB, volume {r['volume_bytes'] / MIB:.0f} MiB, {r['fps']:.1f} FPS, "
+          f"peak {r['peak_kib'] / 1024:.0f} MiB, volume {r['volume_bytes'] / MIB:.0f} MiB, "
+          f"mesh {r['mesh_peak_kib'] / 1024:.0f} MiB ({r['mesh_vertices']} vertices, {r['mesh_faces']} faces), "
+          f"{r['fps']:.1f} FPS, "
           f"compl5 {r['compl5']:.3f}, run {r['wall_s']:.0f} s", flush=True)
 
 
