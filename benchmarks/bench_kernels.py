@@ -11,56 +11,15 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from tum_workload import SIZES, TUM_INTR, load_frames, ro_fitness_inputs
 
 from profusion_live import ops
-from profusion_live.geometry import quat_to_rot
 from profusion_live.ops import _reference as ref
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr1_desk_first9"
-TUM_INTR = (517.3, 516.5, 318.6, 255.3)
 HUGEPAGES = True
-SIZES = [(10240, 32), (3072, 16), (1024, 8)]  # (K, pixel stride) -> N ~ 300 / 1200 / 4800
-
-
-def load_frames(n):
-    """[(depth [H,W] f32 m, color [H,W,3] u8, T_world_cam)] from TUM, or a synthetic box scene."""
-    try:
-        import cv2
-    except ImportError:
-        cv2 = None
-    if cv2 is not None and (DATA / "depth.txt").exists():
-        from profusion_live.util import read_image
-
-        def rows(name):
-            return [ln.split() for ln in (DATA / name).read_text().splitlines() if ln.strip() and ln[0] != "#"]
-        dep, rgb, gt = rows("depth.txt"), rows("rgb.txt"), rows("groundtruth.txt")
-        gt_t = np.array([float(r[0]) for r in gt])
-        rgb_t = np.array([float(r[0]) for r in rgb])
-        out = []
-        for r in dep[:n]:
-            t = float(r[0])
-            d = read_image(DATA / r[1]).astype(np.float32) / 5000.0
-            c = read_image(DATA / rgb[int(np.abs(rgb_t - t).argmin())][1])[:, :, ::-1]
-            g = [float(x) for x in gt[int(np.abs(gt_t - t).argmin())][1:]]
-            T = np.eye(4)
-            T[:3, :3] = quat_to_rot(g[3:7])
-            T[:3, 3] = g[:3]
-            out.append((torch.from_numpy(d), torch.from_numpy(np.ascontiguousarray(c)), T))
-        return out, "TUM fr1/desk"
-    H, W = 480, 640
-    fx, fy, cx, cy = TUM_INTR
-    v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-    out = []
-    for i in range(n):
-        d = (1.5 + 0.5 * np.sin(u / 60.0 + 0.1 * i) + 0.3 * np.cos(v / 45.0)).astype(np.float32)
-        T = np.eye(4)
-        T[0, 3] = 0.01 * i
-        out.append((torch.from_numpy(d), torch.full((H, W, 3), 128, dtype=torch.uint8), T))
-    return out, "synthetic"
 
 
 def timeit(fn, reps, warmup=2, clock=time.perf_counter):
@@ -136,22 +95,11 @@ def main(argv=None):
             del vol
 
     # --- RO fitness
-    gen = torch.Generator().manual_seed(0)
     depth, _, T = frames[-1]
-    ref_cw = torch.from_numpy(np.linalg.inv(frames[-2][2])).float()
-    pose = torch.from_numpy(T).float()
+    pose, ref_cw, work = ro_fitness_inputs(frames, SIZES)
     fx, fy, cx, cy = TUM_INTR
-    for K, stride in SIZES:
-        H, W = depth.shape
-        v, u = torch.meshgrid(torch.arange(5, H, stride), torch.arange(5, W, stride), indexing="ij")
-        d = depth[v, u]
-        ok = d > 0
-        d, uu, vv = d[ok], u[ok].float(), v[ok].float()
-        pts = torch.stack([(uu - cx) / fx * d, (vv - cy) / fy * d, d], 1).contiguous()
+    for K, pts, p in work:
         N = len(pts)
-        p = torch.randn(K, 6, generator=gen)
-        p = p / p.norm(dim=1, keepdim=True) * torch.rand(K, 1, generator=gen) ** (1 / 6)
-        p[0] = 0
         scale = torch.full((6,), 0.02)
         cells = {}
         for lv, name in zip(levels, names):

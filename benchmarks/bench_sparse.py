@@ -26,21 +26,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-# the shared data beside the checkout (../shared), also from a worktree one level deeper
-SHARED = next((p / "shared" / "data" for p in ROOT.parents if (p / "shared" / "data").is_dir()),
-              ROOT.parent / "shared" / "data")
-SIZES = [(10240, 32), (3072, 16), (1024, 8)]
+from tum_workload import ROOT, SHARED, TUM_INTR, load_frames, ro_fitness_inputs
 
 
 def kernels(reps: int, threads: int, search: float) -> None:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import bench_kernels
-    from bench_kernels import TUM_INTR, load_frames
-
-    bench_kernels.DATA = SHARED / "tum_fr1_desk_first9"
-
     from profusion_live import ops
     from profusion_live.frame import Intrinsics
     from profusion_live.fusion.volume import TSDFVolume
@@ -67,24 +56,11 @@ def kernels(reps: int, threads: int, search: float) -> None:
               f"volume {v.memory_bytes / 2**20:7.1f} MiB  bricks {v.n_allocated}")
     d, s = vols["dense"], vols["sparse"]
     assert np.array_equal(d.bricks(np.flatnonzero(d.touched))[0], s.bricks(np.flatnonzero(s.touched))[0])
-    gen = torch.Generator().manual_seed(0)
-    depth, _, T = frames[-1]
-    ref_cw = torch.from_numpy(np.linalg.inv(frames[-2][2])).float()
-    pose = torch.from_numpy(T).float()
+    pose, ref_cw, work = ro_fitness_inputs(frames)
     intr = torch.tensor(TUM_INTR, dtype=torch.float32)
-    fx, fy, cx, cy = TUM_INTR
     print(f"{'ro_fitness':24s} {'simd':7s} {'dense G/s':>10s} {'sparse G/s':>11s} {'sparse/dense':>13s}")
-    for K, stride in SIZES:
-        H, W = depth.shape
-        v, u = torch.meshgrid(torch.arange(5, H, stride), torch.arange(5, W, stride), indexing="ij")
-        dd = depth[v, u]
-        ok = dd > 0
-        dd, uu, vv = dd[ok], u[ok].float(), v[ok].float()
-        pts = torch.stack([(uu - cx) / fx * dd, (vv - cy) / fy * dd, dd], 1).contiguous()
+    for K, pts, p in work:
         N = len(pts)
-        p = torch.randn(K, 6, generator=gen)
-        p = p / p.norm(dim=1, keepdim=True) * torch.rand(K, 1, generator=gen) ** (1 / 6)
-        p[0] = 0
         scale = torch.full((6,), float(search))
         for lv in ops.simd_levels():
             calls = {name: (lambda vol=vol: ops.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), vol.tsdf,
