@@ -150,7 +150,7 @@ def main(argv=None):
     from profusion_live.tracking.ro import prepare_points
 
     # the refiner reads tsdf / dims / geom / trunc only: the benchmark volume as is (no second allocation)
-    vol = SimpleNamespace(tsdf=fit_tsdf, dims=fit_dims, geom=fit_geom, trunc=0.05)
+    vol = SimpleNamespace(tsdf=fit_tsdf, dims=fit_dims, geom=fit_geom, trunc=0.05, table=None)
     refiner = DenseRefiner(vol, TrackingConfig())  # type: ignore[arg-type]
     intr_o = Intrinsics(fx, fy, cx, cy, depth.shape[1], depth.shape[0])
     ms, mn = timeit(lambda: refiner.refine(prepare_points(depth.numpy(), intr_o), T64), args.reps,
