@@ -128,3 +128,24 @@ def test_global_pass_does_not_make_ate_worse_on_real_data(tmp_path):
     assert "reverse" not in pg
     assert pg["pose_graph"]["edges"]["odometry"] == 9 and pg["pose_graph"]["edges"]["loop"] >= 1
     assert pg["pose_graph"]["cost"] < pg["pose_graph"]["cost0"]
+
+
+@pytest.mark.slow
+def test_frames_the_reverse_pass_cannot_track_keep_their_first_pass_poses(tmp_path):
+    """Shared fr1_rpy_first40 at stride 3, default (growing sparse) volume: the map of the last frame alone holds
+    the far walls, and the reverse pass cannot track the frames before it (their POOR poses were adopted before:
+    13 deg orientation RMSE). Frames it does not track keep their first-pass poses: the global pass is then no
+    worse than the first pass."""
+    from conftest import shared_seq
+    from profusion_live.config import load_config
+    from profusion_live.pipeline.reconstruct import reconstruct
+
+    seq = shared_seq("tum_fr1_rpy_first40")
+    cfg = load_config().with_overrides(data={"stride": 3})
+    off = reconstruct(seq, tmp_path / "off", cfg, progress=False, mesh=False)
+    on = reconstruct(seq, tmp_path / "on", cfg.with_overrides(tracking={"global_pass": True}), progress=False,
+                     mesh=False)
+    rev = on["global_pass"]["reverse"]
+    assert rev["frames"] == on["frames"] == 14 and rev["tracked"] < 13, rev  # the case this test is about
+    assert on["ate"]["rot_rmse_deg"] <= off["ate"]["rot_rmse_deg"] + 0.05, (on["ate"], off["ate"])
+    assert on["ate"]["rmse_cm"] <= off["ate"]["rmse_cm"] + 0.05, (on["ate"], off["ate"])

@@ -8,7 +8,8 @@ finished map fails (their ghosts are in it, their poses outside the basin). For 
 1. **reverse pass**: the frames among the first ``global_reverse_frames`` of the source are tracked again by a fresh tracker
    (the same method, RO + refinement) in reverse order into the emptied volume, starting from the first pass's pose of
    the last of them: each early frame is then registered against the map of all the frames after it. Those
-   frames take the reverse pass's poses (the last of them keeps its first-pass pose, so the trajectory joins), and
+   frames that it tracks take its poses (the last of them keeps its first-pass pose, so the trajectory joins; a
+   frame it did not track, not fused, keeps its first-pass pose too), and
    the whole trajectory is moved so that the first frame, which defines the world, keeps its pose;
 2. optionally (``global_pose_graph``) a pose graph over all frames: point-to-plane ICP edges between consecutive
    frames and between overlapping keyframes (:mod:`profusion_live.tracking.posegraph`), Cauchy kernel, first node
@@ -217,9 +218,9 @@ def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str
         rev, summary["reverse"] = reverse_pass(rec, early[::-1])
         by_index = {r.index: r for r in rev}
         first = results[n_rev - 1]
-        for k in range(n_rev):
+        for k in range(n_rev):  # a frame the reverse pass did not track (not fused: POOR, FAILED) keeps its pose
             r = by_index.get(results[k].index)
-            if r is not None and k != n_rev - 1:
+            if r is not None and k != n_rev - 1 and r.state == "tracked":
                 results[k] = r
         results[n_rev - 1] = first  # the joint: its first-pass result (the reverse pass started there)
         del early
