@@ -1,16 +1,17 @@
 """Sparse brick pool vs dense grid, side by side in one run (issue #19).
 
-Kernels (default): TUM fr1/desk frames fused into a dense 512^3 grid at 1 cm and into a sparse volume with the same
-window; integrate ms/frame, RO fitness G lookups/s per SIMD level (one thread, its CPU time, best of ``--reps``;
-calls alternate dense / sparse) and the volume bytes.
+Kernels (default): TUM fr1/desk frames fused into a dense 512^3 grid at 1 cm and into sparse volumes with the same
+window, without and with the RO cache (fusion/ro_cache.py); integrate ms/frame, RO fitness G lookups/s per SIMD level
+(one thread, its CPU time, best of ``--reps``; calls interleaved; results asserted bit-identical) and the volume bytes.
 
 End to end (``--e2e``): ``profusion reconstruct`` on the shared sequences with ``--storage dense``, sparse with the
-dense grid's fixed window (``volume.grow: false``) and sparse growing (the default), runs interleaved ``--runs``
-times: FPS (median), CPU ms per frame of the whole process (user + system, the least of the runs: robust to a
-loaded machine), peak RSS of the run, volume bytes, bricks, ATE, and whether the trajectory equals dense's bit for bit.
+dense grid's fixed window (``volume.grow: false``) with and without the RO cache, and sparse growing, runs
+interleaved ``--runs`` times: FPS (median), CPU ms per frame of the whole process (user + system, the least of the
+runs; with ``--e2e-threads 1`` that is the work done, robust to a loaded machine), peak RSS of the run, volume
+bytes, bricks, ATE, and whether the trajectory equals dense's bit for bit.
 
     python benchmarks/bench_sparse.py [--reps 15]
-    python benchmarks/bench_sparse.py --e2e [--runs 2]
+    python benchmarks/bench_sparse.py --e2e [--runs 2] [--e2e-threads 1]
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ import torch
 from tum_workload import ROOT, SHARED, TUM_INTR, load_frames, ro_fitness_inputs
 
 
-def kernels(reps: int, threads: int, search: float) -> None:
+def kernels(reps: int, threads: int, search: float, ro_cache: float) -> None:
     from profusion_live import ops
     from profusion_live.frame import Intrinsics
     from profusion_live.fusion.volume import TSDFVolume
@@ -44,7 +45,9 @@ def kernels(reps: int, threads: int, search: float) -> None:
     n, vs = 512, 0.01
     origin = T0[:3, 3] + T0[:3, 2] * 1.5 - n * vs / 2
     vols = {"dense": TSDFVolume((n, n, n), vs, origin, trunc=0.05, depth_max=4.0),
-            "sparse": TSDFVolume((n, n, n), vs, origin, trunc=0.05, depth_max=4.0, sparse=True, grow=False)}
+            "sparse": TSDFVolume((n, n, n), vs, origin, trunc=0.05, depth_max=4.0, sparse=True, grow=False),
+            "cached": TSDFVolume((n, n, n), vs, origin, trunc=0.05, depth_max=4.0, sparse=True, grow=False,
+                                 ro_cache=ro_cache)}
     print(f"backend: {ops.backend()}  threads: {torch.get_num_threads()}  data: {src}  grid {n}^3 at {vs * 100:.0f} cm")
     ts: dict[str, list[float]] = {k: [] for k in vols}
     for depth, color, T in frames:
@@ -59,15 +62,19 @@ def kernels(reps: int, threads: int, search: float) -> None:
     assert np.array_equal(d.bricks(np.flatnonzero(d.touched))[0], s.bricks(np.flatnonzero(s.touched))[0])
     pose, ref_cw, work = ro_fitness_inputs(frames)
     intr = torch.tensor(TUM_INTR, dtype=torch.float32)
-    print(f"{'ro_fitness':24s} {'simd':7s} {'dense G/s':>10s} {'sparse G/s':>11s} {'sparse/dense':>13s}")
+    print(f"{'ro_fitness':24s} {'simd':7s} {'dense G/s':>10s} {'sparse G/s':>11s} {'sparse/dense':>13s} "
+          f"{'cached G/s':>11s} {'cached/dense':>13s}   (cached: sparse + a {ro_cache:g} m RO cache, AVX-512 only)")
     for K, pts, p in work:
         N = len(pts)
         scale = torch.full((6,), float(search))
         for lv in ops.simd_levels():
             calls = {name: (lambda vol=vol: ops.ro_fitness(pts, p, scale, pose, ref_cw, intr, (640, 480), vol.tsdf,
-                                                           vol.dims, vol.geom, lv, table=vol.table))
+                                                           vol.dims, vol.geom, lv, **vol.ro_args()))
                      for name, vol in vols.items()}
-            assert torch.equal(calls["dense"]()[1], calls["sparse"]()[1])
+            ref = calls["dense"]()
+            for name in ("sparse", "cached"):  # bit-identical sums and counts
+                got = calls[name]()
+                assert torch.equal(ref[0], got[0]) and torch.equal(ref[1], got[1]), name
             t: dict[str, list[float]] = {k: [] for k in calls}
             for _ in range(reps):  # interleaved: the machine's load hits both alike
                 for name, fn in calls.items():
@@ -76,7 +83,7 @@ def kernels(reps: int, threads: int, search: float) -> None:
                     t[name].append(clock() - t0)
             g = {k: K * N / min(x) / 1e9 for k, x in t.items()}
             print(f"K={K:<6d} N={N:<6d}       {ops.SIMD_NAMES[lv]:7s} {g['dense']:10.2f} {g['sparse']:11.2f} "
-                  f"{g['sparse'] / g['dense']:13.2f}")
+                  f"{g['sparse'] / g['dense']:13.2f} {g['cached']:11.2f} {g['cached'] / g['dense']:13.2f}")
 
 
 SEQS = [("tum_fr1_rpy_first40", []), ("7scenes_redkitchen_0000-0199", ["--stride", "2"])]
@@ -85,13 +92,15 @@ MODES = [("dense", ["--storage", "dense"]), ("sparse-fixed", ["--storage", "spar
          ("sparse-grow", ["--storage", "sparse"])]
 
 
-def e2e(runs: int) -> None:
+def e2e(runs: int, threads: int = 0) -> None:
     tmp = Path(tempfile.mkdtemp(prefix="bench_sparse_"))
     fixed = tmp / "fixed.yaml"
     fixed.write_text("volume:\n  grow: false\n")
     nocache = tmp / "nocache.yaml"
     nocache.write_text("volume:\n  grow: false\n  ro_cache: 0\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
+    if threads:  # one thread: the process CPU time is the work done, whatever the machine's load
+        env["OMP_NUM_THREADS"] = str(threads)
     for seq, extra in SEQS:
         if not (SHARED / seq).is_dir():
             print(f"{seq}: not found under {SHARED}, skipped")
@@ -117,13 +126,14 @@ def e2e(runs: int) -> None:
                 cpu_s = float(p.stderr.rsplit("CPU_S", 1)[1].split()[0])
                 rep = json.loads((out / "report.json").read_text())
                 same = (out / "trajectory.txt").read_bytes() == (tmp / f"{seq}_dense_{r}" / "trajectory.txt").read_bytes()
-                res[mode].append({"same": same, "fps": rep["fps"], "cpu_ms": cpu_s * 1e3 / rep["frames"], "rss_mb": rss / 1024, "vol_mb": rep["volume"]["memory_mb"],
+                res[mode].append({"same": same, "fps": rep["fps"], "cpu_ms": cpu_s * 1e3 / rep["frames"],
+                                  "rss_mb": rss / 1024, "vol_mb": rep["volume"]["memory_mb"],
                                   "bricks": rep["volume"]["bricks_allocated"],
                                   "ate_cm": rep.get("ate", {}).get("rmse_cm", float("nan")),
                                   "dims": rep["volume"]["dims"]})
         print(f"\n{seq} {' '.join(extra)} ({runs} interleaved runs; FPS median)")
-        print(f"{'mode':21s} {'FPS':>6s} {'FPS/dense':>9s} {'CPU ms/frame':>12s} {'CPU/dense':>9s} {'peak RSS MB':>12s} {'volume MB':>10s} {'bricks':>7s} "
-              f"{'ATE cm':>14s} {'traj = dense':>12s}  window")
+        print(f"{'mode':21s} {'FPS':>6s} {'FPS/dense':>9s} {'CPU ms/frame':>12s} {'CPU/dense':>9s} {'peak RSS MB':>12s} "
+              f"{'volume MB':>10s} {'bricks':>7s} {'ATE cm':>14s} {'traj = dense':>12s}  window")
         base = statistics.median([x["fps"] for x in res["dense"]]) if res["dense"] else float("nan")
         base_cpu = min(x["cpu_ms"] for x in res["dense"]) if res["dense"] else float("nan")
         for mode, xs in res.items():
@@ -132,8 +142,8 @@ def e2e(runs: int) -> None:
             fps = statistics.median([x["fps"] for x in xs])
             cpu = min(x["cpu_ms"] for x in xs)
             ates = " / ".join(f"{x['ate_cm']:.2f}" for x in xs)
-            print(f"{mode:21s} {fps:6.2f} {fps / base:9.2f} {cpu:12.1f} {cpu / base_cpu:9.2f} {max(x['rss_mb'] for x in xs):12.0f} "
-                  f"{xs[-1]['vol_mb']:10.1f} {xs[-1]['bricks']:7d} {ates:>14s} "
+            print(f"{mode:21s} {fps:6.2f} {fps / base:9.2f} {cpu:12.1f} {cpu / base_cpu:9.2f} "
+                  f"{max(x['rss_mb'] for x in xs):12.0f} {xs[-1]['vol_mb']:10.1f} {xs[-1]['bricks']:7d} {ates:>14s} "
                   f"{'yes' if all(x['same'] for x in xs) else 'no':>12s}  {'x'.join(map(str, xs[-1]['dims']))}")
 
 
@@ -144,13 +154,16 @@ def main(argv=None) -> None:
                     help="fitness threads (1: thread CPU time, robust to load; else wall time)")
     ap.add_argument("--search", type=float, default=0.02,
                     help="search size of the particles (metres / quaternion units; RO: 0.09 at first, ~0.01 later)")
+    ap.add_argument("--ro-cache", type=float, default=4.0, help="side (m) of the cached volume's RO cache")
     ap.add_argument("--e2e", action="store_true", help="end-to-end runs of profusion reconstruct instead")
     ap.add_argument("--runs", type=int, default=2, help="interleaved runs per mode (--e2e)")
+    ap.add_argument("--e2e-threads", type=int, default=0,
+                    help="OMP_NUM_THREADS of the --e2e runs (0: the default; 1: CPU time = work, robust to load)")
     a = ap.parse_args(argv)
     if a.e2e:
-        e2e(a.runs)
+        e2e(a.runs, a.e2e_threads)
     else:
-        kernels(a.reps, a.threads, a.search)
+        kernels(a.reps, a.threads, a.search, a.ro_cache)
 
 
 if __name__ == "__main__":

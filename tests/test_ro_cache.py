@@ -106,15 +106,16 @@ def test_ro_ops_are_bit_identical_with_the_cache(fused):
         for name in ("table", "big", "part"):
             assert torch.equal(out[name][0], out["dense"][0]) and torch.equal(out[name][1], out["dense"][1]), name
         assert int(out["dense"][1].min()) > 0
-    # the cache is read: with its values zeroed, the fully and the partly cached volumes score lower sums
-    for name in ("big", "part"):
-        rc = fused[name]._ro_cache
-        keep = rc.tsdf.clone()
-        rc.tsdf.zero_()
-        s0, c0 = ops.ro_fitness(pts, parts, scale, f32(T), ref_cw, intr, (K.width, K.height), fused[name].tsdf,
-                                fused[name].dims, fused[name].geom, simd=2, **fused[name].ro_args())
-        rc.tsdf.copy_(keep)
-        assert torch.equal(c0, out["dense"][1]) and float(s0.sum()) < 0.95 * float(out["dense"][0].sum()), name
+        # the cache is read (edge points at the large search size, inner ones at the small): with its values
+        # zeroed, the fully (and at the small size the partly) cached volume scores lower sums
+        for name in ("big", "part") if float(scale[0]) < 0.1 else ("big",):
+            rc = fused[name]._ro_cache
+            keep = rc.tsdf.clone()
+            rc.tsdf.zero_()
+            s0, c0 = ops.ro_fitness(pts, parts, scale, f32(T), ref_cw, intr, (K.width, K.height), fused[name].tsdf,
+                                    fused[name].dims, fused[name].geom, simd=2, **fused[name].ro_args())
+            rc.tsdf.copy_(keep)
+            assert torch.equal(c0, out["dense"][1]) and float(s0.sum()) < 0.95 * float(out["dense"][0].sum()), name
     steps = {name: ops.ro_step(pts, parts, np.full(6, 0.02), T, ref_cw, intr, (K.width, K.height), vol.tsdf, vol.dims,
                                vol.geom, 200, simd=2, **vol.ro_args()) for name, vol in fused.items()}
     for name, st in steps.items():

@@ -78,11 +78,20 @@ void tile_scalar(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t
 #define PF_AVX512 __attribute__((target("avx512f,avx512bw,avx512vl,avx512dq,fma,f16c,popcnt")))
 #define PF_AVX2 __attribute__((target("avx2,fma,f16c,popcnt")))
 
+// The RO cache of a sparse volume as the AVX-512 paths read it (ro_fitness_cpu below).
+struct CacheCtx {
+    const uint16_t* tsdf;
+    int off[3];            // the box's corner in window voxels
+    int nby, nbz;          // its bricks along y and z
+    const uint8_t* group;  // per group of 16 points of a section (SoA order): 1 = all of them inside the box
+};
+
 // kFrustum: also test the reference frustum (edge points); the volume bounds are always tested.
-// kTable: sparse volume (brick slot from c.table).
+// kTable: sparse volume (brick slot from c.table). cache: the groups of 16 points from gbase flagged in
+// cache->group read the RO cache (masked lanes, outside the window or the frustum, read nothing).
 template <bool kFrustum, bool kTable>
-PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
-                           int32_t* cnt) {
+PF_AVX512 void tile_avx512_cached(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
+                                  int32_t* cnt, const CacheCtx* cache, int64_t gbase) {
     const __m512 g00 = _mm512_set1_ps(M[0]), g01 = _mm512_set1_ps(M[1]), g02 = _mm512_set1_ps(M[2]),
                  g03 = _mm512_set1_ps(M[3]);
     const __m512 g10 = _mm512_set1_ps(M[4]), g11 = _mm512_set1_ps(M[5]), g12 = _mm512_set1_ps(M[6]),
@@ -130,20 +139,29 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
         m = _mm512_mask_cmplt_epu32_mask(m, iy, dyi);
         m = _mm512_mask_cmplt_epu32_mask(m, iz, dzi);
         __m512i b;
-        if (packed16) {  // bx*(nby*nbz) + by*nbz in one vpmaddwd on packed 16-bit (bx, by)
+        const uint16_t* base = c.tsdf;
+        const bool hit = kTable && cache && cache->group[(i - gbase) >> 4];
+        if (hit) {  // the RO cache: a dense box, its corner subtracted in integers
+            const __m512i cx = _mm512_srli_epi32(_mm512_sub_epi32(ix, _mm512_set1_epi32(cache->off[0])), 3);
+            const __m512i cy = _mm512_srli_epi32(_mm512_sub_epi32(iy, _mm512_set1_epi32(cache->off[1])), 3);
+            const __m512i cz = _mm512_srli_epi32(_mm512_sub_epi32(iz, _mm512_set1_epi32(cache->off[2])), 3);
+            b = _mm512_add_epi32(_mm512_mullo_epi32(cx, _mm512_set1_epi32(cache->nby)), cy);
+            b = _mm512_add_epi32(_mm512_mullo_epi32(b, _mm512_set1_epi32(cache->nbz)), cz);
+            base = cache->tsdf;
+        } else if (packed16) {  // bx*(nby*nbz) + by*nbz in one vpmaddwd on packed 16-bit (bx, by)
             const __m512i packed = _mm512_or_si512(_mm512_srli_epi32(ix, 3), _mm512_slli_epi32(_mm512_srli_epi32(iy, 3), 16));
             b = _mm512_add_epi32(_mm512_madd_epi16(packed, mulv), _mm512_srli_epi32(iz, 3));
         } else {
             b = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srli_epi32(ix, 3), nbyv), _mm512_srli_epi32(iy, 3));
             b = _mm512_add_epi32(_mm512_mullo_epi32(b, nbzv), _mm512_srli_epi32(iz, 3));
         }
-        if (kTable) b = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, b, c.table, 4);
+        if (kTable && !hit) b = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, b, c.table, 4);
         const __m512i l = _mm512_or_si512(
             _mm512_or_si512(_mm512_slli_epi32(_mm512_and_si512(ix, seven), 6),
                             _mm512_slli_epi32(_mm512_and_si512(iy, seven), 3)),
             _mm512_and_si512(iz, seven));
         const __m512i idx = _mm512_or_si512(_mm512_slli_epi32(b, 9), l);
-        const __m512i raw = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, idx, c.tsdf, 2);
+        const __m512i raw = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, idx, base, 2);
         const __m512 v = _mm512_cvtph_ps(_mm512_cvtepi32_epi16(_mm512_and_si512(raw, _mm512_set1_epi32(0x7fff))));
         acc = _mm512_add_ps(acc, v);
         cntv = _mm512_mask_sub_epi32(cntv, m, cntv, minus1);
@@ -152,6 +170,11 @@ PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i
     *cnt += _mm512_reduce_add_epi32(cntv);
 }
 
+template <bool kFrustum, bool kTable>
+PF_AVX512 void tile_avx512(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
+                           int32_t* cnt) {
+    tile_avx512_cached<kFrustum, kTable>(c, M, i0, i1, end, sum, cnt, nullptr, 0);
+}
 
 struct GridMap512 {
     __m512 m[12];
@@ -195,13 +218,6 @@ PF_AVX512 inline __m512i inner_index512(const GridMap512& G, __m512 x, __m512 y,
 // NP particles per step: the point loads, the tail mask and the f16 unpacking are shared, and NP independent
 // gathers are in flight at once. cache (sparse volumes with an RO cache, else nullptr): the groups of 16 points
 // flagged in cache->group read the cache instead of going through the table.
-struct CacheCtx {
-    const uint16_t* tsdf;
-    int off[3];
-    int nby, nbz;
-    const uint8_t* group;  // per 16 inner points (SoA order): 1 = every candidate position inside the box
-};
-
 template <int NP, bool kTable>
 PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64_t i0, int64_t i1, int64_t end,
                                    double* const* sums, int32_t* const* cnts, const CacheCtx* cache = nullptr) {
@@ -406,8 +422,8 @@ void particle_maps8(const RoFitnessArgs& a, int64_t k, float* out) {
 
 using TileFn = void (*)(const RoCtx&, const float*, int64_t, int64_t, int64_t, double*, int32_t*);
 
-// Marks the inner points (see the top of the file; inner[i] = 1, and 3 if also inside the RO cache box when
-// `cached`); returns how many are inner. Candidate k maps camera point p to dR_k R p + t + dt_k, at most
+// Marks the inner points (see the top of the file): bit 0 of inner[i]; bit 1 (when `cached`): every candidate
+// position inside the RO cache box. Returns how many are inner. Candidate k maps camera point p to dR_k R p + t + dt_k, at most
 // 2|qv_k||p| + |dt_k| from the base R p + t (|dR v - v| = 2 sin(theta/2)|v|).
 int64_t classify_inner(const RoFitnessArgs& a, uint8_t* inner, bool cached) {
     const int64_t N = a.n_points, K = a.n_particles;
@@ -449,20 +465,20 @@ int64_t classify_inner(const RoFitnessArgs& a, uint8_t* inner, bool cached) {
         const double need = 2.0 * qv_max * pn + dt_max + 1e-4 * (1.0 + cn);
         bool in = true;
         for (auto& nv : nrm) in = in && (nv[0] * c0[0] + nv[1] * c0[1] + nv[2] * c0[2] > need);
-        bool in_cache = cached;
-        for (int r = 0; r < 3 && in; ++r) {  // volume box (and the cache box), same bound
+        bool in_cache = cached;  // every candidate position inside the RO cache box (whatever the frustum)
+        for (int r = 0; r < 3 && (in || in_cache); ++r) {  // volume box and cache box, same bound
             const double w = (double)a.pose[r * 4] * x + (double)a.pose[r * 4 + 1] * y + (double)a.pose[r * 4 + 2] * z +
                              (double)a.pose[r * 4 + 3] - (double)a.geom[r];
             const double ext = (double)a.dim[r] * a.geom[3];
             const double needw = 2.0 * qv_max * pn + dt_max + 1e-4 * (1.0 + std::fabs(w) + ext);
-            in = w > needw && ext - w > needw;
+            in = in && w > needw && ext - w > needw;
             if (in_cache) {
                 const double wc = w - (double)a.cache_box[r] * a.geom[3], extc = (double)a.cache_box[3 + r] * a.geom[3];
                 const double needc = 2.0 * qv_max * pn + dt_max + 1e-4 * (1.0 + std::fabs(w) + std::fabs(wc) + ext + extc);
                 in_cache = wc > needc && extc - wc > needc;
             }
         }
-        inner[i] = in ? (in_cache ? 3 : 1) : 0;
+        inner[i] = (uint8_t)((in ? 1 : 0) | (in_cache ? 2 : 0));
         n_inner += in;
     }
     return n_inner;
@@ -513,14 +529,15 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     float* px = soa.data();
     float* py = px + Npad + 16;
     float* pz = py + Npad + 16;
-    thread_local std::vector<uint8_t> group;  // RO cache: per 16 inner points, all of them inside the cache box
-    group.assign((size_t)(e0 / 16 + 1), 1);
+    // RO cache: per group of 16 points (inner groups from 0, edge groups from e0), all of them inside the box
+    thread_local std::vector<uint8_t> group;
+    group.assign((size_t)(Npad / 16 + 1), 1);
     {
         int64_t ii = 0, ie = e0;
         for (int64_t i = 0; i < N; ++i) {
             const uint8_t f = inner[(size_t)i];
-            if (f && !(f & 2)) group[(size_t)(ii >> 4)] = 0;
-            const int64_t o = f ? ii++ : ie++;
+            const int64_t o = (f & 1) ? ii++ : ie++;
+            if (!(f & 2)) group[(size_t)(o >> 4)] = 0;
             px[o] = a.points[3 * i];
             py[o] = a.points[3 * i + 1];
             pz[o] = a.points[3 * i + 2];
@@ -593,7 +610,11 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
         for (int64_t i0 = e0; i0 < e0 + n_edge; i0 += kTile) {
             const int64_t i1 = std::min<int64_t>(e0 + n_edge, i0 + kTile);
             for (int64_t k = k0; k < k1; ++k)
-                fn_edge(c, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k], &count_out[k]);
+                if (cache)
+                    tile_avx512_cached<true, true>(c, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k],
+                                                   &count_out[k], cache, 0);
+                else
+                    fn_edge(c, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k], &count_out[k]);
         }
         for (int64_t k = k0; k < k1; ++k) sum_out[k] = (float)sums_p[k];
     }

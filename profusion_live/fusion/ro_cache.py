@@ -7,8 +7,8 @@ over a cube of ``volume.ro_cache`` metres centred on the middle of the last fuse
 fitness path reads it with the dense grid's index wherever a group of 16 points cannot leave the cube
 (``kernels/ro/ro_fitness_cpu.cpp``). It is kept in step with the pool: every brick a frame writes is copied
 after :meth:`TSDFVolume.integrate` / :meth:`~TSDFVolume.deintegrate`; anything else that changes the pool
-(spilling, loading, clearing) invalidates it, and it is rebuilt from the pool when the view's centre moves a
-quarter of the cube away. The cache holds exactly the pool's values, so RO's results are bit-identical with or
+(spilling, loading, clearing) invalidates it, and it is rebuilt from the pool when the view's centre moves an
+eighth of the cube away (a move resets and copies only the allocated bricks: milliseconds). The cache holds exactly the pool's values, so RO's results are bit-identical with or
 without it; its memory is bounded (a 4 m cube: 122 MiB at 1 cm, 15 MiB at 2 cm), not growing with the scene.
 """
 from __future__ import annotations
@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from profusion_live import ops
 from profusion_live.ops.structs import RoCache
 
 if TYPE_CHECKING:
@@ -43,10 +44,13 @@ class RoCacheStore:
         self.nb = max(1, int(np.ceil(side_m / (8 * voxel_size))))
         """Bricks per side of the cube."""
         self.tsdf = torch.empty(self.nb ** 3 * 512 + 16, dtype=torch.float16)
+        ops.advise_hugepage(self.tsdf)  # random lookups, as in the dense grid: huge pages cut TLB misses
         self.tsdf.fill_(1.0)
         self.lo: np.ndarray | None = None
         """Brick coordinates of the cube's corner; None: not placed (or invalidated)."""
         self.rebuilds = 0
+        self._held = np.zeros(self.nb ** 3, dtype=bool)
+        """Cube bricks holding a copy of an allocated brick (the others read 1: a move resets only these)."""
 
     @property
     def nbytes(self) -> int:
@@ -55,6 +59,8 @@ class RoCacheStore:
     def invalidate(self) -> None:
         """The pool changed outside a frame's write (spill, load, clear): rebuild before the next use."""
         self.lo = None
+        self.tsdf.fill_(1.0)
+        self._held[:] = False
 
     def args(self, vol: TSDFVolume) -> RoCache | None:
         """The ``cache=`` argument of the RO ops for ``vol``'s current window (None while not placed)."""
@@ -70,7 +76,7 @@ class RoCacheStore:
         if centre is not None:
             b = 8 * vol.voxel_size
             want = np.floor((np.asarray(centre, dtype=np.float64) - vol.anchor) / b - self.nb / 2).astype(np.int64)
-            if self.lo is None or np.any(np.abs(want - self.lo) > self.nb // 4):
+            if self.lo is None or np.any(np.abs(want - self.lo) > max(1, self.nb // 8)):
                 self._rebuild(vol, want)
                 return
         if self.lo is None or ids.size == 0:
@@ -82,17 +88,25 @@ class RoCacheStore:
         c = coords[inside]
         self._copy(vol, (c[:, 0] * self.nb + c[:, 1]) * self.nb + c[:, 2], vol.slots(ids[inside]))
 
+    def _rows(self) -> np.ndarray:
+        n = self.nb ** 3
+        return self.tsdf.numpy()[: n * 512].reshape(n, 512)
+
     def _copy(self, vol: TSDFVolume, cidx: np.ndarray, slots: torch.Tensor) -> None:
         # numpy row copies (1 KiB each): ~20x faster than torch's index_put on float16
-        n = self.nb ** 3
         pool = vol.tsdf.numpy()[: (vol.tsdf.numel() // 512) * 512].reshape(-1, 512)
-        self.tsdf.numpy()[: n * 512].reshape(n, 512)[np.asarray(cidx, dtype=np.int64)] = pool[slots.numpy()]
+        cidx = np.asarray(cidx, dtype=np.int64)
+        self._rows()[cidx] = pool[slots.numpy()]
+        self._held[cidx] = True
 
     def _rebuild(self, vol: TSDFVolume, lo: np.ndarray) -> None:
-        """Place the cube's corner at brick ``lo`` and copy every allocated brick inside it from the pool."""
+        """Place the cube's corner at brick ``lo`` and copy every allocated brick inside it from the pool (the
+        bricks of the old place are reset first: the cost follows the surface, not the cube)."""
         self.lo = np.asarray(lo, dtype=np.int64).copy()
         self.rebuilds += 1
-        self.tsdf.fill_(1.0)
+        held = np.flatnonzero(self._held)
+        self._rows()[held] = 1.0
+        self._held[held] = False
         assert vol.table is not None
         wnb = np.asarray(vol.brick_dims, dtype=np.int64)
         rel = self.lo - vol.brick_offset  # the cube's corner in window bricks
