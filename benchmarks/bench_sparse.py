@@ -12,6 +12,7 @@ bytes, bricks, ATE, and whether the trajectory equals dense's bit for bit.
 
     python benchmarks/bench_sparse.py [--reps 15]
     python benchmarks/bench_sparse.py --e2e [--runs 2] [--e2e-threads 1]
+    python benchmarks/bench_sparse.py --inproc [--runs 3]     # end to end, one thread, CPU time per frame
 """
 from __future__ import annotations
 
@@ -147,6 +148,43 @@ def e2e(runs: int, threads: int = 0) -> None:
                   f"{'yes' if all(x['same'] for x in xs) else 'no':>12s}  {'x'.join(map(str, xs[-1]['dims']))}")
 
 
+def inproc(runs: int) -> None:
+    """End to end in this process on one thread: the CPU time of ``Reconstruction.run`` per frame (thread CPU time:
+    the work done, whatever the machine's load), dense / sparse with the dense grid's window and the RO cache /
+    the same without the cache, interleaved, the least of ``runs``; trajectories compared bit for bit."""
+    import dataclasses
+
+    from profusion_live.config import load_config
+    from profusion_live.datasets import open_dataset
+    from profusion_live.pipeline.reconstruct import Reconstruction
+
+    torch.set_num_threads(1)
+    modes = {"dense": {"storage": "dense"}, "sparse-fixed": {"storage": "sparse", "grow": False},
+             "sparse-fixed-nocache": {"storage": "sparse", "grow": False, "ro_cache": 0.0}}
+    for seq, layout, stride in (("tum_fr1_rpy_first40", "tum", 1), ("7scenes_redkitchen_0000-0199", "7scenes", 2)):
+        if not (SHARED / seq).is_dir():
+            print(f"{seq}: not found under {SHARED}, skipped")
+            continue
+        frames = list(open_dataset(SHARED / seq))[::stride]
+        ms: dict[str, list[float]] = {m: [] for m in modes}
+        traj: dict[str, np.ndarray] = {}
+        for _ in range(runs):
+            for m, kw in modes.items():
+                cfg = load_config(None)
+                cfg = dataclasses.replace(cfg, volume=dataclasses.replace(cfg.volume, **kw))
+                rec = Reconstruction(cfg, layout)
+                t0 = time.thread_time()
+                rec.run(iter(frames), progress=False)
+                ms[m].append((time.thread_time() - t0) * 1e3 / len(frames))
+                traj[m] = rec.trajectory()[1]
+        print(f"\n{seq} stride {stride}, {len(frames)} frames, 1 thread, {runs} interleaved runs (thread CPU ms/frame)")
+        base = min(ms["dense"])
+        for m, x in ms.items():
+            same = np.array_equal(traj[m], traj["dense"])
+            print(f"{m:21s} {min(x):7.1f} ms/frame  speed vs dense {base / min(x):5.2f}  (runs: "
+                  f"{' '.join(f'{v:.1f}' for v in x)})  trajectory = dense: {'yes' if same else 'no'}")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--reps", type=int, default=15)
@@ -155,12 +193,16 @@ def main(argv=None) -> None:
     ap.add_argument("--search", type=float, default=0.02,
                     help="search size of the particles (metres / quaternion units; RO: 0.09 at first, ~0.01 later)")
     ap.add_argument("--ro-cache", type=float, default=4.0, help="side (m) of the cached volume's RO cache")
+    ap.add_argument("--inproc", action="store_true",
+                    help="end to end in this process on one thread (thread CPU time per frame) instead")
     ap.add_argument("--e2e", action="store_true", help="end-to-end runs of profusion reconstruct instead")
     ap.add_argument("--runs", type=int, default=2, help="interleaved runs per mode (--e2e)")
     ap.add_argument("--e2e-threads", type=int, default=0,
                     help="OMP_NUM_THREADS of the --e2e runs (0: the default; 1: CPU time = work, robust to load)")
     a = ap.parse_args(argv)
-    if a.e2e:
+    if a.inproc:
+        inproc(max(a.runs, 1))
+    elif a.e2e:
         e2e(a.runs, a.e2e_threads)
     else:
         kernels(a.reps, a.threads, a.search, a.ro_cache)
