@@ -36,8 +36,8 @@ class VolumeConfig:
     storage: Literal["sparse", "dense"] = "sparse"
     """'sparse' (the default): 8^3 bricks allocated on first touch from a pool that grows in chunks, found through
     a brick table (memory ~ observed surface, no fixed extent, capped by ``max_memory``); 'dense': every brick of
-    ``dims`` allocated up front, a fixed grid (RO reads it directly: ~1.1x the sparse fitness speed with the RO
-    cache, benchmarks/bench_sparse.py)."""
+    ``dims`` allocated up front, a fixed grid (what lies outside is not fused; benchmarks/bench_sparse.py compares
+    the two)."""
     grow: bool = True
     """Sparse storage: grow the window wherever a frame reaches beyond it (no fixed extent); false: keep the
     extent of ``dims`` as a dense grid would (what lies outside is not fused; for comparisons with dense)."""
