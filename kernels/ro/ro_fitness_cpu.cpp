@@ -17,10 +17,10 @@
 //
 // RO cache (sparse, AVX-512; a.cache, see api.h): on this CPU a 16-lane gather costs the same whatever its mask,
 // so the table gather costs ~35 % of an inner lookup. The cache is a dense float16 copy of the pool's TSDF over
-// a box around the reference camera's view, kept in step by the volume (fusion/volume.py). An inner point whose
-// every candidate position also lies inside that box (same exact bound as the volume box) is "cached"; a group of
-// 16 inner points that are all cached reads the cache with the dense index (the box corner subtracted in integers),
-// the other groups go through the table. Same values, same points, same order: counts and sums are bit-identical
+// a box around the reference camera's view, kept in step by the volume (fusion/ro_cache.py). A point whose every
+// candidate position lies inside that box (same exact bound as the volume box) is "cached"; a group of 16 points
+// (inner or edge) that are all cached reads the cache with the dense index (the box corner subtracted in
+// integers), the other groups go through the table. Same values, same points, same order: counts and sums are bit-identical
 // to the table path (and to a dense grid holding the same voxels).
 #include <immintrin.h>
 #include <omp.h>
@@ -423,8 +423,8 @@ void particle_maps8(const RoFitnessArgs& a, int64_t k, float* out) {
 using TileFn = void (*)(const RoCtx&, const float*, int64_t, int64_t, int64_t, double*, int32_t*);
 
 // Marks the inner points (see the top of the file): bit 0 of inner[i]; bit 1 (when `cached`): every candidate
-// position inside the RO cache box. Returns how many are inner. Candidate k maps camera point p to dR_k R p + t + dt_k, at most
-// 2|qv_k||p| + |dt_k| from the base R p + t (|dR v - v| = 2 sin(theta/2)|v|).
+// position inside the RO cache box. Returns how many are inner. Candidate k maps camera point p to
+// dR_k R p + t + dt_k, at most 2|qv_k||p| + |dt_k| from the base R p + t (|dR v - v| = 2 sin(theta/2)|v|).
 int64_t classify_inner(const RoFitnessArgs& a, uint8_t* inner, bool cached) {
     const int64_t N = a.n_points, K = a.n_particles;
     double dt_max = 0.0, qv_max = 0.0;
@@ -515,7 +515,8 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     if (K == 0) return;
     thread_local std::vector<uint8_t> inner;
     inner.resize((size_t)N);
-    // The RO cache serves the AVX-512 inner path of a sparse volume (its indices in packed 16-bit pairs).
+    // The RO cache serves the AVX-512 paths of a sparse volume, inner and edge (the inner one packs its indices
+    // in 16-bit pairs: the box must be small enough).
     const bool cached = a.cache != nullptr && a.table != nullptr && simd == 2 && a.cache_box[3] < 32768 &&
                         a.cache_box[4] < 32768 && (int64_t)(a.cache_box[4] / 8) * (a.cache_box[5] / 8) < 32768;
     const int64_t n_inner = classify_inner(a, inner.data(), cached);
