@@ -64,7 +64,7 @@ def kernels(reps: int, threads: int, search: float, ro_cache: float) -> None:
     pose, ref_cw, work = ro_fitness_inputs(frames)
     intr = torch.tensor(TUM_INTR, dtype=torch.float32)
     print(f"{'ro_fitness':24s} {'simd':7s} {'dense G/s':>10s} {'sparse G/s':>11s} {'sparse/dense':>13s} "
-          f"{'cached G/s':>11s} {'cached/dense':>13s}   (cached: sparse + a {ro_cache:g} m RO cache, AVX-512 only)")
+          f"{'cached G/s':>11s} {'cached/dense':>13s}   (cached: sparse + a {ro_cache:g} m RO cache; scalar does not read it)")
     for K, pts, p in work:
         N = len(pts)
         scale = torch.full((6,), float(search))

@@ -49,7 +49,7 @@ class VolumeConfig:
     (loaded back when a frame touches them again; the saved volume and the mesh include them), for very
     long scans; null = reaching the cap is an error."""
     ro_cache: float = 4.0
-    """Sparse storage on CPUs with AVX-512: side (metres) of the RO cache, a dense float16 copy of the TSDF over
+    """Sparse storage on CPUs with AVX2 or AVX-512: side (metres) of the RO cache, a dense float16 copy of the TSDF over
     a cube in front of the last fused camera that RO's fitness reads instead of going through the brick table
     (same values, same results; 2 bytes a voxel: 122 MiB at 1 cm, 15 MiB at 2 cm); 0 = none."""
     first_cam: tuple[float, float, float] = (0.5, 0.5, 0.25)

@@ -12,8 +12,9 @@ from test_refine import K, render, room_poses
 from profusion_live import ops
 from profusion_live.fusion.volume import TSDFVolume
 
-needs_avx512 = pytest.mark.skipif(2 not in ops.simd_levels(), reason="the RO cache serves the AVX-512 path only")
-pytestmark = [pytest.mark.usefixtures("kernels"), needs_avx512]
+needs_simd = pytest.mark.skipif(1 not in ops.simd_levels(), reason="the RO cache serves the AVX2 / AVX-512 paths")
+pytestmark = [pytest.mark.usefixtures("kernels"), needs_simd]
+SIMD = [lv for lv in ops.simd_levels() if lv >= 1]  # the levels that read the cache
 VS = 1.0 / 32
 
 
@@ -84,9 +85,10 @@ def fused():
     return vols
 
 
-def test_ro_ops_are_bit_identical_with_the_cache(fused):
-    """ro_fitness (edge and inner points, fully and partly cached), ro_step and ro_loop give exactly the table
-    path's and the dense grid's results."""
+@pytest.mark.parametrize("level", SIMD)
+def test_ro_ops_are_bit_identical_with_the_cache(fused, level):
+    """ro_fitness (edge and inner points, fully and partly cached) and ro_step give exactly the table path's and
+    the dense grid's results, on every SIMD level that reads the cache."""
     gen = torch.Generator().manual_seed(3)
     T = room_poses()[-1]
     depth = render(T)
@@ -101,7 +103,7 @@ def test_ro_ops_are_bit_identical_with_the_cache(fused):
     assert fused["big"].ro_args()["cache"] is not None and fused["part"].ro_args()["cache"] is not None
     for scale in (f32([0.3] * 6), f32([0.01] * 6)):
         out = {name: ops.ro_fitness(pts, parts, scale, f32(T), ref_cw, intr, (K.width, K.height), vol.tsdf, vol.dims,
-                                    vol.geom, simd=2, **vol.ro_args())
+                                    vol.geom, simd=level, **vol.ro_args())
                for name, vol in fused.items()}
         for name in ("table", "big", "part"):
             assert torch.equal(out[name][0], out["dense"][0]) and torch.equal(out[name][1], out["dense"][1]), name
@@ -113,11 +115,11 @@ def test_ro_ops_are_bit_identical_with_the_cache(fused):
             keep = rc.tsdf.clone()
             rc.tsdf.zero_()
             s0, c0 = ops.ro_fitness(pts, parts, scale, f32(T), ref_cw, intr, (K.width, K.height), fused[name].tsdf,
-                                    fused[name].dims, fused[name].geom, simd=2, **fused[name].ro_args())
+                                    fused[name].dims, fused[name].geom, simd=level, **fused[name].ro_args())
             rc.tsdf.copy_(keep)
             assert torch.equal(c0, out["dense"][1]) and float(s0.sum()) < 0.95 * float(out["dense"][0].sum()), name
     steps = {name: ops.ro_step(pts, parts, np.full(6, 0.02), T, ref_cw, intr, (K.width, K.height), vol.tsdf, vol.dims,
-                               vol.geom, 200, simd=2, **vol.ro_args()) for name, vol in fused.items()}
+                               vol.geom, 200, simd=level, **vol.ro_args()) for name, vol in fused.items()}
     for name, st in steps.items():
         assert np.array_equal(st.pose, steps["dense"].pose) and st.fit == steps["dense"].fit, name
 

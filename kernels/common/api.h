@@ -25,7 +25,7 @@ struct RoFitnessArgs {
     int dim[3];
     const float* geom;       // origin xyz, voxel size
     const int32_t* table = nullptr;  // sparse volume: pool slot of every brick of the window (common.h); nullptr: dense
-    // Sparse volume, RO cache (see ro_fitness_cpu.cpp; CPU AVX-512 only, ignored elsewhere): a dense float16 copy of
+    // Sparse volume, RO cache (see ro_fitness_cpu.cpp; CPU AVX2 / AVX-512 paths only, ignored elsewhere): a dense float16 copy of
     // the pool's TSDF over a box of the window, bricked like a dense grid of the box's dims; nullptr: none.
     // cache_box: the box's corner in window voxels (multiples of 8, may lie outside the window), then its dims.
     const uint16_t* cache = nullptr;

@@ -87,7 +87,7 @@ inline void set_dims(int64_t dx, int64_t dy, int64_t dz, int* dim) {
 
 // The RO cache of a sparse volume (pf::RoFitnessArgs::cache): cache float16 [prod(box dims) + 16], contiguous
 // (not copied: it is large), box = corner in window voxels (multiples of 8) and dims (positive multiples of 8).
-// Absent: none. Only the CPU AVX-512 path reads it; other backends ignore it (it holds the same values).
+// Absent: none. Only the CPU AVX2 / AVX-512 paths read it; other backends ignore it (it holds the same values).
 inline void set_ro_cache(pf::RoFitnessArgs& a, const OptTensor& cache, at::OptionalIntArrayRef box,
                          const at::Device& dev) {
     if (!cache.has_value()) return;

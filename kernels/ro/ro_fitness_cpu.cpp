@@ -277,8 +277,8 @@ PF_AVX512 void tile_avx512_inner(const RoCtx& c, const float* M, int64_t i0, int
 }
 
 template <bool kFrustum, bool kTable>
-PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
-                       int32_t* cnt) {
+PF_AVX2 void tile_avx2_cached(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
+                              int32_t* cnt, const CacheCtx* cache) {
     const __m256 g00 = _mm256_set1_ps(M[0]), g01 = _mm256_set1_ps(M[1]), g02 = _mm256_set1_ps(M[2]),
                  g03 = _mm256_set1_ps(M[3]);
     const __m256 g10 = _mm256_set1_ps(M[4]), g11 = _mm256_set1_ps(M[5]), g12 = _mm256_set1_ps(M[6]),
@@ -330,16 +330,28 @@ PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, i
         const int bits = _mm256_movemask_ps(m);
         if (!bits) continue;
         const __m256i ix = _mm256_cvttps_epi32(gx), iy = _mm256_cvttps_epi32(gy), iz = _mm256_cvttps_epi32(gz);
-        __m256i b = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(ix, 3), nbyv), _mm256_srli_epi32(iy, 3));
-        b = _mm256_add_epi32(_mm256_mullo_epi32(b, nbzv), _mm256_srli_epi32(iz, 3));
-        if (kTable) b = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), c.table, b, _mm256_castps_si256(m), 4);
+        __m256i b;
+        const int* base = (const int*)c.tsdf;
+        const bool hit = kTable && cache && cache->group[i >> 4];  // groups of 16 points: both halves share it
+        if (hit) {  // the RO cache, as in tile_avx512_cached
+            const __m256i cx = _mm256_srli_epi32(_mm256_sub_epi32(ix, _mm256_set1_epi32(cache->off[0])), 3);
+            const __m256i cy = _mm256_srli_epi32(_mm256_sub_epi32(iy, _mm256_set1_epi32(cache->off[1])), 3);
+            const __m256i cz = _mm256_srli_epi32(_mm256_sub_epi32(iz, _mm256_set1_epi32(cache->off[2])), 3);
+            b = _mm256_add_epi32(_mm256_mullo_epi32(cx, _mm256_set1_epi32(cache->nby)), cy);
+            b = _mm256_add_epi32(_mm256_mullo_epi32(b, _mm256_set1_epi32(cache->nbz)), cz);
+            base = (const int*)cache->tsdf;
+        } else {
+            b = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(ix, 3), nbyv), _mm256_srli_epi32(iy, 3));
+            b = _mm256_add_epi32(_mm256_mullo_epi32(b, nbzv), _mm256_srli_epi32(iz, 3));
+        }
+        if (kTable && !hit)
+            b = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), c.table, b, _mm256_castps_si256(m), 4);
         const __m256i l = _mm256_or_si256(
             _mm256_or_si256(_mm256_slli_epi32(_mm256_and_si256(ix, seven), 6),
                             _mm256_slli_epi32(_mm256_and_si256(iy, seven), 3)),
             _mm256_and_si256(iz, seven));
         const __m256i idx = _mm256_or_si256(_mm256_slli_epi32(b, 9), l);
-        const __m256i raw = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), (const int*)c.tsdf, idx,
-                                                        _mm256_castps_si256(m), 2);
+        const __m256i raw = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), base, idx, _mm256_castps_si256(m), 2);
         const __m256i packed =
             _mm256_permute4x64_epi64(_mm256_shuffle_epi8(_mm256_and_si256(raw, absmask), shuf), 0x08);
         const __m256 v = _mm256_cvtph_ps(_mm256_castsi256_si128(packed));
@@ -351,6 +363,12 @@ PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, i
     s4 = _mm_add_ss(s4, _mm_movehdup_ps(s4));
     *sum += (double)_mm_cvtss_f32(s4);
     *cnt += n;
+}
+
+template <bool kFrustum, bool kTable>
+PF_AVX2 void tile_avx2(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t end, double* sum,
+                       int32_t* cnt) {
+    tile_avx2_cached<kFrustum, kTable>(c, M, i0, i1, end, sum, cnt, nullptr);
 }
 
 // ro_particle_maps for 8 particles at once in AVX-512 double lanes. The same operations in the same order
@@ -515,9 +533,9 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     if (K == 0) return;
     thread_local std::vector<uint8_t> inner;
     inner.resize((size_t)N);
-    // The RO cache serves the AVX-512 paths of a sparse volume, inner and edge (the inner one packs its indices
-    // in 16-bit pairs: the box must be small enough).
-    const bool cached = a.cache != nullptr && a.table != nullptr && simd == 2 && a.cache_box[3] < 32768 &&
+    // The RO cache serves the AVX-512 and AVX2 paths of a sparse volume, inner and edge (the AVX-512 inner one packs
+    // its indices in 16-bit pairs: the box must be small enough).
+    const bool cached = a.cache != nullptr && a.table != nullptr && simd >= 1 && a.cache_box[3] < 32768 &&
                         a.cache_box[4] < 32768 && (int64_t)(a.cache_box[4] / 8) * (a.cache_box[5] / 8) < 32768;
     const int64_t n_inner = classify_inner(a, inner.data(), cached);
     const int64_t n_edge = N - n_inner;
@@ -604,6 +622,10 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
                 int32_t* ck = &count_out[k];
                 if (pairs && cache)
                     tile_avx512_inner_n<1, true>(c, &M, i0, i1, n_inner, &sk, &ck, cache);
+                else if (cache && simd == 2)
+                    tile_avx512_cached<false, true>(c, M, i0, i1, n_inner, sk, ck, cache, 0);
+                else if (cache)
+                    tile_avx2_cached<false, true>(c, M, i0, i1, n_inner, sk, ck, cache);
                 else
                     fn_in(c, M, i0, i1, n_inner, sk, ck);
             }
@@ -611,9 +633,12 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
         for (int64_t i0 = e0; i0 < e0 + n_edge; i0 += kTile) {
             const int64_t i1 = std::min<int64_t>(e0 + n_edge, i0 + kTile);
             for (int64_t k = k0; k < k1; ++k)
-                if (cache)
+                if (cache && simd == 2)
                     tile_avx512_cached<true, true>(c, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k],
                                                    &count_out[k], cache, 0);
+                else if (cache)
+                    tile_avx2_cached<true, true>(c, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k],
+                                                 &count_out[k], cache);
                 else
                     fn_edge(c, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k], &count_out[k]);
         }

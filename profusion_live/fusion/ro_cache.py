@@ -1,9 +1,9 @@
 """The RO cache of a sparse volume: a dense float16 copy of the TSDF over a cube in front of the last fused camera.
 
 RO fitness on a sparse volume goes through the brick table: one more 16-lane gather per 16 lookups, which on
-AVX-512 CPUs costs about as much as the TSDF gather itself (``benchmarks/RESULTS.md``, issue #19). RO only looks
+AVX-512 and AVX2 CPUs costs about as much as the TSDF gather itself (``benchmarks/RESULTS.md``, issue #19). RO only looks
 around the reference camera's view, so the volume keeps a dense copy of the TSDF (2 bytes a voxel, tsdf only)
-over a cube of ``volume.ro_cache`` metres centred on the middle of the last fused frame's view; the AVX-512
+over a cube of ``volume.ro_cache`` metres centred on the middle of the last fused frame's view; the AVX-512 / AVX2
 fitness path reads it with the dense grid's index wherever a group of 16 points cannot leave the cube
 (``kernels/ro/ro_fitness_cpu.cpp``). It is kept in step with the pool: every brick a frame writes is copied
 after :meth:`TSDFVolume.integrate` / :meth:`~TSDFVolume.deintegrate`; anything else that changes the pool

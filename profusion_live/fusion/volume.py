@@ -125,7 +125,7 @@ class TSDFVolume:
     With ``grow`` (default for sparse) the window re-centres/grows, by whole bricks, whenever a frame reaches
     near its border: the pool does not move, only the table is rebuilt and ``origin`` / ``dims`` change.
     ``max_memory`` (bytes; default half the memory available at start) caps the pool and the table.
-    ``ro_cache`` (metres, sparse CPU volumes on AVX-512 CPUs; 0: none): side of the RO cache
+    ``ro_cache`` (metres, sparse CPU volumes on AVX2 / AVX-512 CPUs; 0: none): side of the RO cache
     (:mod:`profusion_live.fusion.ro_cache`), a dense tsdf copy in front of the last fused camera that RO reads.
     ``tsdf`` / ``weight`` / ``rgb`` are the stores the kernels read (the grid, or the pool); index them with
     :meth:`voxel_index` or :meth:`bricks`, never with a dense formula.
@@ -218,7 +218,7 @@ class TSDFVolume:
             self.weight = torch.zeros(nvox, dtype=torch.uint8, device=dev)
             self.rgb = torch.zeros(nvox, 3, dtype=torch.uint8, device=dev)
         self._ro_cache: RoCacheStore | None = None
-        if self.sparse and ro_cache > 0 and self.device.type == "cpu" and 2 in ops.simd_levels():
+        if self.sparse and ro_cache > 0 and self.device.type == "cpu" and 1 in ops.simd_levels():
             if ro_cache_bytes(ro_cache, self.voxel_size) <= self.max_memory // 4:
                 self._ro_cache = RoCacheStore(ro_cache, self.voxel_size)
             else:

@@ -247,7 +247,7 @@ def ro_fitness(points: torch.Tensor, particles: torch.Tensor, scale: torch.Tenso
     Returns (sum of |tsdf| [K] float32, count [K] int32); fitness = sum / count.
     ``simd``: -1 auto, 0 scalar, 1 avx2, 2 avx512 (an unsupported level raises). ``table``: brick table of a
     sparse volume (module docstring); ``cache``: its RO cache (:class:`RoCache`: the same values, read faster by
-    the AVX-512 path; ignored by the other paths and the reference).
+    the AVX2 / AVX-512 paths; ignored by the other paths and the reference).
     """
     dims = _dims3(dims)
     W, H = int(ref_size[0]), int(ref_size[1])

@@ -26,10 +26,11 @@ REFINE_PACKED = 29   # refine_accumulate's output (kernels/refine/refine_cpu.cpp
 
 
 class RoCache(NamedTuple):
-    """The RO cache of a sparse volume (``cache=`` of the RO ops; :meth:`TSDFVolume.ro_cache`): a dense float16
-    copy of the pool's TSDF over a box of the window, which the CPU AVX-512 fitness path reads instead of going
-    through the brick table (``kernels/ro/ro_fitness_cpu.cpp``). It holds the same values, so results are
-    bit-identical with and without it; other backends and the reference ignore it."""
+    """The RO cache of a sparse volume (``cache=`` of the RO ops; :meth:`TSDFVolume.ro_args`,
+    :mod:`profusion_live.fusion.ro_cache`): a dense float16 copy of the pool's TSDF over a box of the window, which
+    the CPU AVX2 / AVX-512 fitness paths read instead of going through the brick table
+    (``kernels/ro/ro_fitness_cpu.cpp``). It holds the same values, so results are bit-identical with and without
+    it; the scalar path, other backends and the reference ignore it."""
 
     tsdf: torch.Tensor
     """float16 [prod(dims) + 16], bricked like a dense grid of ``box[3:]``."""
