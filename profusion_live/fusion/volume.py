@@ -139,6 +139,7 @@ class TSDFVolume:
         if len(dims) != 3 or any(int(d) <= 0 or int(d) % 8 for d in dims):
             raise ConfigError(f"volume dims must be positive multiples of 8, got {tuple(dims)}")
         dims = (int(dims[0]), int(dims[1]), int(dims[2]))
+        ops.volume_geom(np.zeros(3), voxel_size)  # a voxel size that is not finite and > 0: ConfigError, first
         self.device = torch.device(device)
         """Where the volume lives; RO and fusion run there (``ops`` dispatch on the tensors' device)."""
         self.sparse = bool(sparse)
