@@ -31,13 +31,13 @@ def load(seq: Path, stride: int, max_frames: int | None):
     return ds, frames
 
 
-def run_ours(ds, frames, voxel: float, depth_max: float, mode: str):
+def run_ours(ds, frames, voxel: float, depth_max: float, mode: str, storage: str | None = None):
     from profusion_live.config import load_config
     from profusion_live.eval.trajectory import ate
     from profusion_live.pipeline.reconstruct import Reconstruction
 
-    cfg = load_config().with_overrides(volume=dict(voxel_size=voxel, depth_max=depth_max),
-                                       tracking=dict(start=mode))
+    vol = dict(voxel_size=voxel, depth_max=depth_max) | ({"storage": storage} if storage else {})
+    cfg = load_config().with_overrides(volume=vol, tracking=dict(start=mode))
     rec = Reconstruction(cfg, ds.layout)
     rec.run(frames, total=len(frames), progress=False)
     t, p = rec.trajectory()
@@ -49,10 +49,11 @@ def run_ours(ds, frames, voxel: float, depth_max: float, mode: str):
 
 
 def run_open3d(ds, frames, voxel: float, depth_max: float):
-    import open3d as o3d
-    import open3d.core as o3c
-
     from profusion_live.eval.trajectory import ate
+    from profusion_live.util import import_open3d
+
+    o3d = import_open3d()  # the one door: loads a libusb first (a fresh machine has none)
+    o3c = o3d.core
 
     dev = o3c.Device("CPU:0")
     intr = ds.intrinsics
@@ -93,6 +94,8 @@ def main() -> int:
     ap.add_argument("--depth-max", type=float, default=3.0, help="depth range for both methods (m)")
     ap.add_argument("--modes", nargs="*", default=["zero", "mix"], help="our start modes to run")
     ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--storage", nargs="*", default=[None], choices=["dense", "sparse"],
+                    help="our volume.storage, one row each (default: the config's)")
     a = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     from profusion_live import ops
@@ -110,8 +113,10 @@ def main() -> int:
             o3d_fps, oa = run_open3d(ds, frames, a.voxel, a.depth_max)
             rows.append((ds.name, len(frames), "open3d slam", o3d_fps, oa, None, 1.0))
         for mode in a.modes:
-            fps, pa, fails = run_ours(ds, frames, a.voxel, a.depth_max, mode)
-            rows.append((ds.name, len(frames), f"ours ({mode})", fps, pa, fails, fps / o3d_fps if o3d_fps else None))
+            for st in a.storage:
+                fps, pa, fails = run_ours(ds, frames, a.voxel, a.depth_max, mode, st)
+                label = f"ours ({mode}{', ' + st if st else ''})"
+                rows.append((ds.name, len(frames), label, fps, pa, fails, fps / o3d_fps if o3d_fps else None))
     print()
     print("| sequence | frames | method | FPS | x Open3D | ATE cm | rot deg | untracked |")
     print("|---|---|---|---|---|---|---|---|")

@@ -692,8 +692,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     CONFIG_PATH = args.config
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        import open3d as o3d
+        from profusion_live.util import import_open3d
 
+        o3d = import_open3d()  # the one door: loads a libusb first (a fresh machine has none)
         o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     except ImportError:
         args.no_open3d = True
