@@ -115,6 +115,19 @@ def backproject(depth: torch.Tensor, stride: int, intr=TUM_INTR) -> torch.Tensor
 
 
 # ----------------------------------------------------------------------------------------------- ro_fitness
+def random_ro_workload(N: int, K: int, gen: torch.Generator):
+    """(geom, points [N,3], pose, ref_cam_world, ref_intr, particles [K,6]) of an RO fitness call on a random
+    64x48x80 volume at 5 cm: camera-frame points 0.3-4.3 m ahead, a perturbed pose and reference camera."""
+    geom = f32([-1.6, -1.2, 0.2, 0.05])
+    z = torch.rand(N, generator=gen) * 4 + 0.3
+    pts = torch.stack([(torch.rand(N, generator=gen) - 0.5) * 1.2 * z, (torch.rand(N, generator=gen) - 0.5) * 0.9 * z,
+                       z], 1)
+    pose = f32(make_pose([0.05, -0.1, 0.02], [0.1, -0.05, 0.2]))
+    ref_cw = f32(np.linalg.inv(make_pose([0.0, -0.05, 0.0], [0.05, 0.0, 0.1])))
+    intr = f32([525.0, 525.0, 319.5, 239.5])
+    return geom, pts, pose, ref_cw, intr, random_particles(K, gen)
+
+
 @needs_ext
 @pytest.mark.parametrize("level", LEVELS)
 def test_ro_fitness_random_volume(level):
@@ -124,15 +137,8 @@ def test_ro_fitness_random_volume(level):
     tsdf = (torch.rand(nvox + 16, generator=gen) * 2 - 1)
     tsdf[torch.rand(nvox + 16, generator=gen) < 0.2] = 1.0
     tsdf = tsdf.half()
-    geom = f32([-1.6, -1.2, 0.2, 0.05])
     N, K = 1203, 517  # not multiples of 16 / 8 (tails)
-    z = torch.rand(N, generator=gen) * 4 + 0.3
-    pts = torch.stack([(torch.rand(N, generator=gen) - 0.5) * 1.2 * z, (torch.rand(N, generator=gen) - 0.5) * 0.9 * z,
-                       z], 1)
-    pose = f32(make_pose([0.05, -0.1, 0.02], [0.1, -0.05, 0.2]))
-    ref_cw = f32(np.linalg.inv(make_pose([0.0, -0.05, 0.0], [0.05, 0.0, 0.1])))
-    intr = f32([525.0, 525.0, 319.5, 239.5])
-    parts = random_particles(K, gen)
+    geom, pts, pose, ref_cw, intr, parts = random_ro_workload(N, K, gen)
     scale = f32([0.5, 0.5, 0.5, 0.4, 0.4, 0.4])
     sk, ck = ops.ro_fitness(pts, parts, scale, pose, ref_cw, intr, (640, 480), tsdf, dims, geom, simd=level)
     sr, cr = ref.ro_fitness(pts, parts, scale, pose, ref_cw, intr, (640, 480), tsdf, dims, geom)

@@ -7,7 +7,17 @@ import io
 import numpy as np
 import pytest
 import torch
-from test_ops import TUM_INTR, backproject, compare_fitness, f32, load_tum, make_pose, random_particles, tum_volume
+from test_ops import (
+    TUM_INTR,
+    backproject,
+    compare_fitness,
+    f32,
+    load_tum,
+    make_pose,
+    random_particles,
+    random_ro_workload,
+    tum_volume,
+)
 from test_refine import K, render, room_poses
 
 from profusion_live import ops
@@ -49,15 +59,8 @@ def test_ro_fitness_sparse_equals_dense_and_reference(level):
     tsdf = (torch.rand(nvox + 16, generator=gen) * 2 - 1).half()
     keep = torch.rand(nvox // 512, generator=gen) < 0.6
     dense, pool, table = to_sparse(tsdf, dims, keep, gen)
-    geom = f32([-1.6, -1.2, 0.2, 0.05])
-    N, K_ = 1203, 517
-    z = torch.rand(N, generator=gen) * 4 + 0.3
-    pts = torch.stack([(torch.rand(N, generator=gen) - 0.5) * 1.2 * z, (torch.rand(N, generator=gen) - 0.5) * 0.9 * z,
-                       z], 1)
-    pose = f32(make_pose([0.05, -0.1, 0.02], [0.1, -0.05, 0.2]))
-    ref_cw = f32(np.linalg.inv(make_pose([0.0, -0.05, 0.0], [0.05, 0.0, 0.1])))
-    intr = f32([525.0, 525.0, 319.5, 239.5])
-    parts = random_particles(K_, gen)
+    N = 1203
+    geom, pts, pose, ref_cw, intr, parts = random_ro_workload(N, 517, gen)
     for scale in (f32([0.5, 0.5, 0.5, 0.4, 0.4, 0.4]), f32([0.01] * 6)):  # edge points, then mostly inner points
         sd, cd = ops.ro_fitness(pts, parts, scale, pose, ref_cw, intr, (640, 480), dense, dims, geom, simd=level)
         ss, cs = ops.ro_fitness(pts, parts, scale, pose, ref_cw, intr, (640, 480), pool, dims, geom, simd=level,

@@ -439,10 +439,6 @@ class TSDFVolume:
             return t.numpy()[s], w.numpy()[s], c.numpy()[s]  # fancy indexing copies
         return t[sel].cpu().numpy(), w[sel].cpu().numpy(), c[sel].cpu().numpy()
 
-    def table_args(self) -> dict:
-        """``table=`` for the ``ops`` calls that read this volume (None for a dense grid)."""
-        return {"table": self.table}
-
     def ro_args(self) -> dict:
         """``table=`` and ``cache=`` (its RO cache, :mod:`profusion_live.fusion.ro_cache`) for the RO ops."""
         return {"table": self.table, "cache": None if self._ro_cache is None else self._ro_cache.args(self)}

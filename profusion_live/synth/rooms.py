@@ -27,8 +27,8 @@ from profusion_live.synth.scene import (
     Surface,
     _Builder,
     _clutter,
-    _furniture,
     furniture_piece,
+    place_piece,
 )
 
 MIN_ROOM = 2.4
@@ -237,11 +237,7 @@ def _furnish(B: _Builder, rng: np.random.Generator, lo: np.ndarray, hi: np.ndarr
             if end is not None:
                 s_ = end + rng.uniform(0.0, 0.2)
                 continue
-            if rng.uniform() < 0.85:
-                c2 = o + a * (s_ + w_ / 2) + nrm * (dp / 2 + 0.04)
-                top = _furniture(B, rng, kind, float(c2[0]), float(c2[1]), yaw, w_, dp)
-                if kind in ("table", "cabinet"):
-                    _clutter(B, rng, float(c2[0]), float(c2[1]), top, yaw, (w_, dp), int(rng.integers(1, 5)))
+            place_piece(B, rng, kind, o, a, nrm, s_, w_, dp, yaw)
             s_ += w_ + rng.uniform(0.05, 0.6)
         for _k in range(int(rng.integers(0, 2 + int(L // 4)))):   # floor clutter near the wall
             s_ = rng.uniform(0.3, L - 0.3)

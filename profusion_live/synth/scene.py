@@ -476,6 +476,17 @@ def _furniture(B: _Builder, rng: np.random.Generator, kind: str, x: float, y: fl
     return top
 
 
+def place_piece(B: _Builder, rng: np.random.Generator, piece: str, o: np.ndarray, a: np.ndarray, nrm: np.ndarray,
+                s: float, w: float, dp: float, yaw: float) -> None:
+    """With probability 0.85, a furniture ``piece`` (:func:`furniture_piece`) of width ``w`` and depth ``dp`` against
+    the wall from ``o`` along ``a`` (``nrm`` into the room) at ``s``..``s + w``, clutter on tables and cabinets."""
+    if rng.uniform() < 0.85:
+        c2 = o + a * (s + w / 2) + nrm * (dp / 2 + 0.04)
+        top = _furniture(B, rng, piece, float(c2[0]), float(c2[1]), yaw, w, dp)
+        if piece in ("table", "cabinet"):
+            _clutter(B, rng, float(c2[0]), float(c2[1]), top, yaw, (w, dp), int(rng.integers(1, 5)))
+
+
 def _clutter(B: _Builder, rng: np.random.Generator, x: float, y: float, z: float, yaw: float,
              extent: tuple[float, float], n: int) -> None:
     """``n`` small objects (boxes, cylinders, spheres) on a support at height ``z``."""
@@ -580,11 +591,7 @@ def make_scene(seed: int = 0, size: tuple[float, float, float] | None = None, *,
             piece, w_, dp = furniture_piece(rng, max_depth, L - s_ - 0.1)
             if w_ < 0.4:
                 break
-            if rng.uniform() < 0.85:
-                c2 = o + a * (s_ + w_ / 2) + nrm * (dp / 2 + 0.04)
-                top = _furniture(B, rng, piece, float(c2[0]), float(c2[1]), yaw, w_, dp)
-                if piece in ("table", "cabinet"):
-                    _clutter(B, rng, float(c2[0]), float(c2[1]), top, yaw, (w_, dp), int(rng.integers(1, 5)))
+            place_piece(B, rng, piece, o, a, nrm, s_, w_, dp, yaw)
             s_ += w_ + rng.uniform(0.05, 0.6)
 
     # ---- free region for the camera
