@@ -223,6 +223,15 @@ class TrackingConfig:
     global_retrack: bool = False
     """Global pass: after re-fusion, de-integrate each frame, register it again (RO + refinement) against the map of
     all the others and integrate it at its new pose (re-integration)."""
+    # --- online revision of the first seconds (issue #12; profusion_live/pipeline/bootstrap.py) ---
+    bootstrap_revise: bool = False
+    """Online (reconstruct, replay, live): once the run passes the first ``global_reverse_frames`` frames of the source
+    (or at the end of a shorter stream), track them again in reverse order in a background thread into a separate
+    volume, then re-integrate them in the map at those poses (de-integrate, integrate; the frames after them keep
+    theirs); keeps those frames in memory until then (~2 MB a 640x480 frame). Never in method 'reference', with
+    free-space carving or with a volume off the CPU."""
+    bootstrap_frames_per_step: int = 0
+    """Online revision: frames re-integrated before each following frame (spreads the stall); 0: all at once."""
 
 
 @dataclass(frozen=True)

@@ -69,6 +69,11 @@ def _add_engine_args(p: argparse.ArgumentParser) -> None:
                    help="tracker: ours (default) or reference = the paper's tracker exactly (starts {previous, "
                         "previous x network}, 20 iterations, fusion of every tracked frame, free-space carving)")
     g.add_argument("--carve", action="store_true", help="free-space carving in our mode (volume.carve_free_space)")
+    g.add_argument("--bootstrap-revise", action="store_true",
+                   help="once past the first 3 s (or at the end of a shorter stream), track those frames again "
+                        "backwards in the background (each against the map of the frames after it) and re-integrate "
+                        "them in the map at the new poses (tracking.bootstrap_revise; live too; for fast-motion "
+                        "starts)")
     p.add_argument("--config", help="YAML config file (sections volume/tracking/data) applied over the defaults")
 
 
@@ -97,7 +102,8 @@ def _config_from_args(a: argparse.Namespace):
         tracking=dict(method=getattr(a, "method", None), start=getattr(a, "start", None),
                       iterations=getattr(a, "iterations", None),
                       early_stop=False if getattr(a, "no_early_stop", False) else None,
-                      global_pass=True if getattr(a, "global_pass", False) else None),
+                      global_pass=True if getattr(a, "global_pass", False) else None,
+                      bootstrap_revise=True if getattr(a, "bootstrap_revise", False) else None),
     )
 
 

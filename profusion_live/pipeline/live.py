@@ -558,6 +558,7 @@ class LivePipeline:
                     self._status()
         except KeyboardInterrupt:
             self.interrupted = True
+            self.rec.interrupted = True  # closing the reconstruction then abandons work it would start (bootstrap)
             self.request_stop("interrupted")
             log.warning("interrupted: stopping after the current frame and writing the outputs")
         finally:

@@ -31,6 +31,7 @@ from profusion_live.tracking.tracker import Tracker, TrackResult, make_tracker
 from profusion_live.util import atomic_write
 
 if TYPE_CHECKING:
+    from profusion_live.pipeline.bootstrap import BootstrapRevision
     from profusion_live.tracking.reference import ReferenceTracker
 
 log = logging.getLogger(__name__)
@@ -89,6 +90,12 @@ class Reconstruction:
             ro_cache=v.ro_cache)
         self.volume.carve_free_space = bool(v.carve_free_space)
         self.tracker = make_tracker(self.volume, self.cfg.tracking, v)
+        self.bootstrap: BootstrapRevision | None = None
+        """The online revision of the first seconds (``tracking.bootstrap_revise``; pipeline/bootstrap.py)."""
+        if cfg.tracking.bootstrap_revise:
+            from profusion_live.pipeline.bootstrap import BootstrapRevision
+
+            self.bootstrap = BootstrapRevision(self)
         self.setup_s = time.perf_counter() - t0
 
     def step(self, frame: RGBDFrame, deadline: float | None = None) -> TrackResult | None:
@@ -99,6 +106,9 @@ class Reconstruction:
         from profusion_live.calib.undistort import undistort_frame
 
         frame = undistort_frame(frame)
+        boot = self.bootstrap
+        if boot is not None:  # starts the reverse pass of the first seconds / re-integrates a finished one
+            boot.before(frame)
         first_pose = self.first_pose
         if not self._started:
             if _in_range_ratio(frame, self.vcfg.depth_min, self.vcfg.depth_max) < 0.05:
@@ -116,11 +126,17 @@ class Reconstruction:
             self._started = True
         res = self.tracker.process(frame, first_pose, deadline)
         self.results.append(res)
+        if boot is not None:
+            boot.keep(frame, res)
         return res
 
     def close(self) -> None:
-        """Stop the tracker's keyframe worker thread (pending feature extractions finish first). The
-        reconstruction stays usable: a later keyframe starts the worker again."""
+        """Finish the online revision of the first seconds (``tracking.bootstrap_revise``: revise a stream that ended
+        inside the window, apply a running revision; abandon it when ``interrupted``) and stop the tracker's keyframe
+        worker thread (pending feature extractions finish first). The reconstruction stays usable: a later keyframe
+        starts the worker again."""
+        if self.bootstrap is not None:
+            self.bootstrap.finish(self.interrupted)
         kf = getattr(self.tracker, "keyframes", None)
         if kf is not None and hasattr(kf, "close"):  # the reference tracker keeps no keyframes
             kf.close()
@@ -215,6 +231,8 @@ class Reconstruction:
             pol["regressor_frames"] = sum(1 for r in res if getattr(r, "regressor_used", False))
             pol["keyframes"] = len(self.tracker.keyframes)
             rep["tracking_policy"] = pol
+        if self.bootstrap is not None:
+            rep["bootstrap"] = self.bootstrap.report()
         if self.volume is not None:
             vol = self.volume
             rep["volume"] = {"dims": list(vol.dims), "voxel_size": vol.voxel_size, "trunc": vol.trunc,
@@ -307,13 +325,16 @@ def reconstruct_dataset(ds, out_dir: str | Path | OutputSet, cfg: Config, *, pro
     log.info("%s: %d frames (%s), %dx%dx%d voxels at %.1f cm (%.1f x %.1f x %.1f m), %s, kernels: %s",
              ds.name, len(ds), ds.layout, *v.dims, v.voxel_size * 100, *(np.asarray(v.dims) * v.voxel_size),
              mem, ops.backend())
+    global_pass_on = cfg.tracking.global_pass and cfg.tracking.method != "reference"
+    if rec.bootstrap is not None and global_pass_on:
+        rec.bootstrap.defer_fusion = True  # the global pass fuses the sequence again and reuses the revision
     rec.run(ds.iter_frames(prefetch=4), total=len(ds), progress=progress)
     if not rec.results:
         if rec.no_depth_error is not None:
             raise rec.no_depth_error
         raise DatasetError(f"no frame of {ds.name} could be processed ({len(ds.skipped)} unreadable)")
     gp = None
-    if cfg.tracking.global_pass and cfg.tracking.method != "reference" and not rec.interrupted:
+    if global_pass_on and not rec.interrupted:
         from profusion_live.pipeline.refuse import global_pass  # offline only: reverse pass, re-fusion
 
         try:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -37,7 +38,7 @@ from profusion_live.tracking.posegraph import ICP_LEVELS, DepthLevel, PoseGraph,
 
 log = logging.getLogger(__name__)
 
-__all__ = ["global_pass", "pose_graph_pass", "reverse_pass"]
+__all__ = ["adopt_reverse", "fusion_depth", "global_pass", "keep_world", "pose_graph_pass", "reverse_pass"]
 
 
 def _pyramid(frame: RGBDFrame, depth_min: float, depth_max: float) -> dict[int, DepthLevel]:
@@ -52,38 +53,77 @@ def _clear(vol: TSDFVolume) -> TSDFVolume:
     return vol
 
 
+def fusion_depth(depth: np.ndarray, depth_min: float) -> np.ndarray:
+    """The depth a frame is fused with (as the tracker fuses it): depth below ``depth_min`` dropped. De-integration
+    must subtract exactly what was integrated, so every re-fusion here goes through this."""
+    if depth_min > 0:
+        return np.where(depth >= np.float32(depth_min), depth, np.float32(0))
+    return depth
+
+
 def _fuse_all(vol: TSDFVolume, frames: Iterable[RGBDFrame], poses: dict[int, np.ndarray], depth_min: float) -> int:
     n = 0
     for fr in frames:
         P = poses.get(fr.index)
         if P is None:
             continue
-        d = fr.depth
-        if depth_min > 0:
-            d = np.where(d >= np.float32(depth_min), d, np.float32(0))
-        vol.integrate(d, fr.color, fr.intrinsics, P)
+        vol.integrate(fusion_depth(fr.depth, depth_min), fr.color, fr.intrinsics, P)
         n += 1
     return n
 
 
-def reverse_pass(rec: Any, frames: list[RGBDFrame]) -> tuple[list[Any], dict[str, Any]]:
-    """Track ``frames`` (in their order; the caller passes them reversed) with a fresh tracker into ``rec``'s volume,
-    emptied first, the first of them at its pose in ``rec``. Returns the results in the order processed."""
+def reverse_pass(rec: Any, frames: list[RGBDFrame], *, pose0: np.ndarray | None = None, vol: TSDFVolume | None = None,
+                 stop: threading.Event | None = None) -> tuple[list[Any], dict[str, Any]]:
+    """Track ``frames`` (in their order; the caller passes them reversed) with a fresh tracker into ``vol`` (default:
+    ``rec``'s volume, emptied first), the first of them at ``pose0`` (default: its pose in ``rec``). ``stop``: when
+    set, the pass ends after the current frame (summary ``stopped``). Returns the results in the order processed."""
     from profusion_live.tracking.tracker import make_tracker
 
-    vol = _clear(rec.volume)
+    if vol is None:
+        vol = _clear(rec.volume)
     tr = make_tracker(vol, rec.cfg.tracking, rec.vcfg)
-    pose0 = {r.index: r.pose for r in rec.results}[frames[0].index]
+    if pose0 is None:
+        pose0 = {r.index: r.pose for r in rec.results}[frames[0].index]
     out = []
     try:
         for fr in frames:
+            if stop is not None and stop.is_set():
+                break
             out.append(tr.process(fr, pose0))
     finally:
         kf = getattr(tr, "keyframes", None)
         if kf is not None and hasattr(kf, "close"):
             kf.close()
     states: list[str] = [r.state for r in out]  # TrackState is a str enum
-    return out, {"frames": len(out), "tracked": states.count("tracked"), "unfused": sum(not r.fused for r in out)}
+    summary = {"frames": len(out), "tracked": states.count("tracked"), "unfused": sum(not r.fused for r in out)}
+    if len(out) < len(frames):
+        summary["stopped"] = True
+    return out, summary
+
+
+def adopt_reverse(first: list[Any], rev: list[Any]) -> tuple[list[Any], int]:
+    """The results of a window of frames after its reverse pass. ``first``: the first pass's results of the window, in
+    order (the last is the joint, where the reverse pass started); ``rev``: the reverse pass's results. A frame the
+    reverse pass tracked takes its result; the joint keeps its first-pass result (the trajectory joins there), and
+    so does a frame the reverse pass did not track (not fused: POOR, FAILED, GATED); then single mis-registered
+    frames are fixed (:func:`_fix_spikes`). Returns (results, spikes fixed)."""
+    n = len(first)
+    by_index = {r.index: r for r in rev}
+    results = list(first)
+    for k in range(n - 1):
+        r = by_index.get(first[k].index)
+        if r is not None and r.state == "tracked":
+            results[k] = r
+    return results, _fix_spikes(first, results, n)
+
+
+def keep_world(first0: Any, results: list[Any]) -> list[Any]:
+    """Move ``results`` rigidly so that the first frame is back at ``first0``'s pose (its first-pass result): the
+    first camera defines the world (identity, or a given gravity-aligned pose)."""
+    G = first0.pose @ inv_se3(results[0].pose)
+    out = [dataclasses.replace(r, pose=orthonormalize(G @ r.pose)) for r in results]
+    out[0] = first0
+    return out
 
 
 def pose_graph_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]], poses: list[np.ndarray],
@@ -157,9 +197,7 @@ def _retrack(rec: Any, vol: TSDFVolume, frames: Iterable[RGBDFrame], results: li
         r = results[k]
         if not r.fused:
             continue
-        d = fr.depth
-        if v.depth_min > 0:
-            d = np.where(d >= np.float32(v.depth_min), d, np.float32(0))
+        d = fusion_depth(fr.depth, v.depth_min)
         vol.deintegrate(d, fr.color, fr.intrinsics, r.pose)
         fp = prepare_points(fr.depth, fr.intrinsics, v.depth_min, v.depth_max, vol.device, vol.upload)
         res = ro.optimize(fp, [r.pose], r.pose, fr.intrinsics)
@@ -209,26 +247,24 @@ def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str
     t0 = time.perf_counter()
     summary: dict[str, Any] = {"ms": {}}
     results = list(rec.results)
+    first_pass = list(rec.results)
     # the frames of the first global_reverse_frames of the source (frame.index counts the source's frames,
     # whatever the stride): the first seconds, where the map is thin
     n_rev = sum(1 for r in results if r.index - results[0].index < tc.global_reverse_frames)
-    if n_rev >= 2:
+    boot = getattr(rec, "bootstrap", None)
+    if n_rev >= 2 and boot is not None and boot.revised:
+        # the online revision (pipeline/bootstrap.py) ran the same reverse pass of the same frames already
+        first_pass[:len(boot.first)] = boot.first
+        summary["reverse"] = {**boot.summary.get("reverse", {}), "online": True}
+        results = keep_world(first_pass[0], results)
+    elif n_rev >= 2:
         head = {r.index for r in results[:n_rev]}
         early = [f for f in und() if f.index in head]
         rev, summary["reverse"] = reverse_pass(rec, early[::-1])
-        by_index = {r.index: r for r in rev}
-        first = results[n_rev - 1]
-        for k in range(n_rev):  # a frame the reverse pass did not track (not fused: POOR, FAILED) keeps its pose
-            r = by_index.get(results[k].index)
-            if r is not None and k != n_rev - 1 and r.state == "tracked":
-                results[k] = r
-        results[n_rev - 1] = first  # the joint: its first-pass result (the reverse pass started there)
         del early
-        summary["reverse"]["spikes"] = _fix_spikes(rec.results, results, n_rev)
+        results[:n_rev], summary["reverse"]["spikes"] = adopt_reverse(results[:n_rev], rev)
         # The first camera defines the world: move the trajectory so that frame 0 is back at its first-pass pose.
-        G = rec.results[0].pose @ inv_se3(results[0].pose)
-        results = [dataclasses.replace(r, pose=orthonormalize(G @ r.pose)) for r in results]
-        results[0] = rec.results[0]
+        results = keep_world(first_pass[0], results)
     t1 = time.perf_counter()
     summary["ms"]["reverse"] = round((t1 - t0) * 1e3, 1)
     if tc.global_pose_graph:
@@ -237,7 +273,7 @@ def global_pass(rec: Any, frames: Callable[[], Iterable[RGBDFrame]]) -> dict[str
         results = [dataclasses.replace(r, pose=p) for r, p in zip(results, new)]
     t2 = time.perf_counter()
     summary["ms"]["pose_graph"] = round((t2 - t1) * 1e3, 1)
-    moves = [pose_distance(a.pose, b.pose) for a, b in zip(rec.results, results)]
+    moves = [pose_distance(a.pose, b.pose) for a, b in zip(first_pass, results)]
     summary["max_move_cm"] = round(100 * max((m[0] for m in moves), default=0.0), 2)
     summary["max_move_deg"] = round(max((m[1] for m in moves), default=0.0), 2)
     poses = {r.index: r.pose for r in results if r.fused}
