@@ -13,7 +13,10 @@ runs our tracker with ``volume.carve_free_space``.
 
 Prints a markdown table (ATE-RMSE cm after SE(3) alignment, orientation RMSE deg, the same at the best clock
 offset within +-50 ms (ms: offset), RPE median, untracked frames, FPS, median ms of the refinement step, seconds
-of the offline global pass after the first pass — the FPS are the first pass's).
+of the offline global pass after the first pass — the FPS are the first pass's —, and of the online revision: the
+seconds of its reverse pass (a background thread) and the longest stall of the tracking loop for it (offline: waiting
+for the pass at the frame where it is applied, and re-integrating; a stream shorter than the window: all of it when
+the run closes).
 FPS is for this machine at the time of the run; compare ratios only. The synthetic demo sequence (90 frames,
 640x480, fast motion, raw sensor, exact ground truth; rendered once into out/bench/) is reconstructed as ``profusion demo`` does: the first camera at
 its ground-truth pose in a grid holding the room.
@@ -47,6 +50,13 @@ VARIANTS = {
                                                                   global_pose_graph=True)),
     "+ refinement + global pass + re-integration": dict(tracking=dict(refine=True, global_pass=True,
                                                                       global_retrack=True)),
+    # the online revision (pipeline/bootstrap.py): the same reverse pass of the first 3 s, during the run (background
+    # thread), re-integrated in the map; "(20 frames)": a window of 20 source frames, so that it also triggers
+    # mid-stream on the 40-frame fr1_rpy (at 90 it runs at the end there), beside the global pass over the same window
+    "+ online revision": dict(tracking=dict(refine=True, bootstrap_revise=True)),
+    "+ online revision (20 frames)": dict(tracking=dict(refine=True, bootstrap_revise=True, global_reverse_frames=20)),
+    "+ refinement + global pass (20 frames)": dict(tracking=dict(refine=True, global_pass=True,
+                                                                 global_reverse_frames=20)),
 }
 
 
@@ -89,11 +99,16 @@ def _row(name: str, stride: int, label: str, r: dict) -> str:
     ref_ms = f"{rm['median']:.1f}" if rm else "-"
     gp = r.get("global_pass")
     gp_s = f"{gp['ms']['total'] / 1e3:.1f}" if gp and "ms" in gp else "-"
+    bs = r.get("bootstrap")
+    bs_s = "-"
+    if bs and "reverse_ms" in bs:
+        stall = f"{bs.get('close_ms', 0):.0f} at close" if bs.get("at_end_of_stream") else f"{bs['stall_ms_max']:.0f}"
+        bs_s = f"{bs['reverse_ms'] / 1e3:.1f} / {stall}" + ("" if bs["state"] == "done" else f" ({bs['state']})")
     best = (f"{bo['offset_ms']:+.0f}: {bo['rmse_cm']:.2f} / {bo['rot_rmse_deg']:.2f}" if bo
             else "- (no clock)")
     return (f"| {name} | {stride} | {label} | {r['frames']} | {at.get('rmse_cm', nan):.2f} | "
             f"{at.get('rot_rmse_deg', nan):.2f} | {best} | {rp.get('trans_median_cm', nan):.2f} / "
-            f"{rp.get('rot_median_deg', nan):.2f} | {r['failed'] + r['gated']} | {r['fps']:.1f} | {ref_ms} | {gp_s} |")
+            f"{rp.get('rot_median_deg', nan):.2f} | {r['failed'] + r['gated']} | {r['fps']:.1f} | {ref_ms} | {gp_s} | {bs_s} |")
 
 
 def main() -> int:
@@ -122,8 +137,9 @@ def main() -> int:
         raise SystemExit(f"unknown variant(s) {bad}; known: {list(VARIANTS)}")
     print(f"kernels: {ops.backend()}")
     print("| sequence | stride | " + ("variant (start)" if a.ablation else "start") + " | frames | ATE cm | rot deg | "
-          "best offset ms: ATE cm / rot deg | RPE median cm / deg | untracked | FPS | refine ms | global pass s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "best offset ms: ATE cm / rot deg | RPE median cm / deg | untracked | FPS | refine ms | global pass s | "
+          "online revision: reverse s / stall ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     out = []
     for name in seqs:
         synthetic = name == SYNTH
@@ -153,7 +169,7 @@ def main() -> int:
                 print(_row(name, stride, label, r), flush=True)
                 out.append({"sequence": name, "stride": stride, "start": mode, "variant": variant, "storage": storage,
                             **{k: r.get(k) for k in ("frames", "failed", "gated", "fps", "ate", "ate_best_offset",
-                                                     "rpe", "stage_ms", "global_pass", "volume")}})
+                                                     "rpe", "stage_ms", "global_pass", "bootstrap", "volume")}})
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(out, indent=2, default=str))

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,17 +27,10 @@ def _cfg(**tracking):
     return load_config().with_overrides(tracking={"bootstrap_revise": True, **tracking})
 
 
-def _run_waiting(rec: Reconstruction, frames) -> dict[int, np.ndarray]:
-    """Feed ``frames`` one by one, each only once a running reverse pass has ended (a source slow on purpose: the
-    revision is then applied mid-stream, at the frame after it ended). Returns the poses as step returned them."""
-    poses = {}
-    for f in frames:
-        while rec.bootstrap is not None and rec.bootstrap.running:
-            time.sleep(0.01)
-        r = rec.step(f)
-        if r is not None:
-            poses[r.index] = r.pose
-    rec.close()
+def _run(rec: Reconstruction, frames) -> dict[int, np.ndarray]:
+    """Run ``rec`` over ``frames``; returns the poses as each step returned them."""
+    poses: dict[int, np.ndarray] = {}
+    rec.run(frames, progress=False, on_result=lambda r: poses.__setitem__(r.index, r.pose))
     return poses
 
 
@@ -73,17 +65,19 @@ def _fused_from_scratch(rec: Reconstruction, frames, poses: dict[int, np.ndarray
 
 
 def test_mid_stream_revision_reintegrates_the_early_frames_at_their_new_poses():
-    """Window of 8 frames, re-integrated 2 frames per step: the early poses move, the joint and every later frame keep
+    """Window of 8 frames, applied 8 frames after the frame that started the reverse pass (offline: reproducibly) and
+    re-integrated 2 frames per step: the early poses move, the joint and every later frame keep
     the poses they were tracked with, and the map equals the frames fused from scratch at the final poses (weights
     and tsdf within float16 rounding, but for a handful of voxels, see _volume_diff; no voxel reaches the weight cap
     in 20 frames) — not at the first-pass poses."""
     ds = open_dataset(SEQ)
     frames = list(ds)
     rec = Reconstruction(_cfg(global_reverse_frames=8, bootstrap_frames_per_step=2), ds.layout)
-    step_poses = _run_waiting(rec, frames)
+    step_poses = _run(rec, frames)
     b = rec.report()["bootstrap"]
     assert b["state"] == "done" and not b["at_end_of_stream"], b
     assert b["frames"] == 8 and b["tracked"] >= 6 and b["reintegrate_steps"] >= 3, b
+    assert "close_ms" not in b  # all applied during the run, none left for the end
     assert int(rec.volume.weight.max()) < rec.volume.max_weight
     moved = [pose_distance(step_poses[r.index], r.pose)[0] for r in rec.results]
     assert max(moved[:7]) > 0.003, moved  # the reverse pass revised the early frames
@@ -96,6 +90,21 @@ def test_mid_stream_revision_reintegrates_the_early_frames_at_their_new_poses():
     assert _volume_diff(rec.volume, _fused_from_scratch(rec, frames, first)) > 0.01  # it tells the two maps apart
 
 
+def test_offline_runs_with_the_revision_are_reproducible():
+    """The background pass ends at a time that depends on the machine; offline it is applied at a fixed frame (here
+    the 4th after the one that started it, index 16 at stride 2), so two runs give the same trajectory."""
+    ds = open_dataset(SEQ, stride=2)
+    frames = list(ds)
+    runs = []
+    for _ in range(2):
+        rec = Reconstruction(_cfg(global_reverse_frames=8), ds.layout)
+        rec.run(frames, progress=False)
+        b = rec.report()["bootstrap"]
+        assert b["state"] == "done" and b["frames"] == 4 and "close_ms" not in b, b
+        runs.append(np.array([r.pose for r in rec.results]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
 def test_a_frame_without_depth_keeps_its_first_pass_pose():
     """Frame 4 of the window has no depth: gated in the first pass and in the reverse pass; it keeps its pose while
     the tracked frames around it move, and the map holds no trace of it."""
@@ -103,7 +112,7 @@ def test_a_frame_without_depth_keeps_its_first_pass_pose():
     frames = list(ds)
     frames[4] = dataclasses.replace(frames[4], depth=np.zeros_like(frames[4].depth))
     rec = Reconstruction(_cfg(global_reverse_frames=10), ds.layout)
-    step_poses = _run_waiting(rec, frames)
+    step_poses = _run(rec, frames)
     b = rec.report()["bootstrap"]
     assert b["state"] == "done" and b["reverse"]["frames"] == 10 and b["tracked"] == 8, b
     r4 = rec.results[4]

@@ -106,6 +106,7 @@ class BootstrapRevision:
         """Set by the caller when the offline global pass fuses the sequence again after the run: a revision at
         :meth:`finish` then updates the poses only (no re-integration that the re-fusion would redo)."""
         self._at_end = False
+        self._since = 0
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._out: tuple[list[TrackResult], dict[str, Any]] | None = None
@@ -131,15 +132,26 @@ class BootstrapRevision:
         return self._thread is not None and self._thread.is_alive()
 
     # ------------------------------------------------------------------ per frame (tracking thread)
-    def before(self, frame: RGBDFrame) -> None:
+    def before(self, frame: RGBDFrame, live: bool = False) -> None:
         """Before ``frame`` is tracked: start the reverse pass at the first frame past the window; apply a finished
-        one (re-integrate up to ``per_step`` frames)."""
+        one (re-integrate up to ``per_step`` frames). ``live`` (a run with a frame deadline): the pass is applied as
+        soon as it has ended; else at the n-th frame after the one that started it (n: the frames it revises;
+        waiting for it there if needed), so that offline runs and replays are reproducible."""
+        if self.state not in ("collecting", "reversing", "applying"):
+            return
+        t0 = time.perf_counter()
         if self.state == "collecting" and self.frames and frame.index - self.frames[0].index >= self.window:
             self._start()
-        if self.state == "reversing" and not self.running:
-            self._collect()
+        elif self.state == "reversing":
+            self._since += 1
+            if live and not self.running or not live and self._since >= len(self.frames):
+                self._wait()
+                self._collect()
         if self.state == "applying":
             self._apply(self.per_step)
+        if self.state != "collecting":
+            ms = (time.perf_counter() - t0) * 1e3
+            self.summary["stall_ms_max"] = round(max(ms, self.summary.get("stall_ms_max", 0.0)), 1)
 
     def keep(self, frame: RGBDFrame, res: TrackResult) -> None:
         """Keep a frame of the window with its first-pass result."""
@@ -150,6 +162,7 @@ class BootstrapRevision:
     def finish(self, interrupted: bool = False) -> None:
         """End of the run: revise a stream that ended inside the window (unless ``interrupted``), wait for a running
         reverse pass and apply it; stop and abandon it when ``interrupted`` (or on Ctrl-C while waiting)."""
+        t0, state0 = time.perf_counter(), self.state
         try:
             if self.state == "collecting" and not interrupted and len(self.frames) >= 2:
                 self._at_end = True
@@ -168,6 +181,8 @@ class BootstrapRevision:
         finally:
             if self.state in ("collecting", "done", "abandoned", "failed", "skipped"):
                 self.frames = []
+            if self.state != state0:  # the time closing took for it (a shorter stream: the whole revision)
+                self.summary["close_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
 
     # ------------------------------------------------------------------ steps
     def _start(self) -> None:
@@ -195,8 +210,10 @@ class BootstrapRevision:
 
     def _wait(self) -> None:
         assert self._thread is not None
+        t0 = time.perf_counter()
         while self._thread.is_alive():
             self._thread.join(0.1)
+        self.summary["wait_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
 
     def _abandon(self, why: str) -> None:
         self._stop.set()
@@ -265,19 +282,17 @@ class BootstrapRevision:
             if kf is not None:
                 kf.pose = new.pose
             self._pending.pop(0)
-        ms = (time.perf_counter() - t0) * 1e3
-        self._apply_ms.append(ms)
+        self._apply_ms.append((time.perf_counter() - t0) * 1e3)
         self.summary["reintegrate_ms"] = round(sum(self._apply_ms), 1)
-        self.summary["stall_ms_max"] = round(max(self._apply_ms), 1)
         self.summary["reintegrate_steps"] = len(self._apply_ms)
         if not self._pending:
             self.state = "done"
             self.frames = []
             s = self.summary
             log.info("bootstrap revision: %d of %d frames re-tracked backwards, moved up to %.1f cm / %.2f deg; "
-                     "reverse pass %.1f s, re-integration %.0f ms (longest stall %.0f ms)", s["tracked"],
-                     s["frames"], s["max_move_cm"], s["max_move_deg"], s["reverse_ms"] / 1e3, s["reintegrate_ms"],
-                     s["stall_ms_max"])
+                     "reverse pass %.1f s, re-integration %.0f ms in %d step(s)", s["tracked"], s["frames"],
+                     s["max_move_cm"], s["max_move_deg"], s["reverse_ms"] / 1e3, s["reintegrate_ms"],
+                     s["reintegrate_steps"])
 
     def report(self) -> dict[str, Any]:
         """The ``report.json`` entry."""

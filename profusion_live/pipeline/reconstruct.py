@@ -108,7 +108,7 @@ class Reconstruction:
         frame = undistort_frame(frame)
         boot = self.bootstrap
         if boot is not None:  # starts the reverse pass of the first seconds / re-integrates a finished one
-            boot.before(frame)
+            boot.before(frame, live=deadline is not None)
         first_pose = self.first_pose
         if not self._started:
             if _in_range_ratio(frame, self.vcfg.depth_min, self.vcfg.depth_max) < 0.05:
