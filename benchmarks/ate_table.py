@@ -102,7 +102,9 @@ def _row(name: str, stride: int, label: str, r: dict) -> str:
     bs = r.get("bootstrap")
     bs_s = "-"
     if bs and "reverse_ms" in bs:
-        stall = f"{bs.get('close_ms', 0):.0f} at close" if bs.get("at_end_of_stream") else f"{bs['stall_ms_max']:.0f}"
+        stall = "" if bs.get("at_end_of_stream") else f"{bs.get('stall_ms_max', 0):.0f}"
+        if "close_ms" in bs:  # applied (or finished) when the run closed
+            stall += f"{', ' if stall else ''}{bs['close_ms']:.0f} at close"
         bs_s = f"{bs['reverse_ms'] / 1e3:.1f} / {stall}" + ("" if bs["state"] == "done" else f" ({bs['state']})")
     best = (f"{bo['offset_ms']:+.0f}: {bo['rmse_cm']:.2f} / {bo['rot_rmse_deg']:.2f}" if bo
             else "- (no clock)")

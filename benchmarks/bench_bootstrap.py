@@ -7,9 +7,10 @@ tracking loop, side by side with the same run without it.
 
 Each row: one run of the threaded live pipeline (pipeline/live.py) over a shared sequence, either ``live`` (frames
 delivered at 30 FPS, the tracker takes the newest; the frame budget applies) or ``replay`` (every frame, as fast as
-possible). Columns: frames tracked, frames dropped, FPS of the tracking loop, its median / p95 / max ms per frame
-(the re-integration runs inside it, between frames), the revision's reverse pass (seconds, background thread), its
-re-integration (ms in all, longest stall), and ATE. Off and on alternate (``--repeat``) so the load of a shared
+possible). Columns: frames tracked, frames dropped, the tracking loop's median / p95 / max ms per frame (the
+re-integration runs inside it, between frames), the revision's reverse pass (seconds, background thread), its
+re-integration (ms in all, the longest stall of the loop for it; "at close": the part done when the run closed,
+waiting for the pass included), and ATE. Off and on alternate (``--repeat``) so the load of a shared
 machine falls on both; compare ratios only.
 """
 from __future__ import annotations
@@ -40,7 +41,7 @@ def run(seq: Path, mode: str, on: bool, window: int, per_step: int, fps: float) 
     pipe.run()
     rep = pipe.report(groundtruth=ds.groundtruth())
     ms = np.asarray(pipe.rec.frame_ms)
-    return {"frames": rep["frames"], "dropped": rep["live"]["dropped"]["capture"], "fps": rep["live"]["fps"],
+    return {"frames": rep["frames"], "dropped": rep["live"]["dropped"]["capture"],
             "median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max()),
             "ate": rep.get("ate", {}).get("rmse_cm", float("nan")), "bootstrap": rep.get("bootstrap")}
 
@@ -59,9 +60,9 @@ def main() -> int:
     if not seq.is_dir():
         raise SystemExit(f"{seq} not found")
     print(f"{a.seq}, window {a.window} source frames")
-    print("| mode | revision | frames | dropped | FPS | ms median / p95 / max | reverse s | re-integration ms / "
-          "longest stall ms | ATE cm |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| mode | revision | frames tracked | dropped | ms per frame median / p95 / max | reverse s | "
+          "re-integration ms / longest stall ms | ATE cm |")
+    print("|---|---|---|---|---|---|---|---|")
     for mode in a.modes:
         for _ in range(a.repeat):
             for label, on, per in [("off", False, 0)] + [(f"on, {p or 'all'} per step", True, p) for p in a.per_step]:
@@ -69,8 +70,9 @@ def main() -> int:
                 b = r["bootstrap"] or {}
                 rev = f"{b['reverse_ms'] / 1e3:.1f}" if "reverse_ms" in b else "-"
                 rein = (f"{b['reintegrate_ms']:.0f} / {b['stall_ms_max']:.0f}" if "stall_ms_max" in b else "-") + \
+                    (f" ({b['close_ms']:.0f} at close)" if "close_ms" in b else "") + \
                     ("" if not b or b.get("state") == "done" else f" ({b.get('state')})")
-                print(f"| {mode} | {label} | {r['frames']} | {r['dropped']} | {r['fps']:.1f} | {r['median']:.0f} / "
+                print(f"| {mode} | {label} | {r['frames']} | {r['dropped']} | {r['median']:.0f} / "
                       f"{r['p95']:.0f} / {r['max']:.0f} | {rev} | {rein} | {r['ate']:.2f} |", flush=True)
     return 0
 

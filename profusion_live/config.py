@@ -230,8 +230,9 @@ class TrackingConfig:
     volume, then re-integrate them in the map at those poses (de-integrate, integrate; the frames after them keep
     theirs); keeps those frames in memory until then (~2 MB a 640x480 frame). Never in method 'reference', with
     free-space carving or with a volume off the CPU."""
-    bootstrap_frames_per_step: int = 0
-    """Online revision: frames re-integrated before each following frame (spreads the stall); 0: all at once."""
+    bootstrap_frames_per_step: int = 4
+    """Online revision: frames re-integrated before each following frame (spreads the stall: 25-50 ms a frame on 2 CPU
+    cores); 0: all at once."""
 
 
 @dataclass(frozen=True)

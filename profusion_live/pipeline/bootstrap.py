@@ -38,9 +38,13 @@ is stopped after its current frame and abandoned (the first-pass poses and map s
 from __future__ import annotations
 
 import logging
+import os
+import sys
 import threading
 import time
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from profusion_live.frame import RGBDFrame
 from profusion_live.fusion.volume import TSDFVolume
@@ -57,6 +61,21 @@ __all__ = ["BootstrapRevision", "skip_reason"]
 
 JOIN_TIMEOUT_S = 30.0
 """How long closing waits for a stopped reverse pass to finish its current frame."""
+BACKGROUND_NICE = 10
+"""Linux: the reverse pass's thread (and the OpenMP workers it starts) runs at this nice value, below the tracking
+loop, so that on a machine with few cores it takes the time the live loop leaves rather than half of it."""
+
+
+def _lower_priority() -> None:
+    """Lower the calling thread's CPU priority (Linux: a thread is a task with its own nice value, inherited by the
+    threads it creates; elsewhere PRIO_PROCESS would renice the whole process: nothing is done)."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid), BACKGROUND_NICE))
+    except (AttributeError, OSError) as e:
+        log.debug("bootstrap revision: the background thread keeps its priority: %s", e)
 
 
 def skip_reason(rec: Reconstruction) -> str | None:
@@ -164,7 +183,11 @@ class BootstrapRevision:
         reverse pass and apply it; stop and abandon it when ``interrupted`` (or on Ctrl-C while waiting)."""
         t0, state0 = time.perf_counter(), self.state
         try:
-            if self.state == "collecting" and not interrupted and len(self.frames) >= 2:
+            if self.state == "collecting" and not interrupted:
+                if len(self.frames) < 2:
+                    self.state = "skipped"
+                    self.summary["skipped"] = f"{len(self.frames)} frame(s) in the run"
+                    return
                 self._at_end = True
                 self._start()
             if self.state == "reversing":
@@ -198,6 +221,7 @@ class BootstrapRevision:
 
     def _reverse(self) -> None:
         """The background thread: the reverse pass into a fresh volume (freed when it ends)."""
+        _lower_priority()
         try:
             frames = self.frames[::-1]
             vol = fresh_volume(self.rec)
@@ -254,7 +278,8 @@ class BootstrapRevision:
         self._new = new
         # nearest the joint first: the part of the map the run tracks against now
         self._pending = [k for k in range(len(new) - 1, -1, -1)
-                         if new[k] is not self.first[k] or new[k].fused != self.first[k].fused]
+                         if not np.allclose(new[k].pose, self.first[k].pose, rtol=0.0, atol=1e-9)
+                         or new[k].fused != self.first[k].fused]
         self.summary["reintegrated"] = 0
         self.state = "applying"
 
@@ -267,7 +292,7 @@ class BootstrapRevision:
         vol = rec.volume
         kfs = {kf.index: kf for kf in getattr(getattr(rec.tracker, "keyframes", None), "frames", [])}
         for _ in range(len(self._pending) if n <= 0 else min(n, len(self._pending))):
-            k = self._pending[0]
+            k = self._pending.pop(0)  # first: a Ctrl-C inside never makes the frame de-integrated twice
             old, new, fr = self.first[k], self._new[k], self.frames[k]
             if fuse:
                 d = fusion_depth(fr.depth, depth_min)
@@ -281,7 +306,6 @@ class BootstrapRevision:
             kf = kfs.get(new.index)
             if kf is not None:
                 kf.pose = new.pose
-            self._pending.pop(0)
         self._apply_ms.append((time.perf_counter() - t0) * 1e3)
         self.summary["reintegrate_ms"] = round(sum(self._apply_ms), 1)
         self.summary["reintegrate_steps"] = len(self._apply_ms)

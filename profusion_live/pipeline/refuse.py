@@ -18,6 +18,9 @@ finished map fails (their ghosts are in it, their poses outside the basin). For 
    frame is then de-integrated, registered again (RO + refinement) against the map of all the others and
    integrated at its new pose (re-integration, as BundleFusion does).
 Each step's wall time is in the summary (``report.json`` ``global_pass.ms``). Nothing here imports Open3D.
+The online revision of the first seconds (:mod:`profusion_live.pipeline.bootstrap`, ``tracking.bootstrap_revise``)
+runs step 1 during the run with the same functions (:func:`reverse_pass`, :func:`adopt_reverse`, :func:`keep_world`);
+when it ran, step 1 here reuses its poses instead of tracking the frames backwards a second time.
 """
 from __future__ import annotations
 
