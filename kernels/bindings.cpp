@@ -111,10 +111,11 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
                  int64_t carve_stride, const pf::IntegrateArgs* extra, const OptTensor& table,
-                 const OptTensor& bricks) {
+                 const OptTensor& bricks, const OptTensor& cache, at::OptionalIntArrayRef cache_box) {
     pf_ops::IntegrateOpArgs P;
     pf_ops::pack_integrate(P, depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
                            max_weight, depth_max, mark_stride, kCPU, table, bricks);
+    pf_ops::set_ro_cache(P.a, cache, cache_box, kCPU);
     TORCH_CHECK(carve_stride >= 0, "carve_stride must be >= 0 (0 = no carving), got ", carve_stride);
     pf::IntegrateArgs& a = P.a;
     if (extra != nullptr) {
@@ -132,9 +133,10 @@ Tensor integrate_impl(const Tensor& depth, const Tensor& color, const Tensor& in
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world,
                  Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                  const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
-                 int64_t carve_stride, const OptTensor& table, const OptTensor& bricks) {
+                 int64_t carve_stride, const OptTensor& table, const OptTensor& bricks, const OptTensor& cache,
+                 at::OptionalIntArrayRef cache_box) {
     return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                          max_weight, depth_max, mark_stride, carve_stride, nullptr, table, bricks);
+                          max_weight, depth_max, mark_stride, carve_stride, nullptr, table, bricks, cache, cache_box);
 }
 
 // The bricks integrate would update for this frame (ascending), reading no volume: a sparse volume allocates
@@ -157,7 +159,7 @@ Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr
                     Tensor& tsdf, Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z,
                     const Tensor& geom, double trunc, int64_t max_weight, double depth_max, int64_t mark_stride,
                     const Tensor& pix_weight, int64_t weight_units, bool deintegrate, const OptTensor& table,
-                    const OptTensor& bricks) {
+                    const OptTensor& bricks, const OptTensor& cache, at::OptionalIntArrayRef cache_box) {
     check_t(depth, "depth", at::kFloat, {-1, -1}, "HxW", kCPU);
     const bool has_pw = pix_weight.numel() > 0;
     if (has_pw) check_t(pix_weight, "pix_weight", at::kFloat, {depth.size(0), depth.size(1)}, "HxW (matching depth)",
@@ -169,7 +171,7 @@ Tensor integrate_ex(const Tensor& depth, const Tensor& color, const Tensor& intr
     extra.weight_units = (int)weight_units;
     extra.deintegrate = deintegrate;
     return integrate_impl(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc,
-                          max_weight, depth_max, mark_stride, 0, &extra, table, bricks);
+                          max_weight, depth_max, mark_stride, 0, &extra, table, bricks, cache, cache_box);
 }
 
 // Gauss-Newton terms of the dense refinement (kernels/refine/): pose float64 [4,4] T_world_cam.
@@ -263,13 +265,14 @@ TORCH_LIBRARY(profusion, m) {
     m.def("integrate(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride, int carve_stride=0, Tensor? table=None, "
-          "Tensor? bricks=None) -> Tensor");
+          "Tensor? bricks=None, Tensor(d!)? cache=None, int[]? cache_box=None) -> Tensor");
     m.def("integrate_mark(Tensor depth, Tensor intr, Tensor cam_world, int dim_x, int dim_y, int dim_z, Tensor geom, "
           "float trunc, float depth_max, int mark_stride, int carve_stride=0) -> Tensor");
     m.def("integrate_ex(Tensor depth, Tensor color, Tensor intr, Tensor cam_world, Tensor(a!) tsdf, "
           "Tensor(b!) weight, Tensor(c!) rgb, int dim_x, int dim_y, int dim_z, Tensor geom, float trunc, "
           "int max_weight, float depth_max, int mark_stride, Tensor pix_weight, int weight_units, "
-          "bool deintegrate, Tensor? table=None, Tensor? bricks=None) -> Tensor");
+          "bool deintegrate, Tensor? table=None, Tensor? bricks=None, Tensor(d!)? cache=None, "
+          "int[]? cache_box=None) -> Tensor");
     m.def("refine_accumulate(Tensor points, Tensor pose, Tensor tsdf, int dim_x, int dim_y, int dim_z, Tensor geom, "
           "float trunc, float huber, int simd, Tensor? table=None) -> Tensor");
     m.def("cpu_simd_level() -> int", &cpu_simd_level);

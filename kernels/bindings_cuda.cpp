@@ -115,8 +115,10 @@ Tensor ro_loop(const Tensor& depth, double fx, double fy, double cx, double cy, 
 Tensor integrate(const Tensor& depth, const Tensor& color, const Tensor& intr, const Tensor& cam_world, Tensor& tsdf,
                  Tensor& weight, Tensor& rgb, int64_t dim_x, int64_t dim_y, int64_t dim_z, const Tensor& geom,
                  double trunc, int64_t max_weight, double depth_max, int64_t mark_stride, int64_t carve_stride,
-                 const OptTensor& table, const OptTensor& bricks) {
+                 const OptTensor& table, const OptTensor& bricks, const OptTensor& cache,
+                 at::OptionalIntArrayRef cache_box) {
     const at::Device dev = depth.device();
+    TORCH_CHECK(!cache.has_value(), "integrate: the RO cache is a CPU volume's (pass cache=None on CUDA)");
     TORCH_CHECK(carve_stride == 0, "free-space carving (carve_stride > 0) runs on the CPU only; use --device cpu");
     const c10::cuda::CUDAGuard guard(dev);
     pf_ops::IntegrateOpArgs P;

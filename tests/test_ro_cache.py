@@ -39,17 +39,22 @@ def _volume(side: float, **kw) -> TSDFVolume:
                       ro_cache=side, **kw)
 
 
-def test_cache_follows_integration_deintegration_growth_and_clear():
-    """After every write (integrate into a growing window, de-integrate) the cache equals the pool over its cube;
-    a small cube is re-placed as the view moves; clear() invalidates it."""
-    vol = _volume(0.75)  # 3 bricks a side: any move of the view's centre re-places it
+@pytest.mark.parametrize("side,weighting", [(0.75, "none"), (8.0, "none"), (8.0, "depth")])
+def test_cache_follows_integration_deintegration_growth_and_clear(side, weighting):
+    """After every write (integrate into a growing window, de-integrate) the cache equals the pool over its cube:
+    a small cube is re-placed as the view moves (rebuilt from the pool), a large one stays and is written by the
+    integration kernels (plain and weighted); clear() invalidates it."""
+    vol = _volume(side, weighting=weighting)  # 0.75 m: 3 bricks a side, any move of the view's centre re-places it
     poses = room_poses(7)
     held = []
     for i, T in enumerate(poses):
         vol.integrate(render(T), None, K, T)
         held.append(cache_matches_pool(vol))
     assert vol.dims != (64, 64, 64)  # the window grew
-    assert vol._ro_cache.rebuilds >= 2 and max(held) > 0
+    if side < 1:
+        assert vol._ro_cache.rebuilds >= 2 and max(held) > 0
+    else:  # placed once or twice: most frames' bricks reached it through the integration kernel only
+        assert vol._ro_cache.rebuilds <= 2 and held[-1] > held[0] > 0
     vol.deintegrate(render(poses[3]), None, K, poses[3])
     cache_matches_pool(vol)
     assert vol.memory_bytes >= vol._ro_cache.nbytes

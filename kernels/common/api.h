@@ -118,6 +118,10 @@ struct IntegrateArgs {
     const int32_t* table = nullptr;     // sparse volume: brick table (bricks mapped to slot 0 are not written)
     const int64_t* bricks = nullptr;    // the bricks to update (ascending, from integrate_mark_cpu); nullptr: mark here
     int64_t n_bricks = 0;
+    // Sparse volume with an RO cache (RoFitnessArgs::cache; CPU only): every updated brick inside cache_box is
+    // copied there (its 512 tsdf values) in the same parallel loop, so the cache stays equal to the pool.
+    uint16_t* cache = nullptr;
+    int cache_box[6] = {0, 0, 0, 0, 0, 0};
 };
 
 // Updates tsdf/weight/rgb in place; returns the touched bricks (ascending).

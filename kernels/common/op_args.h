@@ -88,8 +88,9 @@ inline void set_dims(int64_t dx, int64_t dy, int64_t dz, int* dim) {
 // The RO cache of a sparse volume (pf::RoFitnessArgs::cache): cache float16 [prod(box dims) + 16], contiguous
 // (not copied: it is large), box = corner in window voxels (multiples of 8) and dims (positive multiples of 8).
 // Absent: none. Only the CPU AVX2 / AVX-512 paths read it; other backends ignore it (it holds the same values).
-inline void set_ro_cache(pf::RoFitnessArgs& a, const OptTensor& cache, at::OptionalIntArrayRef box,
-                         const at::Device& dev) {
+// The RO cache of a sparse volume (a.cache / a.cache_box of RoFitnessArgs and IntegrateArgs), checked.
+template <class Args>
+inline void set_ro_cache(Args& a, const OptTensor& cache, at::OptionalIntArrayRef box, const at::Device& dev) {
     if (!cache.has_value()) return;
     TORCH_CHECK(a.table != nullptr, "an RO cache needs a sparse volume (table)");
     TORCH_CHECK(box.has_value() && box->size() == 6, "cache_box must be 6 ints (corner xyz, dims xyz)");
@@ -106,7 +107,7 @@ inline void set_ro_cache(pf::RoFitnessArgs& a, const OptTensor& cache, at::Optio
                     cache->is_contiguous() && cache->device() == dev,
                 "cache must be a contiguous 1-D float16 tensor of length prod(dims) + 16 = ", nvox + 16, " on ", dev,
                 ", got ", cache->scalar_type(), " ", cache->sizes(), " on ", cache->device());
-    a.cache = reinterpret_cast<const uint16_t*>(cache->data_ptr<at::Half>());
+    a.cache = reinterpret_cast<decltype(a.cache)>(cache->data_ptr<at::Half>());
     for (int d = 0; d < 6; ++d) a.cache_box[d] = (int)b[d];
 }
 

@@ -2,7 +2,8 @@
 // mark_stride-th pixel in a byte map, collect them in ascending order, update their voxels in parallel.
 // Sparse volumes (a.table): the caller marks first (integrate_mark_cpu), allocates pool slots for the new
 // bricks, then passes them back in a.bricks; the voxels of brick b live at table[b] * 512 (slot 0, the
-// permanent empty brick, is never written).
+// permanent empty brick, is never written). With an RO cache (a.cache) each updated brick inside its box is
+// copied there in the same loop.
 #include <immintrin.h>
 #include <omp.h>
 
@@ -252,6 +253,9 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
     const int64_t M = (int64_t)touched.size();
     const int nbz = p.nb[2], nby = p.nb[1];
     const bool use_simd = cpu_simd_default() >= 2 && a.width * (int64_t)a.height < (int64_t(1) << 31);
+    // RO cache (sparse volumes): the box's corner and size in bricks
+    const int cb[3] = {a.cache_box[0] / 8, a.cache_box[1] / 8, a.cache_box[2] / 8};
+    const int cn[3] = {a.cache_box[3] / 8, a.cache_box[4] / 8, a.cache_box[5] / 8};
 #pragma omp parallel for schedule(dynamic, 16)
     for (int64_t q = 0; q < M; ++q) {
         const int64_t br = touched[q];
@@ -265,15 +269,18 @@ std::vector<int64_t> integrate_cpu(const IntegrateArgs& a) {
             for (int l = 0; l < 512; ++l)
                 integrate_voxel_ex(p, bx * 8 + (l >> 6), by * 8 + ((l >> 3) & 7), bz * 8 + (l & 7), base + l, a.tsdf,
                                    a.weight, a.rgb);
-            continue;
-        }
-        if (use_simd) {
+        } else if (use_simd) {
             integrate_brick_avx512(p, bx, by, bz, base, a.tsdf, a.weight, a.rgb);
-            continue;
+        } else {
+            for (int l = 0; l < 512; ++l)
+                integrate_voxel(p, bx * 8 + (l >> 6), by * 8 + ((l >> 3) & 7), bz * 8 + (l & 7), base + l, a.tsdf,
+                                a.weight, a.rgb);
         }
-        for (int l = 0; l < 512; ++l)
-            integrate_voxel(p, bx * 8 + (l >> 6), by * 8 + ((l >> 3) & 7), bz * 8 + (l & 7), base + l, a.tsdf,
-                            a.weight, a.rgb);
+        if (a.cache != nullptr) {  // the brick's new tsdf into the RO cache, while it is in this core's cache
+            const unsigned cx = (unsigned)(bx - cb[0]), cy = (unsigned)(by - cb[1]), cz = (unsigned)(bz - cb[2]);
+            if (cx < (unsigned)cn[0] && cy < (unsigned)cn[1] && cz < (unsigned)cn[2])
+                memcpy(a.cache + (((int64_t)cx * cn[1] + cy) * cn[2] + cz) * 512, a.tsdf + base, 512 * sizeof(uint16_t));
+        }
     }
     return touched;
 }

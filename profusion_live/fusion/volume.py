@@ -501,23 +501,37 @@ class TSDFVolume:
         0.05 % per axis ignored) within the truncation band, and the camera itself when carving. The window's
         margin covers the rest; a brick still outside is not fused by this frame."""
         d = np.asarray(depth, dtype=np.float32)[::4, ::4]
-        v, u = np.mgrid[0:depth.shape[0]:4, 0:depth.shape[1]:4]
         ok = (d > 0) & (d <= dmax)
         if not ok.any():
             return
-        z = d[ok].astype(np.float64)
-        x = (u[ok] - intr.cx) / intr.fx * z
-        y = (v[ok] - intr.cy) / intr.fy * z
         T = np.asarray(T_world_cam, dtype=np.float64)
-        p = np.stack([x, y, z], 1) @ T[:3, :3].T + T[:3, 3]
-        if len(p) > 4000:  # a few stray depths (tens of metres off) must not blow the window (and its table) up
-            lo, hi = np.quantile(p, [0.0005, 0.9995], axis=0)
-        else:
-            lo, hi = p.min(0), p.max(0)
-        if carve:
-            lo, hi = np.minimum(lo, T[:3, 3]), np.maximum(hi, T[:3, 3])
         pad = self.trunc + 4 * self.voxel_size * 8  # the band, and the pixels between the subsampled ones
         b = 8 * self.voxel_size
+        # First the cheap, conservative test: every point lies in the pyramid of the image out to the farthest
+        # depth (the camera and four far corners); when that fits, the window does (the common case, ~20 us).
+        zf = float(d[ok].max())
+        W, H = depth.shape[1], depth.shape[0]
+        cu = (np.array([0.0, W, 0.0, W]) - intr.cx) / intr.fx * zf
+        cv = (np.array([0.0, 0.0, H, H]) - intr.cy) / intr.fy * zf
+        pyr = np.concatenate([np.stack([cu, cv, np.full(4, zf)], 1) @ T[:3, :3].T + T[:3, 3], T[None, :3, 3]])
+        lo_b = np.floor((pyr.min(0) - pad - self.origin) / b)
+        hi_b = np.floor((pyr.max(0) + pad - self.origin) / b) + 1
+        if np.all(lo_b >= 0) and np.all(hi_b <= np.asarray(self.brick_dims)):
+            return
+        v, u = np.nonzero(ok)
+        z = d[v, u]
+        x = (u * np.float32(4) - np.float32(intr.cx)) * (z / np.float32(intr.fx))
+        y = (v * np.float32(4) - np.float32(intr.cy)) * (z / np.float32(intr.fy))
+        p = (T[:3, :3].astype(np.float32) @ np.stack([x, y, z]) + T[:3, 3:].astype(np.float32)).astype(np.float64)
+        n = p.shape[1]
+        if n > 4000:  # a few stray depths (tens of metres off) must not blow the window (and its table) up
+            k = int(0.0005 * (n - 1))
+            part = np.partition(p, (k, n - 1 - k), axis=1)
+            lo, hi = part[:, k], part[:, n - 1 - k]
+        else:
+            lo, hi = p.min(1), p.max(1)
+        if carve:
+            lo, hi = np.minimum(lo, T[:3, 3]), np.maximum(hi, T[:3, 3])
         self.fit_window(np.floor((lo - pad - self.origin) / b).astype(np.int64),
                         np.floor((hi + pad - self.origin) / b).astype(np.int64) + 1)
 
@@ -576,21 +590,22 @@ class TSDFVolume:
         if self.sparse:
             bricks = ops.integrate_mark(d, intr_t, cw, self.dims, self.geom, self.trunc, dmax, self.mark_stride, cs)
             self.allocate(bricks)
+        cache = self._ro_cache.args(self) if self._ro_cache is not None else None  # after allocate: it may spill
         if self.weighting == "none":
             touched = ops.integrate(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
                                     self.trunc, self.max_weight, dmax, self.mark_stride, cs, table=self.table,
-                                    bricks=bricks)
+                                    bricks=bricks, cache=cache)
         else:  # weighted fusion: CPU volumes (integrate_ex has no CUDA body yet)
             pw = torch.from_numpy(fusion_weights(depth, intr, self.weighting))
             touched = ops.integrate_ex(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
                                        self.trunc, self.max_weight, dmax, self.mark_stride, pw,
-                                       self.weight_units, table=self.table, bricks=bricks)
-        idx = touched.cpu().numpy()
-        self.touched[idx] = True
+                                       self.weight_units, table=self.table, bricks=bricks, cache=cache)
+        if not self.sparse:  # a sparse volume marked its bricks touched when it allocated them
+            self.touched[touched.cpu().numpy()] = True
         self.frames_integrated += 1
         if self._ro_cache is not None:
-            self._ro_cache.after_write(self, idx, view_centre(depth, T_world_cam, dmax))
-        return int(idx.size)
+            self._ro_cache.follow(self, view_centre(depth, T_world_cam, dmax))
+        return int(touched.numel())
 
     def deintegrate(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
                     T_world_cam: np.ndarray) -> int:
@@ -605,12 +620,11 @@ class TSDFVolume:
         cw = torch.from_numpy(inv_se3(T_world_cam).astype(np.float32))
         w = fusion_weights(depth, intr, self.weighting)
         pw = None if w is None else torch.from_numpy(w)
+        cache = self._ro_cache.args(self) if self._ro_cache is not None else None
         touched = ops.integrate_ex(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
                                    self.trunc, self.max_weight, self.depth_max, self.mark_stride, pw,
-                                   self.weight_units, deintegrate=True, table=self.table)
+                                   self.weight_units, deintegrate=True, table=self.table, cache=cache)
         self.frames_integrated -= 1
-        if self._ro_cache is not None:
-            self._ro_cache.after_write(self, touched.cpu().numpy(), None)
         return int(touched.numel())
 
     # ------------------------------------------------------------------ dense views

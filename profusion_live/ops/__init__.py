@@ -206,8 +206,13 @@ def _f64(a: np.ndarray, device: torch.device) -> torch.Tensor:
 
 
 def _cache_kw(cache: RoCache | None) -> dict:
-    """``cache`` / ``cache_box`` of the C++ RO ops."""
+    """``cache`` / ``cache_box`` of the C++ RO and integration ops."""
     return {} if cache is None else {"cache": cache.tsdf, "cache_box": [int(x) for x in cache.box]}
+
+
+def _no_ref_cache(cache: RoCache | None) -> None:
+    if cache is not None:  # volumes keep an RO cache only with the C++ kernels (fusion/ro_cache.py)
+        raise RuntimeError(f"integration into an RO cache needs the C++ kernels ({_WHY})")
 
 
 def _dims3(dims) -> tuple[int, int, int]:
@@ -293,7 +298,7 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
               tsdf: torch.Tensor, weight: torch.Tensor, rgb: torch.Tensor, dims: tuple[int, int, int],
               geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
               mark_stride: int = 2, carve_stride: int = 0, table: torch.Tensor | None = None,
-              bricks: torch.Tensor | None = None) -> torch.Tensor:
+              bricks: torch.Tensor | None = None, cache: RoCache | None = None) -> torch.Tensor:
     """Fuse one depth (+ colour) frame into the bricked volume in place.
 
     ``depth`` [H,W] float32 metres (0/NaN/> depth_max invalid), ``color`` [H,W,3] uint8 RGB or None/empty,
@@ -301,7 +306,8 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     ``carve_stride`` > 0: free-space carving — the bricks between the camera and each truncation band (rays of
     every ``carve_stride``-th pixel) are updated too, as integrating the whole frustum does.
     Sparse volume: ``table`` (bricks on slot 0 are not written) and ``bricks`` = the frame's bricks from
-    :func:`integrate_mark`, allocated by the caller (None: marked here).
+    :func:`integrate_mark`, allocated by the caller (None: marked here); ``cache``: its RO cache (CPU), into which
+    every updated brick inside the cache's box is copied.
     """
     dims = _dims3(dims)
     if color is None:
@@ -310,7 +316,8 @@ def integrate(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Tenso
     if _HAVE_EXT:
         return torch.ops.profusion.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims[0], dims[1],
                                              dims[2], geom, float(trunc), int(max_weight), float(depth_max),
-                                             int(mark_stride), int(carve_stride), table, bricks)
+                                             int(mark_stride), int(carve_stride), table, bricks, **_cache_kw(cache))
+    _no_ref_cache(cache)
     _check_ref_args(tsdf, dims, geom, table)
     if depth.dim() != 2 or depth.dtype != torch.float32:
         raise ValueError(f"depth must be HxW float32, got {depth.dtype} {tuple(depth.shape)}")
@@ -362,14 +369,15 @@ def integrate_ex(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Te
                  geom: torch.Tensor, trunc: float, max_weight: int = 40, depth_max: float = 8.0,
                  mark_stride: int = 2, pix_weight: torch.Tensor | None = None, weight_units: int = 1,
                  deintegrate: bool = False, table: torch.Tensor | None = None,
-                 bricks: torch.Tensor | None = None) -> torch.Tensor:
+                 bricks: torch.Tensor | None = None, cache: RoCache | None = None) -> torch.Tensor:
     """:func:`integrate` with per-pixel weights and/or de-integration.
 
     ``pix_weight`` [H,W] float32 in (0, 1] (None: every pixel 1): each observation adds
     ``round(w * weight_units)`` (at least 1) to the voxel weight, capped at ``max_weight * weight_units``, and
     the TSDF/colour keep the weighted running average. ``deintegrate``: subtract the frame's contribution
     instead (a voxel whose weight reaches 0 is unobserved again) — call it with the same depth, pose and
-    weights the frame was fused with. Returns the touched brick ids. ``table`` / ``bricks``: as :func:`integrate`.
+    weights the frame was fused with. Returns the touched brick ids. ``table`` / ``bricks`` / ``cache``: as
+    :func:`integrate`.
     """
     dims = _dims3(dims)
     if color is None:
@@ -379,7 +387,8 @@ def integrate_ex(depth: torch.Tensor, color: torch.Tensor | None, intr: torch.Te
         return torch.ops.profusion.integrate_ex(depth, color, intr, cam_world, tsdf, weight, rgb, dims[0], dims[1],
                                                 dims[2], geom, float(trunc), int(max_weight), float(depth_max),
                                                 int(mark_stride), pw, int(weight_units), bool(deintegrate), table,
-                                                bricks)
+                                                bricks, **_cache_kw(cache))
+    _no_ref_cache(cache)
     _check_ref_args(tsdf, dims, geom, table)
     return _reference.integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dims, geom, trunc, max_weight,
                                 depth_max, mark_stride, pix_weight, int(weight_units), bool(deintegrate),

@@ -39,7 +39,7 @@ def _ro_loop(depth, fx, fy, cx, cy, depth_min, depth_max, sets, strides, pose, d
 
 @torch.library.register_fake(_lib + "integrate")
 def _integrate(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc, max_weight,
-               depth_max, mark_stride, carve_stride=0, table=None, bricks=None):
+               depth_max, mark_stride, carve_stride=0, table=None, bricks=None, cache=None, cache_box=None):
     n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
     return depth.new_empty((n,), dtype=torch.int64)
 
@@ -53,7 +53,8 @@ def _integrate_mark(depth, intr, cam_world, dim_x, dim_y, dim_z, geom, trunc, de
 
 @torch.library.register_fake(_lib + "integrate_ex")
 def _integrate_ex(depth, color, intr, cam_world, tsdf, weight, rgb, dim_x, dim_y, dim_z, geom, trunc, max_weight,
-                  depth_max, mark_stride, pix_weight, weight_units, deintegrate):
+                  depth_max, mark_stride, pix_weight, weight_units, deintegrate, table=None, bricks=None, cache=None,
+                  cache_box=None):
     n = torch.library.get_ctx().new_dynamic_size()  # touched bricks
     return depth.new_empty((n,), dtype=torch.int64)
 
