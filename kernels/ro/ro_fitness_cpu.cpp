@@ -110,6 +110,14 @@ PF_AVX512 void tile_avx512_cached(const RoCtx& c, const float* M, int64_t i0, in
     const __m512i dxi = _mm512_set1_epi32(c.dx), dyi = _mm512_set1_epi32(c.dy), dzi = _mm512_set1_epi32(c.dz);
     const bool packed16 = small_bricks(c);
     const __m512i mulv = _mm512_set1_epi32((int32_t)(((uint32_t)c.nbz << 16) | (uint32_t)(c.nby * c.nbz & 0xffff)));
+    __m512i cmulv = mulv, cnbyv = nbyv, cnbzv = nbzv, boffv = _mm512_setzero_si512();
+    if (cache) {  // the RO cache's strides (nby * nbz < 32768: ro_fitness_cpu) and its corner brick's index
+        cmulv = _mm512_set1_epi32((int32_t)(((uint32_t)cache->nbz << 16) | (uint32_t)(cache->nby * cache->nbz)));
+        cnbyv = _mm512_set1_epi32(cache->nby);
+        cnbzv = _mm512_set1_epi32(cache->nbz);
+        boffv = _mm512_set1_epi32(((cache->off[0] / 8) * cache->nby + cache->off[1] / 8) * cache->nbz +
+                                  cache->off[2] / 8);
+    }
     __m512 acc = _mm512_setzero_ps();
     __m512i cntv = _mm512_setzero_si512();
     const __m512i minus1 = _mm512_set1_epi32(-1);
@@ -138,23 +146,19 @@ PF_AVX512 void tile_avx512_cached(const RoCtx& c, const float* M, int64_t i0, in
         m = _mm512_mask_cmplt_epu32_mask(m, ix, dxi);
         m = _mm512_mask_cmplt_epu32_mask(m, iy, dyi);
         m = _mm512_mask_cmplt_epu32_mask(m, iz, dzi);
-        __m512i b;
-        const uint16_t* base = c.tsdf;
+        // The brick index from the window coordinates (lanes outside the window are masked off, so they are
+        // >= 0); in the RO cache the same formula with its strides, its corner brick's index subtracted.
         const bool hit = kTable && cache && cache->group[(i - gbase) >> 4];
-        if (hit) {  // the RO cache: a dense box, its corner subtracted in integers
-            const __m512i cx = _mm512_srli_epi32(_mm512_sub_epi32(ix, _mm512_set1_epi32(cache->off[0])), 3);
-            const __m512i cy = _mm512_srli_epi32(_mm512_sub_epi32(iy, _mm512_set1_epi32(cache->off[1])), 3);
-            const __m512i cz = _mm512_srli_epi32(_mm512_sub_epi32(iz, _mm512_set1_epi32(cache->off[2])), 3);
-            b = _mm512_add_epi32(_mm512_mullo_epi32(cx, _mm512_set1_epi32(cache->nby)), cy);
-            b = _mm512_add_epi32(_mm512_mullo_epi32(b, _mm512_set1_epi32(cache->nbz)), cz);
-            base = cache->tsdf;
-        } else if (packed16) {  // bx*(nby*nbz) + by*nbz in one vpmaddwd on packed 16-bit (bx, by)
+        const uint16_t* base = hit ? cache->tsdf : c.tsdf;
+        __m512i b;
+        if (packed16) {  // bx*(nby*nbz) + by*nbz in one vpmaddwd on packed 16-bit (bx, by)
             const __m512i packed = _mm512_or_si512(_mm512_srli_epi32(ix, 3), _mm512_slli_epi32(_mm512_srli_epi32(iy, 3), 16));
-            b = _mm512_add_epi32(_mm512_madd_epi16(packed, mulv), _mm512_srli_epi32(iz, 3));
+            b = _mm512_add_epi32(_mm512_madd_epi16(packed, hit ? cmulv : mulv), _mm512_srli_epi32(iz, 3));
         } else {
-            b = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srli_epi32(ix, 3), nbyv), _mm512_srli_epi32(iy, 3));
-            b = _mm512_add_epi32(_mm512_mullo_epi32(b, nbzv), _mm512_srli_epi32(iz, 3));
+            b = _mm512_add_epi32(_mm512_mullo_epi32(_mm512_srli_epi32(ix, 3), hit ? cnbyv : nbyv), _mm512_srli_epi32(iy, 3));
+            b = _mm512_add_epi32(_mm512_mullo_epi32(b, hit ? cnbzv : nbzv), _mm512_srli_epi32(iz, 3));
         }
+        if (hit) b = _mm512_sub_epi32(b, boffv);
         if (kTable && !hit) b = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, b, c.table, 4);
         const __m512i l = _mm512_or_si512(
             _mm512_or_si512(_mm512_slli_epi32(_mm512_and_si512(ix, seven), 6),
@@ -188,25 +192,22 @@ PF_AVX512 inline GridMap512 grid_map512(const float* M) {
 
 // Bricked index of the nearest voxel of 16 points under one grid map (no bounds test: inner points).
 // kTable: through the brick table (lanes outside mask m, the zero padding, read no table entry).
-// kOff: the index in a dense box whose corner is voxel `off` of the window (the RO cache; off subtracted from
-// the integer voxel coordinates, so the voxel is the same one bit for bit).
+// kOff: the index in a dense box (the RO cache) whose corner is brick (cx, cy, cz) of the window, `mulb` holding
+// the box's strides: the brick index from the window coordinates minus boff = (cx * nby + cy) * nbz + cz, in
+// integers (the voxel is the same one bit for bit; one subtraction a lookup).
 template <bool kTable, bool kOff = false>
 PF_AVX512 inline __m512i inner_index512(const GridMap512& G, __m512 x, __m512 y, __m512 z, __m512i mulb, __m512i mull,
                                         __m512i seven2, __m512i seven, __mmask16 m, const int32_t* table,
-                                        const __m512i* off = nullptr) {
+                                        __m512i boff = _mm512_setzero_si512()) {
     const __m512 gx = _mm512_fmadd_ps(G.m[2], z, _mm512_fmadd_ps(G.m[1], y, _mm512_fmadd_ps(G.m[0], x, G.m[3])));
     const __m512 gy = _mm512_fmadd_ps(G.m[6], z, _mm512_fmadd_ps(G.m[5], y, _mm512_fmadd_ps(G.m[4], x, G.m[7])));
     const __m512 gz = _mm512_fmadd_ps(G.m[10], z, _mm512_fmadd_ps(G.m[9], y, _mm512_fmadd_ps(G.m[8], x, G.m[11])));
-    __m512i ix = _mm512_cvt_roundps_epi32(gx, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-    __m512i iy = _mm512_cvt_roundps_epi32(gy, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-    __m512i iz = _mm512_cvt_roundps_epi32(gz, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-    if (kOff) {
-        ix = _mm512_sub_epi32(ix, off[0]);
-        iy = _mm512_sub_epi32(iy, off[1]);
-        iz = _mm512_sub_epi32(iz, off[2]);
-    }
+    const __m512i ix = _mm512_cvt_roundps_epi32(gx, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    const __m512i iy = _mm512_cvt_roundps_epi32(gy, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
+    const __m512i iz = _mm512_cvt_roundps_epi32(gz, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
     const __m512i p = _mm512_or_si512(ix, _mm512_slli_epi32(iy, 16));
     __m512i b = _mm512_add_epi32(_mm512_madd_epi16(_mm512_srli_epi16(p, 3), mulb), _mm512_srli_epi32(iz, 3));
+    if (kOff) b = _mm512_sub_epi32(b, boff);
     if (kTable) b = _mm512_mask_i32gather_epi32(_mm512_setzero_si512(), m, b, table, 4);
     const __m512i l = _mm512_madd_epi16(_mm512_and_si512(p, seven2), mull);
     return _mm512_ternarylogic_epi32(_mm512_slli_epi32(b, 9), l, _mm512_and_si512(iz, seven), 0xfe);
@@ -224,10 +225,11 @@ PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64
     GridMap512 G[NP];
     for (int q = 0; q < NP; ++q) G[q] = grid_map512(Ms[q]);
     const __m512i mulb = _mm512_set1_epi32((int32_t)(((uint32_t)c.nbz << 16) | (uint32_t)(c.nby * c.nbz)));
-    __m512i cmulb = mulb, coff[3] = {_mm512_setzero_si512(), _mm512_setzero_si512(), _mm512_setzero_si512()};
+    __m512i cmulb = mulb, boff = _mm512_setzero_si512();
     if (cache) {
         cmulb = _mm512_set1_epi32((int32_t)(((uint32_t)cache->nbz << 16) | (uint32_t)(cache->nby * cache->nbz)));
-        for (int d = 0; d < 3; ++d) coff[d] = _mm512_set1_epi32(cache->off[d]);
+        boff = _mm512_set1_epi32(((cache->off[0] / 8) * cache->nby + cache->off[1] / 8) * cache->nbz +
+                                 cache->off[2] / 8);
     }
     const __m512i mull = _mm512_set1_epi32((int32_t)((8u << 16) | 64u));
     const __m512i seven2 = _mm512_set1_epi32(0x00070007), seven = _mm512_set1_epi32(7);
@@ -245,7 +247,7 @@ PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64
             for (int q = 0; q < NP; ++q)
                 raw[q] = _mm512_mask_i32gather_epi32(
                     _mm512_setzero_si512(), m,
-                    inner_index512<false, true>(G[q], x, y, z, cmulb, mull, seven2, seven, m, nullptr, coff),
+                    inner_index512<false, true>(G[q], x, y, z, cmulb, mull, seven2, seven, m, nullptr, boff),
                     cache->tsdf, 2);
         } else {
             for (int q = 0; q < NP; ++q)
@@ -296,6 +298,13 @@ PF_AVX2 void tile_avx2_cached(const RoCtx& c, const float* M, int64_t i0, int64_
     const __m256 dxv = _mm256_set1_ps((float)c.dx), dyv = _mm256_set1_ps((float)c.dy),
                  dzv = _mm256_set1_ps((float)c.dz);
     const __m256i nbyv = _mm256_set1_epi32(c.nby), nbzv = _mm256_set1_epi32(c.nbz), seven = _mm256_set1_epi32(7);
+    __m256i cnbyv = nbyv, cnbzv = nbzv, boffv = _mm256_setzero_si256();
+    if (cache) {  // the RO cache's strides and its corner brick's index
+        cnbyv = _mm256_set1_epi32(cache->nby);
+        cnbzv = _mm256_set1_epi32(cache->nbz);
+        boffv = _mm256_set1_epi32(((cache->off[0] / 8) * cache->nby + cache->off[1] / 8) * cache->nbz +
+                                  cache->off[2] / 8);
+    }
     const __m256i absmask = _mm256_set1_epi32(0x7fff);
     // bytes 0,1,4,5,8,9,12,13 of each 128-bit lane -> low 8 bytes of the lane
     const __m256i shuf = _mm256_setr_epi8(0, 1, 4, 5, 8, 9, 12, 13, -1, -1, -1, -1, -1, -1, -1, -1, 0, 1, 4, 5, 8, 9,
@@ -330,20 +339,14 @@ PF_AVX2 void tile_avx2_cached(const RoCtx& c, const float* M, int64_t i0, int64_
         const int bits = _mm256_movemask_ps(m);
         if (!bits) continue;
         const __m256i ix = _mm256_cvttps_epi32(gx), iy = _mm256_cvttps_epi32(gy), iz = _mm256_cvttps_epi32(gz);
-        __m256i b;
-        const int* base = (const int*)c.tsdf;
+        // as in tile_avx512_cached: the window's formula (masked lanes aside, ix, iy, iz >= 0), in the RO cache
+        // with its strides and its corner brick's index subtracted
         const bool hit = kTable && cache && cache->group[i >> 4];  // groups of 16 points: both halves share it
-        if (hit) {  // the RO cache, as in tile_avx512_cached
-            const __m256i cx = _mm256_srli_epi32(_mm256_sub_epi32(ix, _mm256_set1_epi32(cache->off[0])), 3);
-            const __m256i cy = _mm256_srli_epi32(_mm256_sub_epi32(iy, _mm256_set1_epi32(cache->off[1])), 3);
-            const __m256i cz = _mm256_srli_epi32(_mm256_sub_epi32(iz, _mm256_set1_epi32(cache->off[2])), 3);
-            b = _mm256_add_epi32(_mm256_mullo_epi32(cx, _mm256_set1_epi32(cache->nby)), cy);
-            b = _mm256_add_epi32(_mm256_mullo_epi32(b, _mm256_set1_epi32(cache->nbz)), cz);
-            base = (const int*)cache->tsdf;
-        } else {
-            b = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(ix, 3), nbyv), _mm256_srli_epi32(iy, 3));
-            b = _mm256_add_epi32(_mm256_mullo_epi32(b, nbzv), _mm256_srli_epi32(iz, 3));
-        }
+        const int* base = (const int*)(hit ? cache->tsdf : c.tsdf);
+        __m256i b = _mm256_add_epi32(_mm256_mullo_epi32(_mm256_srli_epi32(ix, 3), hit ? cnbyv : nbyv),
+                                     _mm256_srli_epi32(iy, 3));
+        b = _mm256_add_epi32(_mm256_mullo_epi32(b, hit ? cnbzv : nbzv), _mm256_srli_epi32(iz, 3));
+        if (hit) b = _mm256_sub_epi32(b, boffv);
         if (kTable && !hit)
             b = _mm256_mask_i32gather_epi32(_mm256_setzero_si256(), c.table, b, _mm256_castps_si256(m), 4);
         const __m256i l = _mm256_or_si256(
