@@ -583,6 +583,38 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
         fn_edge = simd == 2 ? tile_avx512<true, false> : simd == 1 ? tile_avx2<true, false> : tile_scalar<true>;
     }
     const bool pairs = simd == 2 && packed16;
+    // A tile whose every group of 16 points reads the RO cache runs the dense kernels on the cache itself (cc: the
+    // cache's strides, its base moved back by its corner brick's index, so that the window's coordinates index
+    // it): the dense grid's code, hence its speed. Other tiles pick the cache or the table per group.
+    RoCtx cc = c;
+    const int64_t n_in_tiles = (n_inner + kTile - 1) / kTile, n_tiles = n_in_tiles + (n_edge + kTile - 1) / kTile;
+    thread_local std::vector<uint8_t> tile_direct;
+    tile_direct.assign((size_t)n_tiles, 0);
+    if (cache) {
+        const int64_t cnby = cache_ctx.nby, cnbz = cache_ctx.nbz;
+        const int64_t boff = ((int64_t)(a.cache_box[0] / 8) * cnby + a.cache_box[1] / 8) * cnbz + a.cache_box[2] / 8;
+        const int64_t bmax = ((int64_t)(c.dx / 8 - 1) * cnby + (c.dy / 8 - 1)) * cnbz + (c.dz / 8 - 1);
+        if ((bmax + 1) * 512 < (int64_t(1) << 31)) {  // int32 gather indices
+            cc.tsdf = reinterpret_cast<const uint16_t*>(reinterpret_cast<intptr_t>(a.cache) - boff * 512 * 2);
+            cc.nby = (int)cnby;
+            cc.nbz = (int)cnbz;
+            cc.table = nullptr;
+            for (int64_t t = 0; t < n_tiles; ++t) {
+                const int64_t i0 = t < n_in_tiles ? t * kTile : e0 + (t - n_in_tiles) * kTile;
+                const int64_t i1 = t < n_in_tiles ? std::min<int64_t>(n_inner, i0 + kTile)
+                                                  : std::min<int64_t>(e0 + n_edge, i0 + kTile);
+                uint8_t all = 1;
+                for (int64_t g = i0 >> 4; g <= (i1 - 1) >> 4; ++g) all &= group[(size_t)g];
+                tile_direct[(size_t)t] = all;
+            }
+        }
+    }
+    const bool packed16c = small_bricks(cc);
+    const TileFn fn_in_c = simd == 2 ? (packed16c ? tile_avx512_inner<false> : tile_avx512<false, false>)
+                                     : tile_avx2<false, false>;
+    const TileFn fn_edge_c = simd == 2 ? tile_avx512<true, false> : tile_avx2<true, false>;
+    const bool pairs_c = simd == 2 && packed16c;
+    const uint8_t* tdir = tile_direct.data();  // (thread_local: the OpenMP threads read the caller's through this)
     thread_local std::vector<float> maps;
     thread_local std::vector<double> sums;
     maps.resize((size_t)K * kMapFloats);
@@ -609,6 +641,18 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
         for (int64_t i0 = 0; i0 < n_inner; i0 += kTile) {
             const int64_t i1 = std::min<int64_t>(n_inner, i0 + kTile);
             int64_t k = k0;
+            if (tdir[i0 / kTile]) {  // the whole tile in the RO cache: the dense kernels on it
+                if (pairs_c)
+                    for (; k + 1 < k1; k += 2) {
+                        const float* Ms[2] = {maps_p + kMapFloats * k, maps_p + kMapFloats * (k + 1)};
+                        double* ss[2] = {&sums_p[k], &sums_p[k + 1]};
+                        int32_t* cs[2] = {&count_out[k], &count_out[k + 1]};
+                        tile_avx512_inner_n<2, false>(cc, Ms, i0, i1, n_inner, ss, cs);
+                    }
+                for (; k < k1; ++k)
+                    fn_in_c(cc, maps_p + kMapFloats * k, i0, i1, n_inner, &sums_p[k], &count_out[k]);
+                continue;
+            }
             if (pairs)  // two particles per step (12 % faster than one)
                 for (; k + 1 < k1; k += 2) {
                     const float* Ms[2] = {maps_p + kMapFloats * k, maps_p + kMapFloats * (k + 1)};
@@ -635,8 +679,11 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
         }
         for (int64_t i0 = e0; i0 < e0 + n_edge; i0 += kTile) {
             const int64_t i1 = std::min<int64_t>(e0 + n_edge, i0 + kTile);
+            const bool direct = tdir[n_in_tiles + (i0 - e0) / kTile];
             for (int64_t k = k0; k < k1; ++k)
-                if (cache && simd == 2)
+                if (direct)
+                    fn_edge_c(cc, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k], &count_out[k]);
+                else if (cache && simd == 2)
                     tile_avx512_cached<true, true>(c, maps_p + kMapFloats * k, i0, i1, e0 + n_edge, &sums_p[k],
                                                    &count_out[k], cache, 0);
                 else if (cache)

@@ -742,13 +742,16 @@ class TSDFVolume:
 
 
 def view_centre(depth: np.ndarray, T_world_cam: np.ndarray, dmax: float) -> np.ndarray | None:
-    """World point on a camera's optical axis at the median of its valid depths (every 8th pixel; None if none)."""
+    """World point on a camera's optical axis halfway through its depth range (the 2nd to 98th percentile of its
+    valid depths, every 8th pixel; None if none): the RO cache's cube centred there holds more of the frame than
+    one centred at the median depth (tum_fr1_rpy_first40: 97.8 vs 94.8 % of the points inside a 4 m cube)."""
     d = np.asarray(depth, dtype=np.float32)[::8, ::8]
     d = d[(d > 0) & (d <= dmax)]
     if d.size == 0:
         return None
+    lo, hi = np.percentile(d, [2.0, 98.0])
     T = np.asarray(T_world_cam, dtype=np.float64)
-    return T[:3, 3] + T[:3, 2] * float(np.median(d))
+    return T[:3, 3] + T[:3, 2] * float(lo + hi) / 2
 
 
 def dense_from_bricks(ids: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, rgb: np.ndarray,
