@@ -11,9 +11,11 @@ caller of :meth:`Reconstruction.step <profusion_live.pipeline.reconstruct.Recons
 2. **reverse pass** (:func:`refuse.reverse_pass <profusion_live.pipeline.refuse.reverse_pass>`): at the first frame
    past that window, a background thread tracks the kept frames in reverse order with a fresh tracker into a
    *separate*, fresh sparse volume (the main volume is not touched: the run keeps tracking against it), from the
-   first-pass pose of the last of them (the joint). The tracked frames take its poses, the joint and the frames it
-   does not track keep theirs, single mis-registered frames are fixed
-   (:func:`refuse.adopt_reverse <profusion_live.pipeline.refuse.adopt_reverse>`).
+   first-pass pose of the last of them (the joint), at a lower CPU priority (:data:`BACKGROUND_NICE`). The tracked
+   frames take its poses, the joint and the frames it does not track keep theirs, single mis-registered frames are
+   fixed (:func:`refuse.adopt_reverse <profusion_live.pipeline.refuse.adopt_reverse>`). A live run (one with a frame
+   deadline) applies the result as soon as the pass has ended; offline runs and replays at the n-th frame after the
+   one that started it (n: the frames it revises), waiting for it there if needed, so that they are reproducible.
 3. **re-integration** (BundleFusion's), on the tracking thread between frames: each revised frame that was fused is
    de-integrated from the main volume at its first-pass pose and integrated at its new pose
    (``tracking.bootstrap_frames_per_step`` frames before each following frame, 0: all at once), and its result
