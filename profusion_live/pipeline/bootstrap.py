@@ -95,11 +95,11 @@ def skip_reason(rec: Reconstruction) -> str | None:
 
 
 def fresh_volume(rec: Reconstruction) -> TSDFVolume:
-    """An empty sparse volume placed and configured as ``rec``'s (same voxel grid, so that the reverse pass sees what
-    it would see in ``rec``'s emptied volume; a dense one is matched by a sparse one that does not grow)."""
+    """An empty sparse volume placed and configured as ``rec``'s is now: the same window (voxel centres are computed
+    in float32 from its corner), so that the reverse pass sees what it would see in ``rec``'s emptied volume, as the
+    offline pass runs it; a dense volume is matched by a sparse one that does not grow."""
     v, m = rec.vcfg, rec.volume
-    assert v.dims is not None and v.voxel_size is not None, "resolve_volume fills dims and voxel_size"
-    vol = TSDFVolume(v.dims, m.voxel_size, m.anchor, trunc=m.trunc, max_weight=m.max_weight, depth_max=m.depth_max,
+    vol = TSDFVolume(m.dims, m.voxel_size, m.origin, trunc=m.trunc, max_weight=m.max_weight, depth_max=m.depth_max,
                      mark_stride=m.mark_stride, device=m.device, weighting=m.weighting, sparse=True, grow=m.grow,
                      max_memory=m.max_memory, ro_cache=v.ro_cache)
     vol.carve_free_space = m.carve_free_space
