@@ -193,76 +193,79 @@ def inproc(runs: int) -> None:
 
 
 def lockstep(reps: int, threads: int) -> None:
+    from profusion_live.datasets import open_dataset
+
+    torch.set_num_threads(threads)
+    for seq, layout, stride in (("tum_fr1_rpy_first40", "tum", 1), ("7scenes_redkitchen_0000-0199", "7scenes", 2)):
+        if not (SHARED / seq).is_dir():
+            print(f"{seq}: not found under {SHARED}, skipped")
+            continue
+        _lockstep_run(seq, list(open_dataset(SHARED / seq))[::stride], layout, stride, reps, threads)
+
+
+def _lockstep_run(seq: str, frames: list, layout: str, stride: int, reps: int, threads: int) -> None:
     import dataclasses
 
     from profusion_live.config import load_config
-    from profusion_live.datasets import open_dataset
     from profusion_live.fusion.volume import TSDFVolume
     from profusion_live.pipeline.reconstruct import Reconstruction
     from profusion_live.tracking import ro as ro_mod
 
-    torch.set_num_threads(threads)
     clock = time.thread_time if threads == 1 else time.perf_counter
     ops_ = ro_mod.ops
     real = {"ro_step": ops_.ro_step, "ro_loop": ops_.ro_loop}
     vol_arg = {"ro_step": 7, "ro_loop": 10}  # position of (tsdf, dims, geom) in the op's arguments
     real_integrate = TSDFVolume.integrate
-    for seq, layout, stride in (("tum_fr1_rpy_first40", "tum", 1), ("7scenes_redkitchen_0000-0199", "7scenes", 2)):
-        if not (SHARED / seq).is_dir():
-            print(f"{seq}: not found under {SHARED}, skipped")
-            continue
-        frames = list(open_dataset(SHARED / seq))[::stride]
-        recs = {}
-        for name, kw in (("dense", {"storage": "dense"}), ("sparse", {"storage": "sparse", "grow": False})):
-            cfg = load_config(None)
-            recs[name] = Reconstruction(dataclasses.replace(cfg, volume=dataclasses.replace(cfg.volume, **kw)), layout)
-        vols = {n: r.volume for n, r in recs.items()}
-        ms = {(n, part): 0.0 for n in vols for part in ("ro_step", "ro_loop", "fusion")}
+    recs = {}
+    for name, kw in (("dense", {"storage": "dense"}), ("sparse", {"storage": "sparse", "grow": False})):
+        cfg = load_config(None)
+        recs[name] = Reconstruction(dataclasses.replace(cfg, volume=dataclasses.replace(cfg.volume, **kw)), layout)
+    vols = {n: r.volume for n, r in recs.items()}
+    ms = {(n, part): 0.0 for n in vols for part in ("ro_step", "ro_loop", "fusion")}
 
-        def timed(op: str):
-            f, vi = real[op], vol_arg[op]
+    def timed(op: str):
+        f, vi = real[op], vol_arg[op]
 
-            def call(*args, **kw):
-                kw = {k: v for k, v in kw.items() if k not in ("table", "cache")}
-                best = {n: float("inf") for n in vols}
-                for _ in range(reps):
-                    for n, v in vols.items():
-                        a = list(args)
-                        a[vi:vi + 3] = [v.tsdf, v.dims, v.geom]
-                        t0 = clock()
-                        f(*a, **kw, **v.ro_args())
-                        best[n] = min(best[n], clock() - t0)
-                for n in vols:
-                    ms[n, op] += best[n] * 1e3
-                return f(*args, **kw, **vols["sparse"].ro_args())
-            return call
+        def call(*args, **kw):
+            kw = {k: v for k, v in kw.items() if k not in ("table", "cache")}
+            best = {n: float("inf") for n in vols}
+            for _ in range(reps):
+                for n, v in vols.items():
+                    a = list(args)
+                    a[vi:vi + 3] = [v.tsdf, v.dims, v.geom]
+                    t0 = clock()
+                    f(*a, **kw, **v.ro_args())
+                    best[n] = min(best[n], clock() - t0)
+            for n in vols:
+                ms[n, op] += best[n] * 1e3
+            return f(*args, **kw, **vols["sparse"].ro_args())
+        return call
 
-        def integrate(self, *a, **kw):
-            t0 = clock()
-            r = real_integrate(self, *a, **kw)
-            ms["dense" if self is vols["dense"] else "sparse", "fusion"] += (clock() - t0) * 1e3
-            return r
+    def integrate(self, *a, **kw):
+        t0 = clock()
+        r = real_integrate(self, *a, **kw)
+        ms["dense" if self is vols["dense"] else "sparse", "fusion"] += (clock() - t0) * 1e3
+        return r
 
-        TSDFVolume.integrate = integrate
-        try:
-            for fr in frames:  # the sparse frame first: its RO calls see both maps before this frame is fused
-                ops_.ro_step, ops_.ro_loop = timed("ro_step"), timed("ro_loop")
-                recs["sparse"].step(fr)
-                ops_.ro_step, ops_.ro_loop = real["ro_step"], real["ro_loop"]
-                recs["dense"].step(fr)
-        finally:
+    TSDFVolume.integrate = integrate
+    try:
+        for fr in frames:  # the sparse frame first: its RO calls see both maps before this frame is fused
+            ops_.ro_step, ops_.ro_loop = timed("ro_step"), timed("ro_loop")
+            recs["sparse"].step(fr)
             ops_.ro_step, ops_.ro_loop = real["ro_step"], real["ro_loop"]
-            TSDFVolume.integrate = real_integrate
-        same = np.array_equal(recs["dense"].trajectory()[1], recs["sparse"].trajectory()[1])
-        n = len(frames)
-        print(f"\n{seq} stride {stride}, {n} frames, {threads} thread(s), RO calls best of {reps} alternated "
-              f"({'thread CPU' if threads == 1 else 'wall'} ms/frame); trajectory = dense: {'yes' if same else 'no'}")
-        print(f"{'part':10s} {'dense':>8s} {'sparse':>8s} {'sparse/dense':>13s}")
-        for part in ("ro_step", "ro_loop", "fusion", "total"):
-            d = sum(ms["dense", p] for p in ("ro_step", "ro_loop", "fusion")) if part == "total" else ms["dense", part]
-            sp = sum(ms["sparse", p] for p in ("ro_step", "ro_loop", "fusion")) if part == "total" \
-                else ms["sparse", part]
-            print(f"{part:10s} {d / n:8.2f} {sp / n:8.2f} {sp / d:13.3f}")
+            recs["dense"].step(fr)
+    finally:
+        ops_.ro_step, ops_.ro_loop = real["ro_step"], real["ro_loop"]
+        TSDFVolume.integrate = real_integrate
+    same = np.array_equal(recs["dense"].trajectory()[1], recs["sparse"].trajectory()[1])
+    n = len(frames)
+    print(f"\n{seq} stride {stride}, {n} frames, {threads} thread(s), RO calls best of {reps} alternated "
+          f"({'thread CPU' if threads == 1 else 'wall'} ms/frame); trajectory = dense: {'yes' if same else 'no'}")
+    print(f"{'part':10s} {'dense':>8s} {'sparse':>8s} {'sparse/dense':>13s}")
+    parts = ("ro_step", "ro_loop", "fusion")
+    for part in (*parts, "total"):
+        d, sp = (sum(ms[m, p] for p in (parts if part == "total" else (part,))) for m in ("dense", "sparse"))
+        print(f"{part:10s} {d / n:8.2f} {sp / n:8.2f} {sp / d:13.3f}")
 
 
 def main(argv=None) -> None:
