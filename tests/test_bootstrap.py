@@ -79,6 +79,7 @@ def test_mid_stream_revision_reintegrates_the_early_frames_at_their_new_poses():
     b = rec.report()["bootstrap"]
     assert b["state"] == "done" and not b["at_end_of_stream"], b
     assert b["frames"] == 8 and b["tracked"] >= 6 and b["reintegrate_steps"] >= 3, b
+    assert b["applied_from_index"] == 16  # offline: 8 frames after index 8, the frame that started the pass
     assert "close_ms" not in b  # all applied during the run, none left for the end
     assert int(rec.volume.weight.max()) < rec.volume.max_weight
     moved = [pose_distance(step_poses[r.index], r.pose)[0] for r in rec.results]
@@ -105,6 +106,23 @@ def test_offline_runs_with_the_revision_are_reproducible():
         assert b["state"] == "done" and b["frames"] == 4 and "close_ms" not in b, b
         runs.append(np.array([r.pose for r in rec.results]))
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_a_live_run_applies_the_revision_as_soon_as_it_is_ready():
+    """With a frame deadline (live), the result is applied at the first frame after the pass ended — here the next
+    frame, as the source waits for the pass (slow on purpose) — not 8 frames after the start as offline."""
+    import time
+
+    ds = open_dataset(SEQ)
+    rec = Reconstruction(_cfg(global_reverse_frames=8), ds.layout)
+    for f in ds:
+        while rec.bootstrap is not None and rec.bootstrap.running:
+            time.sleep(0.01)
+        rec.step(f, deadline=time.perf_counter() + 60.0)
+    rec.close()
+    b = rec.report()["bootstrap"]
+    assert b["state"] == "done" and b["trigger_after_index"] == 7 and b["applied_from_index"] == 9, b
+    assert "close_ms" not in b, b
 
 
 def test_a_frame_without_depth_keeps_its_first_pass_pose():

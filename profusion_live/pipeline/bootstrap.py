@@ -168,6 +168,7 @@ class BootstrapRevision:
             if live and not self.running or not live and self._since >= len(self.frames):
                 self._wait()
                 self._collect()
+                self.summary["applied_from_index"] = frame.index
         if self.state == "applying":
             self._apply(self.per_step)
         if self.state != "collecting":
