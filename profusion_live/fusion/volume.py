@@ -564,18 +564,22 @@ class TSDFVolume:
 
     # ------------------------------------------------------------------ fusion
     def integrate(self, depth: np.ndarray, color: np.ndarray | None, intr: Intrinsics,
-                  T_world_cam: np.ndarray, *, depth_max: float | None = None, carve: bool | None = None) -> int:
+                  T_world_cam: np.ndarray, *, depth_max: float | None = None, carve: bool | None = None,
+                  follow: bool = True) -> int:
         """Fuse one frame (depth in metres) at pose ``T_world_cam``; returns the number of bricks updated.
 
         ``depth_max`` (default the volume's) caps the depth fused (``inf``: every depth > 0); ``carve`` (default
         ``carve_free_space``) also updates the voxels between the camera and the surface (free-space carving).
+        ``follow`` False: a frame fused out of turn (re-integration of an earlier frame), not the view RO tracks
+        against next: the RO cache stays where it is.
         A sparse volume first grows its window around the frame (``grow``), marks the bricks the frame touches,
         allocates the new ones, then integrates them.
         """
         up = self.upload
         dmax = self.depth_max if depth_max is None else float(depth_max)
         carve = self.carve_free_space if carve is None else bool(carve)
-        self._cam = np.asarray(T_world_cam, dtype=np.float64)[:3, 3].copy()
+        if follow:
+            self._cam = np.asarray(T_world_cam, dtype=np.float64)[:3, 3].copy()
         if self.grow:
             self._fit_frame(depth, intr, T_world_cam, dmax, carve)
         d = up("depth", np.asarray(depth, dtype=np.float32))
@@ -603,7 +607,7 @@ class TSDFVolume:
         if not self.sparse:  # a sparse volume marked its bricks touched when it allocated them
             self.touched[touched.cpu().numpy()] = True
         self.frames_integrated += 1
-        if self._ro_cache is not None:
+        if self._ro_cache is not None and follow:
             self._ro_cache.follow(self, view_centre(depth, T_world_cam, dmax))
         return int(touched.numel())
 

@@ -301,8 +301,8 @@ class BootstrapRevision:
                 d = fusion_depth(fr.depth, depth_min)
                 if old.fused:
                     vol.deintegrate(d, fr.color, fr.intrinsics, old.pose)
-                if new.fused:
-                    vol.integrate(d, fr.color, fr.intrinsics, new.pose)
+                if new.fused:  # out of turn: the RO cache stays with the live view
+                    vol.integrate(d, fr.color, fr.intrinsics, new.pose, follow=False)
                 self.summary["reintegrated"] += 1
             assert rec.results[k].index == new.index, "the window is the head of the results"
             rec.results[k] = new
