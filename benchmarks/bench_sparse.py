@@ -16,7 +16,7 @@ bytes, bricks, ATE, and whether the trajectory equals dense's bit for bit.
     python benchmarks/bench_sparse.py --lockstep [--threads 2]  # RO and fusion of the same frames, call by call
 
 Lock step (``--lockstep``): dense and sparse (the dense grid's window, the RO cache) reconstructions of the shared
-sequences advance frame by frame; each RO call of the sparse run (``ops.ro_step``, ``ops.ro_loop``) is run
+sequences advance frame by frame; each RO and refinement call of the sparse run (``ops.ro_step``, ``ops.ro_loop``, ``ops.refine_accumulate``) is run
 again at that moment on both volumes, alternately, best of ``--reps`` (same inputs, same map: the trajectories
 are bit-identical), and each frame's fusion (``TSDFVolume.integrate``, timed once per run) follows. Alternating
 call by call puts both under the same load: the ratio holds on a busy machine where whole runs do not.
@@ -209,19 +209,23 @@ def _lockstep_run(seq: str, frames: list, layout: str, stride: int, reps: int, t
     from profusion_live.config import load_config
     from profusion_live.fusion.volume import TSDFVolume
     from profusion_live.pipeline.reconstruct import Reconstruction
-    from profusion_live.tracking import ro as ro_mod
+    from profusion_live import ops as ops_
 
     clock = time.thread_time if threads == 1 else time.perf_counter
-    ops_ = ro_mod.ops
-    real = {"ro_step": ops_.ro_step, "ro_loop": ops_.ro_loop}
-    vol_arg = {"ro_step": 7, "ro_loop": 10}  # position of (tsdf, dims, geom) in the op's arguments
+    names = ("ro_step", "ro_loop", "refine_accumulate")
+    real = {op: getattr(ops_, op) for op in names}
+    vol_arg = {"ro_step": 7, "ro_loop": 10, "refine_accumulate": 2}  # position of (tsdf, dims, geom) in the args
     real_integrate = TSDFVolume.integrate
     recs = {}
     for name, kw in (("dense", {"storage": "dense"}), ("sparse", {"storage": "sparse", "grow": False})):
         cfg = load_config(None)
         recs[name] = Reconstruction(dataclasses.replace(cfg, volume=dataclasses.replace(cfg.volume, **kw)), layout)
     vols = {n: r.volume for n, r in recs.items()}
-    ms = {(n, part): 0.0 for n in vols for part in ("ro_step", "ro_loop", "fusion")}
+    parts = (*names, "fusion")
+    ms = {(n, part): 0.0 for n in vols for part in parts}
+
+    def vol_kw(op: str, v) -> dict:
+        return {"table": v.table} if op == "refine_accumulate" else v.ro_args()
 
     def timed(op: str):
         f, vi = real[op], vol_arg[op]
@@ -234,11 +238,11 @@ def _lockstep_run(seq: str, frames: list, layout: str, stride: int, reps: int, t
                     a = list(args)
                     a[vi:vi + 3] = [v.tsdf, v.dims, v.geom]
                     t0 = clock()
-                    f(*a, **kw, **v.ro_args())
+                    f(*a, **kw, **vol_kw(op, v))
                     best[n] = min(best[n], clock() - t0)
             for n in vols:
                 ms[n, op] += best[n] * 1e3
-            return f(*args, **kw, **vols["sparse"].ro_args())
+            return f(*args, **kw, **vol_kw(op, vols["sparse"]))
         return call
 
     def integrate(self, *a, **kw):
@@ -250,22 +254,24 @@ def _lockstep_run(seq: str, frames: list, layout: str, stride: int, reps: int, t
     TSDFVolume.integrate = integrate
     try:
         for fr in frames:  # the sparse frame first: its RO calls see both maps before this frame is fused
-            ops_.ro_step, ops_.ro_loop = timed("ro_step"), timed("ro_loop")
+            for op in names:
+                setattr(ops_, op, timed(op))
             recs["sparse"].step(fr)
-            ops_.ro_step, ops_.ro_loop = real["ro_step"], real["ro_loop"]
+            for op in names:
+                setattr(ops_, op, real[op])
             recs["dense"].step(fr)
     finally:
-        ops_.ro_step, ops_.ro_loop = real["ro_step"], real["ro_loop"]
+        for op in names:
+            setattr(ops_, op, real[op])
         TSDFVolume.integrate = real_integrate
     same = np.array_equal(recs["dense"].trajectory()[1], recs["sparse"].trajectory()[1])
     n = len(frames)
     print(f"\n{seq} stride {stride}, {n} frames, {threads} thread(s), RO calls best of {reps} alternated "
           f"({'thread CPU' if threads == 1 else 'wall'} ms/frame); trajectory = dense: {'yes' if same else 'no'}")
-    print(f"{'part':10s} {'dense':>8s} {'sparse':>8s} {'sparse/dense':>13s}")
-    parts = ("ro_step", "ro_loop", "fusion")
+    print(f"{'part':18s} {'dense':>8s} {'sparse':>8s} {'sparse/dense':>13s}")
     for part in (*parts, "total"):
         d, sp = (sum(ms[m, p] for p in (parts if part == "total" else (part,))) for m in ("dense", "sparse"))
-        print(f"{part:10s} {d / n:8.2f} {sp / n:8.2f} {sp / d:13.3f}")
+        print(f"{part:18s} {d / n:8.2f} {sp / n:8.2f} {sp / max(d, 1e-9):13.3f}")
 
 
 def main(argv=None) -> None:
