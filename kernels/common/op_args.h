@@ -85,10 +85,10 @@ inline void set_dims(int64_t dx, int64_t dy, int64_t dz, int* dim) {
     dim[2] = (int)dz;
 }
 
-// The RO cache of a sparse volume (pf::RoFitnessArgs::cache): cache float16 [prod(box dims) + 16], contiguous
-// (not copied: it is large), box = corner in window voxels (multiples of 8) and dims (positive multiples of 8).
-// Absent: none. Only the CPU AVX2 / AVX-512 paths read it; other backends ignore it (it holds the same values).
-// The RO cache of a sparse volume (a.cache / a.cache_box of RoFitnessArgs and IntegrateArgs), checked.
+// The RO cache of a sparse volume (a.cache / a.cache_box of RoFitnessArgs, read, and IntegrateArgs, written),
+// checked: cache float16 [prod(box dims) + 16], contiguous (not copied: it is large), box = corner in window voxels
+// (multiples of 8) and dims (positive multiples of 8). Absent: none. Only the CPU AVX2 / AVX-512 RO paths read it;
+// other backends ignore it (it holds the same values).
 template <class Args>
 inline void set_ro_cache(Args& a, const OptTensor& cache, at::OptionalIntArrayRef box, const at::Device& dev) {
     if (!cache.has_value()) return;

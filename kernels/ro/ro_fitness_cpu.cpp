@@ -15,12 +15,12 @@
 // from the brick table (one extra dword gather per 16 lookups), then the voxel; unallocated bricks map to the
 // empty slot 0 and read 1.0, exactly as the unobserved voxels of a dense grid.
 //
-// RO cache (sparse, AVX-512; a.cache, see api.h): on this CPU a 16-lane gather costs the same whatever its mask,
+// RO cache (sparse, AVX2 / AVX-512; a.cache, see api.h): on this CPU a 16-lane gather costs the same whatever its mask,
 // so the table gather costs ~35 % of an inner lookup. The cache is a dense float16 copy of the pool's TSDF over
 // a box around the reference camera's view, kept in step by the volume (fusion/ro_cache.py). A point whose every
 // candidate position lies inside that box (same exact bound as the volume box) is "cached"; a group of 16 points
-// (inner or edge) that are all cached reads the cache with the dense index (the box corner subtracted in
-// integers), the other groups go through the table. Same values, same points, same order: counts and sums are bit-identical
+// (inner or edge) that are all cached reads the cache with the dense index (the index of the box's corner brick
+// subtracted in integers), the other groups go through the table. Same values, same points, same order: counts and sums are bit-identical
 // to the table path (and to a dense grid holding the same voxels).
 #include <immintrin.h>
 #include <omp.h>
@@ -81,7 +81,7 @@ void tile_scalar(const RoCtx& c, const float* M, int64_t i0, int64_t i1, int64_t
 // The RO cache of a sparse volume as the AVX-512 paths read it (ro_fitness_cpu below).
 struct CacheCtx {
     const uint16_t* tsdf;
-    int off[3];            // the box's corner in window voxels
+    int boff;              // the index of its corner brick (cx, cy, cz) under its strides: (cx * nby + cy) * nbz + cz
     int nby, nbz;          // its bricks along y and z
     const uint8_t* group;  // per group of 16 points of a section (SoA order): 1 = all of them inside the box
 };
@@ -115,8 +115,7 @@ PF_AVX512 void tile_avx512_cached(const RoCtx& c, const float* M, int64_t i0, in
         cmulv = _mm512_set1_epi32((int32_t)(((uint32_t)cache->nbz << 16) | (uint32_t)(cache->nby * cache->nbz)));
         cnbyv = _mm512_set1_epi32(cache->nby);
         cnbzv = _mm512_set1_epi32(cache->nbz);
-        boffv = _mm512_set1_epi32(((cache->off[0] / 8) * cache->nby + cache->off[1] / 8) * cache->nbz +
-                                  cache->off[2] / 8);
+        boffv = _mm512_set1_epi32(cache->boff);
     }
     __m512 acc = _mm512_setzero_ps();
     __m512i cntv = _mm512_setzero_si512();
@@ -228,8 +227,7 @@ PF_AVX512 void tile_avx512_inner_n(const RoCtx& c, const float* const* Ms, int64
     __m512i cmulb = mulb, boff = _mm512_setzero_si512();
     if (cache) {
         cmulb = _mm512_set1_epi32((int32_t)(((uint32_t)cache->nbz << 16) | (uint32_t)(cache->nby * cache->nbz)));
-        boff = _mm512_set1_epi32(((cache->off[0] / 8) * cache->nby + cache->off[1] / 8) * cache->nbz +
-                                 cache->off[2] / 8);
+        boff = _mm512_set1_epi32(cache->boff);
     }
     const __m512i mull = _mm512_set1_epi32((int32_t)((8u << 16) | 64u));
     const __m512i seven2 = _mm512_set1_epi32(0x00070007), seven = _mm512_set1_epi32(7);
@@ -302,8 +300,7 @@ PF_AVX2 void tile_avx2_cached(const RoCtx& c, const float* M, int64_t i0, int64_
     if (cache) {  // the RO cache's strides and its corner brick's index
         cnbyv = _mm256_set1_epi32(cache->nby);
         cnbzv = _mm256_set1_epi32(cache->nbz);
-        boffv = _mm256_set1_epi32(((cache->off[0] / 8) * cache->nby + cache->off[1] / 8) * cache->nbz +
-                                  cache->off[2] / 8);
+        boffv = _mm256_set1_epi32(cache->boff);
     }
     const __m256i absmask = _mm256_set1_epi32(0x7fff);
     // bytes 0,1,4,5,8,9,12,13 of each 128-bit lane -> low 8 bytes of the lane
@@ -565,8 +562,9 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
             pz[o] = a.points[3 * i + 2];
         }
     }
-    const CacheCtx cache_ctx{a.cache, {a.cache_box[0], a.cache_box[1], a.cache_box[2]}, a.cache_box[4] / 8,
-                             a.cache_box[5] / 8, group.data()};
+    const int cnby = a.cache_box[4] / 8, cnbz = a.cache_box[5] / 8;
+    const CacheCtx cache_ctx{a.cache, ((a.cache_box[0] / 8) * cnby + a.cache_box[1] / 8) * cnbz + a.cache_box[2] / 8,
+                             cnby, cnbz, group.data()};
     const CacheCtx* cache = cached ? &cache_ctx : nullptr;
     RoCtx c{px, py, pz, a.tsdf, a.dim[0], a.dim[1], a.dim[2], a.dim[1] / 8, a.dim[2] / 8,
             (float)a.ref_width, (float)a.ref_height, a.table};
@@ -591,13 +589,12 @@ void ro_fitness_cpu(const RoFitnessArgs& a, int simd, float* sum_out, int32_t* c
     thread_local std::vector<uint8_t> tile_direct;
     tile_direct.assign((size_t)n_tiles, 0);
     if (cache) {
-        const int64_t cnby = cache_ctx.nby, cnbz = cache_ctx.nbz;
-        const int64_t boff = ((int64_t)(a.cache_box[0] / 8) * cnby + a.cache_box[1] / 8) * cnbz + a.cache_box[2] / 8;
         const int64_t bmax = ((int64_t)(c.dx / 8 - 1) * cnby + (c.dy / 8 - 1)) * cnbz + (c.dz / 8 - 1);
         if ((bmax + 1) * 512 < (int64_t(1) << 31)) {  // int32 gather indices
-            cc.tsdf = reinterpret_cast<const uint16_t*>(reinterpret_cast<intptr_t>(a.cache) - boff * 512 * 2);
-            cc.nby = (int)cnby;
-            cc.nbz = (int)cnbz;
+            cc.tsdf = reinterpret_cast<const uint16_t*>(reinterpret_cast<intptr_t>(a.cache) -
+                                                        (intptr_t)cache_ctx.boff * 512 * 2);
+            cc.nby = cnby;
+            cc.nbz = cnbz;
             cc.table = nullptr;
             for (int64_t t = 0; t < n_tiles; ++t) {
                 const int64_t i0 = t < n_in_tiles ? t * kTile : e0 + (t - n_in_tiles) * kTile;

@@ -23,6 +23,7 @@ from profusion_live.frame import Intrinsics
 from profusion_live.fusion.ro_cache import RoCacheStore, ro_cache_bytes
 from profusion_live.geometry import inv_se3
 from profusion_live.ops.device import Uploader
+from profusion_live.ops.structs import RoCache
 
 log = logging.getLogger(__name__)
 
@@ -441,7 +442,11 @@ class TSDFVolume:
 
     def ro_args(self) -> dict:
         """``table=`` and ``cache=`` (its RO cache, :mod:`profusion_live.fusion.ro_cache`) for the RO ops."""
-        return {"table": self.table, "cache": None if self._ro_cache is None else self._ro_cache.args(self)}
+        return {"table": self.table, "cache": self._cache_arg()}
+
+    def _cache_arg(self) -> RoCache | None:
+        """``cache=`` of the ops that read (RO) or write (integration) the RO cache; None without one."""
+        return None if self._ro_cache is None else self._ro_cache.args(self)
 
     def clear(self) -> None:
         """Every voxel unobserved again, in place (a sparse volume frees its bricks: the pool and the window
@@ -594,7 +599,7 @@ class TSDFVolume:
         if self.sparse:
             bricks = ops.integrate_mark(d, intr_t, cw, self.dims, self.geom, self.trunc, dmax, self.mark_stride, cs)
             self.allocate(bricks)
-        cache = self._ro_cache.args(self) if self._ro_cache is not None else None  # after allocate: it may spill
+        cache = self._cache_arg()  # after allocate: it may spill
         if self.weighting == "none":
             touched = ops.integrate(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
                                     self.trunc, self.max_weight, dmax, self.mark_stride, cs, table=self.table,
@@ -624,7 +629,7 @@ class TSDFVolume:
         cw = torch.from_numpy(inv_se3(T_world_cam).astype(np.float32))
         w = fusion_weights(depth, intr, self.weighting)
         pw = None if w is None else torch.from_numpy(w)
-        cache = self._ro_cache.args(self) if self._ro_cache is not None else None
+        cache = self._cache_arg()
         touched = ops.integrate_ex(d, c, intr_t, cw, self.tsdf, self.weight, self.rgb, self.dims, self.geom,
                                    self.trunc, self.max_weight, self.depth_max, self.mark_stride, pw,
                                    self.weight_units, deintegrate=True, table=self.table, cache=cache)
